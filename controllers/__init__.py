@@ -1,0 +1,1 @@
+"""Pure controllers: functions and small classes of (model, state, targets, dt)."""

@@ -1,0 +1,427 @@
+"""WIP humanoid dynamics in minimal coordinates (paper section II, III-A-1, III-B-1/2).
+
+Model (immutable) / data (preallocated workspace) split, as in Crocoddyl:
+
+    wip = WipModel.from_robot(robot)
+    data = wip.create_data()
+    wip.compute(data, q, v)          # fills data.A, data.h, data.B, kinematics, λ(q)
+
+Conventions (docs/architecture.md): minimal velocities `qd_min = [xd, psid, q1d..qnd]` (3D) or
+`[xd, q1d..qnd]` (planar); q1 is the base pitch (positive leans forward), the heading frame is
+gravity aligned with its origin on the axle midpoint. Wheels: left at +y; a positive wheel
+joint rate rolls forward.
+
+Everything is evaluated at the *heading-frame configuration*: the base on the origin with pitch
+q1 only (no heading, no translation). Floating-base inertia and bias terms in Pinocchio's local
+frame are invariant to the base's position and heading on flat ground, so A and h are exact;
+task kinematics (CoM, end-effectors) then come out directly in the heading frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from controllers.errors import ModelError
+from robots import Robot
+
+WORLD_ALIGNED = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass(frozen=True)
+class WipModel:
+    """Index maps and constants of one robot; never mutated after construction."""
+
+    pin_model: pin.Model = field(repr=False)
+    planar: bool
+    wheel_radius_m: float
+    track_width_m: float  # L; 0 for planar
+    iv_wheels: tuple[int, ...]  # Pinocchio v index of each wheel joint (left, right | single)
+    iq_wheels: tuple[int, ...]
+    jid_wheels: tuple[int, ...]  # Pinocchio joint ids of the wheels (their origins: the axle)
+    iv_body: tuple[int, ...]  # v index of q2..qn
+    iq_body: tuple[int, ...]
+    act_wheels: tuple[int, ...]  # actuator index of each wheel
+    act_body: tuple[int, ...]  # actuator index of q2..qn
+    damping_v: np.ndarray = field(repr=False)  # viscous coefficient per Pinocchio dof
+    mass_body_kg: float  # M: everything but the wheels (paper III-B-2)
+    mass_wheels_kg: float  # both wheels together
+    wheel_axial_inertia: float  # I_w of both wheels together, about the axle
+    torque_limits_nm: np.ndarray = field(repr=False)  # per actuator
+
+    @property
+    def n_body(self) -> int:
+        """n: base pitch q1 plus the body joints q2..qn."""
+        return 1 + len(self.iv_body)
+
+    @property
+    def n_wheel_coords(self) -> int:
+        """Wheel-driven coordinates: x (planar) or x, psi (3D)."""
+        return 1 if self.planar else 2
+
+    @property
+    def n_min(self) -> int:
+        return self.n_wheel_coords + self.n_body
+
+    @property
+    def n_act(self) -> int:
+        return len(self.torque_limits_nm)
+
+    @classmethod
+    def from_robot(cls, robot: Robot) -> WipModel:
+        pm = robot.pin_model
+        wheels = robot.wheel_joints
+        body = robot.body_joints
+        names = robot.actuator_names
+        missing = [j for j in wheels + body if j not in names]
+        if missing:
+            raise ModelError(f"{robot.name}: joints without an actuator: {missing}")
+        if robot.has_free_root != (not robot.planar):
+            raise ModelError(
+                f"{robot.name}: planar={robot.planar} but free root={robot.has_free_root}"
+            )
+        if len(names) != len(wheels) + len(body):
+            raise ModelError(f"{robot.name}: actuators {names} != wheels + body joints")
+        damping_v = _damping_per_pin_dof(robot)
+        mass_wheels = sum(_subtree_mass(pm, pm.getJointId(j)) for j in wheels)
+        axial = sum(_axial_inertia(pm, pm.getJointId(j)) for j in wheels)
+        return cls(
+            pin_model=pm,
+            planar=robot.planar,
+            wheel_radius_m=robot.wheel_radius_m,
+            track_width_m=robot.track_width_m or 0.0,
+            iv_wheels=tuple(robot.pin_joint_idx_v(j) for j in wheels),
+            iq_wheels=tuple(robot.pin_joint_idx_q(j) for j in wheels),
+            jid_wheels=tuple(int(pm.getJointId(j)) for j in wheels),
+            iv_body=tuple(robot.pin_joint_idx_v(j) for j in body),
+            iq_body=tuple(robot.pin_joint_idx_q(j) for j in body),
+            act_wheels=tuple(names.index(j) for j in wheels),
+            act_body=tuple(names.index(j) for j in body),
+            damping_v=damping_v,
+            mass_body_kg=robot.pin_mass_kg() - mass_wheels,
+            mass_wheels_kg=mass_wheels,
+            wheel_axial_inertia=axial,
+            torque_limits_nm=robot.torque_limits_nm.copy(),
+        )
+
+    def create_data(self) -> WipData:
+        return WipData(self)
+
+    # --- coordinates ------------------------------------------------------------------
+    def heading_pitch_from_q(self, q: np.ndarray) -> tuple[float, float]:
+        """(psi, q1) of the base: R_base = Rz(psi) Ry(q1) on flat ground."""
+        if self.planar:
+            return 0.0, float(q[2])
+        rot = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
+        psi = math.atan2(-rot[0, 1], rot[1, 1])
+        c, s = math.cos(psi), math.sin(psi)
+        return psi, math.atan2(rot[0, 2] * c + rot[1, 2] * s, rot[2, 2])
+
+    def heading_config(self, q: np.ndarray, q1: float) -> np.ndarray:
+        """Pinocchio q with the base on the origin, pitched by q1, heading 0 (module doc)."""
+        q_h = np.array(q, dtype=float)
+        if self.planar:
+            q_h[0], q_h[1], q_h[2] = 0.0, 0.0, q1
+        else:
+            q_h[:3] = 0.0
+            q_h[3:7] = [0.0, math.sin(q1 / 2), 0.0, math.cos(q1 / 2)]  # xyzw of Ry(q1)
+        return q_h
+
+    def transform_jacobian(self, q1: float) -> np.ndarray:
+        """J_tf of eq 2: v_pin = J_tf @ qd_min under rolling without slip.
+
+        3D: base linear velocity (local) = xd (cos q1, 0, sin q1), angular (local) =
+        psid (-sin q1, 0, cos q1) + q1d e_y; wheel rates = (xd ∓ psid L/2)/R - q1d.
+        Planar: root_x rate = xd, root_z rate = 0, pitch rate = q1d, wheel = xd/R - q1d.
+        """
+        nv, R, L = self.pin_model.nv, self.wheel_radius_m, self.track_width_m
+        J = np.zeros((nv, self.n_min))
+        c, s = math.cos(q1), math.sin(q1)
+        iq1 = self.n_wheel_coords  # column of q1d
+        if self.planar:
+            J[0, 0] = 1.0
+            J[2, iq1] = 1.0
+            J[self.iv_wheels[0], 0], J[self.iv_wheels[0], iq1] = 1.0 / R, -1.0
+        else:
+            J[0, 0], J[2, 0] = c, s
+            J[3, 1], J[5, 1] = -s, c
+            J[4, iq1] = 1.0
+            for iv, side in zip(self.iv_wheels, (-1.0, 1.0), strict=True):
+                J[iv, 0], J[iv, 1], J[iv, iq1] = 1.0 / R, side * L / (2 * R), -1.0
+        for k, iv in enumerate(self.iv_body):
+            J[iv, iq1 + 1 + k] = 1.0
+        return J
+
+    def transform_jacobian_dot_v(self, q1: float, qd_min: np.ndarray) -> np.ndarray:
+        """J̇_tf @ qd_min (J_tf depends on q1 only, so this is ∂(J_tf qd)/∂q1 · q1d)."""
+        out = np.zeros(self.pin_model.nv)
+        if self.planar:
+            return out
+        c, s = math.cos(q1), math.sin(q1)
+        xd, psid, q1d = qd_min[0], qd_min[1], qd_min[2]
+        out[0], out[2] = -s * xd * q1d, c * xd * q1d
+        out[3], out[5] = -c * psid * q1d, -s * psid * q1d
+        return out
+
+    def actuation_matrix(self) -> np.ndarray:
+        """B of eq 3-4 in the actuator order: B tau = J_tfᵀ Sᵀ tau (constant)."""
+        S_T = np.zeros((self.pin_model.nv, self.n_act))
+        for a, iv in zip(
+            self.act_wheels + self.act_body, self.iv_wheels + self.iv_body, strict=True
+        ):
+            S_T[iv, a] = 1.0
+        return self.transform_jacobian(0.0).T @ S_T
+
+    # --- wheel torques (eq 5) -----------------------------------------------------------
+    def tau01_from_wheels(self, tau_wheels: np.ndarray) -> tuple[float, float]:
+        """(tau0, tau1) of eq 5 from (tau_L, tau_R) (planar: tau_wheel).
+
+        tau1 = -(tau_L + tau_R). tau0 = L/(2R) (tau_R - tau_L): with the left wheel at +y and
+        psi counter-clockwise this is the psi row of eq 4's B̄; eq 5 prints the opposite sign.
+        """
+        if self.planar:
+            return 0.0, -float(tau_wheels[0])
+        tau_l, tau_r = float(tau_wheels[0]), float(tau_wheels[1])
+        return self.track_width_m / (2 * self.wheel_radius_m) * (tau_r - tau_l), -(tau_l + tau_r)
+
+    def wheels_from_tau01(self, tau0: float, tau1: float) -> np.ndarray:
+        """Inverse of eq 5: tau_L,R = -tau1/2 ∓ (R/L) tau0 (planar: tau_wheel = -tau1)."""
+        if self.planar:
+            return np.array([-tau1])
+        k = self.wheel_radius_m / self.track_width_m
+        return np.array([-tau1 / 2 - k * tau0, -tau1 / 2 + k * tau0])
+
+    def compute(self, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
+        """Fill `data` from a Pinocchio state (q, v): minimal state, A, h, B, kinematics, λ."""
+        fill_minimal_state(self, data, q, v)
+        fill_dynamics(self, data)
+        fill_kinematics(self, data)
+        fill_wipm_lambda(self, data)
+
+
+@dataclass
+class WipData:
+    """Preallocated workspace of one WipModel user (controller, test, benchmark)."""
+
+    model: WipModel = field(repr=False)
+    pin_dyn: pin.Data = field(init=False, repr=False)
+    pin_kin: pin.Data = field(init=False, repr=False)
+    q_h: np.ndarray = field(init=False, repr=False)
+    psi: float = 0.0
+    q1: float = 0.0
+    X0_m: float = 0.0
+    Y0_m: float = 0.0
+    q_body: np.ndarray = field(init=False)  # [q1, q2..qn]
+    qd_min: np.ndarray = field(init=False)
+    J_tf: np.ndarray = field(init=False, repr=False)
+    A: np.ndarray = field(init=False, repr=False)
+    h: np.ndarray = field(init=False, repr=False)  # C qd + Q - Γ_fric (eq 3, 6)
+    B: np.ndarray = field(init=False, repr=False)
+    axle_in_world_m: np.ndarray = field(init=False, repr=False)  # of the heading config
+    com_body_in_heading_m: np.ndarray = field(init=False)
+    com_body_vel_in_heading: np.ndarray = field(init=False)
+    J_com_body: np.ndarray = field(init=False, repr=False)  # 3 × n (w.r.t. q_body rates)
+    com_body_drift: np.ndarray = field(init=False, repr=False)  # J̇ q̇ of the body CoM
+    theta: float = 0.0
+    theta_dot: float = 0.0
+    J_theta: np.ndarray = field(init=False, repr=False)  # 1 × n
+    theta_drift: float = 0.0
+    wipm: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self):
+        m = self.model
+        self.pin_dyn = m.pin_model.createData()
+        self.pin_kin = m.pin_model.createData()
+        self.q_h = pin.neutral(m.pin_model)
+        self.q_body = np.zeros(m.n_body)
+        self.qd_min = np.zeros(m.n_min)
+        self.J_tf = m.transform_jacobian(0.0)
+        self.A = np.zeros((m.n_min, m.n_min))
+        self.h = np.zeros(m.n_min)
+        self.B = m.actuation_matrix()
+        self.axle_in_world_m = np.zeros(3)
+        self.com_body_in_heading_m = np.zeros(3)
+        self.com_body_vel_in_heading = np.zeros(3)
+        self.J_com_body = np.zeros((3, m.n_body))
+        self.com_body_drift = np.zeros(3)
+        self.J_theta = np.zeros(m.n_body)
+
+    @property
+    def v_body_pin(self) -> np.ndarray:
+        """Pinocchio v of the heading-frame configuration moving with the body rates only."""
+        k = self.model.n_wheel_coords
+        return self.J_tf[:, k:] @ self.qd_min[k:]
+
+
+def fill_minimal_state(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
+    """q_body, qd_min and the ground pose (X0, Y0, psi) from a Pinocchio state (eq 2 inverted)."""
+    data.psi, data.q1 = wip.heading_pitch_from_q(q)
+    data.X0_m, data.Y0_m = float(q[0]), (0.0 if wip.planar else float(q[1]))
+    data.q_body[0] = data.q1
+    data.q_body[1:] = q[list(wip.iq_body)]
+    data.J_tf = wip.transform_jacobian(data.q1)
+    k = wip.n_wheel_coords
+    if wip.planar:
+        data.qd_min[0] = v[0]
+        data.qd_min[1] = v[2]
+    else:
+        c, s = math.cos(data.q1), math.sin(data.q1)
+        data.qd_min[0] = c * v[0] + s * v[2]  # forward speed: v_local · (cos q1, 0, sin q1)
+        data.qd_min[1] = -s * v[3] + c * v[5]  # yaw rate: ω_local · (-sin q1, 0, cos q1)
+        data.qd_min[2] = v[4]
+    data.qd_min[k + 1 :] = v[list(wip.iv_body)]
+    data.q_h = wip.heading_config(q, data.q1)
+
+
+def fill_dynamics(wip: WipModel, data: WipData) -> None:
+    """A, h of eq 3: A = J_tfᵀ A_full J_tf, h = J_tfᵀ (A_full J̇_tf qd + nle + D J_tf qd).
+
+    h holds C qd + Q - Γ_fric of eq 6, with Γ_fric the viscous joint and wheel friction.
+    """
+    pm, pd = wip.pin_model, data.pin_dyn
+    v_full = data.J_tf @ data.qd_min
+    M = pin.crba(pm, pd, data.q_h)
+    M = np.triu(M) + np.triu(M, 1).T
+    nle = pin.nle(pm, pd, data.q_h, v_full)
+    Jdv = wip.transform_jacobian_dot_v(data.q1, data.qd_min)
+    data.A = data.J_tf.T @ M @ data.J_tf
+    data.h = data.J_tf.T @ (M @ Jdv + nle + wip.damping_v * v_full)
+
+
+def fill_kinematics(wip: WipModel, data: WipData) -> None:
+    """Body CoM in the heading frame, its Jacobian and drift J̇q̇ w.r.t. the body rates.
+
+    The wheels' CoM sits on the axle (the heading frame's origin), so the body CoM is the
+    total CoM scaled by M_total / M_body (paper III-B-2 sums the body links only).
+    """
+    pm, pd = wip.pin_model, data.pin_kin
+    k = wip.n_wheel_coords
+    v_b = data.v_body_pin
+    pin.forwardKinematics(pm, pd, data.q_h, v_b, np.zeros(pm.nv))
+    pin.computeJointJacobians(pm, pd, data.q_h)
+    pin.updateFramePlacements(pm, pd)
+    pin.centerOfMass(pm, pd, data.q_h, v_b, np.zeros(pm.nv), False)
+    scale = (wip.mass_body_kg + wip.mass_wheels_kg) / wip.mass_body_kg
+    Jc = pin.jacobianCenterOfMass(pm, pd, data.q_h, False)
+    data.axle_in_world_m = np.mean([pd.oMi[j].translation for j in wip.jid_wheels], axis=0)
+    data.J_com_body = scale * (Jc @ data.J_tf[:, k:])
+    data.com_body_in_heading_m = scale * (pd.com[0] - data.axle_in_world_m)
+    data.com_body_vel_in_heading = scale * pd.vcom[0].copy()
+    data.com_body_drift = scale * pd.acom[0].copy()
+    X, Z = data.com_body_in_heading_m[0], data.com_body_in_heading_m[2]
+    Xd, Zd = data.com_body_vel_in_heading[0], data.com_body_vel_in_heading[2]
+    L2 = X * X + Z * Z
+    data.theta = math.atan2(X, Z)
+    # θ̇ = (cos θ / Z)[cos θ, -sin θ] J_com q̇ (III-B-2) == (Z Ẋ - X Ż) / L².
+    data.J_theta = (Z * data.J_com_body[0] - X * data.J_com_body[2]) / L2
+    data.theta_dot = (Z * Xd - X * Zd) / L2
+    ax, az = data.com_body_drift[0], data.com_body_drift[2]
+    data.theta_drift = (Z * ax - X * az) / L2 - 2 * data.theta_dot * (X * Xd + Z * Zd) / L2
+
+
+def fill_wipm_lambda(wip: WipModel, data: WipData) -> None:
+    """λ(q) = (X_com, Z_com, θ, θ̇, I) of III-B-2 plus the constants of the WIPM (eq 11-15)."""
+    k = wip.n_wheel_coords
+    data.wipm = {
+        "R": wip.wheel_radius_m,
+        "L": wip.track_width_m,
+        "M": wip.mass_body_kg,
+        "m_w": wip.mass_wheels_kg,
+        "I_w": wip.wheel_axial_inertia,
+        "X_com": float(data.com_body_in_heading_m[0]),
+        "Z_com": float(data.com_body_in_heading_m[2]),
+        "theta": data.theta,
+        "theta_dot": data.theta_dot,
+        "I": float(data.A[k, k]),  # a_(q1)(q1)
+        "I_yaw": 0.0 if wip.planar else float(data.A[1, 1]),  # a_psi_psi (whole robot)
+    }
+
+
+# --- eq 7: isolated manipulator dynamics -------------------------------------------------
+def isolated_manipulator(wip: WipModel, A: np.ndarray, h: np.ndarray, tau0: float = 0.0):
+    """(𝒜, p) with Γ = 𝒜 q̈ + p, Γ = [τ1, τ2..τn], from the block formulas of eq 7.
+
+    Planar: 𝒜 = (I - βB) A*_qq, p = (I - βB)(h_q - a_xq h_x / a_xx), A*_qq = A_qq - a_xq a_xqᵀ/a_xx,
+    B = [a_xq/(R a_xx), 0], β = 1/(1+α), α = a_xq1/(R a_xx). 3D: the wheel coordinates w = (x, ψ)
+    are eliminated together through their 2×2 block (closed form), with τ0 (the ψ row's torque)
+    given; this reduces to the paper's formulas when the ψ couplings vanish. No n×n inverse.
+    """
+    k = wip.n_wheel_coords
+    R = wip.wheel_radius_m
+    A_ww, A_qw, A_qq = A[:k, :k], A[k:, :k], A[k:, k:]
+    h_w, h_q = h[:k], h[k:]
+    G = A_qw / A_ww[0, 0] if k == 1 else A_qw @ _inv2(A_ww)  # A_qw A_ww⁻¹
+    A_star = A_qq - G @ A_qw.T
+    rhs = h_q - G @ h_w
+    if k == 2:
+        rhs = rhs + G[:, 1] * tau0
+    b = G[:, 0] / R  # B's first column; α = b[0]
+    beta = 1.0 / (1.0 + b[0])
+    calA = A_star - beta * np.outer(b, A_star[0])
+    p = rhs - beta * b * rhs[0]
+    return calA, p
+
+
+def _inv2(M: np.ndarray) -> np.ndarray:
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    return np.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]]) / det
+
+
+def wheel_accelerations(
+    wip: WipModel, A: np.ndarray, h: np.ndarray, qdd_body: np.ndarray, tau0: float, tau1: float
+) -> np.ndarray:
+    """ẍ (and ψ̈) implied by eq 6's wheel rows for given body accelerations and torques."""
+    k = wip.n_wheel_coords
+    rhs = np.array([-tau1 / wip.wheel_radius_m] + ([tau0] if k == 2 else []))
+    rhs = rhs - A[:k, k:] @ qdd_body - h[:k]
+    return rhs / A[0, 0] if k == 1 else _inv2(A[:k, :k]) @ rhs
+
+
+# --- helpers ----------------------------------------------------------------------------
+def _damping_per_pin_dof(robot: Robot) -> np.ndarray:
+    """MuJoCo dof_damping mapped to Pinocchio dofs (1-dof joints only carry damping here)."""
+    import mujoco
+
+    m = robot.mj_model
+    damping = np.zeros(robot.pin_model.nv)
+    for j in range(m.njnt):
+        if int(m.jnt_type[j]) in (
+            int(mujoco.mjtJoint.mjJNT_HINGE),
+            int(mujoco.mjtJoint.mjJNT_SLIDE),
+        ):
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j)
+            if robot.pin_model.existJointName(name):
+                damping[robot.pin_joint_idx_v(name)] = m.dof_damping[m.jnt_dofadr[j]]
+    return damping
+
+
+def _subtree_mass(pm: pin.Model, joint_id: int) -> float:
+    return float(sum(pm.inertias[j].mass for j in pm.subtrees[joint_id]))
+
+
+def _axial_inertia(pm: pin.Model, joint_id: int) -> float:
+    """Inertia of a wheel's subtree about its own joint axis (at the joint origin)."""
+    joint = pm.joints[joint_id]
+    axis = _joint_axis(joint)
+    inertia = pm.inertias[joint_id]
+    c = inertia.lever
+    I_origin = inertia.inertia + inertia.mass * (c @ c * np.eye(3) - np.outer(c, c))
+    return float(axis @ I_origin @ axis)
+
+
+def _joint_axis(joint) -> np.ndarray:
+    short = joint.shortname()
+    if short.endswith("RX"):
+        return np.array([1.0, 0.0, 0.0])
+    if short.endswith("RY"):
+        return np.array([0.0, 1.0, 0.0])
+    if short.endswith("RZ"):
+        return np.array([0.0, 0.0, 1.0])
+    if hasattr(joint, "extract"):
+        ext = joint.extract()
+        if hasattr(ext, "axis"):
+            return np.asarray(ext.axis, dtype=float)
+    raise ModelError(f"cannot read the axis of joint type {short}")

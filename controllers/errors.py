@@ -1,0 +1,34 @@
+"""The exception tree of `controllers`: every failure is a `ControllerError` carrying its evidence.
+
+Callers that must never raise (the 1 kHz `Controller.step`) catch `ControllerError` and turn it
+into a fallback plus a diagnostic; `evidence` is a plain dict so it can go into that diagnostic.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class ControllerError(Exception):
+    """Base of all controller failures. `evidence` holds the values that show what went wrong."""
+
+    def __init__(self, message: str, **evidence: Any) -> None:
+        self.evidence: dict[str, Any] = evidence
+        detail = ", ".join(f"{k}={v!r}" for k, v in evidence.items())
+        super().__init__(f"{message} ({detail})" if detail else message)
+
+
+class InvalidParameterError(ControllerError, ValueError):
+    """A parameter is out of its physical range (negative mass, zero wheel radius, ...)."""
+
+
+class NonFiniteError(ControllerError, FloatingPointError):
+    """A NaN or infinity reached an input, a parameter or a rollout of the model."""
+
+
+class DivergenceError(ControllerError):
+    """A rollout left the model's valid region (e.g. the pendulum fell past its bound)."""
+
+
+class ModelError(ControllerError):
+    """A robot description does not fit the controllers' assumptions (missing actuator, ...)."""

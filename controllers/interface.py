@@ -1,0 +1,79 @@
+"""Types exchanged between the controllers and whoever runs them (server, bridge, tests).
+
+See docs/architecture.md. All arrays are SI; `RobotState` uses Pinocchio's conventions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+@dataclass
+class RobotState:
+    """A measurement of the robot: time [s], Pinocchio configuration q and velocity v."""
+
+    t_s: float
+    q: np.ndarray
+    v: np.ndarray
+
+
+@dataclass
+class Goal:
+    """Ground goal in the world frame. `heading_rad` None: keep the heading (planar planning)."""
+
+    x_m: float
+    y_m: float = 0.0
+    heading_rad: float | None = None
+
+
+@dataclass
+class Drive:
+    """Teleop velocity command: forward speed [m/s] and turn rate [rad/s]. (0, 0) = hold."""
+
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+
+
+@dataclass
+class PoseTarget:
+    """End-effector target in the heading frame: position [m] and rotation matrix."""
+
+    position_m: np.ndarray
+    rotation: np.ndarray
+
+
+@dataclass
+class Targets:
+    """What the operator asks for. Exactly one of goal / drive drives the wheels (drive wins)."""
+
+    goal: Goal | None = None
+    drive: Drive | None = None
+    ee: dict[str, PoseTarget] = field(default_factory=dict)  # missing: hold the initial pose
+    gaze_point_world_m: np.ndarray | None = None
+
+
+@dataclass
+class TaskParams:
+    """Live-tunable parameters of one task of the low-level QP (eq 8, 16)."""
+
+    weight: float
+    kp: float = 0.0
+    kv: float = 0.0
+    enabled: bool = True
+
+
+@dataclass
+class ControlOutput:
+    tau: np.ndarray  # actuator torques, MJCF actuator order, clamped to limits [N·m]
+    diagnostics: dict[str, Any]
+
+
+class Controller(Protocol):
+    task_params: dict[str, TaskParams]
+
+    def reset(self, state: RobotState, targets: Targets) -> None: ...
+
+    def step(self, state: RobotState, targets: Targets) -> ControlOutput: ...

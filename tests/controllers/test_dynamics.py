@@ -1,0 +1,200 @@
+"""Minimal-coordinate dynamics (eq 2-7, 9-10, III-B-2) against direct computation and MuJoCo."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from controllers.dynamics import WipModel, isolated_manipulator, wheel_accelerations
+from robots import load_robot
+
+ROBOTS = ["wip7", "krang"]
+
+
+@pytest.fixture(scope="module", params=ROBOTS)
+def robot(request):
+    return load_robot(request.param, cup=False)
+
+
+@pytest.fixture(scope="module")
+def wip(robot):
+    return WipModel.from_robot(robot)
+
+
+def random_state(robot, wip, rng, speed=1.0):
+    """A Pinocchio state that satisfies the rolling constraint (v = J_tf qd_min)."""
+    data = robot.make_mj_data()
+    q, _ = robot.mj_to_pin(data.qpos, data.qvel)
+    q1 = rng.uniform(-0.4, 0.4)
+    psi = 0.0 if wip.planar else rng.uniform(-np.pi, np.pi)
+    if wip.planar:
+        q[0], q[2] = rng.uniform(-2, 2), q1
+    else:
+        q[:2] = rng.uniform(-2, 2, 2)
+        rot = np.array([[np.cos(psi), -np.sin(psi), 0], [np.sin(psi), np.cos(psi), 0], [0, 0, 1]])
+        rot = rot @ np.array([[np.cos(q1), 0, np.sin(q1)], [0, 1, 0], [-np.sin(q1), 0, np.cos(q1)]])
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, rot.ravel())
+        q[3:6], q[6] = quat[1:], quat[0]
+    q[list(wip.iq_body)] += rng.uniform(-0.3, 0.3, len(wip.iq_body))
+    qd_min = speed * rng.normal(size=wip.n_min)
+    return q, wip.transform_jacobian(q1) @ qd_min, qd_min
+
+
+def test_minimal_state_round_trip(robot, wip):
+    rng = np.random.default_rng(0)
+    data = wip.create_data()
+    for _ in range(20):
+        q, v, qd_min = random_state(robot, wip, rng)
+        wip.compute(data, q, v)
+        np.testing.assert_allclose(data.qd_min, qd_min, atol=1e-12)
+        np.testing.assert_allclose(data.J_tf @ data.qd_min, v, atol=1e-12)
+
+
+def test_dynamics_match_full_model_projection(robot, wip):
+    """A, h of eq 3 equal J_tfᵀ(M J_tf, M J̇ qd + nle + D v) at the true (world) configuration."""
+    import pinocchio as pin
+
+    rng = np.random.default_rng(1)
+    data = wip.create_data()
+    pd = wip.pin_model.createData()
+    for _ in range(10):
+        q, v, qd_min = random_state(robot, wip, rng)
+        wip.compute(data, q, v)
+        M = pin.crba(wip.pin_model, pd, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        nle = pin.nle(wip.pin_model, pd, q, v)
+        J = data.J_tf
+        np.testing.assert_allclose(data.A, J.T @ M @ J, atol=1e-9 * np.abs(data.A).max())
+        Jdv = wip.transform_jacobian_dot_v(data.q1, qd_min)
+        h_ref = J.T @ (M @ Jdv + nle + wip.damping_v * v)
+        np.testing.assert_allclose(data.h, h_ref, atol=1e-9 * (1 + np.abs(h_ref).max()))
+
+
+def test_transform_jacobian_dot_is_time_derivative(wip):
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        q1, qd = rng.uniform(-0.5, 0.5), rng.normal(size=wip.n_min)
+        eps = 1e-6
+        k = wip.n_wheel_coords
+        dJ = wip.transform_jacobian(q1 + eps * qd[k]) - wip.transform_jacobian(q1 - eps * qd[k])
+        np.testing.assert_allclose(
+            wip.transform_jacobian_dot_v(q1, qd), dJ @ qd / (2 * eps), atol=1e-7
+        )
+
+
+def test_isolated_manipulator_equals_direct_elimination(robot, wip):
+    """eq 7's block formulas == eliminating ẍ (and ψ̈) from eq 6 by a linear solve."""
+    rng = np.random.default_rng(3)
+    data = wip.create_data()
+    k, n = wip.n_wheel_coords, wip.n_body
+    for _ in range(20):
+        q, v, _ = random_state(robot, wip, rng)
+        wip.compute(data, q, v)
+        tau0 = 0.0 if wip.planar else rng.normal() * 20
+        calA, p = isolated_manipulator(wip, data.A, data.h, tau0)
+        qdd = rng.normal(size=n)
+        gamma = calA @ qdd + p
+        # Direct: unknowns [ẅ (k), Γ (n)]; rows of eq 6 with the wheel rows' torques in Γ[0].
+        rhs = -data.h - data.A[:, k:] @ qdd
+        lhs = np.zeros((k + n, k + n))
+        lhs[:, :k] = data.A[:, :k]
+        lhs[0, k] = 1.0 / wip.wheel_radius_m  # x row: ... = -τ1/R
+        lhs[k:, k:] = -np.eye(n)
+        if k == 2:
+            rhs[1] += tau0
+        sol = np.linalg.solve(lhs, rhs)
+        np.testing.assert_allclose(gamma, sol[k:], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(
+            wheel_accelerations(wip, data.A, data.h, qdd, tau0, gamma[0]), sol[:k], atol=1e-9
+        )
+
+
+def test_zero_dynamics_identity(robot, wip):
+    """eq 9-10: R·(x row) + (q1 row) eliminates τ1; the coefficients match eq 10's closed form."""
+    rng = np.random.default_rng(4)
+    data = wip.create_data()
+    R, k = wip.wheel_radius_m, wip.n_wheel_coords
+    worst = 0.0
+    for _ in range(20):
+        q, v, _ = random_state(robot, wip, rng, speed=0.0)
+        wip.compute(data, q, v)
+        lam = data.wipm
+        M, Z, X = lam["M"], lam["Z_com"], lam["X_com"]
+        coeff_x = R * data.A[0, 0] + data.A[k, 0]
+        expected = R * (lam["m_w"] + lam["I_w"] / R**2 + M) + M * Z
+        worst = max(worst, abs(coeff_x - expected) / expected)
+        # Gravity: R Q_x + Q_q1 = -M g X_com (static, v = 0).
+        gravity = R * data.h[0] + data.h[k]
+        np.testing.assert_allclose(gravity, -M * 9.81 * X, rtol=1e-9, atol=1e-9)
+    assert worst < 1e-9, f"eq 10 ẍ coefficient residual {worst:.2e}"
+
+
+def test_minimal_model_predicts_mujoco_accelerations(robot, wip):
+    """Random torques for 1 s in MuJoCo; A⁻¹(Bτ - h) vs MuJoCo's qacc in minimal coordinates.
+
+    MuJoCo's qacc (full coordinates, soft wheel contact) is mapped to minimal coordinates by
+    least squares on v̇ = J_tf q̈ + J̇_tf q̇. What bounds the mismatch: the wheel contact is soft
+    (the axle bounces by fractions of a mm, an acceleration the rolling model has not got) and
+    slips slightly; A is ill-conditioned (light distal links), so accelerations amplify that.
+    In force space (A q̈_mujoco + h - Bτ, eq 3's residual) the mismatch is a small fraction of
+    the gravity and Coriolis torques h.
+    """
+    from server.backends import SimBackend
+
+    rng = np.random.default_rng(5)
+    backend = SimBackend(robot)
+    data = wip.create_data()
+    m, d = backend.model, backend.data
+    acc_err, acc_scale, force_err, force_scale = [], [], [], []
+    tau = np.zeros(m.nu)
+    for i in range(1000):
+        if i % 100 == 0:
+            tau = rng.uniform(-0.03, 0.03, m.nu) * robot.torque_limits_nm
+        backend.write(tau)
+        mujoco.mj_forward(m, d)
+        if _body_touches_floor(robot, d):
+            break  # a fallen robot is in contact the rolling model does not describe
+        state = backend.read()
+        wip.compute(data, state.q, state.v)
+        qdd_mj = _mujoco_qacc_in_minimal(robot, wip, data, d)
+        if i >= 50:  # the wheel contact settles in the first tens of ms
+            qdd_model = np.linalg.solve(data.A, data.B @ tau - data.h)
+            acc_err.append(np.abs(qdd_model - qdd_mj).max())
+            acc_scale.append(np.abs(qdd_mj).max())
+            force_err.append(np.abs(data.A @ qdd_mj + data.h - data.B @ tau).max())
+            force_scale.append(np.abs(data.h).max())
+        backend.step()
+    rel_force = np.median(force_err) / np.median(force_scale)
+    rel_acc = np.median(acc_err) / np.median(acc_scale)
+    print(
+        f"\n{robot.name}: eq 3 residual median {np.median(force_err):.3g} N·m "
+        f"({rel_force:.2%} of |h|), p99 {np.percentile(force_err, 99):.3g}; "
+        f"accelerations median |Δq̈|∞ {np.median(acc_err):.3g} ({rel_acc:.1%})"
+    )
+    assert len(force_err) >= 300, "fell before 0.35 s"
+    assert rel_force < 0.01 and rel_acc < 0.01
+
+
+def _body_touches_floor(robot, d) -> bool:
+    m = robot.mj_model
+    wheels = {
+        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]
+    }
+    floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    for c in d.contact[: d.ncon]:
+        other = c.geom2 if c.geom1 == floor else c.geom1 if c.geom2 == floor else None
+        if other is not None and m.geom_bodyid[other] not in wheels:
+            return True
+    return False
+
+
+def _mujoco_qacc_in_minimal(robot, wip, data, d):
+    qacc = d.qacc[: robot.nv_robot].copy()
+    if robot.has_free_root:  # v_local = Rᵀ v_world ⇒ v̇_local = Rᵀ a_world - ω × v_local
+        _, v_pin = robot.mj_to_pin(d.qpos, d.qvel)
+        rot = robot.velocity_map_pin_to_mj(d.qpos)[:3, :3]
+        qacc[:3] = rot @ qacc[:3] - np.cross(v_pin[3:6], v_pin[:3])
+    rhs = qacc - wip.transform_jacobian_dot_v(data.q1, data.qd_min)
+    return np.linalg.lstsq(data.J_tf, rhs, rcond=None)[0]
