@@ -1,0 +1,330 @@
+"""The hierarchical whole-body controller (paper section III, Fig. 2a).
+
+High level: DDP plans the WIPM trajectory to the goal over t_f (III-B-3); every T_s = 10 ms the
+MPC re-solves over a 1 s horizon from λ(q) of the current full state, tracking that plan (or a
+teleop velocity reference). Low level, every tick: the weighted-task QP (eq 8, 16) on the
+isolated manipulator dynamics (eq 7) gives q̈ and Γ; wheel torques come from τ1 and the MPC's
+τ0 (eq 5).
+
+`step` never raises: failures fall back (previous damped QP solution, or a hold reference for
+the MPC) and are counted in the diagnostics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers import ddp, mpc, wipm
+from controllers.dynamics import WipData, WipModel
+from controllers.errors import ControllerError
+from controllers.interface import ControlOutput, Goal, RobotState, Targets, TaskParams
+from controllers.qp import WeightedTaskQp, task_errors, task_residuals
+from controllers.tasks import (
+    ComAngleTask,
+    EeOrientationTask,
+    EePositionTask,
+    GazeTask,
+    PostureTask,
+    RegularizationTask,
+)
+from robots import Robot
+
+MPC_PERIOD_S = 0.01
+PLAN_DT_S = 0.01
+PLAN_HORIZON_S = 20.0
+
+DEFAULT_TASKS = {
+    "com_angle": TaskParams(weight=100.0, kp=400.0, kv=40.0),
+    "ee_position": TaskParams(weight=10.0, kp=400.0, kv=40.0),
+    "ee_orientation": TaskParams(weight=10.0, kp=400.0, kv=40.0),
+    "gaze": TaskParams(weight=0.5, kp=50.0, kv=14.0, enabled=False),
+    "posture": TaskParams(weight=1.0, kp=25.0, kv=10.0),
+    "regularization": TaskParams(weight=0.1, kp=0.0, kv=10.0),
+}
+
+
+@dataclass
+class HighLevelTargets:
+    """What the MPC hands the low level for the next T_s (§IV)."""
+
+    theta: float = 0.0
+    theta_dot: float = 0.0
+    theta_ddot: float = 0.0
+    tau0: float = 0.0
+    theta_next: float = 0.0
+    theta_dot_next: float = 0.0
+
+
+class HierarchicalController:
+    """Controller protocol of controllers/interface.py for one robot."""
+
+    kind = "hierarchical"
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.wip = WipModel.from_robot(robot)
+        self.data: WipData = self.wip.create_data()
+        self.spatial = not self.wip.planar
+        self.tasks = self._make_tasks()
+        self.task_params = {name: _task_defaults(robot, name) for name in self.tasks}
+        self.mpc_params = mpc.MpcParams.default(self.spatial)
+        self.mpc = mpc.Mpc(self.spatial, self.mpc_params)
+        self.qp = WeightedTaskQp(self.wip, *self._joint_limits())
+        self.plan: ddp.DdpResult | None = None
+        self.plan_goal: Goal | None = None
+        self.plan_t0 = 0.0
+        self.hl = HighLevelTargets()
+        self.t_last_mpc = -math.inf
+        self.psi_unwrapped = 0.0
+        self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
+        self.last_mpc: mpc.MpcResult | None = None
+
+    # --- setup ---------------------------------------------------------------------------
+    def _make_tasks(self) -> dict:
+        wip, frames = self.wip, self.robot.frames
+        tasks = {"com_angle": ComAngleTask()}
+        for key, site in frames.get("end_effectors", {}).items():
+            tasks[f"ee_{key}_position"] = EePositionTask(wip, site, f"ee_{key}_position")
+            tasks[f"ee_{key}_orientation"] = EeOrientationTask(wip, site, f"ee_{key}_orientation")
+        if frames.get("gaze_site"):
+            tasks["gaze"] = GazeTask(wip, frames["gaze_site"])
+        tasks["posture"] = PostureTask(wip)
+        tasks["regularization"] = RegularizationTask(wip)
+        return tasks
+
+    def _joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        m, names = self.robot.mj_model, self.robot.body_joints
+        lo, hi = np.full(len(names), -np.inf), np.full(len(names), np.inf)
+        for i, name in enumerate(names):
+            jid = self.robot._mj_joint_id(name)
+            if m.jnt_limited[jid]:
+                lo[i], hi[i] = m.jnt_range[jid]
+        return lo, hi
+
+    # --- protocol ------------------------------------------------------------------------
+    def reset(self, state: RobotState, targets: Targets) -> None:
+        """Hold the current pose (EE targets, posture) and plan to the goal from this state."""
+        self.wip.compute(self.data, state.q, state.v)
+        self.psi_unwrapped = self.data.psi
+        for task in self.tasks.values():
+            if isinstance(task, EePositionTask | EeOrientationTask):
+                position, rotation = task.pose_in_heading(self.wip, self.data)
+                task.initial = (position, rotation)
+                task.target_in_heading_m = position
+                task.target_rotation = rotation
+        self.tasks["posture"].q_ref = self.data.q_body[1:].copy()
+        self.qp.prev_qdd[:] = 0.0
+        self.mpc.reset()
+        self.t_last_mpc = -math.inf
+        self.plan, self.plan_goal = None, None
+        if targets.goal is not None and targets.drive is None:
+            self._plan(state.t_s, targets.goal)
+
+    def step(self, state: RobotState, targets: Targets) -> ControlOutput:
+        try:
+            return self._step(state, targets)
+        except (ControllerError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+            self.counters["qp_failures"] += 1
+            tau = np.zeros(self.wip.n_act)
+            return ControlOutput(tau, {"error": str(exc), **self.counters})
+
+    # --- internals -----------------------------------------------------------------------
+    def _step(self, state: RobotState, targets: Targets) -> ControlOutput:
+        wip, data = self.wip, self.data
+        wip.compute(data, state.q, state.v)
+        self._unwrap_heading()
+        self._apply_targets(targets)
+        if state.t_s - self.t_last_mpc >= MPC_PERIOD_S - 1e-9:
+            self._run_mpc(state.t_s, targets)
+        self._set_theta_reference(state.t_s)
+        tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
+        problem = self.qp.build(data, tasks, self.hl.tau0)
+        sol = self.qp.solve(problem)
+        if sol.fallback:
+            self.counters["qp_failures"] += 1
+        return ControlOutput(sol.tau, self._diagnostics(problem, sol))
+
+    def _unwrap_heading(self) -> None:
+        delta = (self.data.psi - self.psi_unwrapped + math.pi) % (2 * math.pi) - math.pi
+        self.psi_unwrapped += delta
+
+    def _apply_targets(self, targets: Targets) -> None:
+        for key, pose in targets.ee.items():
+            pos_task = self.tasks.get(f"ee_{key}_position")
+            ori_task = self.tasks.get(f"ee_{key}_orientation")
+            if pos_task is not None:
+                pos_task.target_in_heading_m = np.asarray(pose.position_m, dtype=float)
+            if ori_task is not None:
+                ori_task.target_rotation = np.asarray(pose.rotation, dtype=float)
+        gaze = self.tasks.get("gaze")
+        if gaze is not None and targets.gaze_point_world_m is not None:
+            gaze.target_in_heading_m = self.world_to_heading(targets.gaze_point_world_m)
+
+    def world_to_heading(self, point_world_m: np.ndarray) -> np.ndarray:
+        """A world point in the heading frame (origin on the axle midpoint)."""
+        c, s = math.cos(self.data.psi), math.sin(self.data.psi)
+        d = np.asarray(point_world_m, dtype=float) - [
+            self.data.X0_m,
+            self.data.Y0_m,
+            self.wip.wheel_radius_m,
+        ]
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
+
+    def wipm_state(self) -> np.ndarray:
+        """The WIPM state of the current full state (λ(q)'s θ, θ̇; x, ẋ; ψ, X0, Y0)."""
+        d = self.data
+        if not self.spatial:
+            return np.array([d.theta, d.theta_dot, d.X0_m, d.qd_min[0]])
+        x_path = self.wip.wheel_radius_m * (np.mean(d.q_h[list(self.wip.iq_wheels)]) + d.q1)
+        return np.array(
+            [
+                x_path,
+                self.psi_unwrapped,
+                d.theta,
+                d.qd_min[0],
+                d.qd_min[1],
+                d.theta_dot,
+                d.X0_m,
+                d.Y0_m,
+            ]
+        )
+
+    def wipm_params(self) -> wipm.WipmParams:
+        """λ(q) of the current state on the WIPM (III-B-2)."""
+        lam = self.data.wipm
+        wheel_yaw = (
+            lam["m_w"] * (0.5 * lam["L"]) ** 2
+            + 0.5 * lam["I_w"]
+            + lam["I_w"] * (0.5 * lam["L"] / lam["R"]) ** 2
+        )
+        i_yaw = (
+            max(lam["I_yaw"] - wheel_yaw - lam["M"] * lam["X_com"] ** 2, 1.0)
+            if self.spatial
+            else 0.0
+        )
+        damping = self.wip.damping_v[list(self.wip.iv_wheels)]
+        return wipm.WipmParams(
+            R=lam["R"],
+            m_w=lam["m_w"],
+            I_w=lam["I_w"],
+            M=lam["M"],
+            X_com=lam["X_com"],
+            Z_com=lam["Z_com"],
+            I=lam["I"],
+            c_wheel=float(damping.mean()),
+            L_track=lam["L"],
+            I_yaw=i_yaw,
+        )
+
+    def _plan(self, t_s: float, goal: Goal) -> None:
+        x0 = self.wipm_state()
+        try:
+            self.plan = ddp.plan_trajectory(self.wipm_params(), x0, goal, PLAN_HORIZON_S, PLAN_DT_S)
+            self.plan_goal, self.plan_t0 = goal, t_s
+        except ControllerError:
+            self.counters["plan_failures"] += 1
+            self.plan, self.plan_goal = None, None
+
+    def _reference(self, t_s: float, targets: Targets, x0: np.ndarray) -> np.ndarray:
+        N = int(self.mpc_params.horizon_steps)
+        if targets.drive is not None or targets.goal is None:
+            drive = targets.drive or _HOLD
+            return mpc.drive_reference(x0, drive.v_mps, drive.omega_radps, N, self.mpc_params.dt)
+        if self.plan is None or targets.goal != self.plan_goal:
+            self._plan(t_s, targets.goal)
+        if self.plan is None:
+            return mpc.drive_reference(x0, 0.0, 0.0, N, self.mpc_params.dt)
+        start = int(round((t_s - self.plan_t0) / PLAN_DT_S))
+        return mpc.plan_window(self.plan.X, start, N)
+
+    def _run_mpc(self, t_s: float, targets: Targets) -> None:
+        self.t_last_mpc = t_s
+        x0 = self.wipm_state()
+        ref = self._reference(t_s, targets, x0)
+        try:
+            result = self.mpc.solve(x0, self.wipm_params(), ref)
+        except ControllerError:
+            self.counters["mpc_failures"] += 1
+            self.mpc.reset()
+            return
+        self.last_mpc = result
+        th = wipm.SP_THETA if self.spatial else wipm.PL_THETA
+        thd = wipm.SP_THETA_DOT if self.spatial else wipm.PL_THETA_DOT
+        self.hl = HighLevelTargets(
+            theta=float(result.X_pred[0, th]),
+            theta_dot=float(result.X_pred[0, thd]),
+            theta_ddot=float(result.u0[0]),
+            tau0=float(result.u0[1]) if self.spatial else 0.0,
+            theta_next=float(result.X_pred[1, th]),
+            theta_dot_next=float(result.X_pred[1, thd]),
+        )
+
+    def _set_theta_reference(self, t_s: float) -> None:
+        """θ^d, θ̇^d along the MPC prediction within the period; θ̈^d = its first control."""
+        hl = self.hl
+        s = min(max((t_s - self.t_last_mpc) / MPC_PERIOD_S, 0.0), 1.0)
+        self.tasks["com_angle"].set_reference(
+            hl.theta + s * (hl.theta_next - hl.theta),
+            hl.theta_dot + s * (hl.theta_dot_next - hl.theta_dot),
+            hl.theta_ddot,
+        )
+
+    def _diagnostics(self, problem, sol) -> dict:
+        res = self.last_mpc
+        theta_task = self.tasks["com_angle"]
+        return {
+            "qp_status": sol.status,
+            "qp_iter": sol.iterations,
+            "qp_solve_us": sol.solve_us,
+            "qp_fallback": sol.fallback,
+            "active_limits": self.qp.active_limits(sol.tau, self.robot.actuator_names),
+            "task_residuals": task_residuals(problem, sol.qdd),
+            "task_errors": task_errors(problem),
+            "mpc_cost": None if res is None else res.cost,
+            "mpc_solve_ms": None if res is None else res.solve_ms,
+            "mpc_iter": None if res is None else res.iterations,
+            "mpc_status": None if res is None else res.status,
+            "theta": self.data.theta,
+            "theta_ref": theta_task.theta_ref,
+            "theta_ddot_ref": theta_task.theta_ddot_ref,
+            "tau0": problem.tau0,
+            **self.counters,
+        }
+
+    # --- views for UIs and runners -------------------------------------------------------
+    def plan_xy(self) -> np.ndarray | None:
+        """The DDP plan's ground path (world x, y), or None."""
+        if self.plan is None:
+            return None
+        if self.spatial:
+            return self.plan.X[:, [wipm.SP_X0, wipm.SP_Y0]]
+        return np.c_[self.plan.X[:, wipm.PL_X], np.zeros(len(self.plan.X))]
+
+    def plan_state_at(self, t_s: float) -> np.ndarray | None:
+        if self.plan is None:
+            return None
+        i = min(max(int(round((t_s - self.plan_t0) / PLAN_DT_S)), 0), len(self.plan.X) - 1)
+        return self.plan.X[i]
+
+
+_HOLD = type("Hold", (), {"v_mps": 0.0, "omega_radps": 0.0})()
+
+
+def _task_defaults(robot: Robot, name: str) -> TaskParams:
+    """robot.toml [controller.tasks.<name>] over the generic default of the task's kind."""
+    kind = (
+        "ee_position"
+        if name.endswith("_position")
+        else ("ee_orientation" if name.endswith("_orientation") else name)
+    )
+    base = DEFAULT_TASKS[kind]
+    cfg = robot.config.get("controller", {}).get("tasks", {}).get(name, {})
+    return TaskParams(
+        weight=float(cfg.get("weight", base.weight)),
+        kp=float(cfg.get("kp", base.kp)),
+        kv=float(cfg.get("kv", base.kv)),
+        enabled=bool(cfg.get("enabled", base.enabled)),
+    )

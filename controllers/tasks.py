@@ -1,0 +1,181 @@
+"""Tasks of the low-level weighted QP (paper III-A-2, eq 8 and 16), Pink/mink style.
+
+Each task maps the body accelerations q̈ (q1..qn, n = WipModel.n_body) to a task acceleration:
+ẍ_t = J_t q̈ + J̇_t q̇, and asks for ẍ_t^ref = ẍ^d - Kp (x_t - x^d) - Kv (ẋ_t - ẋ^d). The base
+class builds the least-squares rows of eq 16: P_t = J_t, b_t = ẍ_t^ref - J̇_t q̇; the QP stacks
+them scaled by the task weights (eq 8). Kinematics come from the heading-frame configuration
+(controllers.dynamics), so every target is expressed in the heading frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from controllers.dynamics import WORLD_ALIGNED, WipData, WipModel
+from controllers.interface import TaskParams
+
+
+@dataclass
+class TaskTerms:
+    """What a task contributes: Jacobian, drift J̇q̇, current error and velocity (for logs)."""
+
+    J: np.ndarray
+    drift: np.ndarray
+    error: np.ndarray  # x_t - x^d
+    velocity: np.ndarray  # ẋ_t - ẋ^d
+
+
+class Task:
+    """Base: subclasses implement `terms`; `rows` builds (P_t, b_t) of eq 16."""
+
+    name: str = "task"
+    dim: int = 1
+
+    def terms(self, wip: WipModel, data: WipData) -> TaskTerms:
+        raise NotImplementedError
+
+    def feedforward(self) -> np.ndarray:
+        """ẍ^d, the desired task acceleration (zero unless a planner provides one)."""
+        return np.zeros(self.dim)
+
+    def rows(self, wip: WipModel, data: WipData, params: TaskParams):
+        t = self.terms(wip, data)
+        a_ref = self.feedforward() - params.kp * t.error - params.kv * t.velocity
+        return t.J, a_ref - t.drift, t
+
+
+class ComAngleTask(Task):
+    """θ, the body-CoM angle from the vertical (III-B-2), tracking the MPC's θ, θ̇, θ̈_ref."""
+
+    name, dim = "com_angle", 1
+
+    def __init__(self):
+        self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = 0.0, 0.0, 0.0
+
+    def set_reference(self, theta: float, theta_dot: float, theta_ddot: float) -> None:
+        self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = theta, theta_dot, theta_ddot
+
+    def feedforward(self) -> np.ndarray:
+        return np.array([self.theta_ddot_ref])
+
+    def terms(self, wip, data):
+        return TaskTerms(
+            data.J_theta[None, :],
+            np.array([data.theta_drift]),
+            np.array([data.theta - self.theta_ref]),
+            np.array([data.theta_dot - self.theta_dot_ref]),
+        )
+
+
+class _FrameTask(Task):
+    """Shared kinematics of a MuJoCo site seen by Pinocchio as a frame (heading frame)."""
+
+    def __init__(self, wip: WipModel, site: str):
+        if not wip.pin_model.existFrame(site):
+            from controllers.errors import ModelError
+
+            raise ModelError(f"no frame {site!r} in the Pinocchio model")
+        self.site = site
+        self.frame_id = wip.pin_model.getFrameId(site)
+
+    def _frame(self, wip: WipModel, data: WipData):
+        pm, pd = wip.pin_model, data.pin_kin
+        k = wip.n_wheel_coords
+        J6 = pin.getFrameJacobian(pm, pd, self.frame_id, WORLD_ALIGNED) @ data.J_tf[:, k:]
+        acc = pin.getFrameClassicalAcceleration(pm, pd, self.frame_id, WORLD_ALIGNED)
+        vel = pin.getFrameVelocity(pm, pd, self.frame_id, WORLD_ALIGNED)
+        return pd.oMf[self.frame_id], J6, vel, acc
+
+    def pose_in_heading(self, wip: WipModel, data: WipData) -> tuple[np.ndarray, np.ndarray]:
+        oMf = data.pin_kin.oMf[self.frame_id]
+        return oMf.translation - data.axle_in_world_m, oMf.rotation.copy()
+
+
+class EePositionTask(_FrameTask):
+    """End-effector position in the heading frame (eq 16's r_ee)."""
+
+    dim = 3
+
+    def __init__(self, wip, site, name):
+        super().__init__(wip, site)
+        self.name = name
+        self.target_in_heading_m = np.zeros(3)
+
+    def terms(self, wip, data):
+        oMf, J6, vel, acc = self._frame(wip, data)
+        position = oMf.translation - data.axle_in_world_m
+        return TaskTerms(J6[:3], acc.linear, position - self.target_in_heading_m, vel.linear)
+
+
+class EeOrientationTask(_FrameTask):
+    """End-effector orientation (eq 16's φ_ee): error log3(R_dᵀ R) expressed in the world."""
+
+    dim = 3
+
+    def __init__(self, wip, site, name):
+        super().__init__(wip, site)
+        self.name = name
+        self.target_rotation = np.eye(3)
+
+    def terms(self, wip, data):
+        oMf, J6, vel, acc = self._frame(wip, data)
+        error = self.target_rotation @ pin.log3(self.target_rotation.T @ oMf.rotation)
+        return TaskTerms(J6[3:], acc.angular, error, vel.angular)
+
+
+class GazeTask(_FrameTask):
+    """The gaze site's +x axis points at a target point (heading frame): a 2-DoF pointing task.
+
+    Error: the rotation vector a × u (a the line of sight, u the unit vector to the target),
+    projected orthogonally to a; its rate is the angular velocity's part orthogonal to a.
+    """
+
+    name, dim = "gaze", 3
+
+    def __init__(self, wip, site):
+        super().__init__(wip, site)
+        self.target_in_heading_m = np.array([3.0, 0.0, 1.0])
+
+    def terms(self, wip, data):
+        oMf, J6, vel, acc = self._frame(wip, data)
+        axis = oMf.rotation[:, 0]
+        to_target = self.target_in_heading_m - (oMf.translation - data.axle_in_world_m)
+        u = to_target / max(np.linalg.norm(to_target), 1e-6)
+        proj = np.eye(3) - np.outer(axis, axis)
+        error = -np.cross(axis, u)  # rotating by +a×u brings a onto u: error = -(a×u)
+        return TaskTerms(proj @ J6[3:], proj @ acc.angular, error, proj @ vel.angular)
+
+
+class PostureTask(Task):
+    """Body joints q2..qn toward a reference posture (the initial one by default)."""
+
+    name = "posture"
+
+    def __init__(self, wip: WipModel, joint_weights: np.ndarray | None = None):
+        self.dim = wip.n_body - 1
+        self.q_ref = np.zeros(self.dim)
+        self.joint_weights = np.ones(self.dim) if joint_weights is None else joint_weights
+        self._J = np.hstack([np.zeros((self.dim, 1)), np.eye(self.dim)])
+
+    def terms(self, wip, data):
+        k = wip.n_wheel_coords
+        error = self.joint_weights * (data.q_body[1:] - self.q_ref)
+        velocity = self.joint_weights * data.qd_min[k + 1 :]
+        return TaskTerms(self.joint_weights[:, None] * self._J, np.zeros(self.dim), error, velocity)
+
+
+class RegularizationTask(Task):
+    """Damps all body rates: q̈ = -Kv q̇ (the authors' speed regulation, eq 16's w_reg rows)."""
+
+    name = "regularization"
+
+    def __init__(self, wip: WipModel):
+        self.dim = wip.n_body
+        self._J = np.eye(self.dim)
+
+    def terms(self, wip, data):
+        k = wip.n_wheel_coords
+        return TaskTerms(self._J, np.zeros(self.dim), np.zeros(self.dim), data.qd_min[k:].copy())
