@@ -71,6 +71,7 @@ class HierarchicalController:
         self.tasks = self._make_tasks()
         self.task_params = {name: _task_defaults(robot, name) for name in self.tasks}
         self.mpc_params = mpc.MpcParams.default(self.spatial)
+        self.plan_weights = _plan_weights(robot, self.spatial)
         self.mpc = mpc.Mpc(self.spatial, self.mpc_params)
         self.qp = WeightedTaskQp(self.wip, *self._joint_limits())
         self.plan: ddp.DdpResult | None = None
@@ -222,7 +223,9 @@ class HierarchicalController:
     def _plan(self, t_s: float, goal: Goal) -> None:
         x0 = self.wipm_state()
         try:
-            self.plan = ddp.plan_trajectory(self.wipm_params(), x0, goal, PLAN_HORIZON_S, PLAN_DT_S)
+            self.plan = ddp.plan_trajectory(
+                self.wipm_params(), x0, goal, PLAN_HORIZON_S, PLAN_DT_S, weights=self.plan_weights
+            )
             self.plan_goal, self.plan_t0 = goal, t_s
         except ControllerError:
             self.counters["plan_failures"] += 1
@@ -311,6 +314,18 @@ class HierarchicalController:
 
 
 _HOLD = type("Hold", (), {"v_mps": 0.0, "omega_radps": 0.0})()
+
+
+def _plan_weights(robot: Robot, spatial: bool) -> ddp.PlanWeights:
+    """robot.toml [controller.plan] `state_weights` (8-state order [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0])
+    over the DDP defaults; planar robots use its [θ, θ̇, X0, ẋ] entries."""
+    default = ddp.PlanWeights.default(spatial)
+    cfg = robot.config.get("controller", {}).get("plan", {})
+    if "state_weights" not in cfg:
+        return default
+    w8 = [float(v) for v in cfg["state_weights"]]
+    state = tuple(w8) if spatial else tuple(w8[i] for i in ddp.PLANAR_FROM_SPATIAL)
+    return ddp.PlanWeights(state, default.control, default.terminal)
 
 
 def _task_defaults(robot: Robot, name: str) -> TaskParams:

@@ -285,3 +285,41 @@ def _check_consistency(robot: Robot) -> None:
     for joint in robot.body_joints + robot.wheel_joints:
         robot._mj_joint_id(joint)
         robot._pin_joint_id(joint)
+
+
+def engine_agreement(robot: Robot, n_states: int = 100, seed: int = 0) -> float:
+    """Max relative error between MuJoCo (mj_fullM, qfrc_bias) and Pinocchio (crba, nle).
+
+    Random robot states; MuJoCo's free-joint velocity convention is mapped with
+    qd_pin = T qd_mj, T = blockdiag(Rᵀ, I): M_mj = Tᵀ M_pin T, bias_mj = Tᵀ(nle + M_pin Ṫ qd_mj).
+    """
+    m, pm = robot.mj_model, robot.pin_model
+    d, pd = mujoco.MjData(m), pm.createData()
+    rng = np.random.default_rng(seed)
+    nv = robot.nv_robot
+    worst = 0.0
+    for _ in range(n_states):
+        d.qpos[:] = robot.initial_qpos()
+        d.qpos[: robot.nq_robot] += rng.uniform(-0.5, 0.5, robot.nq_robot)
+        if robot.has_free_root:
+            d.qpos[3:7] /= np.linalg.norm(d.qpos[3:7])
+        d.qvel[:] = 0.0
+        d.qvel[:nv] = rng.normal(size=nv)
+        mujoco.mj_forward(m, d)
+        M_full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, M_full)
+        q, v = robot.mj_to_pin(d.qpos, d.qvel)
+        M_pin = pin.crba(pm, pd, q)
+        M_pin = np.triu(M_pin) + np.triu(M_pin, 1).T
+        T = robot.velocity_map_pin_to_mj(d.qpos)
+        T_dot_qd = np.zeros(nv)
+        if robot.has_free_root:
+            T_dot_qd[:3] = -np.cross(v[3:6], v[:3])
+        M_mj = T.T @ M_pin @ T
+        bias = T.T @ (pin.nle(pm, pd, q, v) + M_pin @ T_dot_qd)
+        worst = max(
+            worst,
+            np.abs(M_mj - M_full[:nv, :nv]).max() / np.abs(M_full[:nv, :nv]).max(),
+            np.abs(bias - d.qfrc_bias[:nv]).max() / max(np.abs(d.qfrc_bias[:nv]).max(), 1e-12),
+        )
+    return float(worst)

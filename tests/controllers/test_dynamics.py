@@ -157,7 +157,9 @@ def test_minimal_model_predicts_mujoco_accelerations(robot, wip):
         # Random torques on top of a joint PD that keeps the arms from collapsing (the model
         # must predict MuJoCo whatever the torques are; the PD only keeps the pose sensible).
         q_act = d.qpos[[robot.mj_joint_qpos_adr(n) for n in robot.actuator_names]]
-        tau = noise - 0.5 * limits * (q_act - q0) - 0.05 * limits * d.qvel[robot.actuator_dof_adr_mj]
+        tau = (
+            noise - 0.5 * limits * (q_act - q0) - 0.05 * limits * d.qvel[robot.actuator_dof_adr_mj]
+        )
         mujoco.mj_forward(m, d)
         wip.compute(data, *robot.mj_to_pin(d.qpos, d.qvel))
         # ...and a crude CoM-angle PD on the wheels so that it stays up for the whole second.
@@ -210,3 +212,43 @@ def _mujoco_qacc_in_minimal(robot, wip, data, d):
         qacc[:3] = rot @ qacc[:3] - np.cross(v_pin[3:6], v_pin[:3])
     rhs = qacc - wip.transform_jacobian_dot_v(data.q1, data.qd_min)
     return np.linalg.lstsq(data.J_tf, rhs, rcond=None)[0]
+
+
+def test_theta_dot_matches_finite_differences_along_a_trajectory(robot, wip):
+    """θ̇ from J_com (III-B-2) equals the finite difference of θ(q) along a smooth motion."""
+    rng = np.random.default_rng(6)
+    q, _, _ = random_state(robot, wip, rng, speed=0.0)
+    qd_min = rng.normal(size=wip.n_min)
+    data = wip.create_data()
+    eps = 1e-6
+    for _ in range(5):
+        v = wip.transform_jacobian(wip.heading_pitch_from_q(q)[1]) @ qd_min
+        wip.compute(data, q, v)
+        theta_dot = data.theta_dot
+        thetas = []
+        for sign in (-1.0, 1.0):
+            q_eps = pin_integrate(wip, q, sign * eps * v)
+            wip.compute(data, q_eps, v)
+            thetas.append(data.theta)
+        assert theta_dot == pytest.approx((thetas[1] - thetas[0]) / (2 * eps), rel=1e-5, abs=1e-7)
+        q = on_flat_ground(wip, pin_integrate(wip, q, 0.05 * v))  # move along the trajectory
+
+
+def pin_integrate(wip, q, dv):
+    import pinocchio as pin
+
+    return pin.integrate(wip.pin_model, q, dv)
+
+
+def on_flat_ground(wip, q):
+    """Drop the roll that a finite step of a constant twist accumulates (second order)."""
+    if wip.planar:
+        return q
+    psi, q1 = wip.heading_pitch_from_q(q)
+    rot = np.array([[np.cos(psi), -np.sin(psi), 0], [np.sin(psi), np.cos(psi), 0], [0, 0, 1]])
+    rot = rot @ np.array([[np.cos(q1), 0, np.sin(q1)], [0, 1, 0], [-np.sin(q1), 0, np.cos(q1)]])
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, rot.ravel())
+    q = q.copy()
+    q[3:6], q[6] = quat[1:], quat[0]
+    return q

@@ -1,0 +1,733 @@
+"""DDP trajectory optimization for the WIPM (paper §III-B3, refs [55], [56]) and plan_trajectory.
+
+Algorithm: iLQR, i.e. DDP in the form of Tassa et al. 2012 [56] with the Gauss-Newton
+approximation (the second derivatives of the dynamics are dropped; the cost is quadratic so its
+Hessians are exact). Cost with a time-varying reference (§III-B3's L_i^ddp / L_i^mpc):
+    J = Σ_i (X_i - Xref_i)ᵀ Q (X_i - Xref_i) + (u_i - uref_i)ᵀ R (u_i - uref_i)
+        + (X_N - Xref_N)ᵀ Q_f (X_N - Xref_N).
+Backward pass with Levenberg-Marquardt regularization Quu + μI (μ grows on a non-PD Quu or a
+failed line search, shrinks on success), forward pass with backtracking α ∈ {1, ½, ¼, ...}
+accepted on actual/expected reduction. Candidates that are non-finite or leave the state bounds
+(|θ| < π/2 for the WIPM) are rejected and counted; a non-finite or out-of-bound *initial*
+rollout raises (`NonFiniteError` / `DivergenceError`): a result is always a finite plan, and
+`status` says whether it converged ("converged", "max_iter") or not ("stalled": regularization
+hit its ceiling; the last good plan is returned with `ok == False`).
+
+With zero initial controls on a linear-quadratic problem the first iteration is the discrete
+finite-horizon LQR (Riccati) solution, which `tests/controllers/test_ddp.py` checks.
+
+The whole loop runs in one numba kernel on preallocated arrays (`DdpWorkspace`); the 2000-step
+plan starts from an LQR rollout (field notes: zero controls diverged on a cart-pole).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from controllers import lqr, wipm
+from controllers.errors import DivergenceError, InvalidParameterError, NonFiniteError
+from controllers.interface import Goal
+
+MODEL_PLANAR = 0
+MODEL_SPATIAL = 1
+MODEL_LINEAR = 2
+
+STATUS_CONVERGED = 0
+STATUS_MAX_ITER = 1
+STATUS_STALLED = 2
+STATUS_NONFINITE = 3
+STATUS_DIVERGED = 4
+STATUS_NAMES = ("converged", "max_iter", "stalled", "nonfinite", "diverged")
+
+# info vector written by the kernel
+INFO_STATUS, INFO_ITER, INFO_MU, INFO_REJECTED, INFO_FAIL_STEP, INFO_COST = range(6)
+N_INFO = 6
+
+_MU_FACTOR = 1.6  # Tassa's regularization schedule factor
+
+
+# ---------------------------------------------------------------------------------------------
+# Dynamics description
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """Discrete dynamics the kernel can evaluate: a WIPM or a linear x' = A x + B u."""
+
+    kind: int
+    nx: int
+    nu: int
+    packed: np.ndarray
+    dt: float
+    state_abs_max: np.ndarray
+
+    @classmethod
+    def wipm(cls, params: wipm.WipmParams, spatial: bool, dt: float) -> Dynamics:
+        nx, nu = ((wipm.SPATIAL_NX, wipm.SPATIAL_NU) if spatial
+                  else (wipm.PLANAR_NX, wipm.PLANAR_NU))
+        bounds = np.full(nx, 1e6)
+        bounds[wipm.SP_THETA if spatial else wipm.PL_THETA] = wipm.THETA_FALLEN_RAD
+        return cls(MODEL_SPATIAL if spatial else MODEL_PLANAR, nx, nu,
+                   params.packed_for(spatial), float(dt), bounds)
+
+    @classmethod
+    def linear(cls, A_d: np.ndarray, B_d: np.ndarray) -> Dynamics:
+        A_d = np.asarray(A_d, dtype=float)
+        B_d = np.asarray(B_d, dtype=float)
+        nx, nu = B_d.shape
+        packed = np.concatenate([A_d.ravel(), B_d.ravel()])
+        return cls(MODEL_LINEAR, nx, nu, packed, 1.0, np.full(nx, np.inf))
+
+
+# ---------------------------------------------------------------------------------------------
+# numba kernels
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _linear_step(x, u, p, out):
+    nx = x.shape[0]
+    nu = u.shape[0]
+    for i in range(nx):
+        acc = 0.0
+        for j in range(nx):
+            acc += p[i * nx + j] * x[j]
+        for j in range(nu):
+            acc += p[nx * nx + i * nu + j] * u[j]
+        out[i] = acc
+
+
+@njit(cache=True)
+def _dyn_step(kind, x, u, p, dt, out):
+    if kind == MODEL_PLANAR:
+        wipm.planar_step(x, u, p, dt, out)
+    elif kind == MODEL_SPATIAL:
+        wipm.spatial_step(x, u, p, dt, out)
+    else:
+        _linear_step(x, u, p, out)
+
+
+@njit(cache=True)
+def _dyn_jac(kind, x, u, p, dt, fx, fu):
+    if kind == MODEL_PLANAR:
+        wipm.planar_jacobians(x, u, p, dt, fx, fu)
+    elif kind == MODEL_SPATIAL:
+        wipm.spatial_jacobians(x, u, p, dt, fx, fu)
+    else:
+        nx = x.shape[0]
+        nu = u.shape[0]
+        for i in range(nx):
+            for j in range(nx):
+                fx[i, j] = p[i * nx + j]
+            for j in range(nu):
+                fu[i, j] = p[nx * nx + i * nu + j]
+
+
+@njit(cache=True)
+def _state_code(x, bounds):
+    """0: fine, 1: non-finite, 2: out of bounds."""
+    for j in range(x.shape[0]):
+        v = x[j]
+        if not math.isfinite(v):
+            return 1
+        if abs(v) > bounds[j]:
+            return 2
+    return 0
+
+
+@njit(cache=True)
+def _controls_code(u):
+    for j in range(u.shape[0]):
+        if not math.isfinite(u[j]):
+            return 1
+    return 0
+
+
+@njit(cache=True)
+def _rollout(kind, p, dt, x0, U, X, bounds):
+    """Open-loop rollout; returns (code, step index of the first bad state)."""
+    X[0, :] = x0
+    code = _state_code(X[0], bounds)
+    if code != 0:
+        return code, 0
+    for i in range(U.shape[0]):
+        _dyn_step(kind, X[i], U[i], p, dt, X[i + 1])
+        code = _state_code(X[i + 1], bounds)
+        if code != 0:
+            return code, i + 1
+    return 0, -1
+
+
+@njit(cache=True)
+def _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds):
+    """Closed-loop forward pass u = U + αk + K (x̂ - X) (Tassa eq 12)."""
+    nx = X.shape[1]
+    nu = U.shape[1]
+    Xn[0, :] = X[0]
+    for i in range(U.shape[0]):
+        for a in range(nu):
+            acc = U[i, a] + alpha * kff[i, a]
+            for b in range(nx):
+                acc += K[i, a, b] * (Xn[i, b] - X[i, b])
+            Un[i, a] = acc
+        if _controls_code(Un[i]) != 0:
+            return 1, i
+        _dyn_step(kind, Xn[i], Un[i], p, dt, Xn[i + 1])
+        code = _state_code(Xn[i + 1], bounds)
+        if code != 0:
+            return code, i + 1
+    return 0, -1
+
+
+@njit(cache=True)
+def _lqr_rollout(kind, p, dt, x0, Xref, K, U, X, bounds):
+    """Closed-loop rollout u = -K_i (x - Xref_i) on the nonlinear model; (code, bad step)."""
+    nx = X.shape[1]
+    nu = U.shape[1]
+    X[0, :] = x0
+    for i in range(U.shape[0]):
+        for a in range(nu):
+            acc = 0.0
+            for b in range(nx):
+                acc -= K[i, a, b] * (X[i, b] - Xref[i, b])
+            U[i, a] = acc
+        _dyn_step(kind, X[i], U[i], p, dt, X[i + 1])
+        code = _state_code(X[i + 1], bounds)
+        if code != 0:
+            return code, i + 1
+    return 0, -1
+
+
+@njit(cache=True)
+def _quad(v, W):
+    n = v.shape[0]
+    acc = 0.0
+    for a in range(n):
+        row = 0.0
+        for b in range(n):
+            row += W[a, b] * v[b]
+        acc += v[a] * row
+    return acc
+
+
+@njit(cache=True)
+def _cost(X, U, Xref, Uref, Q, R, Qf, dx, du):
+    N = U.shape[0]
+    total = 0.0
+    for i in range(N):
+        dx[:] = X[i] - Xref[i]
+        du[:] = U[i] - Uref[i]
+        total += _quad(dx, Q) + _quad(du, R)
+    dx[:] = X[N] - Xref[N]
+    return total + _quad(dx, Qf)
+
+
+@njit(cache=True)
+def _linearize(kind, p, dt, X, U, fx, fu):
+    for i in range(U.shape[0]):
+        _dyn_jac(kind, X[i], U[i], p, dt, fx[i], fu[i])
+
+
+@njit(cache=True)
+def _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff):
+    """Riccati-like backward pass (Tassa eq 5-11). Returns (ok, dV1, dV2)."""
+    N = U.shape[0]
+    nx = X.shape[1]
+    nu = U.shape[1]
+    Vx = np.empty(nx)
+    Vxx = np.empty((nx, nx))
+    Qx = np.empty(nx)
+    Qu = np.empty(nu)
+    Qxx = np.empty((nx, nx))
+    Quu = np.empty((nu, nu))
+    Quu_reg = np.empty((nu, nu))
+    Qux = np.empty((nu, nx))
+    VF = np.empty((nx, nx))
+    VFu = np.empty((nx, nu))
+    Lc = np.empty((nu, nu))
+    dx = np.empty(nx)
+    du = np.empty(nu)
+    col = np.empty(nu)
+    sol = np.empty(nu)
+    # terminal: V = (x - r)ᵀ Qf (x - r)
+    for a in range(nx):
+        dx[a] = X[N, a] - Xref[N, a]
+    for a in range(nx):
+        acc = 0.0
+        for b in range(nx):
+            acc += Qf[a, b] * dx[b]
+            Vxx[a, b] = 2.0 * Qf[a, b]
+        Vx[a] = 2.0 * acc
+    dV1 = 0.0
+    dV2 = 0.0
+    for i in range(N - 1, -1, -1):
+        A = fx[i]
+        B = fu[i]
+        for a in range(nx):
+            dx[a] = X[i, a] - Xref[i, a]
+        for a in range(nu):
+            du[a] = U[i, a] - Uref[i, a]
+        # VF = Vxx A, VFu = Vxx B
+        for a in range(nx):
+            for b in range(nx):
+                acc = 0.0
+                for c in range(nx):
+                    acc += Vxx[a, c] * A[c, b]
+                VF[a, b] = acc
+            for b in range(nu):
+                acc = 0.0
+                for c in range(nx):
+                    acc += Vxx[a, c] * B[c, b]
+                VFu[a, b] = acc
+        for a in range(nx):
+            acc = 0.0
+            for c in range(nx):
+                acc += 2.0 * Q[a, c] * dx[c] + A[c, a] * Vx[c]
+            Qx[a] = acc
+            for b in range(a, nx):
+                acc = 2.0 * Q[a, b]
+                for c in range(nx):
+                    acc += A[c, a] * VF[c, b]
+                Qxx[a, b] = acc
+                Qxx[b, a] = acc
+        for a in range(nu):
+            acc = 0.0
+            for c in range(nu):
+                acc += 2.0 * R[a, c] * du[c]
+            for c in range(nx):
+                acc += B[c, a] * Vx[c]
+            Qu[a] = acc
+            for b in range(nu):
+                acc = 2.0 * R[a, b]
+                for c in range(nx):
+                    acc += B[c, a] * VFu[c, b]
+                Quu[a, b] = acc
+            for b in range(nx):
+                acc = 0.0
+                for c in range(nx):
+                    acc += B[c, a] * VF[c, b]
+                Qux[a, b] = acc
+        for a in range(nu):
+            for b in range(nu):
+                Quu_reg[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
+            Quu_reg[a, a] += mu
+        if not lqr.cholesky(Quu_reg, Lc):
+            return False, 0.0, 0.0
+        lqr.chol_solve(Lc, Qu, sol)
+        for a in range(nu):
+            kff[i, a] = -sol[a]
+        for b in range(nx):
+            for a in range(nu):
+                col[a] = Qux[a, b]
+            lqr.chol_solve(Lc, col, sol)
+            for a in range(nu):
+                K[i, a, b] = -sol[a]
+        # expected reduction terms
+        kQuu_k = 0.0
+        for a in range(nu):
+            dV1 += kff[i, a] * Qu[a]
+            row = 0.0
+            for b in range(nu):
+                row += Quu[a, b] * kff[i, b]
+            kQuu_k += kff[i, a] * row
+        dV2 += 0.5 * kQuu_k
+        # Vx = Qx + Kᵀ Quu k + Kᵀ Qu + Quxᵀ k
+        for a in range(nx):
+            acc = Qx[a]
+            for c in range(nu):
+                QuuK_k = 0.0
+                for d in range(nu):
+                    QuuK_k += Quu[c, d] * kff[i, d]
+                acc += K[i, c, a] * (QuuK_k + Qu[c]) + Qux[c, a] * kff[i, c]
+            Vx[a] = acc
+        # Vxx = Qxx + Kᵀ Quu K + Kᵀ Qux + Quxᵀ K (upper triangle, mirrored: symmetric)
+        for a in range(nx):
+            for b in range(a, nx):
+                acc = Qxx[a, b]
+                for c in range(nu):
+                    QuuK = 0.0
+                    for d in range(nu):
+                        QuuK += Quu[c, d] * K[i, d, b]
+                    acc += K[i, c, a] * (QuuK + Qux[c, b]) + Qux[c, a] * K[i, c, b]
+                Vxx[a, b] = acc
+                Vxx[b, a] = acc
+    return True, dV1, dV2
+
+
+@njit(cache=True)
+def _gradient_norm(kff, U):
+    """Tassa's stopping measure: mean over steps of max |k| / (|u| + 1)."""
+    total = 0.0
+    for i in range(U.shape[0]):
+        worst = 0.0
+        for a in range(U.shape[1]):
+            v = abs(kff[i, a]) / (abs(U[i, a]) + 1.0)
+            worst = max(worst, v)
+        total += worst
+    return total / max(U.shape[0], 1)
+
+
+@njit(cache=True)
+def _solve_kernel(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
+                  mu_init, mu_min, mu_max, n_line_search, accept_ratio,
+                  X, K, kff, Xn, Un, fx, fu, cost_log, info):
+    """Whole DDP loop. U (in: initial controls, out: plan) and X are updated in place."""
+    nx = X.shape[1]
+    nu = U.shape[1]
+    dx = np.empty(nx)
+    du = np.empty(nu)
+    info[INFO_ITER] = 0.0
+    info[INFO_REJECTED] = 0.0
+    info[INFO_FAIL_STEP] = -1.0
+    for i in range(U.shape[0]):
+        if _controls_code(U[i]) != 0:
+            info[INFO_STATUS] = STATUS_NONFINITE
+            info[INFO_FAIL_STEP] = i
+            return
+    code, bad = _rollout(kind, p, dt, x0, U, X, bounds)
+    if code != 0:
+        info[INFO_STATUS] = STATUS_NONFINITE if code == 1 else STATUS_DIVERGED
+        info[INFO_FAIL_STEP] = bad
+        return
+    J = _cost(X, U, Xref, Uref, Q, R, Qf, dx, du)
+    if not math.isfinite(J):
+        info[INFO_STATUS] = STATUS_NONFINITE
+        return
+    cost_log[0] = J
+    mu = mu_init
+    dmu = 1.0
+    it = 0
+    status = STATUS_MAX_ITER
+    while it < max_iter:
+        _linearize(kind, p, dt, X, U, fx, fu)
+        ok = False
+        dV1 = 0.0
+        dV2 = 0.0
+        while True:
+            ok, dV1, dV2 = _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff)
+            if ok:
+                break
+            dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
+            mu = max(mu_min, mu * dmu)
+            if mu > mu_max:
+                break
+        if not ok:
+            status = STATUS_STALLED
+            break
+        if _gradient_norm(kff, U) < tol_grad and mu < 1e-5:
+            status = STATUS_CONVERGED
+            break
+        accepted = False
+        alpha = 1.0
+        J_new = J
+        for _ in range(n_line_search):
+            code, bad = _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds)
+            if code == 0:
+                J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, dx, du)
+                expected = -alpha * (dV1 + alpha * dV2)
+                if math.isfinite(J_new):
+                    # a non-positive expected reduction (numerically flat) accepts any decrease
+                    ratio = (J - J_new) / expected if expected > 0.0 else (
+                        1.0 if J_new < J else -1.0)
+                    if ratio > accept_ratio:
+                        accepted = True
+                        break
+                else:
+                    info[INFO_REJECTED] += 1.0
+            else:
+                info[INFO_REJECTED] += 1.0
+            alpha *= 0.5
+        if accepted:
+            X[:, :] = Xn
+            U[:, :] = Un
+            improvement = J - J_new
+            J = J_new
+            it += 1
+            cost_log[it] = J
+            dmu = min(dmu / _MU_FACTOR, 1.0 / _MU_FACTOR)
+            mu = mu * dmu if mu * dmu > mu_min else 0.0
+            if improvement < tol_rel * max(J, 1e-300):
+                status = STATUS_CONVERGED
+                break
+        else:
+            dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
+            mu = max(mu_min, mu * dmu)
+            if mu > mu_max:
+                status = STATUS_STALLED
+                break
+    info[INFO_STATUS] = status
+    info[INFO_ITER] = it
+    info[INFO_MU] = mu
+    info[INFO_COST] = J
+
+
+# ---------------------------------------------------------------------------------------------
+# Python API
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DdpOptions:
+    """Stopping, regularization and line-search settings (Tassa et al. 2012 defaults)."""
+
+    max_iter: int = 50
+    tol_rel: float = 1e-6          # stop when a step improves J by less than tol_rel * J
+    tol_grad: float = 1e-6         # ... or when mean max |k|/(|u|+1) is below this
+    mu_init: float = 0.0           # LM regularization on Quu
+    mu_min: float = 1e-6
+    mu_max: float = 1e10
+    line_search_steps: int = 12    # α = 1, ½, ..., 2^-11
+    accept_ratio: float = 1e-4     # accept when actual/expected reduction exceeds this
+
+
+@dataclass
+class DdpResult:
+    """A finite plan: X (N+1, nx), U (N, nu), feedback K (N, nu, nx), feedforward k (N, nu)."""
+
+    X: np.ndarray
+    U: np.ndarray
+    K: np.ndarray
+    k: np.ndarray
+    cost: float
+    iterations: int
+    status: str
+    cost_log: np.ndarray
+    solve_ms: float
+    mu: float
+    rejected_candidates: int
+    dt: float = 0.01
+
+    @property
+    def ok(self) -> bool:
+        return self.status in ("converged", "max_iter")
+
+
+@dataclass
+class DdpWorkspace:
+    """Preallocated arrays for one (N, nx, nu); reused between solves (MPC)."""
+
+    N: int
+    nx: int
+    nu: int
+    X: np.ndarray = field(init=False)
+    U: np.ndarray = field(init=False)
+    K: np.ndarray = field(init=False)
+    k: np.ndarray = field(init=False)
+    Xn: np.ndarray = field(init=False)
+    Un: np.ndarray = field(init=False)
+    fx: np.ndarray = field(init=False)
+    fu: np.ndarray = field(init=False)
+    Uref_zero: np.ndarray = field(init=False)
+    info: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        N, nx, nu = self.N, self.nx, self.nu
+        self.X = np.zeros((N + 1, nx))
+        self.U = np.zeros((N, nu))
+        self.K = np.zeros((N, nu, nx))
+        self.k = np.zeros((N, nu))
+        self.Xn = np.zeros((N + 1, nx))
+        self.Un = np.zeros((N, nu))
+        self.fx = np.zeros((N, nx, nx))
+        self.fu = np.zeros((N, nx, nu))
+        self.Uref_zero = np.zeros((N, nu))
+        self.info = np.zeros(N_INFO)
+
+
+def _as_weight(W: np.ndarray, n: int, name: str) -> np.ndarray:
+    W = np.asarray(W, dtype=float)
+    if W.ndim == 1:
+        W = np.diag(W)
+    if W.shape != (n, n):
+        raise InvalidParameterError("weight has the wrong shape", name=name, shape=W.shape,
+                                    expected=(n, n))
+    if not np.all(np.isfinite(W)):
+        raise NonFiniteError("weight is not finite", name=name)
+    return np.ascontiguousarray(W)
+
+
+def _check_finite(name: str, value: np.ndarray) -> None:
+    if not np.all(np.isfinite(value)):
+        bad = np.argwhere(~np.isfinite(np.atleast_1d(value)))
+        raise NonFiniteError("input is not finite", name=name, first_bad_index=bad[0].tolist(),
+                             value=np.atleast_1d(value)[tuple(bad[0])])
+
+
+def solve_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
+              Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, U_ref: np.ndarray | None = None,
+              options: DdpOptions | None = None,
+              workspace: DdpWorkspace | None = None) -> DdpResult:
+    """Minimize the tracking cost from x0, warm-started from U_init (N, nu).
+
+    Raises NonFiniteError / DivergenceError when the inputs or the initial rollout are not a
+    valid trajectory; otherwise returns the best plan found (see `DdpResult.status`).
+    """
+    t_start = time.perf_counter()
+    options = options or DdpOptions()
+    nx, nu = dynamics.nx, dynamics.nu
+    U_init = np.asarray(U_init, dtype=float).reshape(-1, nu)
+    N = U_init.shape[0]
+    X_ref = np.asarray(X_ref, dtype=float)
+    x0 = np.asarray(x0, dtype=float)
+    if X_ref.shape != (N + 1, nx) or x0.shape != (nx,):
+        raise InvalidParameterError("shape mismatch", x0=x0.shape, X_ref=X_ref.shape,
+                                    expected_X_ref=(N + 1, nx))
+    for name, value in (("x0", x0), ("U_init", U_init), ("X_ref", X_ref),
+                        ("params", dynamics.packed)):
+        _check_finite(name, value)
+    ws = workspace if workspace is not None else DdpWorkspace(N, nx, nu)
+    if (ws.N, ws.nx, ws.nu) != (N, nx, nu):
+        raise InvalidParameterError("workspace does not match", workspace=(ws.N, ws.nx, ws.nu),
+                                    problem=(N, nx, nu))
+    if U_ref is None:
+        U_ref = ws.Uref_zero
+    else:
+        U_ref = np.ascontiguousarray(U_ref, dtype=float).reshape(N, nu)
+        _check_finite("U_ref", U_ref)
+    Qm = _as_weight(Q, nx, "Q")
+    Rm = _as_weight(R, nu, "R")
+    Qfm = _as_weight(Q_f, nx, "Q_f")
+    ws.U[:, :] = U_init
+    cost_log = np.full(options.max_iter + 1, np.nan)
+    _solve_kernel(dynamics.kind, dynamics.packed, dynamics.dt, x0, ws.U, X_ref, U_ref, Qm, Rm,
+                  Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,
+                  options.tol_grad, options.mu_init, options.mu_min, options.mu_max,
+                  int(options.line_search_steps), options.accept_ratio, ws.X, ws.K, ws.k, ws.Xn,
+                  ws.Un, ws.fx, ws.fu, cost_log, ws.info)
+    status = int(ws.info[INFO_STATUS])
+    if status == STATUS_NONFINITE:
+        raise NonFiniteError("initial rollout is not finite", step=int(ws.info[INFO_FAIL_STEP]),
+                             x0=x0.tolist())
+    if status == STATUS_DIVERGED:
+        step_i = int(ws.info[INFO_FAIL_STEP])
+        raise DivergenceError("initial rollout left the state bounds", step=step_i,
+                              state=ws.X[step_i].tolist(),
+                              bounds=dynamics.state_abs_max.tolist())
+    iterations = int(ws.info[INFO_ITER])
+    return DdpResult(X=ws.X.copy(), U=ws.U.copy(), K=ws.K.copy(), k=ws.k.copy(),
+                     cost=float(ws.info[INFO_COST]), iterations=iterations,
+                     status=STATUS_NAMES[status], cost_log=cost_log[: iterations + 1].copy(),
+                     solve_ms=1e3 * (time.perf_counter() - t_start), mu=float(ws.info[INFO_MU]),
+                     rejected_candidates=int(ws.info[INFO_REJECTED]), dt=dynamics.dt)
+
+
+# ---------------------------------------------------------------------------------------------
+# Trajectory generation (§III-B3, §IV)
+# ---------------------------------------------------------------------------------------------
+
+# The authors' 8-state weights (13b_controlParams_HEAD.cfg), order [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0].
+AUTHORS_STATE_8 = (0.0, 0.1, 1.0, 0.1, 0.1, 0.1, 0.1, 0.1)
+AUTHORS_CONTROL_8 = (0.01, 0.01)
+AUTHORS_TERMINAL_8 = (0.0, 1e4, 1e4, 1e4, 1e4, 1e4, 1e4, 1e4)
+# planar [θ, θ̇, x, ẋ] takes the 8-state entries [θ, θ̇, X0, ẋ]
+PLANAR_FROM_SPATIAL = (wipm.SP_THETA, wipm.SP_THETA_DOT, wipm.SP_X0, wipm.SP_X_DOT)
+
+
+@dataclass
+class PlanWeights:
+    """Diagonal DDP weights (G_ddp, g_ddp of §III-B3 and a terminal weight), model order."""
+
+    state: tuple[float, ...]
+    control: tuple[float, ...]
+    terminal: tuple[float, ...]
+
+    @classmethod
+    def default(cls, spatial: bool) -> PlanWeights:
+        """Tuned defaults (`DEFAULT_*_8`: the authors' weights with a higher θ weight)."""
+        state, control, terminal = DEFAULT_STATE_8, DEFAULT_CONTROL_8, DEFAULT_TERMINAL_8
+        if spatial:
+            return cls(tuple(state), tuple(control), tuple(terminal))
+        pick = PLANAR_FROM_SPATIAL
+        return cls(tuple(state[i] for i in pick), (control[0],), tuple(terminal[i] for i in pick))
+
+    @classmethod
+    def authors(cls, spatial: bool) -> PlanWeights:
+        """The authors' cfg values, unchanged."""
+        if spatial:
+            return cls(AUTHORS_STATE_8, AUTHORS_CONTROL_8, AUTHORS_TERMINAL_8)
+        pick = PLANAR_FROM_SPATIAL
+        return cls(tuple(AUTHORS_STATE_8[i] for i in pick), (AUTHORS_CONTROL_8[0],),
+                   tuple(AUTHORS_TERMINAL_8[i] for i in pick))
+
+
+# Defaults: the authors' weights with θ 1 -> 500 (§IV: "a higher weight ... to the pendulum
+# angle" keeps the plan in the stable region), ẋ 0.1 -> 3 (damps the overshoot a quadratic
+# position cost gives) and X0, Y0 0.1 -> 1 (arrive sooner). On the Krang-like WIPM
+# (`WipmParams.krang_like`) a 5 m goal is then settled within 5 cm at 8.45 s (overshoot 3 cm),
+# max |θ| 0.21 rad, peak 1.12 m/s (the 7-DOF task of §IV took 7.5 s, Krang's cup-tray 10 s).
+# The authors' weights settle at 5.3 s but lean 0.44 rad at 2.6 m/s on this heavy a robot.
+DEFAULT_STATE_8 = (0.0, 0.1, 500.0, 3.0, 0.1, 0.1, 1.0, 1.0)
+DEFAULT_CONTROL_8 = AUTHORS_CONTROL_8
+DEFAULT_TERMINAL_8 = AUTHORS_TERMINAL_8
+
+
+def goal_reference(x0: np.ndarray, goal: Goal, weights: PlanWeights) -> tuple[np.ndarray,
+                                                                              PlanWeights]:
+    """Constant goal state X^ref (§III-B3) and the weights (ψ unweighted without a heading)."""
+    x0 = np.asarray(x0, dtype=float)
+    if not wipm.is_spatial(x0):
+        return np.array([0.0, 0.0, goal.x_m, 0.0]), weights
+    ref = np.zeros(wipm.SPATIAL_NX)
+    ref[wipm.SP_X0] = goal.x_m
+    ref[wipm.SP_Y0] = goal.y_m
+    if goal.heading_rad is None:
+        ref[wipm.SP_PSI] = x0[wipm.SP_PSI]
+        state = list(weights.state)
+        terminal = list(weights.terminal)
+        state[wipm.SP_PSI] = 0.0
+        terminal[wipm.SP_PSI] = 0.0
+        weights = PlanWeights(tuple(state), weights.control, tuple(terminal))
+    else:
+        ref[wipm.SP_PSI] = goal.heading_rad
+    return ref, weights
+
+
+def lqr_initial_controls(dynamics: Dynamics, x0: np.ndarray, X_ref: np.ndarray, Q: np.ndarray,
+                         R: np.ndarray, Q_f: np.ndarray, heading_rad: float,
+                         params: wipm.WipmParams) -> np.ndarray | None:
+    """Controls of a finite-horizon LQR (upright linearization) rolled out on the WIPM.
+
+    None when that rollout leaves the state bounds (the caller then starts from zeros).
+    """
+    N = X_ref.shape[0] - 1
+    spatial = dynamics.kind == MODEL_SPATIAL
+    A_c, B_c = wipm.linearize_upright(params, spatial=spatial, heading_rad=heading_rad)
+    A_d, B_d = lqr.discretize_euler(A_c, B_c, dynamics.dt)
+    K, _ = lqr.finite_horizon_lqr(A_d, B_d, Q, R, Q_f, N)
+    U = np.zeros((N, dynamics.nu))
+    X = np.zeros((N + 1, dynamics.nx))
+    code, _ = _lqr_rollout(dynamics.kind, dynamics.packed, dynamics.dt, x0, X_ref, K, U, X,
+                           dynamics.state_abs_max)
+    return U if code == 0 else None
+
+
+def plan_trajectory(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = 20.0,
+                    dt: float = 0.01, weights: PlanWeights | None = None,
+                    options: DdpOptions | None = None) -> DdpResult:
+    """DDP reference trajectory over the full horizon t_f to a ground goal (§III-B3, §IV).
+
+    x0 has 4 entries (planar, goal.x_m is the target x) or 8 (3D: target X0, Y0 and, when
+    goal.heading_rad is set, ψ). λ(q) is frozen at `params` as in the paper. Starts from an
+    LQR rollout. Raises ControllerError subclasses on non-finite/diverging inputs.
+    """
+    x0 = np.asarray(x0, dtype=float)
+    _check_finite("x0", x0)
+    spatial = wipm.is_spatial(x0)
+    weights = weights or PlanWeights.default(spatial)
+    ref, weights = goal_reference(x0, goal, weights)
+    N = int(round(t_f / dt))
+    X_ref = np.tile(ref, (N + 1, 1))
+    Q, R, Q_f = (np.diag(np.asarray(w, dtype=float))
+                 for w in (weights.state, weights.control, weights.terminal))
+    dynamics = Dynamics.wipm(params, spatial, dt)
+    heading = float(x0[wipm.SP_PSI]) if spatial else 0.0
+    U_init = lqr_initial_controls(dynamics, x0, X_ref, Q, R, Q_f, heading, params)
+    if U_init is None:
+        U_init = np.zeros((N, dynamics.nu))
+    return solve_ddp(dynamics, x0, U_init, X_ref, Q, R, Q_f, options=options)

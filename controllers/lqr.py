@@ -1,0 +1,181 @@
+"""Discrete LQR: finite-horizon Riccati recursion and the infinite-horizon gain.
+
+Cost Σ xᵢᵀ Q xᵢ + uᵢᵀ R uᵢ + x_Nᵀ Q_f x_N on x_{i+1} = A x_i + B u_i, control u_i = -K_i x_i.
+Used to initialize the 2000-step DDP (field notes: a DDP from zero controls diverged on a
+cart-pole, from an LQR rollout it converged) and by the decoupled baseline, on the WIPM
+linearized upright (`wipm.linearize_upright`, discretized with Euler as in §III-B3).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from controllers.errors import DivergenceError, InvalidParameterError, NonFiniteError
+
+
+@njit(cache=True)
+def matmul(A, B, out):
+    """out = A B with loops: numba's np.dot needs SciPy's BLAS, which is a dev-only dependency."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            acc = 0.0
+            for k in range(A.shape[1]):
+                acc += A[i, k] * B[k, j]
+            out[i, j] = acc
+
+
+@njit(cache=True)
+def cholesky(A, Lc):
+    """Lower Cholesky factor of a small SPD matrix into Lc; False when not positive definite."""
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= Lc[i, k] * Lc[j, k]
+            if i == j:
+                if acc <= 0.0 or not math.isfinite(acc):
+                    return False
+                Lc[i, i] = math.sqrt(acc)
+            else:
+                Lc[i, j] = acc / Lc[j, j]
+        for j in range(i + 1, n):
+            Lc[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def chol_solve(Lc, b, out):
+    """out = A⁻¹ b for A = Lc Lcᵀ (b a vector; out may not alias b)."""
+    n = Lc.shape[0]
+    for i in range(n):
+        acc = b[i]
+        for k in range(i):
+            acc -= Lc[i, k] * out[k]
+        out[i] = acc / Lc[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = out[i]
+        for k in range(i + 1, n):
+            acc -= Lc[k, i] * out[k]
+        out[i] = acc / Lc[i, i]
+
+
+@njit(cache=True)
+def _riccati_step(A, B, Q, R, P, K_out, P_out):
+    """One backward step: K = (R + BᵀPB)⁻¹ BᵀPA, P' = Q + AᵀPA - AᵀPB K. False: S not SPD."""
+    nx, nu = B.shape
+    PA = np.empty((nx, nx))
+    PB = np.empty((nx, nu))
+    matmul(P, A, PA)
+    matmul(P, B, PB)
+    S = np.empty((nu, nu))
+    matmul(B.T, PB, S)
+    for i in range(nu):
+        for j in range(nu):
+            S[i, j] = 0.5 * (S[i, j] + S[j, i]) + R[i, j]
+    Lc = np.empty((nu, nu))
+    if not cholesky(S, Lc):
+        return False
+    BtPA = np.empty((nu, nx))
+    matmul(B.T, PA, BtPA)
+    col = np.empty(nu)
+    sol = np.empty(nu)
+    for j in range(nx):
+        for i in range(nu):
+            col[i] = BtPA[i, j]
+        chol_solve(Lc, col, sol)
+        for i in range(nu):
+            K_out[i, j] = sol[i]
+    AtPA = np.empty((nx, nx))
+    matmul(A.T, PA, AtPA)
+    # AᵀPB K = (BᵀPA)ᵀ K
+    for i in range(nx):
+        for j in range(nx):
+            acc = Q[i, j] + AtPA[i, j]
+            for k in range(nu):
+                acc -= BtPA[k, i] * K_out[k, j]
+            P_out[i, j] = acc
+    for i in range(nx):
+        for j in range(i + 1, nx):
+            s = 0.5 * (P_out[i, j] + P_out[j, i])
+            P_out[i, j] = s
+            P_out[j, i] = s
+    return True
+
+
+@njit(cache=True)
+def _finite_horizon(A, B, Q, R, Qf, K, P):
+    N = K.shape[0]
+    P[N, :, :] = Qf
+    for i in range(N - 1, -1, -1):
+        if not _riccati_step(A, B, Q, R, P[i + 1], K[i], P[i]):
+            return i
+    return -1
+
+
+@njit(cache=True)
+def _infinite_horizon(A, B, Q, R, max_steps, tol, K, P):
+    """Iterate the Riccati map to its fixed point; returns the steps taken (-1: no convergence)."""
+    P_next = np.empty_like(P)
+    P[:, :] = Q
+    for step in range(max_steps):
+        if not _riccati_step(A, B, Q, R, P, K, P_next):
+            return -3
+        change = np.max(np.abs(P_next - P))
+        P[:, :] = P_next
+        if not np.isfinite(change):
+            return -2
+        if change <= tol * max(np.max(np.abs(P)), 1.0):
+            return step + 1
+    return -1
+
+
+def _checked(A, B, Q, R) -> tuple[np.ndarray, ...]:
+    mats = [np.ascontiguousarray(np.asarray(M, dtype=float)) for M in (A, B, Q, R)]
+    A, B, Q, R = mats
+    nx, nu = B.shape
+    if A.shape != (nx, nx) or Q.shape != (nx, nx) or R.shape != (nu, nu):
+        raise InvalidParameterError("LQR shapes", A=A.shape, B=B.shape, Q=Q.shape, R=R.shape)
+    for name, M in zip(("A", "B", "Q", "R"), mats, strict=True):
+        if not np.all(np.isfinite(M)):
+            raise NonFiniteError("LQR matrix is not finite", name=name)
+    return A, B, Q, R
+
+
+def finite_horizon_lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                       Q_f: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """Time-varying gains K (N, nu, nx) and cost-to-go matrices P (N+1, nx, nx)."""
+    A, B, Q, R = _checked(A, B, Q, R)
+    Q_f = np.ascontiguousarray(np.asarray(Q_f, dtype=float))
+    nx, nu = B.shape
+    K = np.empty((N, nu, nx))
+    P = np.empty((N + 1, nx, nx))
+    bad_step = _finite_horizon(A, B, Q, R, Q_f, K, P)
+    if bad_step >= 0:
+        raise InvalidParameterError("R + BᵀPB is not positive definite", step=bad_step)
+    if not np.all(np.isfinite(K)):
+        raise NonFiniteError("Riccati recursion overflowed", N=N)
+    return K, P
+
+
+def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_steps: int = 200_000,
+         tol: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Infinite-horizon discrete LQR gain K (nu, nx) and DARE solution P (u = -K x)."""
+    A, B, Q, R = _checked(A, B, Q, R)
+    nx, nu = B.shape
+    K = np.empty((nu, nx))
+    P = np.empty((nx, nx))
+    steps = _infinite_horizon(A, B, Q, R, max_steps, tol, K, P)
+    if steps < 0:
+        raise DivergenceError("Riccati iteration did not converge (not stabilizable?)",
+                              steps=max_steps, code=steps)
+    return K, P
+
+
+def discretize_euler(A_c: np.ndarray, B_c: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(I + Δt A, Δt B): the explicit-Euler discretization the WIPM planner uses (§III-B3)."""
+    A_c = np.asarray(A_c, dtype=float)
+    return np.eye(A_c.shape[0]) + dt * A_c, dt * np.asarray(B_c, dtype=float)

@@ -1,0 +1,185 @@
+"""Receding-horizon control of the WIPM (paper §III-B3 "Receding Horizon Control", §IV).
+
+Every T_s = 10 ms the MPC re-solves a DDP over a 1 s horizon (N = 100 steps, §IV: "a horizon of
+1 sec") on the WIPM with λ(q) refreshed from the full robot, tracking a window of the DDP plan
+(L_i^mpc = (X_i - X_i^traj)ᵀ G_mpc (X_i - X_i^traj) + g_mpc u_i²) plus terminal weights
+("terminal weights ... provide better tracking and stability"). Its first control u0
+(θ̈_ref, and τ0 in 3D) and the predicted θ, θ̇ of the next step are the low level's targets.
+
+Warm start: the previous solution shifted by one step (last control repeated), from internal
+memory (`reset()` forgets it) or an explicit `warm_start`. Workspaces are allocated once per
+horizon length. Default weights: the authors' 46_mpc_params.cfg / 13b cfg MPC penalties.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers import ddp, wipm
+from controllers.errors import InvalidParameterError
+
+# The authors' MPC weights, order [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0].
+MPC_STATE_8 = (0.0, 10.0, 10.0, 0.1, 0.1, 0.1, 10.0, 10.0)
+MPC_CONTROL_8 = (0.01, 0.01)
+MPC_TERMINAL_8 = (0.0, 1e5, 1e5, 1e4, 1e4, 1e4, 1e5, 1e5)
+
+
+def _pick(values: tuple[float, ...], spatial: bool) -> np.ndarray:
+    if spatial:
+        return np.array(values, dtype=float)
+    return np.array([values[i] for i in ddp.PLANAR_FROM_SPATIAL], dtype=float)
+
+
+@dataclass
+class MpcParams:
+    """Live-tunable MPC settings; weights are diagonals (or full matrices) in model order.
+
+    Changing `horizon_steps` reallocates the workspace at the next solve.
+    """
+
+    horizon_steps: int = 100
+    dt: float = 0.01
+    Q: np.ndarray = field(default_factory=lambda: _pick(MPC_STATE_8, True))
+    R: np.ndarray = field(default_factory=lambda: np.array(MPC_CONTROL_8))
+    Qf: np.ndarray = field(default_factory=lambda: _pick(MPC_TERMINAL_8, True))
+    max_iter: int = 3
+    tol_rel: float = 1e-4
+
+    @classmethod
+    def default(cls, spatial: bool, **overrides) -> MpcParams:
+        """The authors' MPC weights for the 8-state or the 4-state [θ, θ̇, x, ẋ] model."""
+        base = cls(Q=_pick(MPC_STATE_8, spatial),
+                   R=np.array(MPC_CONTROL_8[: 2 if spatial else 1]),
+                   Qf=_pick(MPC_TERMINAL_8, spatial))
+        for name, value in overrides.items():
+            setattr(base, name, value)
+        return base
+
+
+@dataclass
+class MpcResult:
+    """u0 to apply now, predicted states X_pred (N+1, nx) and controls U (N, nu)."""
+
+    u0: np.ndarray
+    X_pred: np.ndarray
+    U: np.ndarray
+    cost: float
+    iterations: int
+    solve_ms: float
+    status: str
+    spatial: bool
+
+    @property
+    def ok(self) -> bool:
+        return self.status in ("converged", "max_iter")
+
+    @property
+    def theta_next_rad(self) -> float:
+        """Predicted θ at the next step: the low level's θ^d (§IV)."""
+        return float(self.X_pred[1, wipm.SP_THETA if self.spatial else wipm.PL_THETA])
+
+    @property
+    def theta_dot_next_radps(self) -> float:
+        """Predicted θ̇ at the next step: the low level's θ̇^d (§IV)."""
+        return float(self.X_pred[1, wipm.SP_THETA_DOT if self.spatial else wipm.PL_THETA_DOT])
+
+
+class Mpc:
+    """One MPC loop (planar or 3D WIPM); call `solve` every T_s."""
+
+    def __init__(self, spatial: bool, params: MpcParams | None = None,
+                 options: ddp.DdpOptions | None = None) -> None:
+        self.spatial = spatial
+        self.params = params or MpcParams.default(spatial)
+        self.nx = wipm.SPATIAL_NX if spatial else wipm.PLANAR_NX
+        self.nu = wipm.SPATIAL_NU if spatial else wipm.PLANAR_NU
+        self._options = options or ddp.DdpOptions()
+        self._workspace: ddp.DdpWorkspace | None = None
+        self._U_prev: np.ndarray | None = None
+        self._ensure_workspace()
+
+    def _ensure_workspace(self) -> ddp.DdpWorkspace:
+        N = int(self.params.horizon_steps)
+        if N < 1:
+            raise InvalidParameterError("horizon must have at least one step", horizon_steps=N)
+        if self._workspace is None or self._workspace.N != N:
+            self._workspace = ddp.DdpWorkspace(N, self.nx, self.nu)
+            self._U_prev = None
+        return self._workspace
+
+    def reset(self) -> None:
+        """Forget the warm start (next solve starts cold)."""
+        self._U_prev = None
+
+    def shifted_warm_start(self) -> np.ndarray | None:
+        """The previous plan shifted one step, last control repeated (None after reset)."""
+        if self._U_prev is None:
+            return None
+        U = np.empty_like(self._U_prev)
+        U[:-1] = self._U_prev[1:]
+        U[-1] = self._U_prev[-1]
+        return U
+
+    def solve(self, x0: np.ndarray, params: wipm.WipmParams, ref_X: np.ndarray,
+              ref_U: np.ndarray | None = None,
+              warm_start: np.ndarray | None = None) -> MpcResult:
+        """Track ref_X (N+1, nx) from x0 on the WIPM `params`. Raises ControllerError subclasses
+        on non-finite or diverging inputs; a returned result is a finite plan."""
+        t_start = time.perf_counter()
+        ws = self._ensure_workspace()
+        if warm_start is None:
+            warm_start = self.shifted_warm_start()
+        if warm_start is None:
+            warm_start = ref_U if ref_U is not None else ws.Uref_zero
+        dynamics = ddp.Dynamics.wipm(params, self.spatial, self.params.dt)
+        options = self._options
+        options.max_iter = int(self.params.max_iter)
+        options.tol_rel = float(self.params.tol_rel)
+        result = ddp.solve_ddp(dynamics, x0, warm_start, ref_X, self.params.Q, self.params.R,
+                               self.params.Qf, U_ref=ref_U, options=options, workspace=ws)
+        self._U_prev = result.U
+        return MpcResult(u0=result.U[0].copy(), X_pred=result.X, U=result.U, cost=result.cost,
+                         iterations=result.iterations,
+                         solve_ms=1e3 * (time.perf_counter() - t_start), status=result.status,
+                         spatial=self.spatial)
+
+
+def plan_window(X_traj: np.ndarray, start: int, N: int) -> np.ndarray:
+    """Rows start..start+N of a plan (N+1, nx), padded with its last state past the end."""
+    idx = np.minimum(np.arange(start, start + N + 1), X_traj.shape[0] - 1)
+    return X_traj[idx]
+
+
+def drive_reference(x0_state: np.ndarray, v_mps: float, omega_radps: float, N: int,
+                    dt: float) -> np.ndarray:
+    """Teleop reference (N+1, nx): upright, constant v and ω from the current state.
+
+    v = ω = 0 is the balanced stop/hold at the current position. The planar model ignores ω.
+    """
+    x0_state = np.asarray(x0_state, dtype=float)
+    t = dt * np.arange(N + 1)
+    ref = np.zeros((N + 1, x0_state.shape[0]))
+    if not wipm.is_spatial(x0_state):
+        ref[:, wipm.PL_X] = x0_state[wipm.PL_X] + v_mps * t
+        ref[:, wipm.PL_X_DOT] = v_mps
+        return ref
+    psi0 = x0_state[wipm.SP_PSI]
+    psi = psi0 + omega_radps * t
+    ref[:, wipm.SP_X] = x0_state[wipm.SP_X] + v_mps * t
+    ref[:, wipm.SP_PSI] = psi
+    ref[:, wipm.SP_X_DOT] = v_mps
+    ref[:, wipm.SP_PSI_DOT] = omega_radps
+    if abs(omega_radps) > 1e-9:
+        # exact arc of Ẋ0 = v cosψ, Ẏ0 = v sinψ
+        ref[:, wipm.SP_X0] = x0_state[wipm.SP_X0] + v_mps / omega_radps * (np.sin(psi)
+                                                                            - math.sin(psi0))
+        ref[:, wipm.SP_Y0] = x0_state[wipm.SP_Y0] - v_mps / omega_radps * (np.cos(psi)
+                                                                            - math.cos(psi0))
+    else:
+        ref[:, wipm.SP_X0] = x0_state[wipm.SP_X0] + v_mps * t * math.cos(psi0)
+        ref[:, wipm.SP_Y0] = x0_state[wipm.SP_Y0] + v_mps * t * math.sin(psi0)
+    return ref

@@ -1,0 +1,402 @@
+"""`wheelie run`: a scenario headless, MuJoCo at 1 kHz with the controller in the loop.
+
+Writes DIR/metrics.json (keys fixed by the controller issue), DIR/run.mcap (recording) and
+DIR/plots/*.png (Fig. 3a-like references vs states and torques; Fig. 3b-like strobe).
+Exit status 0 when the scenario's success criteria hold, 1 when not, 2 on bad usage.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from controllers.interface import Targets
+from robots import RobotError, list_robots, load_robot
+from server.backends import SimBackend, SimDivergedError
+from server.scenarios import Scenario, ScenarioError, load_scenario
+
+FALL_THETA_RAD = 1.0
+GOAL_TOL_M = 0.05
+GOAL_SPEED_TOL_MPS = 0.05
+RECORD_EVERY = 10  # ticks: 100 Hz recording
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--robot", required=True, help=f"one of: {', '.join(list_robots())}")
+    parser.add_argument("--scenario", required=True)
+    parser.add_argument(
+        "--controller", default="hierarchical", choices=["hierarchical", "decoupled"]
+    )
+    parser.add_argument("--duration", type=float, default=None, help="override [s]")
+    parser.add_argument("--out", default=None, help="output folder (default runs/<...>)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def make_controller(robot, kind: str):
+    if kind == "hierarchical":
+        from controllers.hierarchical import HierarchicalController
+
+        return HierarchicalController(robot)
+    if kind == "decoupled":
+        from controllers.decoupled import DecoupledController
+
+        return DecoupledController(robot)
+    raise ValueError(f"unknown controller {kind!r}; known: hierarchical, decoupled")
+
+
+def main(args) -> int:
+    try:
+        metrics = run_scenario(
+            args.robot,
+            args.scenario,
+            args.controller,
+            args.duration,
+            args.out,
+            progress=None if args.no_progress else _bar(),
+        )
+    except (RobotError, ScenarioError, ValueError) as exc:
+        print(f"wheelie run: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(metrics, indent=2))
+    print(f"output: {metrics['out_dir']}", file=sys.stderr)
+    return 0 if metrics["success"] else 1
+
+
+def _bar():
+    from tqdm import tqdm
+
+    bar = tqdm(total=1000, unit="‰", file=sys.stderr, leave=False)
+
+    def update(fraction: float) -> None:
+        bar.n = int(1000 * fraction)
+        bar.refresh()
+
+    return update
+
+
+def run_scenario(
+    robot_name: str,
+    scenario_name: str,
+    controller: str = "hierarchical",
+    duration_s: float | None = None,
+    out_dir: str | Path | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> dict:
+    """Run one scenario; returns the metrics (also written to out_dir/metrics.json)."""
+    scenario = load_scenario(robot_name, scenario_name)
+    robot = load_robot(robot_name, tray=scenario.tray, cup=scenario.cup)
+    out = (
+        Path(out_dir)
+        if out_dir
+        else Path("runs")
+        / (f"{time.strftime('%Y%m%d-%H%M%S')}-{robot_name}-{scenario_name}-{controller}")
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    backend = SimBackend(robot)
+    ctrl = make_controller(robot, controller)
+    targets = Targets(goal=scenario.goal)
+    duration = scenario.duration_s if duration_s is None else float(duration_s)
+    monitor = RunMonitor(robot, scenario, backend)
+    from server.recording import Recorder
+
+    with Recorder(
+        out / "run.mcap",
+        meta={"robot": robot_name, "scenario": scenario_name, "controller": controller},
+    ) as rec:
+        wall0 = time.perf_counter()
+        ctrl.reset(backend.read(), targets)
+        rec.record_command(
+            0.0,
+            {
+                "type": "SetGoal",
+                "x": scenario.goal.x_m,
+                "y": scenario.goal.y_m,
+                "heading": scenario.goal.heading_rad,
+            },
+            None,
+        )
+        n_ticks = int(round(duration / backend.dt_s))
+        for i in range(n_ticks):
+            _apply_pushes(backend, scenario, backend.t_s)
+            state = backend.read()
+            t_tick = time.perf_counter()
+            output = ctrl.step(state, targets)
+            monitor.tick_us.append(1e6 * (time.perf_counter() - t_tick))
+            backend.write(output.tau)
+            try:
+                backend.step()
+            except SimDivergedError:
+                monitor.fell = True
+                break
+            monitor.observe(ctrl, output, i % RECORD_EVERY == 0)
+            if i % RECORD_EVERY == 0:
+                rec.record_state(backend.t_s, backend.data.qpos, backend.data.qvel)
+                rec.record_diagnostics(backend.t_s, _jsonable(output.diagnostics))
+            if progress is not None and i % 100 == 0:
+                progress(i / n_ticks)
+            if monitor.fell:
+                break
+        wall = time.perf_counter() - wall0
+    metrics = monitor.metrics(controller, wall)
+    metrics["success"] = success(metrics, scenario.success)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    from server.plots import write_plots
+
+    write_plots(out / "plots", monitor, robot, ctrl)
+    return {**metrics, "out_dir": str(out)}
+
+
+def _apply_pushes(backend: SimBackend, scenario: Scenario, t_s: float) -> None:
+    for push in scenario.pushes:
+        active = push.t_s <= t_s < push.t_s + push.duration_s
+        backend.apply_force(push.body, np.array(push.force_n) if active else np.zeros(3))
+
+
+def success(metrics: dict, criteria: dict) -> bool:
+    """Each criterion `<key>_max` bounds a metric; a plain `<key>` must equal it."""
+    for key, bound in criteria.items():
+        name = key[:-4] if key.endswith("_max") else key
+        value = metrics.get(name)
+        if key.endswith("_max"):
+            if value is None or not value <= bound:
+                return False
+        elif value != bound:
+            return False
+    return True
+
+
+class RunMonitor:
+    """Collects what the metrics and plots need, tick by tick (MuJoCo's ground truth)."""
+
+    def __init__(self, robot, scenario: Scenario, backend: SimBackend):
+        self.robot, self.scenario, self.backend = robot, scenario, backend
+        m, d = backend.model, backend.data
+        self.m, self.d = m, d
+        self.site_ids = {
+            k: _id(m, mujoco.mjtObj.mjOBJ_SITE, s)
+            for k, s in robot.frames.get("end_effectors", {}).items()
+        }
+        self.tray_site = _id(m, mujoco.mjtObj.mjOBJ_SITE, "tray_center")
+        self.cup_site = _id(m, mujoco.mjtObj.mjOBJ_SITE, "cup_bottom") if robot.scene.cup else -1
+        self.base = _id(m, mujoco.mjtObj.mjOBJ_BODY, robot.frames["base_body"])
+        self.floor = _id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        self.robot_bodies = _robot_body_ids(robot)
+        self.wheel_bodies = {
+            _id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]
+        }
+        self.psi0 = self._heading()
+        self.ee0 = {k: self._ee_in_heading(i) for k, i in self.site_ids.items()}
+        self.cup0 = self._cup_in_tray() if self.cup_site >= 0 else None
+        self.tick_us: list[float] = []
+        self.mpc_ms: list[float] = []
+        self.fell = False
+        self.cup_off = False
+        self.ee_pos_err_max = 0.0
+        self.ee_ori_err_max = 0.0
+        self.tray_tilt_max = 0.0
+        self.cup_slip_max = 0.0
+        self.theta_err_sq: list[float] = []
+        self.series: dict[str, list] = {
+            k: []
+            for k in (
+                "t",
+                "theta",
+                "theta_dot",
+                "x",
+                "x_dot",
+                "theta_plan",
+                "theta_dot_plan",
+                "x_plan",
+                "x_dot_plan",
+                "tau",
+                "xpos",
+                "com",
+                "tray",
+            )
+        }
+        self.err_series: list[tuple[float, float]] = []
+
+    # --- geometry ------------------------------------------------------------------------
+    def _heading(self) -> float:
+        R = self.d.xmat[self.base].reshape(3, 3)
+        return math.atan2(-R[0, 1], R[1, 1])
+
+    def _axle(self) -> np.ndarray:
+        return self.d.xpos[self.base].copy()
+
+    def _heading_rot(self) -> np.ndarray:
+        c, s = math.cos(self._heading()), math.sin(self._heading())
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def _ee_in_heading(self, site: int) -> tuple[np.ndarray, np.ndarray]:
+        Rh = self._heading_rot()
+        pos = Rh.T @ (self.d.site_xpos[site] - self._axle())
+        return pos, Rh.T @ self.d.site_xmat[site].reshape(3, 3)
+
+    def _cup_in_tray(self) -> np.ndarray:
+        Rt = self.d.site_xmat[self.tray_site].reshape(3, 3)
+        return Rt.T @ (self.d.site_xpos[self.cup_site] - self.d.site_xpos[self.tray_site])
+
+    def _touches_floor(self) -> bool:
+        for c in self.d.contact[: self.d.ncon]:
+            other = c.geom2 if c.geom1 == self.floor else c.geom1 if c.geom2 == self.floor else -1
+            body = self.m.geom_bodyid[other] if other >= 0 else -1
+            if body in self.robot_bodies and body not in self.wheel_bodies:
+                return True
+        return False
+
+    # --- per tick ------------------------------------------------------------------------
+    def observe(self, ctrl, output, sample: bool) -> None:
+        diag = output.diagnostics
+        if diag.get("mpc_solve_ms") is not None and getattr(ctrl, "last_mpc", None) is not None:
+            if not self.mpc_ms or ctrl.t_last_mpc != getattr(self, "_last_mpc_t", None):
+                self.mpc_ms.append(diag["mpc_solve_ms"])
+                self._last_mpc_t = ctrl.t_last_mpc
+        theta = float(diag.get("theta", ctrl.data.theta))
+        if "theta_ref" in diag:
+            self.theta_err_sq.append((theta - float(diag["theta_ref"])) ** 2)
+        if abs(theta) > FALL_THETA_RAD or self._touches_floor():
+            self.fell = True
+        for key, site in self.site_ids.items():
+            pos, rot = self._ee_in_heading(site)
+            pos0, rot0 = self.ee0[key]
+            self.ee_pos_err_max = max(self.ee_pos_err_max, float(np.linalg.norm(pos - pos0)))
+            self.ee_ori_err_max = max(self.ee_ori_err_max, _angle(rot0.T @ rot))
+        if self.tray_site >= 0:
+            z = self.d.site_xmat[self.tray_site].reshape(3, 3)[:, 2]
+            self.tray_tilt_max = max(self.tray_tilt_max, math.acos(min(1.0, max(-1.0, z[2]))))
+        if self.cup0 is not None:
+            self._observe_cup()
+        x, y = self._axle()[:2]
+        goal = self.scenario.goal
+        self.err_series.append(
+            (self.backend.t_s, math.hypot(x - goal.x_m, y - goal.y_m), abs(ctrl.data.qd_min[0]))
+        )
+        if sample:
+            self._sample(ctrl, output)
+
+    def _observe_cup(self) -> None:
+        rel = self._cup_in_tray()
+        self.cup_slip_max = max(self.cup_slip_max, float(np.linalg.norm(rel[:2] - self.cup0[:2])))
+        tray_half = self._tray_half_extent()
+        cup_z = self.d.site_xmat[self.cup_site].reshape(3, 3)[:, 2]
+        tray_z = self.d.site_xmat[self.tray_site].reshape(3, 3)[:, 2]
+        tipped = float(cup_z @ tray_z) < math.cos(0.5)
+        off_edge = np.any(np.abs(rel[:2]) > tray_half) or rel[2] < -0.02
+        if tipped or off_edge:
+            self.cup_off = True
+
+    def _tray_half_extent(self) -> np.ndarray:
+        body = self.m.site_bodyid[self.tray_site]
+        halves = [
+            self.m.geom_size[g][:2]
+            for g in range(self.m.ngeom)
+            if self.m.geom_bodyid[g] == body and self.m.geom_type[g] == 6
+        ]  # boxes
+        return np.max(halves, axis=0) if halves else np.array([0.2, 0.15])
+
+    def _sample(self, ctrl, output) -> None:
+        s, d = self.series, ctrl.data
+        wipm_x = ctrl.wipm_state()
+        plan = ctrl.plan_state_at(self.backend.t_s) if hasattr(ctrl, "plan_state_at") else None
+        spatial = len(wipm_x) == 8
+        idx = (2, 5, 0, 3) if spatial else (0, 1, 2, 3)  # θ, θ̇, x, ẋ
+        s["t"].append(self.backend.t_s)
+        for key, i in zip(("theta", "theta_dot", "x", "x_dot"), idx, strict=True):
+            s[key].append(float(wipm_x[i]))
+            s[f"{key}_plan"].append(float(plan[i]) if plan is not None else math.nan)
+        if spatial:  # x along the heading: the plan's path length equals it (same origin)
+            pass
+        s["tau"].append(np.array(output.tau, dtype=float))
+        s["xpos"].append(self.d.xpos[sorted(self.robot_bodies)].copy())
+        s["com"].append(self.d.subtree_com[self.base].copy())
+        s["tray"].append(self.d.site_xpos[self.tray_site].copy() if self.tray_site >= 0 else None)
+        del d
+
+    # --- results -------------------------------------------------------------------------
+    def time_to_goal(self) -> float | None:
+        """First time after which |goal error| <= 5 cm and |ẋ| <= 5 cm/s hold to the end."""
+        t_hit = None
+        for t, err, speed in self.err_series:
+            if err <= GOAL_TOL_M and speed <= GOAL_SPEED_TOL_MPS:
+                t_hit = t if t_hit is None else t_hit
+            else:
+                t_hit = None
+        return t_hit
+
+    def metrics(self, controller: str, wall_s: float) -> dict:
+        sim_t = self.backend.t_s
+        goal = self.scenario.goal
+        final_err = self.err_series[-1][1] if self.err_series else math.nan
+        heading_goal = self.psi0 if goal.heading_rad is None else goal.heading_rad
+        heading_err = abs((self._heading() - heading_goal + math.pi) % (2 * math.pi) - math.pi)
+        tick = np.array(self.tick_us) if self.tick_us else np.array([math.nan])
+        mpc = np.array(self.mpc_ms) if self.mpc_ms else np.array([math.nan])
+        return {
+            "robot": self.robot.name,
+            "scenario": self.scenario.name,
+            "controller": controller,
+            "sim_time_s": round(sim_t, 6),
+            "wall_time_s": round(wall_s, 3),
+            "realtime_factor": round(sim_t / wall_s, 3) if wall_s > 0 else None,
+            "success": None,
+            "fell": self.fell,
+            "goal_error_m": _r(final_err),
+            "time_to_goal_s": None if self.fell else _r(self.time_to_goal()),
+            "heading_error_rad": _r(heading_err),
+            "ee_pos_err_max_m": _r(self.ee_pos_err_max),
+            "ee_ori_err_max_rad": _r(self.ee_ori_err_max),
+            "tray_tilt_max_rad": _r(self.tray_tilt_max),
+            "cup_on_tray": None if self.cup0 is None else not self.cup_off,
+            "cup_slip_max_m": None if self.cup0 is None else _r(self.cup_slip_max),
+            "theta_track_err_rms_rad": _r(math.sqrt(np.mean(self.theta_err_sq)))
+            if self.theta_err_sq
+            else None,
+            "qp_failures": int(getattr(self, "_qp_failures", 0)),
+            "ll_tick_us_p50": _r(float(np.percentile(tick, 50)), 1),
+            "ll_tick_us_p99": _r(float(np.percentile(tick, 99)), 1),
+            "mpc_solve_ms_p50": _r(float(np.percentile(mpc, 50)), 4),
+            "mpc_solve_ms_p99": _r(float(np.percentile(mpc, 99)), 4),
+        }
+
+
+def _robot_body_ids(robot) -> set[int]:
+    """Bodies of the robot's tree (everything under the base body, the base included)."""
+    m = robot.mj_model
+    base = _id(m, mujoco.mjtObj.mjOBJ_BODY, robot.frames["base_body"])
+    return {b for b in range(m.nbody) if m.body_rootid[b] == m.body_rootid[base]}
+
+
+def _id(m, kind, name: str) -> int:
+    return mujoco.mj_name2id(m, kind, name) if name else -1
+
+
+def _angle(R: np.ndarray) -> float:
+    return math.acos(min(1.0, max(-1.0, (np.trace(R) - 1.0) / 2.0)))
+
+
+def _r(value, digits: int = 6):
+    if value is None or not math.isfinite(value):
+        return None
+    return round(float(value), digits)
+
+
+def _jsonable(diag: dict) -> dict:
+    out = {}
+    for k, v in diag.items():
+        if isinstance(v, float | int | str | bool) or v is None:
+            out[k] = v
+        elif isinstance(v, dict):
+            out[k] = {kk: float(vv) for kk, vv in v.items()}
+        elif isinstance(v, list | tuple):
+            out[k] = list(v)
+        else:
+            out[k] = str(v)
+    return out
