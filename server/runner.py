@@ -196,6 +196,8 @@ class RunMonitor:
         self.cup0 = self._cup_in_tray() if self.cup_site >= 0 else None
         self.tick_us: list[float] = []
         self.mpc_ms: list[float] = []
+        self._last_mpc_t = None
+        self.qp_failures = 0
         self.fell = False
         self.cup_off = False
         self.ee_pos_err_max = 0.0
@@ -255,10 +257,11 @@ class RunMonitor:
     # --- per tick ------------------------------------------------------------------------
     def observe(self, ctrl, output, sample: bool) -> None:
         diag = output.diagnostics
-        if diag.get("mpc_solve_ms") is not None and getattr(ctrl, "last_mpc", None) is not None:
-            if not self.mpc_ms or ctrl.t_last_mpc != getattr(self, "_last_mpc_t", None):
-                self.mpc_ms.append(diag["mpc_solve_ms"])
-                self._last_mpc_t = ctrl.t_last_mpc
+        t_mpc = getattr(ctrl, "t_last_mpc", None)
+        if diag.get("mpc_solve_ms") is not None and t_mpc != self._last_mpc_t:
+            self.mpc_ms.append(diag["mpc_solve_ms"])  # once per MPC solve, not per tick
+            self._last_mpc_t = t_mpc
+        self.qp_failures = int(diag.get("qp_failures", self.qp_failures))
         theta = float(diag.get("theta", ctrl.data.theta))
         if "theta_ref" in diag:
             self.theta_err_sq.append((theta - float(diag["theta_ref"])) ** 2)
@@ -303,7 +306,7 @@ class RunMonitor:
         return np.max(halves, axis=0) if halves else np.array([0.2, 0.15])
 
     def _sample(self, ctrl, output) -> None:
-        s, d = self.series, ctrl.data
+        s = self.series
         wipm_x = ctrl.wipm_state()
         plan = ctrl.plan_state_at(self.backend.t_s) if hasattr(ctrl, "plan_state_at") else None
         spatial = len(wipm_x) == 8
@@ -312,13 +315,10 @@ class RunMonitor:
         for key, i in zip(("theta", "theta_dot", "x", "x_dot"), idx, strict=True):
             s[key].append(float(wipm_x[i]))
             s[f"{key}_plan"].append(float(plan[i]) if plan is not None else math.nan)
-        if spatial:  # x along the heading: the plan's path length equals it (same origin)
-            pass
         s["tau"].append(np.array(output.tau, dtype=float))
         s["xpos"].append(self.d.xpos[sorted(self.robot_bodies)].copy())
         s["com"].append(self.d.subtree_com[self.base].copy())
         s["tray"].append(self.d.site_xpos[self.tray_site].copy() if self.tray_site >= 0 else None)
-        del d
 
     # --- results -------------------------------------------------------------------------
     def time_to_goal(self) -> float | None:
@@ -359,7 +359,7 @@ class RunMonitor:
             "theta_track_err_rms_rad": _r(math.sqrt(np.mean(self.theta_err_sq)))
             if self.theta_err_sq
             else None,
-            "qp_failures": int(getattr(self, "_qp_failures", 0)),
+            "qp_failures": self.qp_failures,
             "ll_tick_us_p50": _r(float(np.percentile(tick, 50)), 1),
             "ll_tick_us_p99": _r(float(np.percentile(tick, 99)), 1),
             "mpc_solve_ms_p50": _r(float(np.percentile(mpc, 50)), 4),
