@@ -1,0 +1,189 @@
+"""`wheelie serve`: the sim loop, the HTTP API (FastAPI on uvicorn) and the browser UI (viser).
+
+    wheelie serve [--robot krang] [--scenario cup-tray] [--host 127.0.0.1] [--ui-port 8080]
+                  [--api-port 8000] [--token T] [--remote ROBOT_ID]
+
+Binding is loopback by default. A non-loopback --host needs --token (or WHEELIE_TOKEN): every
+mutating API call then needs `Authorization: Bearer <token>`. viser itself has no
+authentication, so the UI is open to whoever reaches its port (a warning says so); viser's
+share-URL feature is never enabled. Every session is recorded under runs/ (MCAP).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import os
+import signal
+import sys
+import threading
+from typing import Any
+
+DEFAULT_SCENARIO = "cup-tray"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot", default="krang", help="robot folder under robots/")
+    parser.add_argument("--scenario", default=None,
+                        help=f"scenario of the robot (default: {DEFAULT_SCENARIO} where it exists;"
+                             " 'none' for a free session)")
+    parser.add_argument("--host", default="127.0.0.1", help="bind address of the UI and the API")
+    parser.add_argument("--ui-port", type=int, default=8080)
+    parser.add_argument("--api-port", type=int, default=8000)
+    parser.add_argument("--token", default=os.environ.get("WHEELIE_TOKEN"),
+                        help="bearer token for mutating API calls (default: $WHEELIE_TOKEN)")
+    parser.add_argument("--remote", metavar="ROBOT_ID", default=None,
+                        help="drive a robot bridge over Zenoh instead of the local sim")
+    parser.add_argument("--zenoh-config", default=None, help="Zenoh config file (with --remote)")
+    parser.add_argument("--runs-dir", default="runs", help="where recordings and runs go")
+    parser.add_argument("--no-record", action="store_true", help="do not record the session")
+    parser.add_argument("--no-ui", action="store_true", help="serve the API only")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: assume it is reachable from elsewhere
+
+
+def main(args: argparse.Namespace) -> int:
+    if not is_loopback(args.host) and not args.token:
+        print(f"wheelie serve: --host {args.host} is not loopback; pass --token T (or set "
+              "WHEELIE_TOKEN) so that mutating API calls need 'Authorization: Bearer T'",
+              file=sys.stderr)
+        return 2
+    try:
+        parts = _build(args)
+    except _UsageError as exc:
+        print(f"wheelie serve: {exc}", file=sys.stderr)
+        return 2
+    return _serve(args, **parts)
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _build(args: argparse.Namespace) -> dict[str, Any]:
+    from robots import RobotError, list_robots, list_scenarios, load_robot
+    from server.api import create_app
+    from server.jobs import JobManager
+    from server.recording import Recorder
+
+    if args.robot not in list_robots():
+        raise _UsageError(f"unknown robot {args.robot!r}; known: {', '.join(list_robots())}")
+    scenario = _pick_scenario(args.scenario, list_scenarios(args.robot))
+    try:
+        robot = load_robot(args.robot)
+        if scenario is not None:
+            robot = _robot_for_scenario(robot, scenario, load_robot)
+    except RobotError as exc:
+        raise _UsageError(str(exc)) from exc
+    recorder = None if args.no_record else Recorder.open_session(
+        robot.name, scenario, args.runs_dir, remote=args.remote, tray=robot.scene.tray,
+        cup=robot.scene.cup)
+    loop = _make_loop(args, robot, scenario, recorder)
+    jobs = JobManager(args.runs_dir)
+    app = create_app(loop, args.token, jobs, runs_dir=args.runs_dir)
+    return {"loop": loop, "app": app, "jobs": jobs, "recorder": recorder}
+
+
+def _pick_scenario(requested: str | None, known: list[str]) -> str | None:
+    if requested == "none":
+        return None
+    if requested is None:
+        return DEFAULT_SCENARIO if DEFAULT_SCENARIO in known else None
+    if requested not in known:
+        raise _UsageError(f"unknown scenario {requested!r}; known: {', '.join(known) or '(none)'}")
+    return requested
+
+
+def _robot_for_scenario(robot: Any, scenario: str, load_robot: Any) -> Any:
+    from server.loop import read_scenario
+
+    scene = read_scenario(robot, scenario).get("scene", {})
+    return load_robot(robot.name, tray=scene.get("tray"), cup=scene.get("cup"))
+
+
+def _make_loop(args: argparse.Namespace, robot: Any, scenario: str | None, recorder: Any) -> Any:
+    if args.remote:
+        try:
+            from server.remote import RemoteLoop
+        except ImportError as exc:
+            raise _UsageError(f"--remote needs server.remote.RemoteLoop: {exc}") from exc
+        return RemoteLoop(robot, args.remote, args.zenoh_config)
+    from server.loop import ControllerUnavailableError, SimLoop, make_controller
+
+    try:
+        return SimLoop(robot, make_controller, scenario=scenario, recorder=recorder)
+    except ControllerUnavailableError as exc:
+        raise _UsageError(str(exc)) from exc
+
+
+def _start_api(app: Any, host: str, port: int) -> tuple[Any, threading.Thread]:
+    import uvicorn
+
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning"))
+    server.install_signal_handlers = lambda: None  # the main thread handles Ctrl-C
+    thread = threading.Thread(target=server.run, name="api", daemon=True)
+    thread.start()
+    return server, thread
+
+
+def _start_ui(loop: Any, host: str, port: int) -> Any:
+    try:
+        from web.ui import start_ui
+    except ImportError as exc:
+        print(f"warning: browser UI unavailable (web.ui.start_ui: {exc}); serving the API only",
+              file=sys.stderr)
+        return None
+    return start_ui(loop, host, port)
+
+
+def _url(host: str, port: int) -> str:
+    shown = f"[{host}]" if ":" in host else host
+    return f"http://{shown}:{port}"
+
+
+def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: Any) -> int:
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    loop.start()
+    api_server, api_thread = _start_api(app, args.host, args.api_port)
+    ui = None if args.no_ui else _start_ui(loop, args.host, args.ui_port)
+    if not is_loopback(args.host):
+        print("warning: the browser UI (viser) has no authentication: anyone who reaches "
+              f"{_url(args.host, args.ui_port)} can operate the robot", file=sys.stderr)
+    if ui is not None:
+        print(f"UI:  {_url(args.host, args.ui_port)}")
+    print(f"API: {_url(args.host, args.api_port)}/api  (docs: {_url(args.host, args.api_port)}"
+          "/docs)")
+    if recorder is not None:
+        print(f"recording: {recorder.path}")
+    print("Ctrl-C to stop.", flush=True)
+    while not stop.is_set() and api_thread.is_alive():
+        stop.wait(0.2)
+    code = 0 if stop.is_set() else 1  # the API thread died (port in use...): say so
+    if code:
+        print(f"wheelie serve: the API server stopped (port {args.api_port} in use?)",
+              file=sys.stderr)
+    _shutdown(ui, api_server, api_thread, loop, jobs, recorder)
+    return code
+
+
+def _shutdown(ui: Any, api_server: Any, api_thread: threading.Thread, loop: Any, jobs: Any,
+              recorder: Any) -> None:
+    for handle in (ui,):
+        stop = getattr(handle, "stop", None)
+        if callable(stop):
+            stop()
+    api_server.should_exit = True
+    api_thread.join(5)
+    loop.stop()
+    jobs.close()
+    if recorder is not None:
+        recorder.close()

@@ -1,0 +1,198 @@
+"""SimLoop with a real MuJoCo sim: commands change what they should, bad ones are counted."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from serverkit import HoldPostureController, hold_factory, wait_for
+
+from server import commands as cmds
+from server.loop import SimLoop, Snapshot, rpy_to_matrix
+
+
+def paused_at(loop: SimLoop, t_s: float, after_seq: int = -1) -> Snapshot:
+    """The first snapshot newer than after_seq that is paused at t_s."""
+    return wait_for(lambda: (s := loop.snapshot()).seq > after_seq and s.paused
+                    and abs(s.t_s - t_s) < 1e-6 and s)
+
+
+def test_time_advances_and_subscribers_get_snapshots(loop):
+    seen: list[Snapshot] = []
+    event = threading.Event()
+
+    def on_snapshot(snap: Snapshot) -> None:
+        seen.append(snap)
+        if len(seen) >= 5:
+            event.set()
+
+    unsubscribe = loop.subscribe(on_snapshot)
+    assert event.wait(5), "no snapshots published"
+    unsubscribe()
+    assert seen[-1].t_s > seen[0].t_s
+    assert [s.seq for s in seen] == sorted(s.seq for s in seen)
+    snap = loop.snapshot()
+    assert snap.qpos.shape == (loop.robot.mj_model.nq,)
+    assert not snap.qpos.flags.writeable  # shared with every reader: read-only
+    assert snap.tick_us_p50 > 0 and snap.diagnostics["qp_status"] == "ok"
+    assert snap.to_dict()["qpos"] == snap.qpos.tolist()
+
+
+def test_pause_resume_step_reset(loop):
+    loop.submit(cmds.Pause())
+    snap = wait_for(lambda: (s := loop.snapshot()).paused and s)
+    t_paused = snap.t_s
+    time.sleep(0.05)
+    assert loop.snapshot().t_s == pytest.approx(t_paused)  # paused: sim time stands still
+    loop.submit(cmds.Step(n=25))
+    paused_at(loop, t_paused + 0.025, snap.seq)
+    loop.submit(cmds.Resume())
+    wait_for(lambda: not loop.snapshot().paused and loop.snapshot().t_s > t_paused + 0.1)
+    controller = loop._main.controller
+    resets = controller.resets
+    seq = loop.snapshot().seq
+    loop.submit(cmds.Pause())
+    loop.submit(cmds.Reset())
+    paused_at(loop, 0.0, seq)
+    assert controller.resets == resets + 1
+    assert np.allclose(loop.snapshot().qpos, loop.robot.initial_qpos())
+
+
+def test_push_changes_velocity(loop):
+    """Same start, same ticks: only the push differs, so the forward velocity differs."""
+
+    def run(push: bool) -> np.ndarray:
+        seq = loop.snapshot().seq
+        loop.submit(cmds.Pause())
+        loop.submit(cmds.Reset())
+        if push:
+            loop.submit(cmds.Push(body="torso", force=(300.0, 0.0, 0.0), duration_s=0.05))
+        loop.submit(cmds.Step(n=50))
+        return paused_at(loop, 0.05, seq).qvel.copy()
+
+    still, pushed = run(False), run(True)
+    # wip7's qvel = [root_x, root_z, root_pitch, ...]: a forward push on the torso tips the
+    # pendulum forward (positive pitch leans forward, docs/architecture.md)
+    assert pushed[2] - still[2] > 0.05
+    # the push ended: xfrc_applied is cleared again
+    seq = loop.snapshot().seq
+    loop.submit(cmds.Step(n=100))
+    paused_at(loop, 0.15, seq)
+    assert not loop._main.backend.data.xfrc_applied.any()
+
+
+def test_targets_task_and_mpc_params(loop):
+    loop.submit(cmds.SetGoal(x=2.0, y=0.5, heading=0.1))
+    wait_for(lambda: loop.snapshot().targets["goal"] == {"x": 2.0, "y": 0.5, "heading": 0.1})
+    assert loop.snapshot().targets["drive"] is None
+    loop.submit(cmds.SetDrive(v=0.4, omega=-0.3))
+    wait_for(lambda: loop.snapshot().targets["drive"] == {"v": 0.4, "omega": -0.3})
+    loop.submit(cmds.SetEeTarget(name="ee", position=(0.3, 0.0, 1.2), rpy=(0.0, 0.2, 0.0)))
+    ee = wait_for(lambda: loop.snapshot().targets["ee"].get("ee"))
+    assert np.allclose(ee["rotation"], rpy_to_matrix((0.0, 0.2, 0.0)))
+    loop.submit(cmds.SetTask(name="posture", kp=50.0, enabled=False))
+    wait_for(lambda: loop.snapshot().task_params["posture"]["kp"] == 50.0)
+    posture = loop.snapshot().task_params["posture"]
+    assert posture == {"weight": 1.0, "kp": 50.0, "kv": 20.0, "enabled": False}
+    loop.submit(cmds.SetMpc(horizon_steps=20, weights={"w_theta": 3.0}))
+    wait_for(lambda: loop.snapshot().mpc_params["horizon_steps"] == 20)
+    assert loop.snapshot().mpc_params["w_theta"] == 3.0
+    assert loop.snapshot().rejected_commands == 0
+
+
+@pytest.mark.parametrize(
+    ("cmd", "reason"),
+    [
+        (cmds.SetTask(name="no_such_task", weight=1.0), "unknown task"),
+        (cmds.SetEeTarget(name="left", position=(0.0, 0.0, 1.0)), "unknown end-effector"),
+        (cmds.Push(body="nobody", force=(1.0, 0.0, 0.0), duration_s=0.1), "no body"),
+        (cmds.SetMpc(weights={"w_nope": 1.0}), "unknown MPC parameter"),
+        (cmds.Seek(t_s=1.0), "not supported"),
+        ("not a command", "not a server.commands command"),
+    ],
+)
+def test_bad_commands_are_rejected_counted_and_the_loop_goes_on(loop, cmd, reason):
+    before = loop.snapshot()
+    loop.submit(cmd)
+    snap = wait_for(lambda: (s := loop.snapshot()).rejected_commands == 1 and s)
+    assert reason in snap.last_rejection
+    wait_for(lambda: loop.snapshot().tick_count > snap.tick_count)
+    assert loop.snapshot().task_params == before.task_params
+
+
+def test_controller_switch_and_compare_ghost(robot):
+    made: list[str] = []
+
+    def factory(robot_, kind):
+        made.append(kind)
+        return hold_factory(robot_, kind)
+
+    loop = SimLoop(robot, factory)
+    loop.start()
+    try:
+        loop.submit(cmds.SetTask(name="posture", kp=77.0))
+        loop.submit(cmds.SetController(kind="decoupled"))
+        snap = wait_for(lambda: (s := loop.snapshot()).controller_kind == "decoupled" and s)
+        assert snap.task_params["posture"]["kp"] == 77.0  # tuned values carried over
+        loop.submit(cmds.SetCompare(enabled=True))
+        snap = wait_for(lambda: (s := loop.snapshot()).ghost_qpos is not None and s)
+        assert snap.compare and snap.ghost_qpos.shape == snap.qpos.shape
+        loop.submit(cmds.SetCompare(enabled=False))
+        wait_for(lambda: loop.snapshot().ghost_qpos is None)
+        assert made == ["hierarchical", "decoupled", "decoupled"]
+    finally:
+        loop.stop()
+
+
+def test_missing_controller_is_a_rejection_not_a_crash(robot):
+    def factory(robot_, kind):
+        if kind == "decoupled":
+            from server.loop import ControllerUnavailableError
+
+            raise ControllerUnavailableError(kind, "not built")
+        return HoldPostureController(robot_)
+
+    loop = SimLoop(robot, factory)
+    loop.start()
+    try:
+        loop.submit(cmds.SetCompare(enabled=True))
+        snap = wait_for(lambda: (s := loop.snapshot()).rejected_commands == 1 and s)
+        assert "not built" in snap.last_rejection and snap.ghost_qpos is None
+    finally:
+        loop.stop()
+
+
+def test_robot_without_wheel_torque_is_detected_fallen(loop):
+    """The test controller leaves the wheels unactuated: the pendulum falls within seconds."""
+    seq = loop.snapshot().seq
+    loop.submit(cmds.Pause())
+    loop.submit(cmds.Reset())
+    loop.submit(cmds.Step(n=4000))
+    snap = paused_at(loop, 4.0, seq)
+    assert snap.fallen
+    loop.submit(cmds.Reset())
+    wait_for(lambda: not loop.snapshot().fallen and loop.snapshot().t_s == 0.0)
+
+
+def test_speed_factor(loop):
+    loop.submit(cmds.SetSpeed(factor=2.5))
+    wait_for(lambda: loop.snapshot().speed == 2.5)
+    assert loop.speed == 2.5
+    t0 = loop.snapshot().t_s
+    wait_for(lambda: loop.snapshot().t_s > t0 + 0.2)
+
+
+def test_submit_from_many_threads_never_blocks(loop):
+    def spam():
+        for i in range(200):
+            loop.submit(cmds.SetDrive(v=0.001 * (i % 100), omega=0.0))
+
+    threads = [threading.Thread(target=spam) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5)
+    wait_for(lambda: loop.snapshot().accepted_commands == 800)
+    assert loop.snapshot().rejected_commands == 0
