@@ -1,0 +1,90 @@
+"""One operator, many observers (like Spot's single lease owner).
+
+The first browser to connect while the role is free becomes the operator; everyone else
+observes read-only and may request the role. A request is granted at once when the role is
+free, otherwise queued and granted when the operator releases it or disconnects. Nobody gets
+the role without asking for it except a client connecting while it is free.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+RoleListener = Callable[[int | None, int | None], None]  # (old operator, new operator)
+
+
+class RoleManager:
+    """Thread-safe: viser calls back from its thread pool."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._operator: int | None = None
+        self._clients: list[int] = []
+        self._requests: list[int] = []
+        self._listeners: list[RoleListener] = []
+
+    @property
+    def operator(self) -> int | None:
+        return self._operator
+
+    def is_operator(self, client_id: int | None) -> bool:
+        return client_id is not None and client_id == self._operator
+
+    def requests(self) -> list[int]:
+        with self._lock:
+            return list(self._requests)
+
+    def on_change(self, listener: RoleListener) -> None:
+        self._listeners.append(listener)
+
+    def connect(self, client_id: int) -> None:
+        with self._lock:
+            if client_id not in self._clients:
+                self._clients.append(client_id)
+            change = self._grant_if_free(client_id)
+        self._notify(change)
+
+    def disconnect(self, client_id: int) -> None:
+        with self._lock:
+            if client_id in self._clients:
+                self._clients.remove(client_id)
+            if client_id in self._requests:
+                self._requests.remove(client_id)
+            change = self._hand_over() if self._operator == client_id else None
+        self._notify(change)
+
+    def request(self, client_id: int) -> bool:
+        """True when granted now; otherwise queued (the operator is told)."""
+        with self._lock:
+            if client_id not in self._clients or self._operator == client_id:
+                return self._operator == client_id
+            change = self._grant_if_free(client_id)
+            if change is None and client_id not in self._requests:
+                self._requests.append(client_id)
+        self._notify(change)
+        return change is not None
+
+    def release(self, client_id: int) -> None:
+        with self._lock:
+            change = self._hand_over() if self._operator == client_id else None
+        self._notify(change)
+
+    def _grant_if_free(self, client_id: int) -> tuple[int | None, int] | None:
+        if self._operator is not None:
+            return None
+        self._operator = client_id
+        if client_id in self._requests:
+            self._requests.remove(client_id)
+        return (None, client_id)
+
+    def _hand_over(self) -> tuple[int | None, int | None]:
+        old = self._operator
+        self._operator = self._requests.pop(0) if self._requests else None
+        return (old, self._operator)
+
+    def _notify(self, change: tuple[int | None, int | None] | None) -> None:
+        if change is None:
+            return
+        for listener in list(self._listeners):
+            listener(*change)

@@ -1,0 +1,887 @@
+"""The browser UI (viser): a view of a `SimLoop` that writes commands into its command path.
+
+    handle = start_ui(loop, host="127.0.0.1", port=8080)
+    print(handle.url)
+    ...
+    handle.stop()
+
+Threads. viser runs GUI and gizmo callbacks on its thread pool; they only build a validated
+`server.commands` object and call `loop.submit(cmd)` (never blocks) — the same path as the HTTP
+API. The loop's publisher thread calls `_on_snapshot`, which only stores the snapshot and wakes
+the UI's own render thread: scene poses (≤ `scene_hz`), GUI text and observer sync (10 Hz) and
+the live plots (4 Hz) are sent from there, batched with `server.atomic()`, so a slow browser
+never delays the loop or the other subscribers.
+
+Scene: shared by every browser (web/scene.py). GUI: built per client (`client.gui`), so that an
+observer's controls can be disabled while the operator's stay live (web/roles.py). Values a
+client sends are not re-checked by viser against slider bounds (field notes): every command is
+built through pydantic and a ValidationError becomes a notification, never an exception.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+from pydantic import ValidationError
+
+from robots import list_robots, list_scenarios
+from server import commands as cmds
+from web import presets
+from web.plots import PLOTS, PlotHistory, sample_from_diagnostics, uplot_kwargs
+from web.roles import RoleManager
+from web.scene import (
+    GHOST_COLOR,
+    Kinematics,
+    Overlays,
+    RobotScene,
+    add_environment,
+    aim_initial_camera,
+    matrix_from_wxyz,
+    rpy_from_matrix,
+    wxyz_from_matrix,
+    wxyz_from_yaw,
+    yaw_from_wxyz,
+)
+
+log = logging.getLogger(__name__)
+
+GUI_PERIOD_S = 0.1
+PLOT_PERIOD_S = 0.25
+GOAL_SUBMIT_PERIOD_S = 0.3  # while dragging the goal: a replan (DDP) at most this often
+CAMERA_REAIM_M = 0.25
+EDIT_HOLD_S = 2.0  # after a client edits a control, the snapshot does not overwrite it for this
+TELEOP_DV_MPS, TELEOP_DOMEGA_RADPS = 0.1, 0.2
+CONTROLLER_KINDS = ("hierarchical", "decoupled")
+DEFAULT_PRESETS_DIR = Path("presets")
+
+
+@dataclass
+class UiHandle:
+    """A running UI. `url` is what to open in a browser."""
+
+    server: viser.ViserServer
+    url: str
+    ui: WheelieUi
+
+    def stop(self) -> None:
+        self.ui.stop()
+
+
+def start_ui(
+    loop: Any,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    presets_dir: Path | None = None,
+    scene_hz: float = 60.0,
+) -> UiHandle:
+    """Serve the UI of `loop` (a `server.loop.SimLoop`) on host:port (no share URL)."""
+    ui = WheelieUi(loop, host, port, presets_dir or DEFAULT_PRESETS_DIR, scene_hz)
+    ui.start()
+    return UiHandle(ui.server, f"http://{host}:{ui.server.get_port()}", ui)
+
+
+def _fmt(value: Any, spec: str = ".3g") -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int | float):
+        return format(value, spec)
+    return str(value)
+
+
+def diagnostics_markdown(snap: Any) -> str:
+    """The Diagnostics folder: QP, limits, residuals, MPC, rate, fall / cup state."""
+    d = snap.diagnostics or {}
+    residuals = d.get("task_residuals") or {}
+    res_lines = "".join(f"| {k} | {_fmt(v)} |\n" for k, v in sorted(residuals.items()))
+    active = d.get("active_limits") or []
+    lines = [
+        f"**t** {snap.t_s:.3f} s · **RTF** {snap.realtime_factor:.2f} · "
+        f"**tick** {snap.tick_us_p50:.0f} µs · {'**paused**' if snap.paused else 'running'}",
+        f"**controller** {getattr(snap, 'controller_kind', '?')}"
+        + (" · compare on" if getattr(snap, "compare", False) else ""),
+        f"**QP** {_fmt(d.get('qp_status'))} · iter {_fmt(d.get('qp_iter'))} · "
+        f"{_fmt(d.get('qp_solve_us'), '.0f')} µs",
+        f"**MPC** cost {_fmt(d.get('mpc_cost'))} · {_fmt(d.get('mpc_solve_ms'), '.2f')} ms",
+        f"**torque limits active** {', '.join(map(str, active)) if active else 'none'}",
+        f"**fallen** {'**YES**' if snap.fallen else 'no'} · "
+        f"**cup on tray** {_fmt(d.get('cup_on_tray'))}",
+        f"**commands** rejected {snap.rejected_commands}"
+        + (f" — last: {snap.last_rejection}" if getattr(snap, "last_rejection", None) else ""),
+    ]
+    if d.get("controller_error"):
+        lines.append(f"**controller error** {d['controller_error']}")
+    text = "  \n".join(lines)
+    if res_lines:
+        text += "\n\n| task | residual |\n|---|---|\n" + res_lines
+    return text
+
+
+class WheelieUi:
+    """Owns the viser server, the shared scene, the gizmos, the roles and the client panels."""
+
+    def __init__(self, loop: Any, host: str, port: int, presets_dir: Path, scene_hz: float):
+        self.loop = loop
+        self.robot = loop.robot
+        self.presets_dir = Path(presets_dir)
+        self.scene_period_s = 1.0 / scene_hz
+        self.server = viser.ViserServer(host=host, port=port, label="Wheelie", verbose=False)
+        self.server.gui.configure_theme(
+            control_layout="floating", control_width="large", show_share_button=False,
+            brand_color=(40, 120, 230), titlebar_content=None,
+        )
+        self.kin = Kinematics(self.robot)
+        self.ghost_kin = Kinematics(self.robot)
+        # The initial camera is re-aimed as the robot travels (new clients see it); each
+        # client's camera then follows the robot from there (ClientPanel._follow_robot).
+        self.camera_aim_xy_m = self.kin.base_ground_xy_m()
+        add_environment(self.server, self.kin.com_world_m())
+        self.robot_scene = RobotScene(self.server.scene, self.kin, "/robot")
+        self.ghost_scene = RobotScene(self.server.scene, self.ghost_kin, "/ghost",
+                                      color=GHOST_COLOR, opacity=0.35)
+        self.ghost_scene.set_visible(False)
+        self.overlays = Overlays(self.server.scene)
+        self.gizmos = Gizmos(self)
+        self.history = PlotHistory()
+        self.roles = RoleManager()
+        self.roles.on_change(self._on_role_change)
+        self.panels: dict[int, ClientPanel] = {}
+        self._panels_lock = threading.Lock()
+        self._latest = loop.snapshot()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._render_loop, name="web-render", daemon=True)
+        self._unsubscribe: Callable[[], None] | None = None
+        self._last_rejected = self._latest.rejected_commands
+        self.render_cpu_s = 0.0
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+
+    # --- lifecycle --------------------------------------------------------------------
+    def start(self) -> None:
+        self._unsubscribe = self.loop.subscribe(self._on_snapshot)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+        self._thread.join(5.0)
+        self.server.stop()
+
+    def _on_snapshot(self, snap: Any) -> None:
+        self._latest = snap  # publisher thread: store and wake, nothing more
+        self._wake.set()
+
+    # --- clients and roles --------------------------------------------------------------
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        panel = ClientPanel(self, client, self._latest)
+        with self._panels_lock:
+            self.panels[client.client_id] = panel
+        self.roles.connect(client.client_id)
+        panel.set_operator(self.roles.is_operator(client.client_id))
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._panels_lock:
+            panel = self.panels.pop(client.client_id, None)
+        if panel is not None:
+            panel.closed = True
+        self.gizmos.forget_client(client.client_id)
+        self.roles.disconnect(client.client_id)
+
+    def _on_role_change(self, old: int | None, new: int | None) -> None:
+        for panel in self._panel_list():
+            panel.set_operator(panel.client_id == new)
+            if panel.client_id == new and old is not None:
+                panel.notify("Operator", "You now hold the operator role.", "green")
+
+    def _panel_list(self) -> list[ClientPanel]:
+        with self._panels_lock:
+            return [p for p in self.panels.values() if not p.closed]
+
+    def client_ids(self) -> list[int]:
+        with self._panels_lock:
+            return sorted(self.panels)
+
+    # --- the command path ----------------------------------------------------------------
+    def submit(self, client_id: int | None, build: Callable[[], Any]) -> bool:
+        """Build a command (pydantic validates) and hand it to the loop; operator only."""
+        panel = self.panels.get(client_id) if client_id is not None else None
+        if not self.roles.is_operator(client_id):
+            if panel is not None:
+                panel.notify("Read-only", "Request the operator role to control the robot.")
+            return False
+        try:
+            cmd = build()
+        except ValidationError as exc:
+            if panel is not None:
+                panel.notify("Command rejected", cmds.describe_error(exc), "red")
+            return False
+        except (TypeError, ValueError) as exc:
+            if panel is not None:
+                panel.notify("Command rejected", str(exc), "red")
+            return False
+        self.loop.submit(cmd)
+        return True
+
+    # --- rendering ------------------------------------------------------------------------
+    def _render_loop(self) -> None:
+        last_seq, last_gui, last_plot = None, 0.0, 0.0
+        while not self._stop.is_set():
+            self._wake.wait(0.25)
+            self._wake.clear()
+            t0 = time.perf_counter()
+            self.render_cpu_s = time.thread_time()  # CPU this thread used (for benchmarks)
+            snap = self._latest
+            try:
+                if snap.seq != last_seq:
+                    last_seq = snap.seq
+                    self._render_scene(snap)
+                if t0 - last_gui >= GUI_PERIOD_S:
+                    last_gui = t0
+                    self._render_gui(snap)
+                if t0 - last_plot >= PLOT_PERIOD_S:
+                    last_plot = t0
+                    self._render_plots()
+            except Exception:  # noqa: BLE001 — the view must survive anything a snapshot holds
+                log.exception("web render failed at t=%s", getattr(snap, "t_s", "?"))
+            self._stop.wait(max(0.0, self.scene_period_s - (time.perf_counter() - t0)))
+
+    def _render_scene(self, snap: Any) -> None:
+        self.kin.update(snap.qpos)
+        diag = snap.diagnostics or {}
+        sample = sample_from_diagnostics(diag, self.robot.torque_limits_nm, self.gizmos.wheel_idx)
+        if sample.get("x") is None:  # not every controller reports x, ẋ: take them from the state
+            sample["x"] = float(self.kin.base_ground_xy_m()[0])
+        if sample.get("xdot") is None and len(snap.qvel) == self.robot.mj_model.nv:
+            sample["xdot"] = self.kin.forward_speed_mps(snap.qvel)
+        self.history.append(snap.t_s, sample)
+        with self.server.atomic():
+            self.robot_scene.update()
+            self.overlays.update(self.kin.com_world_m(), diag)
+            if snap.ghost_qpos is not None:
+                self.ghost_kin.update(snap.ghost_qpos)
+                self.ghost_scene.update()
+                self.ghost_scene.set_visible(True)
+            else:
+                self.ghost_scene.set_visible(False)
+            self.gizmos.refresh(snap)
+
+    def _render_gui(self, snap: Any) -> None:
+        self._reaim_initial_camera()
+        text = diagnostics_markdown(snap)
+        rejected_now = snap.rejected_commands > self._last_rejected
+        self._last_rejected = snap.rejected_commands
+        for panel in self._panel_list():
+            try:
+                panel.update(snap, text)
+                if rejected_now and self.roles.is_operator(panel.client_id):
+                    panel.notify("Command rejected by the loop", str(snap.last_rejection), "red")
+            except Exception:  # noqa: BLE001 — a client that just left: its panel goes next
+                log.debug("panel %s update failed", panel.client_id, exc_info=True)
+
+    def _reaim_initial_camera(self) -> None:
+        base_xy = self.kin.base_ground_xy_m()
+        if np.linalg.norm(base_xy - self.camera_aim_xy_m) > CAMERA_REAIM_M:
+            self.camera_aim_xy_m = base_xy
+            aim_initial_camera(self.server, self.kin.com_world_m())
+
+    def _render_plots(self) -> None:
+        if len(self.history) == 0:
+            return
+        data = {spec.key: self.history.data(spec) for spec in PLOTS}
+        for panel in self._panel_list():
+            try:
+                panel.update_plots(data)
+            except Exception:  # noqa: BLE001
+                log.debug("panel %s plot update failed", panel.client_id, exc_info=True)
+
+
+class Gizmos:
+    """Shared transform controls: ground goal, end-effector targets, gaze point.
+
+    Poses follow the snapshot's targets except while some client drags them. Updates from a
+    client that is not the operator are answered by snapping the gizmo back."""
+
+    def __init__(self, ui: WheelieUi):
+        self.ui = ui
+        robot = ui.robot
+        scene = ui.server.scene
+        self.wheel_idx = [
+            i for i, n in enumerate(robot.actuator_names) if n in robot.wheel_joints
+        ]
+        self._dragging: dict[str, set[int]] = {}
+        self._last_goal_submit_s = 0.0
+        self._goal_yaw_shown = 0.0
+        planar = robot.planar
+        self.goal = scene.add_transform_controls(
+            "/gizmo/goal", scale=0.7, line_width=3.0,
+            active_axes=(True, not planar, True),
+            disable_rotations=planar,
+            translation_limits=((-1000.0, 1000.0), (-1000.0, 1000.0), (0.0, 0.0)),
+            rotation_limits=((0.0, 0.0), (0.0, 0.0), (-1000.0, 1000.0)),
+        )
+        scene.add_cylinder("/gizmo/goal/disc", radius=0.18, height=0.01,
+                           color=(40, 200, 90), opacity=0.7)
+        scene.add_label("/gizmo/goal/label", "goal", position=(0.0, 0.0, 0.25))
+        self._wire(self.goal, "goal", self._on_goal)
+        self.ee: dict[str, viser.TransformControlsHandle] = {}
+        for name, site in robot.frames.get("end_effectors", {}).items():
+            handle = scene.add_transform_controls(f"/gizmo/ee_{name}", scale=0.22, line_width=2.0)
+            scene.add_icosphere(f"/gizmo/ee_{name}/dot", radius=0.025, color=(230, 60, 60))
+            self.ee[name] = handle
+            self._wire(handle, f"ee_{name}", self._ee_callback(name, site))
+        self.gaze: viser.TransformControlsHandle | None = None
+        if robot.frames.get("gaze_site"):
+            self.gaze = scene.add_transform_controls(
+                "/gizmo/gaze", scale=0.25, disable_rotations=True
+            )
+            scene.add_icosphere("/gizmo/gaze/dot", radius=0.04, color=(40, 80, 230))
+            self._wire(self.gaze, "gaze", self._on_gaze)
+
+    # --- drag bookkeeping ---------------------------------------------------------------
+    def _wire(self, handle, key: str, on_pose: Callable[[Any], None]) -> None:
+        """One callback for the drag phases: start / update / end (viser's `event.phase`)."""
+        self._dragging[key] = set()
+
+        def on_event(event) -> None:
+            if event.phase == "start":
+                if event.client_id is not None:
+                    self._dragging[key].add(event.client_id)
+                return
+            on_pose(event)
+            if event.phase == "end":
+                self._dragging[key].discard(event.client_id)
+
+        handle.on_update(on_event)
+
+    def forget_client(self, client_id: int) -> None:
+        """A client that leaves mid-drag never sends drag-end: drop its drags here."""
+        for clients in self._dragging.values():
+            clients.discard(client_id)
+
+    def _dragged(self, key: str) -> bool:
+        return bool(self._dragging.get(key))
+
+    def _allowed(self, event) -> bool:
+        if self.ui.roles.is_operator(event.client_id):
+            return True
+        self.forget_client(event.client_id)  # observers' drags never pin a gizmo
+        self.refresh(self.ui._latest)
+        panel = self.ui.panels.get(event.client_id)
+        if panel is not None:
+            panel.notify("Read-only", "Request the operator role to move targets.")
+        return False
+
+    # --- gizmo → command ------------------------------------------------------------------
+    def _on_goal(self, event) -> None:
+        if event.client_id is None or not self._allowed(event):
+            return
+        now = time.perf_counter()
+        dragging = event.client_id in self._dragging["goal"]
+        if event.phase == "update" and dragging and (
+            now - self._last_goal_submit_s < GOAL_SUBMIT_PERIOD_S
+        ):
+            return
+        self._last_goal_submit_s = now
+        pos = event.target.position
+        heading = self._goal_heading(event.target.wxyz)
+        self.ui.submit(event.client_id, lambda: cmds.SetGoal(
+            x=float(pos[0]), y=0.0 if self.ui.robot.planar else float(pos[1]), heading=heading
+        ))
+
+    def _goal_heading(self, wxyz) -> float | None:
+        """The goal's heading: the gizmo's yaw once the user has turned it; else the current
+        goal's (None: keep the heading, planar WIPM planning)."""
+        if self.ui.robot.planar:
+            return None
+        yaw = yaw_from_wxyz(wxyz)
+        goal = (self.ui._latest.targets or {}).get("goal") or {}
+        if abs(yaw - self._goal_yaw_shown) < 1e-3:
+            return goal.get("heading")
+        return yaw
+
+    def _ee_callback(self, name: str, site: str) -> Callable[[Any], None]:
+        def on_pose(event) -> None:
+            if event.client_id is None or not self._allowed(event):
+                return
+            frame = self.ui.kin.heading_frame()
+            p_h, r_h = frame.to_heading(event.target.position, matrix_from_wxyz(event.target.wxyz))
+            rpy = rpy_from_matrix(r_h)
+            self.ui.submit(event.client_id, lambda: cmds.SetEeTarget(
+                name=name, position=tuple(float(c) for c in p_h), rpy=rpy
+            ))
+
+        return on_pose
+
+    def _on_gaze(self, event) -> None:
+        if event.client_id is None or not self._allowed(event):
+            return
+        point = tuple(float(c) for c in event.target.position)
+        self.ui.submit(event.client_id, lambda: cmds.SetGaze(point=point))
+
+    # --- snapshot → gizmo pose --------------------------------------------------------------
+    def refresh(self, snap: Any) -> None:
+        targets = snap.targets or {}
+        kin = self.ui.kin
+        frame = kin.heading_frame()
+        if not self._dragged("goal"):
+            goal = targets.get("goal")
+            if goal is not None:
+                pos = (goal["x"], goal.get("y", 0.0), 0.0)
+                yaw = goal["heading"] if goal.get("heading") is not None else frame.heading_rad
+            else:
+                pos, yaw = (frame.origin_world_m[0], frame.origin_world_m[1], 0.0), 0.0
+            self._goal_yaw_shown = float(yaw)
+            _set_pose(self.goal, pos, wxyz_from_yaw(yaw))
+        for name, handle in self.ee.items():
+            if self._dragged(f"ee_{name}"):
+                continue
+            target = (targets.get("ee") or {}).get(name)
+            if target is not None:
+                p_w, r_w = frame.to_world(np.array(target["position"]),
+                                          np.array(target["rotation"]))
+            else:
+                p_w, r_w = kin.site_pose_world(self.ui.robot.frames["end_effectors"][name])
+            _set_pose(handle, p_w, wxyz_from_matrix(r_w))
+        if self.gaze is not None and not self._dragged("gaze"):
+            point = targets.get("gaze")
+            if point is None:
+                p_site, r_site = kin.site_pose_world(self.ui.robot.frames["gaze_site"])
+                point = p_site + 2.0 * r_site[:, 0]  # 2 m along the line of sight
+            _set_pose(self.gaze, point, (1.0, 0.0, 0.0, 0.0))
+
+
+def _set_pose(handle, position, wxyz) -> None:
+    """Send a pose only when it changed (each assignment is a websocket message)."""
+    position, wxyz = np.asarray(position, dtype=float), np.asarray(wxyz, dtype=float)
+    if not (np.isfinite(position).all() and np.isfinite(wxyz).all()):
+        return
+    if np.abs(handle.position - position).max() > 1e-4:
+        handle.position = position
+    if min(np.abs(handle.wxyz - wxyz).max(), np.abs(handle.wxyz + wxyz).max()) > 1e-4:
+        handle.wxyz = wxyz
+
+
+class ClientPanel:
+    """One browser's GUI: folders Run, Tasks, MPC, Teleop, Perturb, Diagnostics, Live plots."""
+
+    def __init__(self, ui: WheelieUi, client: viser.ClientHandle, snap: Any):
+        self.ui, self.client, self.gui = ui, client, client.gui
+        self.client_id = client.client_id
+        self.closed = False
+        self.controls: list[Any] = []  # disabled while this client observes
+        self._edited_s: dict[int, float] = {}
+        self._notified_s: dict[str, float] = {}
+        self._markdown = ""
+        self._is_operator: bool | None = None
+        self.drive_v, self.drive_omega = 0.0, 0.0
+        self._camera_anchor_xy: np.ndarray | None = ui.camera_aim_xy_m.copy()
+        with client.atomic():
+            self._build_role()
+            self.follow = self.gui.add_checkbox(
+                "Camera follows robot", True, hint="view only: shifts your camera with the robot"
+            )
+            self._build_run(snap)
+            self._build_tasks(snap)
+            self._build_mpc(snap)
+            self._build_teleop()
+            self._build_perturb()
+            self._build_diagnostics()
+            self._build_plots()
+
+    # --- helpers ----------------------------------------------------------------------
+    def notify(self, title: str, body: str, color: str | None = None) -> None:
+        now = time.perf_counter()
+        if now - self._notified_s.get(title + body, -10.0) < 1.0:
+            return  # a drag sends dozens of updates per second: one notification is enough
+        self._notified_s[title + body] = now
+        self.client.add_notification(title, body, auto_close_seconds=4.0, color=color)
+
+    def _control(self, handle, on_update: Callable[[Any], None] | None = None):
+        """Register an operator-only control; `on_update(event)` runs for client edits only
+        (viser also calls back, with client_id None, when we set a value from the snapshot)."""
+        self.controls.append(handle)
+        if on_update is not None:
+            def callback(event) -> None:
+                if event.client_id is None:
+                    return
+                self._edited_s[id(handle)] = time.perf_counter()
+                if on_update(event) is False:
+                    self._edited_s.pop(id(handle), None)  # rejected: show the loop's value again
+
+            if hasattr(handle, "on_click"):
+                handle.on_click(callback)
+            else:
+                handle.on_update(callback)
+        return handle
+
+    def _submit(self, event, build: Callable[[], Any]) -> bool:
+        return self.ui.submit(event.client_id, build)
+
+    def _sync(self, handle, value) -> None:
+        """Show the loop's value unless this client edited the control a moment ago."""
+        edited_s = self._edited_s.get(id(handle), -1e9)
+        if value is None or time.perf_counter() - edited_s < EDIT_HOLD_S:
+            return
+        if handle.value != value:
+            handle.value = value
+
+    # --- role ---------------------------------------------------------------------------
+    def _build_role(self) -> None:
+        self.role_md = self.gui.add_markdown("")
+        self.role_button = self.gui.add_button("Request control", icon=viser.Icon.HAND_STOP)
+        self.role_button.on_click(self._on_role_button)
+
+    def _on_role_button(self, event) -> None:
+        roles = self.ui.roles
+        if roles.is_operator(self.client_id):
+            roles.release(self.client_id)
+            return
+        if roles.request(self.client_id):
+            return
+        self.notify("Requested", "The operator has been asked to release control.")
+        op_panel = self.ui.panels.get(roles.operator)
+        if op_panel is not None:
+            op_panel.notify("Control requested",
+                            f"Client {self.client_id} asks for control: press 'Release control'.")
+
+    def set_operator(self, is_operator: bool) -> None:
+        if is_operator == self._is_operator:
+            return
+        self._is_operator = is_operator
+        with self.client.atomic():
+            for handle in self.controls:
+                handle.disabled = not is_operator
+            self.role_button.label = "Release control" if is_operator else "Request control"
+            self.role_md.content = (
+                "**Operator** — your controls are live." if is_operator
+                else "**Observer** — read-only. Request control to operate."
+            )
+
+    # --- Run ------------------------------------------------------------------------------
+    def _build_run(self, snap: Any) -> None:
+        robot = self.ui.robot
+        scenario = (getattr(self.ui.loop, "scenario", None) or {}).get("name") or "(none)"
+        with self.gui.add_folder("Run"):
+            robots = list_robots() or [robot.name]
+            if robot.name not in robots:
+                robots.append(robot.name)
+            self.gui.add_dropdown("Robot", robots, initial_value=robot.name, disabled=True,
+                                  hint="Restart with `wheelie serve --robot NAME` to change.")
+            scenarios = list_scenarios(robot.name) if robot.name in list_robots() else []
+            if scenario not in scenarios:
+                scenarios = [scenario, *scenarios]
+            self.gui.add_dropdown("Scenario", scenarios, initial_value=scenario, disabled=True,
+                                  hint="Restart with `--scenario NAME` to change.")
+            self._build_timeline()
+            for label, build, icon in (
+                ("Play", cmds.Resume, viser.Icon.PLAYER_PLAY),
+                ("Pause", cmds.Pause, viser.Icon.PLAYER_PAUSE),
+                ("Reset", cmds.Reset, viser.Icon.REFRESH),
+            ):
+                self._control(self.gui.add_button(label, icon=icon),
+                              lambda e, b=build: self._submit(e, b))
+            self.step_ticks = self._control(
+                self.gui.add_number("Step ticks", 10, min=1, max=cmds.MAX_STEP_TICKS, step=1)
+            )
+            self._control(self.gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT),
+                          self._on_step)
+            self.speed = self._control(
+                self.gui.add_slider("Speed ×", 0.05, 4.0, 0.05, float(snap.speed)),
+                lambda e: self._submit(e, lambda: cmds.SetSpeed(factor=float(e.target.value))),
+            )
+            self.controller = self._control(
+                self.gui.add_dropdown("Controller", CONTROLLER_KINDS,
+                                      initial_value=getattr(snap, "controller_kind",
+                                                            "hierarchical")),
+                lambda e: self._submit(e, lambda: cmds.SetController(kind=e.target.value)),
+            )
+            self.compare = self._control(
+                self.gui.add_checkbox("Compare (decoupled ghost)", snap.ghost_qpos is not None,
+                                      hint="Runs the decoupled controller in a second sim from "
+                                           "the same state, drawn translucent."),
+                lambda e: self._submit(e, lambda: cmds.SetCompare(enabled=bool(e.target.value))),
+            )
+
+    def _build_timeline(self) -> None:
+        """Replay mode (server.replay.ReplayLoop has `duration_s`): a timeline → Seek(t_s)."""
+        self.timeline = None
+        loop = self.ui.loop
+        if not hasattr(loop, "duration_s"):
+            return
+        t0, span = float(loop.t_start_s), max(float(loop.duration_s), 1e-3)
+        self.timeline = self._control(
+            self.gui.add_slider("Timeline [s]", t0, t0 + span, span / 1000.0, t0),
+            lambda e: self._submit(e, lambda: cmds.Seek(t_s=float(e.target.value))),
+        )
+
+    def _on_step(self, event) -> None:
+        self._submit(event, lambda: cmds.Step(n=int(self.step_ticks.value)))
+
+    # --- Tasks -----------------------------------------------------------------------------
+    def _build_tasks(self, snap: Any) -> None:
+        self.task_handles: dict[str, dict[str, Any]] = {}
+        with self.gui.add_folder("Tasks"):
+            for name, params in sorted((snap.task_params or {}).items()):
+                with self.gui.add_folder(name, expand_by_default=False):
+                    self.task_handles[name] = self._task_controls(name, params)
+            with self.gui.add_folder("Presets", expand_by_default=False):
+                self.preset_name = self._control(
+                    self.gui.add_text("Preset name", self.ui.robot.name,
+                                      hint=f"saved as {self.ui.presets_dir}/<name>.toml")
+                )
+                self._control(self.gui.add_button("Save preset"), self._on_save_preset)
+                self._control(self.gui.add_button("Load preset"), self._on_load_preset)
+
+    def _task_controls(self, name: str, params: dict) -> dict[str, Any]:
+        handles = {"enabled": self._control(
+            self.gui.add_checkbox("enabled", bool(params.get("enabled", True))),
+            lambda e: self._submit(e, lambda: cmds.SetTask(name=name,
+                                                           enabled=bool(e.target.value))),
+        )}
+        for key, floor in (("weight", 100.0), ("kp", 1000.0), ("kv", 500.0)):
+            value = float(params.get(key) or 0.0)
+            top = max(floor, 4.0 * value)
+            handles[key] = self._control(
+                self.gui.add_slider(key, 0.0, top, top / 1000.0, value),
+                self._task_setter(name, key),
+            )
+        return handles
+
+    def _task_setter(self, name: str, key: str) -> Callable[[Any], None]:
+        def on_update(event) -> bool:
+            return self._submit(
+                event, lambda: cmds.SetTask(name=name, **{key: float(event.target.value)})
+            )
+
+        return on_update
+
+    def _on_save_preset(self, event) -> None:
+        if not self.ui.roles.is_operator(event.client_id):
+            return
+        snap = self.ui._latest
+        try:
+            path = presets.preset_path(self.ui.presets_dir, self.preset_name.value)
+            preset = presets.preset_from_snapshot(self.ui.robot.name, snap.task_params,
+                                                  snap.mpc_params)
+            presets.save_preset(path, preset)
+        except (presets.PresetError, OSError) as exc:
+            self.notify("Preset not saved", str(exc), "red")
+            return
+        self.notify("Preset saved", str(path), "green")
+
+    def _on_load_preset(self, event) -> None:
+        if not self.ui.roles.is_operator(event.client_id):
+            return
+        try:
+            path = presets.preset_path(self.ui.presets_dir, self.preset_name.value)
+            preset = presets.load_preset(path)
+        except presets.PresetError as exc:
+            self.notify("Preset not loaded", str(exc), "red")
+            return
+        for name, values in preset.tasks.items():
+            self._submit(event, lambda n=name, v=values: cmds.SetTask(name=n, **v))
+        if preset.mpc:
+            self._submit(event, lambda: cmds.SetMpc(**preset.mpc))
+        self._edited_s.clear()  # show the loaded values as soon as the loop has them
+        self.notify("Preset loaded", str(path), "green")
+
+    # --- MPC ----------------------------------------------------------------------------------
+    def _build_mpc(self, snap: Any) -> None:
+        mpc = snap.mpc_params or {}
+        self.mpc_handles: dict[str, Any] = {}
+        with self.gui.add_folder("MPC", expand_by_default=False):
+            if not mpc:
+                self.gui.add_markdown("This controller exposes no MPC parameters.")
+                return
+            if isinstance(mpc.get("horizon_steps"), int):
+                self.mpc_handles["horizon_steps"] = self._control(
+                    self.gui.add_slider("horizon [10 ms steps]", 1, 200, 1,
+                                        int(mpc["horizon_steps"])),
+                    lambda e: self._submit(e, lambda: cmds.SetMpc(
+                        horizon_steps=int(e.target.value))),
+                )
+            for name, value in mpc_weights(mpc).items():
+                self.mpc_handles[name] = self._control(
+                    self.gui.add_number(name, float(value), min=0.0, step=0.01),
+                    self._mpc_setter(name),
+                )
+
+    def _mpc_setter(self, name: str) -> Callable[[Any], None]:
+        def on_update(event) -> bool:
+            return self._submit(
+                event, lambda: cmds.SetMpc(weights={name: float(event.target.value)})
+            )
+
+        return on_update
+
+    # --- Teleop -------------------------------------------------------------------------------
+    def _build_teleop(self) -> None:
+        with self.gui.add_folder("Teleop", expand_by_default=False):
+            self.gui.add_markdown("Keys: **W/S** faster/slower · **A/D** turn · **X** stop · "
+                                  "**G** follow goal (Ctrl/Cmd+K lists commands)")
+            vmax, wmax = cmds.MAX_DRIVE_V_MPS, cmds.MAX_DRIVE_OMEGA_RADPS
+            self.v_slider = self._control(
+                self.gui.add_slider("forward speed [m/s]", -vmax, vmax, 0.05, 0.0),
+                lambda e: self._drive(e, float(e.target.value), self.drive_omega),
+            )
+            self.omega_slider = self._control(
+                self.gui.add_slider("turn rate [rad/s]", -wmax, wmax, 0.05, 0.0),
+                lambda e: self._drive(e, self.drive_v, float(e.target.value)),
+            )
+            for label, action in (("Faster ▲", "▲"), ("Slower ▼", "▼"), ("Left ◀", "◀"),
+                                  ("Right ▶", "▶"), ("Stop ■", "■")):
+                self._control(self.gui.add_button(label),
+                              lambda e, a=action: self._drive_action(e, a))
+            self._control(self.gui.add_button("Follow goal (clear drive)"),
+                          lambda e: self._submit(e, cmds.ClearDrive))
+        for label, key, action in (
+            ("Drive faster", "W", "▲"), ("Drive slower", "S", "▼"),
+            ("Turn left", "A", "◀"), ("Turn right", "D", "▶"), ("Stop", "X", "■"),
+        ):
+            command = self.gui.add_command(label, hotkey=key, description="teleop")
+            self._control(command, None)
+            command.on_trigger(lambda e, a=action: self._drive_action(e, a))
+        goal_cmd = self.gui.add_command("Follow goal", hotkey="G", description="teleop")
+        self._control(goal_cmd, None)
+        goal_cmd.on_trigger(lambda e: self._submit(e, cmds.ClearDrive))
+
+    def _drive_action(self, event, action: str) -> None:
+        v, w = self.drive_v, self.drive_omega
+        if action == "▲":
+            v += TELEOP_DV_MPS
+        elif action == "▼":
+            v -= TELEOP_DV_MPS
+        elif action == "◀":
+            w += TELEOP_DOMEGA_RADPS
+        elif action == "▶":
+            w -= TELEOP_DOMEGA_RADPS
+        else:
+            v, w = 0.0, 0.0
+        vmax, wmax = cmds.MAX_DRIVE_V_MPS, cmds.MAX_DRIVE_OMEGA_RADPS
+        self._drive(event, float(np.clip(v, -vmax, vmax)), float(np.clip(w, -wmax, wmax)))
+
+    def _drive(self, event, v: float, omega: float) -> None:
+        if self._submit(event, lambda: cmds.SetDrive(v=round(v, 3), omega=round(omega, 3))):
+            self.drive_v, self.drive_omega = round(v, 3), round(omega, 3)
+            self._edited_s[id(self.v_slider)] = self._edited_s[id(self.omega_slider)] = 0.0
+
+    # --- Perturb ------------------------------------------------------------------------------
+    def _build_perturb(self) -> None:
+        model = self.ui.robot.mj_model
+        import mujoco
+
+        bodies = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i)
+                  for i in range(1, model.nbody)]
+        default = self.ui.robot.frames.get("push_body") or bodies[0]
+        with self.gui.add_folder("Perturb", expand_by_default=False):
+            self.push_body = self._control(
+                self.gui.add_dropdown("body", bodies, initial_value=default))
+            self.push_dir = self._control(
+                self.gui.add_vector3("direction (world)", (1.0, 0.0, 0.0), step=0.1))
+            self.push_force = self._control(
+                self.gui.add_slider("force [N]", 0.0, cmds.MAX_PUSH_FORCE_N, 5.0, 120.0))
+            self.push_duration = self._control(
+                self.gui.add_slider("duration [s]", 0.01, cmds.MAX_PUSH_DURATION_S, 0.01, 0.2))
+            self._control(self.gui.add_button("Push", color="red", icon=viser.Icon.HAND_FINGER),
+                          self._on_push)
+
+    def _on_push(self, event) -> None:
+        direction = np.asarray(self.push_dir.value, dtype=float)
+        norm = float(np.linalg.norm(direction))
+        if not np.isfinite(norm) or norm < 1e-9:
+            self.notify("Push not sent", f"direction {tuple(direction)} has no length", "red")
+            return
+        force = tuple(float(c) for c in direction / norm * float(self.push_force.value))
+        self._submit(event, lambda: cmds.Push(body=str(self.push_body.value), force=force,
+                                              duration_s=float(self.push_duration.value)))
+
+    # --- Diagnostics and plots -----------------------------------------------------------------
+    def _build_diagnostics(self) -> None:
+        with self.gui.add_folder("Diagnostics"):
+            self.diag_md = self.gui.add_markdown("waiting for the loop…")
+
+    def _build_plots(self) -> None:
+        self.plots: dict[str, Any] = {}
+        with self.gui.add_folder("Live plots (10 s)", expand_by_default=False):
+            for spec in PLOTS:
+                self.plots[spec.key] = self.gui.add_uplot(
+                    **uplot_kwargs(spec, self.ui.history.data)
+                )
+
+    # --- periodic ---------------------------------------------------------------------------
+    def update(self, snap: Any, diagnostics_text: str) -> None:
+        with self.client.atomic():
+            if diagnostics_text != self._markdown:
+                self._markdown = diagnostics_text
+                self.diag_md.content = diagnostics_text
+            self._sync_controls(snap)
+            self._follow_robot(self.ui.kin.base_ground_xy_m())
+
+    def _follow_robot(self, base_xy_m: np.ndarray) -> None:
+        """Translate this client's camera by the robot's ground displacement (orbit kept)."""
+        anchor, self._camera_anchor_xy = self._camera_anchor_xy, base_xy_m
+        if anchor is None or not self.follow.value:
+            return
+        delta = np.array([*(base_xy_m - anchor), 0.0])
+        if np.abs(delta).max() < 1e-3 or not np.isfinite(delta).all():
+            self._camera_anchor_xy = anchor  # accumulate small moves
+            return
+        camera = self.client.camera
+        look_at = camera.look_at + delta
+        camera.position = camera.position + delta
+        camera.look_at = look_at
+
+    def _sync_controls(self, snap: Any) -> None:
+        for name, handles in self.task_handles.items():
+            params = (snap.task_params or {}).get(name) or {}
+            for key, handle in handles.items():
+                value = params.get(key)
+                self._sync(handle, None if value is None else type(handle.value)(value))
+        self._sync(self.speed, float(snap.speed))
+        if self.timeline is not None:
+            self._sync(self.timeline, float(np.clip(snap.t_s, self.timeline.min,
+                                                    self.timeline.max)))
+        self._sync(self.controller, getattr(snap, "controller_kind", None))
+        self._sync(self.compare, bool(snap.ghost_qpos is not None))
+        mpc = snap.mpc_params or {}
+        weights = mpc_weights(mpc)
+        for name, handle in self.mpc_handles.items():
+            value = mpc.get("horizon_steps") if name == "horizon_steps" else weights.get(name)
+            if isinstance(value, int | float):
+                self._sync(handle, type(handle.value)(value))
+        drive = (snap.targets or {}).get("drive")
+        if drive is not None:
+            self.drive_v, self.drive_omega = float(drive["v"]), float(drive["omega"])
+        self._sync(self.v_slider, self.drive_v)
+        self._sync(self.omega_slider, self.drive_omega)
+
+    def update_plots(self, data: dict[str, tuple]) -> None:
+        with self.client.atomic():
+            for key, handle in self.plots.items():
+                handle.data = data[key]
+
+
+def mpc_weights(mpc: dict) -> dict[str, float]:
+    """Tunable MPC weights: a nested `weights` table, or top-level numbers (not the horizon)."""
+    nested = mpc.get("weights")
+    if isinstance(nested, dict):
+        return {k: float(v) for k, v in nested.items() if isinstance(v, int | float)}
+    return {
+        k: float(v) for k, v in mpc.items()
+        if k != "horizon_steps" and isinstance(v, int | float) and not isinstance(v, bool)
+    }
+
+
+__all__ = ["UiHandle", "WheelieUi", "diagnostics_markdown", "start_ui"]
