@@ -72,18 +72,22 @@ def _build(args: argparse.Namespace) -> dict[str, Any]:
     from server.api import create_app
     from server.jobs import JobManager
     from server.recording import Recorder
+    from server.scenarios import ScenarioError, load_scenario
 
     if args.robot not in list_robots():
         raise _UsageError(f"unknown robot {args.robot!r}; known: {', '.join(list_robots())}")
     scenario = _pick_scenario(args.scenario, list_scenarios(args.robot))
     try:
-        robot = load_robot(args.robot)
         if scenario is not None:
-            robot = _robot_for_scenario(robot, scenario, load_robot)
-    except RobotError as exc:
+            scenario = load_scenario(args.robot, scenario)
+            robot = load_robot(args.robot, tray=scenario.tray, cup=scenario.cup)
+        else:
+            robot = load_robot(args.robot)
+    except (RobotError, ScenarioError) as exc:
         raise _UsageError(str(exc)) from exc
+    scenario_name = None if scenario is None else scenario.name
     recorder = None if args.no_record else Recorder.open_session(
-        robot.name, scenario, args.runs_dir, remote=args.remote, tray=robot.scene.tray,
+        robot.name, scenario_name, args.runs_dir, remote=args.remote, tray=robot.scene.tray,
         cup=robot.scene.cup)
     loop = _make_loop(args, robot, scenario, recorder)
     jobs = JobManager(args.runs_dir)
@@ -101,14 +105,7 @@ def _pick_scenario(requested: str | None, known: list[str]) -> str | None:
     return requested
 
 
-def _robot_for_scenario(robot: Any, scenario: str, load_robot: Any) -> Any:
-    from server.loop import read_scenario
-
-    scene = read_scenario(robot, scenario).get("scene", {})
-    return load_robot(robot.name, tray=scene.get("tray"), cup=scene.get("cup"))
-
-
-def _make_loop(args: argparse.Namespace, robot: Any, scenario: str | None, recorder: Any) -> Any:
+def _make_loop(args: argparse.Namespace, robot: Any, scenario: Any, recorder: Any) -> Any:
     if args.remote:
         try:
             from server.remote import RemoteLoop

@@ -122,12 +122,17 @@ class ClearDrive(_Command):
     """Stop teleop: the wheels follow the ground goal again."""
 
 
+Weight = Annotated[float, Field(ge=0.0, le=MAX_GAIN)]
+
+
 class SetMpc(_Command):
     """MPC parameters (paper eq 4/7): horizon in 10 ms steps and named cost weights, written as
     attributes of `controller.mpc_params`; unknown weight names are rejected by the loop."""
 
     horizon_steps: int | None = Field(None, ge=1, le=2000)
-    weights: dict[Name, Annotated[float, Field(ge=0.0, le=MAX_GAIN)]] = Field(default_factory=dict)
+    weights: dict[Name, Weight | Annotated[list[Weight], Field(max_length=64)]] = Field(
+        default_factory=dict, max_length=32,
+        description="name -> scalar, or a list for a diagonal (same length as the current one)")
 
 
 # --- sim control ----------------------------------------------------------------------------

@@ -2,9 +2,9 @@
 
 A separate process, not a thread: a run steps its own sim as fast as it can, and in this process
 it would compete for the GIL with the 1 kHz interactive loop. The child calls
-`server.runner.run_scenario(robot, scenario, controller=..., duration_s=..., out_dir=...,
-progress=callable(fraction)) -> dict` (the same metrics as `wheelie run`) and reports progress
-and the result over a multiprocessing queue.
+`server.runner.run_scenario(robot_name, scenario_name, controller=..., duration_s=...,
+out_dir=..., progress=callable(fraction)) -> dict` (the same metrics as `wheelie run`) and
+reports progress and the result over a multiprocessing queue.
 
     jobs = JobManager(runs_dir="runs")
     job_id = jobs.submit("krang", "cup-tray", controller="hierarchical")
@@ -189,15 +189,9 @@ def _child_main(spec: dict[str, Any], reports: Any) -> None:
         reports.put(("failed", f"runner unavailable: {spec['runner']} ({exc})"))
         return
     try:
-        from robots import load_robot
-        from server.loop import read_scenario
-
-        probe = load_robot(spec["robot"])
-        scene = read_scenario(probe, spec["scenario"]).get("scene", {})
-        robot = load_robot(spec["robot"], tray=scene.get("tray"), cup=scene.get("cup"))
         Path(spec["out_dir"]).mkdir(parents=True, exist_ok=True)
         metrics = run_scenario(
-            robot, spec["scenario"], controller=spec["controller"],
+            spec["robot"], spec["scenario"], controller=spec["controller"],
             duration_s=spec["duration_s"], out_dir=spec["out_dir"],
             progress=lambda fraction: reports.put(("progress", float(fraction))),
         )

@@ -34,7 +34,6 @@ import math
 import queue
 import threading
 import time
-import tomllib
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -55,6 +54,7 @@ from controllers.interface import (
 from robots import Robot
 from server import commands as cmds
 from server.backends import BackendError, SimBackend, make_backend
+from server.scenarios import Scenario, load_scenario
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +63,7 @@ SnapshotCallback = Callable[["Snapshot"], None]
 
 FALL_ANGLE_RAD = 1.0  # CoM lean beyond which the robot counts as fallen (Upkie uses 1.0 rad)
 MAX_LAG_S = 0.05  # behind real time by more than this: drop the lag (count an overrun)
-SNAPSHOT_EVERY_TICKS = 4  # 250 Hz of fresh snapshots: >= 4x what viewers read, cheap at 1 kHz
+SNAPSHOT_EVERY_TICKS = 8  # 125 Hz of fresh snapshots: 2x what viewers read; ~120 µs each
 RECORD_HZ = 100.0
 TICK_WINDOW = 1000  # ticks in the rolling tick-time median (1 s at 1 kHz)
 CONTROLLER_KINDS = ("hierarchical", "decoupled")
@@ -98,15 +98,6 @@ def make_controller(robot: Robot, kind: str) -> Controller:
     except (ImportError, AttributeError) as exc:
         raise ControllerUnavailableError(kind, f"{module_name}.{class_name}: {exc}") from exc
     return cls(robot)
-
-
-def read_scenario(robot: Robot, name: str) -> dict[str, Any]:
-    """robots/<robot>/scenarios/<name>.toml as a dict (docs/architecture.md, Scenarios)."""
-    path = robot.folder / "scenarios" / f"{name}.toml"
-    if not path.is_file():
-        known = sorted(p.stem for p in (robot.folder / "scenarios").glob("*.toml"))
-        raise LoopError(f"no scenario {name!r} for {robot.name}; known: {', '.join(known)}")
-    return tomllib.loads(path.read_text())
 
 
 @dataclass(frozen=True)
@@ -341,14 +332,16 @@ class SimLoop:
         robot: Robot,
         controller_factory: ControllerFactory = make_controller,
         backend_kind: str = "sim",
-        scenario: str | dict[str, Any] | None = None,
+        scenario: str | Scenario | None = None,
         recorder: Any | None = None,
         controller_kind: str = "hierarchical",
         publish_hz: float = 60.0,
     ):
         self._robot = robot
         self._factory = controller_factory
-        self._scenario = read_scenario(robot, scenario) if isinstance(scenario, str) else scenario
+        if isinstance(scenario, str):
+            scenario = load_scenario(robot.name, scenario)
+        self._scenario: Scenario | None = scenario
         self._recorder = recorder
         self._mailbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -362,7 +355,7 @@ class SimLoop:
         self._fall = FallDetector(robot)
         self._targets = self._initial_targets()
         self._pushes: list[_Push] = []
-        self._scheduled_pushes: list[dict[str, Any]] = []
+        self._scheduled_pushes: list[Any] = []  # server.scenarios.Push, by t_s
         self._paused = False
         self._pending_steps = 0
         self._fallen = False
@@ -393,7 +386,7 @@ class SimLoop:
         return self._pacer.speed
 
     @property
-    def scenario(self) -> dict[str, Any] | None:
+    def scenario(self) -> Scenario | None:
         return self._scenario
 
     def start(self) -> None:
@@ -490,10 +483,9 @@ class SimLoop:
         rig.backend.step()
 
     def _apply_pushes(self, t_s: float) -> None:
-        while self._scheduled_pushes and self._scheduled_pushes[0]["t_s"] <= t_s + 1e-9:
-            p = self._scheduled_pushes.pop(0)
-            self._start_push(p.get("body", self._robot.frames.get("push_body")),
-                             np.asarray(p["force_n"], float), float(p["duration_s"]))
+        while self._scheduled_pushes and self._scheduled_pushes[0].t_s <= t_s + 1e-9:
+            p = self._scheduled_pushes.pop(0)  # the scenario's pushes fire in sessions too
+            self._start_push(p.body, np.asarray(p.force_n, float), p.duration_s)
         if not self._pushes:
             return
         forces: dict[str, np.ndarray] = {p.body: np.zeros(3) for p in self._pushes}
@@ -598,23 +590,17 @@ class SimLoop:
         self._targets.drive = None if self._targets.goal is not None else Drive()
 
     def _on_set_mpc(self, cmd: cmds.SetMpc) -> None:
+        """Checks every value against the current one (name, scalar vs array, length) before
+        writing any, so a command applies whole or not at all."""
         mpc = getattr(self._main.controller, "mpc_params", None)
         if mpc is None:
             raise CommandRejectedError(f"the {self._main.kind} controller has no MPC parameters")
-        updates = dict(cmd.weights)
+        updates: dict[str, Any] = dict(cmd.weights)
         if cmd.horizon_steps is not None:
             updates["horizon_steps"] = cmd.horizon_steps
-        nested = getattr(mpc, "weights", None)
-        for name in updates:
-            if not hasattr(mpc, name) and not (isinstance(nested, dict) and name in nested):
-                raise CommandRejectedError(
-                    f"unknown MPC parameter {name!r}; known: {', '.join(_mpc_dict(mpc))}"
-                )
-        for name, value in updates.items():
-            if hasattr(mpc, name):
-                setattr(mpc, name, type(getattr(mpc, name))(value))
-            else:
-                nested[name] = value
+        converted = {name: _mpc_value(mpc, name, value) for name, value in updates.items()}
+        for name, value in converted.items():
+            setattr(mpc, name, value)
 
     def _on_step(self, cmd: cmds.Step) -> None:
         self._set_paused(True)
@@ -679,9 +665,8 @@ class SimLoop:
     def _reset_rig_state(self) -> None:
         """Back to t=0 bookkeeping and a controller replan (controller.reset) from the state."""
         self._pushes = []
-        self._scheduled_pushes = sorted(
-            (self._scenario or {}).get("push", []), key=lambda p: float(p["t_s"])
-        )
+        pushes = self._scenario.pushes if self._scenario is not None else ()
+        self._scheduled_pushes = sorted(pushes, key=lambda p: p.t_s)
         self._fallen = False
         self._pending_steps = 0
         self._diag_extra = {}
@@ -690,11 +675,10 @@ class SimLoop:
         self._main.controller.reset(self._main.backend.read(), self._targets)
 
     def _initial_targets(self) -> Targets:
-        goal = (self._scenario or {}).get("goal")
-        if goal is None:
+        if self._scenario is None:
             return Targets(drive=Drive())  # no scenario: hold position
-        return Targets(goal=Goal(float(goal.get("x_m", 0.0)), float(goal.get("y_m", 0.0)),
-                                 goal.get("heading_rad")))
+        goal = self._scenario.goal
+        return Targets(goal=Goal(goal.x_m, goal.y_m, goal.heading_rad))
 
     # --- snapshots, publishing, recording --------------------------------------------
     def _publish_snapshot(self) -> None:
@@ -780,6 +764,27 @@ def _copy_state(src: mujoco.MjData, dst: mujoco.MjData, model: mujoco.MjModel) -
     mujoco.mj_forward(model, dst)
 
 
+def _mpc_value(mpc: Any, name: str, value: Any) -> Any:
+    """`value` in the type and shape of `mpc.<name>`, or CommandRejectedError saying why."""
+    if name.startswith("_") or not hasattr(mpc, name):
+        raise CommandRejectedError(
+            f"unknown MPC parameter {name!r}; known: {', '.join(_mpc_dict(mpc))}")
+    current = getattr(mpc, name)
+    if isinstance(current, np.ndarray):
+        new = np.asarray(value, dtype=float)
+        if new.ndim == 0 and current.ndim == 1:
+            new = np.full(current.shape, float(new))  # a scalar sets every entry
+        if new.shape != current.shape:
+            raise CommandRejectedError(
+                f"MPC {name}: shape {list(new.shape)} != {list(current.shape)} (value {value!r})")
+        return new
+    if isinstance(value, list):
+        raise CommandRejectedError(f"MPC {name} is a scalar; got {value!r}")
+    if isinstance(current, bool) or not isinstance(current, (int, float)):
+        raise CommandRejectedError(f"MPC {name} ({type(current).__name__}) is not tunable")
+    return int(value) if isinstance(current, int) else float(value)
+
+
 def _mpc_dict(mpc: Any) -> dict[str, Any]:
     if mpc is None:
         return {}
@@ -797,5 +802,4 @@ __all__ = [
     "SnapshotPublisher",
     "Snapshot",
     "make_controller",
-    "read_scenario",
 ]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import uvicorn
@@ -25,6 +25,8 @@ class HoldMpcParams:
     horizon_steps: int = 10
     w_x: float = 1.0
     w_theta: float = 10.0
+    Q: np.ndarray = field(default_factory=lambda: np.array([10.0, 1.0]))
+    R: np.ndarray = field(default_factory=lambda: np.array([0.01]))
 
 
 class HoldPostureController:

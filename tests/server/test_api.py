@@ -220,7 +220,7 @@ def test_runs_with_a_runner_report_progress_and_metrics(tmp_path, monkeypatch):
         def run_scenario(robot, scenario, controller, duration_s, out_dir, progress):
             for i in range(5):
                 progress(i / 5)
-            return {"robot": robot.name, "scenario": scenario, "controller": controller,
+            return {"robot": robot, "scenario": scenario, "controller": controller,
                     "time_to_goal_s": 4.2}
     """))
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -96,9 +96,12 @@ def test_targets_task_and_mpc_params(loop):
     wait_for(lambda: loop.snapshot().task_params["posture"]["kp"] == 50.0)
     posture = loop.snapshot().task_params["posture"]
     assert posture == {"weight": 1.0, "kp": 50.0, "kv": 20.0, "enabled": False}
-    loop.submit(cmds.SetMpc(horizon_steps=20, weights={"w_theta": 3.0}))
+    loop.submit(cmds.SetMpc(horizon_steps=20, weights={"w_theta": 3.0, "Q": [1.0, 2.0]}))
     wait_for(lambda: loop.snapshot().mpc_params["horizon_steps"] == 20)
     assert loop.snapshot().mpc_params["w_theta"] == 3.0
+    assert loop.snapshot().mpc_params["Q"] == [1.0, 2.0]
+    loop.submit(cmds.SetMpc(weights={"R": 0.5}))  # a scalar sets every entry of a diagonal
+    wait_for(lambda: loop.snapshot().mpc_params["R"] == [0.5])
     assert loop.snapshot().rejected_commands == 0
 
 
@@ -109,6 +112,8 @@ def test_targets_task_and_mpc_params(loop):
         (cmds.SetEeTarget(name="left", position=(0.0, 0.0, 1.0)), "unknown end-effector"),
         (cmds.Push(body="nobody", force=(1.0, 0.0, 0.0), duration_s=0.1), "no body"),
         (cmds.SetMpc(weights={"w_nope": 1.0}), "unknown MPC parameter"),
+        (cmds.SetMpc(weights={"Q": [1.0, 2.0, 3.0]}), "shape [3] != [2]"),
+        (cmds.SetMpc(weights={"w_x": [1.0]}), "is a scalar"),
         (cmds.Seek(t_s=1.0), "not supported"),
         ("not a command", "not a server.commands command"),
     ],

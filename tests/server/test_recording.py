@@ -103,7 +103,7 @@ def test_loop_records_state_diagnostics_and_commands(robot, tmp_path):
     assert "unknown task" in commands[1]["reason"]
     diagnostics = [m[2] for m in messages if m[0] == "/diagnostics"]
     assert diagnostics and diagnostics[-1]["qp_status"] == "ok"
-    assert loop.scenario["goal"]["x_m"] == 5.0
+    assert loop.scenario.goal.x_m == 5.0
     assert loop.snapshot().targets["drive"] == {"v": 0.2, "omega": 0.0}
 
 

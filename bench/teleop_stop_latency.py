@@ -1,0 +1,164 @@
+"""Teleop stop latency: operator fault → bridge `stopping`, p50/p99 over N trials.
+
+    .venv/bin/python -m bench.teleop_stop_latency [--trials 20] [--fault kill|freeze]
+        [--robot wip7] [--controller module:Class] [--hz 50]
+
+One bridge process (the MuJoCo twin) on a free loopback port. Each trial starts an operator
+process that arms and drives at --hz, then injects the fault: `kill` = SIGKILL (its TCP link
+closes: the bridge sees the liveliness token go), `freeze` = SIGSTOP (the link stays up, only
+the bridge's 200 ms watchdog can notice). Times are CLOCK_MONOTONIC, shared by all processes
+on the host: `fault→stop` = bridge's stop time − fault time; `cmd→stop` = bridge's stop time
+− its receive time of the operator's last accepted command (both on the bridge's clock).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from server import protocol as proto
+from server.bridge import zenoh_config
+
+REPO = Path(__file__).resolve().parent.parent
+STAND_IN = "tests.bridge.dev_controller:HoldController"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _client(endpoint: str) -> zenoh.Session:
+    return zenoh.open(zenoh_config(None, mode="client", listen=[], connect=[endpoint]))
+
+
+class _Status:
+    def __init__(self, session: zenoh.Session, keys: proto.Keys):
+        self.latest: dict = {}
+        self._sub = session.declare_subscriber(keys.status, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        self.latest = proto.decode_status(sample.payload.to_bytes())
+
+    def wait(self, pred, timeout_s: float = 20.0) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.latest and pred(self.latest):
+                return self.latest
+            time.sleep(0.002)
+        raise TimeoutError(f"status never matched; last {self.latest}")
+
+
+def run_operator(endpoint: str, robot_id: str, hz: float) -> None:
+    """The operator process: token, arm until armed, then drive at hz; prints 'armed'."""
+    session, keys = _client(endpoint), proto.Keys(robot_id)
+    status = _Status(session, keys)
+    _token = session.liveliness().declare_token(keys.alive_operator("bench"))
+    time.sleep(0.2)
+    seq, announced = 0, False
+    while True:
+        seq += 1
+        armed = status.latest.get("mode") == "armed" and status.latest.get("operator") == "bench"
+        kind = "drive" if armed else "arm"
+        body = {"v": 0.3, "omega": 0.0} if armed else {}
+        session.put(keys.cmd(kind), proto.encode_command(kind, "bench", seq, time.time(), **body))
+        if armed and not announced:
+            print("armed", flush=True)
+            announced = True
+        time.sleep(1.0 / hz)
+
+
+def _wait_line(proc: subprocess.Popen, text: str) -> None:
+    for line in proc.stdout:
+        if text in line:
+            return
+    raise RuntimeError(f"process exited before printing {text!r}")
+
+
+def run(args: argparse.Namespace) -> dict:
+    port, robot_id = _free_port(), "bench-01"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    controller = args.controller or STAND_IN
+    cmd = [sys.executable, "-m", "server.cli", "bridge", "--robot", args.robot, "--robot-id",
+           robot_id, "--controller", controller, "--listen", endpoint]
+    if controller == STAND_IN:
+        cmd += ["--fall-pitch-rad", "100"]  # the stand-in does not balance
+    bridge = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
+    figures = {"fault_to_stop_ms": [], "cmd_to_stop_ms": [], "reasons": []}
+    try:
+        _wait_line(bridge, "wheelie bridge:")
+        session = _client(endpoint)
+        status = _Status(session, proto.Keys(robot_id))
+        status.wait(lambda s: True)
+        for _ in range(args.trials):
+            _trial(args, endpoint, robot_id, status, figures)
+        misses = status.latest["deadline_misses"], status.latest["ticks"]
+        session.close()
+    finally:
+        bridge.send_signal(signal.SIGTERM)
+        bridge.wait(10)
+    return _summary(args, figures, misses)
+
+
+def _trial(args, endpoint, robot_id, status: _Status, figures: dict) -> None:
+    op = subprocess.Popen([sys.executable, "-m", "bench.teleop_stop_latency", "--operator",
+                           endpoint, "--robot-id", robot_id, "--hz", str(args.hz)], cwd=REPO,
+                          stdout=subprocess.PIPE, text=True)
+    try:
+        _wait_line(op, "armed")
+        status.wait(lambda s: s["mode"] == "armed")
+        time.sleep(0.25)
+        t_fault = time.monotonic()
+        op.send_signal(signal.SIGKILL if args.fault == "kill" else signal.SIGSTOP)
+        s = status.wait(lambda s: s["mode"] in ("stopping", "stopped", "fallen")
+                        and (s["stop_since"] or 0) > t_fault - 1.0)
+        figures["fault_to_stop_ms"].append((s["stop_since"] - t_fault) * 1e3)
+        figures["cmd_to_stop_ms"].append((s["stop_since"] - s["last_cmd_rx"]) * 1e3)
+        figures["reasons"].append(s["stop_reason"])
+    finally:
+        op.kill()
+        op.wait()
+
+
+def _summary(args, figures: dict, misses) -> dict:
+    out = {"trials": args.trials, "fault": args.fault, "robot": args.robot,
+           "controller": args.controller or STAND_IN, "operator_hz": args.hz,
+           "reasons": {r: figures["reasons"].count(r) for r in set(figures["reasons"])},
+           "deadline_misses": misses[0], "ticks": misses[1]}
+    for name in ("fault_to_stop_ms", "cmd_to_stop_ms"):
+        values = np.array(figures[name])
+        out[name] = {"p50": float(np.percentile(values, 50)),
+                     "p99": float(np.percentile(values, 99)), "max": float(values.max())}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--fault", choices=("kill", "freeze"), default="kill")
+    parser.add_argument("--robot", default="wip7")
+    parser.add_argument("--controller", default=None, help="module:Class (default: stand-in)")
+    parser.add_argument("--hz", type=float, default=50.0, help="operator command rate")
+    parser.add_argument("--operator", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--robot-id", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.operator:
+        run_operator(args.operator, args.robot_id, args.hz)
+        return 0
+    summary = run(args)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

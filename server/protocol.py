@@ -1,0 +1,273 @@
+"""The Wheelie teleop protocol over Zenoh, version 1 (docs/protocol.md).
+
+Key expressions live under `wheelie/<robot_id>/`:
+
+- `cmd/<kind>`: JSON commands from the operator. Each payload is an *envelope*
+  (`operator`, `seq`, `t`) plus the fields of one `server.commands` model, so the Zenoh path
+  validates exactly like the HTTP API (finite floats, ranges, no unknown fields).
+- `status`: JSON, >= 10 Hz. `state`: binary frame, >= 100 Hz (layout below, versioned).
+- `alive/bridge`, `alive/operator/<name>`: liveliness tokens.
+- `config`: a queryable answering the bridge's configuration and capabilities (JSON).
+
+Everything here is pure (no sockets): encode/decode and the key expressions.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from server import commands as sc
+
+PROTOCOL_VERSION = 1
+KEY_ROOT = "wheelie"
+
+# --- key expressions ----------------------------------------------------------------------
+CMD_KINDS = (
+    "drive", "goal", "ee-target", "gaze", "tasks", "estop", "arm", "release", "heartbeat",
+    "reset",
+)
+# Kinds whose envelope is the whole payload (no server.commands body).
+BARE_KINDS = ("estop", "arm", "release", "heartbeat", "reset")
+
+
+class ProtocolError(ValueError):
+    """A payload that is not a valid protocol message; `reason` is the reject counter name."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason, self.detail = reason, detail
+
+
+class Keys:
+    """The key expressions of one robot."""
+
+    def __init__(self, robot_id: str):
+        if not _valid_chunk(robot_id):
+            raise ProtocolError("bad_robot_id", f"{robot_id!r} must match {sc.NAME_PATTERN}")
+        self.robot_id = robot_id
+        self.prefix = f"{KEY_ROOT}/{robot_id}"
+        self.cmd_all = f"{self.prefix}/cmd/**"
+        self.status = f"{self.prefix}/status"
+        self.state = f"{self.prefix}/state"
+        self.config = f"{self.prefix}/config"
+        self.alive_bridge = f"{self.prefix}/alive/bridge"
+        self.alive_operator_all = f"{self.prefix}/alive/operator/*"
+
+    def cmd(self, kind: str) -> str:
+        if kind not in CMD_KINDS:
+            raise ProtocolError("unknown_kind", f"command kind {kind!r}; known: {CMD_KINDS}")
+        return f"{self.prefix}/cmd/{kind}"
+
+    def alive_operator(self, name: str) -> str:
+        return f"{self.prefix}/alive/operator/{name}"
+
+    def cmd_kind_of(self, key_expr: str) -> str:
+        """`wheelie/<id>/cmd/drive` → `drive`; raises ProtocolError for anything else."""
+        head = f"{self.prefix}/cmd/"
+        kind = key_expr[len(head):] if key_expr.startswith(head) else ""
+        if kind not in CMD_KINDS:
+            raise ProtocolError("unknown_kind", f"key {key_expr!r}")
+        return kind
+
+    def operator_of(self, key_expr: str) -> str:
+        head = f"{self.prefix}/alive/operator/"
+        if not key_expr.startswith(head):
+            raise ProtocolError("bad_key", f"not an operator token: {key_expr!r}")
+        return key_expr[len(head):]
+
+
+def _valid_chunk(name: str) -> bool:
+    return bool(name) and len(name) <= 64 and all(c.isalnum() or c in "_.-" for c in name)
+
+
+# --- commands -------------------------------------------------------------------------------
+MAX_SEQ = 2**53  # exact in a JSON double
+MAX_PAYLOAD_BYTES = 16_384
+
+
+class Envelope(BaseModel):
+    """Carried by every command: who sends it, its sequence number and the sender's clock [s]."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    operator: sc.Name
+    seq: int = Field(ge=0, le=MAX_SEQ)
+    t: float = Field(ge=0.0, le=1e12)
+
+
+class TasksBody(BaseModel):
+    """`cmd/tasks`: a list of per-task updates (server.commands.SetTask)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    tasks: list[sc.SetTask] = Field(min_length=1, max_length=32)
+
+
+# kind -> the server.commands model (or TasksBody) that validates the body
+BODY_MODELS: dict[str, type[BaseModel]] = {
+    "drive": sc.SetDrive,
+    "goal": sc.SetGoal,
+    "ee-target": sc.SetEeTarget,
+    "gaze": sc.SetGaze,
+    "tasks": TasksBody,
+}
+ENVELOPE_FIELDS = ("operator", "seq", "t")
+
+
+@dataclass(frozen=True)
+class WireCommand:
+    """A decoded, validated command: kind, envelope and body (None for bare kinds)."""
+
+    kind: str
+    envelope: Envelope
+    body: BaseModel | None = None
+
+    def server_commands(self) -> list[sc.Command]:
+        """The `server.commands` objects this command submits to a loop (may be empty)."""
+        if isinstance(self.body, TasksBody):
+            return list(self.body.tasks)
+        if self.body is not None:
+            return [self.body]  # type: ignore[list-item]
+        return [sc.Reset()] if self.kind == "reset" else []
+
+
+def encode_command(kind: str, operator: str, seq: int, t: float, **body: Any) -> bytes:
+    """JSON bytes of one command (no validation: the bridge validates; tests send bad ones)."""
+    return json.dumps({"operator": operator, "seq": seq, "t": t, **body}).encode()
+
+
+def decode_command(kind: str, payload: bytes) -> WireCommand:
+    """Validate one command payload; raises ProtocolError with the reject reason."""
+    if kind not in CMD_KINDS:
+        raise ProtocolError("unknown_kind", f"command kind {kind!r}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        # parse_constant turns NaN/Infinity literals into errors instead of floats
+        raw = json.loads(payload, parse_constant=_reject_constant)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ProtocolError("malformed", str(exc)[:200]) from exc
+    if not isinstance(raw, dict):
+        raise ProtocolError("malformed", f"payload is {type(raw).__name__}, not an object")
+    envelope_raw = {k: raw.pop(k) for k in ENVELOPE_FIELDS if k in raw}
+    try:
+        envelope = Envelope.model_validate(envelope_raw)
+    except ValidationError as exc:
+        raise ProtocolError("invalid", sc.describe_error(exc)) from exc
+    if kind in BARE_KINDS:
+        if raw:
+            raise ProtocolError("invalid", f"unknown fields {sorted(raw)} for cmd/{kind}")
+        return WireCommand(kind, envelope)
+    try:
+        body = BODY_MODELS[kind].model_validate(raw)
+    except ValidationError as exc:
+        raise ProtocolError("invalid", sc.describe_error(exc)) from exc
+    return WireCommand(kind, envelope, body)
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"non-finite literal {name} not allowed")
+
+
+def wire_from_server_command(cmd: sc.Command) -> tuple[str, dict[str, Any]]:
+    """`server.commands` object → (kind, body dict) for a RemoteLoop; ProtocolError if the
+    command has no remote twin (pause, speed, push: the bridge owns its clock and its body)."""
+    mapping = {sc.SetDrive: "drive", sc.SetGoal: "goal", sc.SetEeTarget: "ee-target",
+               sc.SetGaze: "gaze"}
+    if type(cmd) in mapping:
+        return mapping[type(cmd)], cmd.model_dump(mode="json")
+    if isinstance(cmd, sc.SetTask):
+        return "tasks", {"tasks": [cmd.model_dump(mode="json", exclude_none=True)]}
+    if isinstance(cmd, sc.Reset):
+        return "reset", {}
+    if isinstance(cmd, sc.ClearDrive):
+        return "drive", {"v": 0.0, "omega": 0.0}
+    raise ProtocolError("unsupported", f"{type(cmd).__name__} has no remote command")
+
+
+# --- status (JSON) --------------------------------------------------------------------------
+MODES = ("idle", "armed", "stopping", "stopped", "estop", "fallen")
+MODE_CODES = {name: i for i, name in enumerate(MODES)}
+
+
+def encode_status(status: dict[str, Any]) -> bytes:
+    return json.dumps({"version": PROTOCOL_VERSION, **status}, allow_nan=False).encode()
+
+
+def decode_status(payload: bytes) -> dict[str, Any]:
+    status = json.loads(payload)
+    if status.get("version") != PROTOCOL_VERSION:
+        raise ProtocolError("bad_version", f"status version {status.get('version')!r}")
+    return status
+
+
+def finite_or_none(x: float) -> float | None:
+    """JSON has no NaN: a missing figure is null."""
+    return float(x) if math.isfinite(x) else None
+
+
+# --- state (binary) -------------------------------------------------------------------------
+STATE_MAGIC = b"WHLS"
+# magic, version, mode, flags, nq, nv, nu, ndiag, seq, t_sim_s, t_bridge_s
+STATE_HEADER = struct.Struct("<4sHBBHHHHQdd")
+FLAG_FALLEN = 1
+FLAG_LEASED = 2
+FLAG_DEADLINE_MISSED = 4
+DIAG_NAMES = (
+    "theta_rad", "theta_ref_rad", "pitch_rad", "psi_rad", "v_mps", "omega_radps",
+    "qp_status", "qp_solve_us", "mpc_solve_ms", "tick_us", "deadline_misses", "rejected_total",
+)
+
+
+@dataclass
+class StateFrame:
+    """One `state` sample. Arrays are float64: q, v in Pinocchio conventions, tau in MJCF
+    actuator order [N·m], CoM in world [m], diag in DIAG_NAMES order (NaN: not available)."""
+
+    seq: int
+    t_sim_s: float
+    t_bridge_s: float
+    mode: str
+    flags: int
+    q: np.ndarray
+    v: np.ndarray
+    tau_nm: np.ndarray
+    com_world_m: np.ndarray
+    diag: np.ndarray = field(default_factory=lambda: np.full(len(DIAG_NAMES), np.nan))
+
+    def diag_dict(self) -> dict[str, float]:
+        return dict(zip(DIAG_NAMES, self.diag.tolist(), strict=True))
+
+
+def encode_state(frame: StateFrame) -> bytes:
+    header = STATE_HEADER.pack(
+        STATE_MAGIC, PROTOCOL_VERSION, MODE_CODES[frame.mode], frame.flags, len(frame.q),
+        len(frame.v), len(frame.tau_nm), len(frame.diag), frame.seq, frame.t_sim_s,
+        frame.t_bridge_s,
+    )
+    body = np.concatenate([frame.q, frame.v, frame.tau_nm, frame.com_world_m, frame.diag])
+    return header + body.astype("<f8").tobytes()
+
+
+def decode_state(payload: bytes) -> StateFrame:
+    if len(payload) < STATE_HEADER.size:
+        raise ProtocolError("malformed", f"state frame of {len(payload)} bytes")
+    magic, version, mode, flags, nq, nv, nu, nd, seq, t_sim, t_bridge = STATE_HEADER.unpack_from(
+        payload)
+    if magic != STATE_MAGIC or version != PROTOCOL_VERSION:
+        raise ProtocolError("bad_version", f"magic {magic!r} version {version}")
+    n = nq + nv + nu + 3 + nd
+    expected = STATE_HEADER.size + 8 * n
+    if len(payload) != expected or mode >= len(MODES):
+        raise ProtocolError("malformed", f"{len(payload)} bytes, expected {expected}; mode {mode}")
+    body = np.frombuffer(payload, dtype="<f8", offset=STATE_HEADER.size).astype(float)
+    cuts = np.cumsum([nq, nv, nu, 3])
+    q, v, tau, com, diag = np.split(body, cuts)
+    return StateFrame(seq, t_sim, t_bridge, MODES[mode], flags, q, v, tau, com, diag)

@@ -1,0 +1,224 @@
+"""`RemoteLoop`: the app's loop when it drives a remote bridge (`wheelie serve --remote ID`).
+
+Same interface as server.loop.SimLoop — `start()`, `stop()`, `submit(cmd)`, `snapshot()`,
+`subscribe(cb)` — so the UI and the API do not know the difference: snapshots are built from the
+bridge's `state` and `status`, commands go over Zenoh (docs/protocol.md).
+
+The operator's side of the safety contract: a liveliness token
+`wheelie/<id>/alive/operator/<name>`, and while it holds the lease a `cmd/heartbeat` (or the
+current `cmd/drive`, repeated) at `heartbeat_hz` so the bridge's 200 ms watchdog stays fed.
+A bridge restart is noticed by its liveliness token (`alive/bridge` DELETE then PUT) and by a new
+`boot_id` in `status`; both show in `snapshot().diagnostics["remote"]`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from robots import Robot
+from server import commands as sc
+from server import protocol as proto
+from server.bridge import DEFAULT_ENDPOINT, zenoh_config
+from server.loop import Snapshot
+
+log = logging.getLogger(__name__)
+
+
+class RemoteLoop:
+    def __init__(self, robot: Robot, robot_id: str, zenoh_config_path: str | Path | None = None,
+                 *, operator: str = "app", connect: list[str] | None = None,
+                 heartbeat_hz: float = 20.0, publish_hz: float = 60.0, auto_arm: bool = False):
+        self._robot, self.keys, self.operator = robot, proto.Keys(robot_id), operator
+        self._config_path, self._connect = zenoh_config_path, connect
+        self._heartbeat_period_s, self._publish_period_s = 1 / heartbeat_hz, 1 / publish_hz
+        self.auto_arm = auto_arm
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._drive: tuple[float, float] = (0.0, 0.0)
+        self._status: dict[str, Any] = {}
+        self._frame: proto.StateFrame | None = None
+        self._boot_ids: list[str] = []
+        self.bridge_alive = False
+        self.local_rejected = 0
+        self.last_rejection: str | None = None
+        self._snap_seq = 0
+        self._subscribers: list[Callable[[Snapshot], None]] = []
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._qpos0 = robot.initial_qpos()
+        self._snapshot = self._make_snapshot()
+
+    # --- lifecycle ----------------------------------------------------------------------------
+    def start(self) -> None:
+        connect = self._connect if self._connect is not None else (
+            None if self._config_path else [DEFAULT_ENDPOINT])
+        config = zenoh_config(self._config_path, mode="client", listen=[] if self._config_path
+                              is None else None, connect=connect)
+        self._session = s = zenoh.open(config)
+        k = self.keys
+        self._entities = [
+            s.liveliness().declare_token(k.alive_operator(self.operator)),
+            s.liveliness().declare_subscriber(k.alive_bridge, self._on_bridge_token,
+                                              history=True),
+            s.declare_subscriber(k.status, self._on_status),
+            s.declare_subscriber(k.state, self._on_state),
+        ]
+        self._threads = [threading.Thread(target=self._heartbeat, daemon=True),
+                         threading.Thread(target=self._publish, daemon=True)]
+        for thread in self._threads:
+            thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout_s)
+        if self._session is not None:
+            self._session.close()
+
+    # --- SimLoop interface --------------------------------------------------------------------
+    def submit(self, cmd: sc.Command) -> None:
+        """Send a command (never raises): commands without a remote twin are counted rejected."""
+        try:
+            kind, body = proto.wire_from_server_command(cmd)
+        except proto.ProtocolError as exc:
+            self.local_rejected += 1
+            self.last_rejection = str(exc)
+            return
+        if kind == "drive":
+            self._drive = (body["v"], body["omega"])
+            if self.auto_arm and self.mode() != "armed":
+                self.arm()
+        self._send(kind, **body)
+
+    def snapshot(self) -> Snapshot:
+        return self._snapshot
+
+    def subscribe(self, callback: Callable[[Snapshot], None]) -> Callable[[], None]:
+        self._subscribers.append(callback)
+        return lambda: self._subscribers.remove(callback) if callback in self._subscribers else None
+
+    # --- operator actions ---------------------------------------------------------------------
+    def arm(self) -> None:
+        self._drive = (0.0, 0.0)
+        self._send("arm")
+
+    def estop(self) -> None:
+        self._drive = (0.0, 0.0)
+        self._send("estop")
+
+    def release(self) -> None:
+        self._send("release")
+
+    def mode(self) -> str | None:
+        return self._status.get("mode")
+
+    @property
+    def status(self) -> dict[str, Any]:
+        return dict(self._status)
+
+    @property
+    def bridge_restarts(self) -> int:
+        return max(0, len(self._boot_ids) - 1)
+
+    def query_config(self, timeout_s: float = 2.0) -> dict[str, Any] | None:
+        for reply in self._session.get(self.keys.config, timeout=timeout_s):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return None
+
+    # --- zenoh callbacks ----------------------------------------------------------------------
+    def _send(self, kind: str, **body: Any) -> None:
+        if self._session is None:
+            return
+        with self._lock:
+            self._seq += 1
+            payload = proto.encode_command(kind, self.operator, self._seq, time.time(), **body)
+        self._session.put(self.keys.cmd(kind), payload,
+                          congestion_control=zenoh.CongestionControl.DROP)
+
+    def _on_bridge_token(self, sample: zenoh.Sample) -> None:
+        self.bridge_alive = sample.kind == zenoh.SampleKind.PUT
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            status = proto.decode_status(sample.payload.to_bytes())
+        except (proto.ProtocolError, ValueError):
+            return
+        boot = status.get("boot_id")
+        if boot and (not self._boot_ids or self._boot_ids[-1] != boot):
+            self._boot_ids.append(boot)
+        self._status = status
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            self._frame = proto.decode_state(sample.payload.to_bytes())
+        except proto.ProtocolError:
+            return
+
+    # --- threads ------------------------------------------------------------------------------
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(self._heartbeat_period_s):
+            if self._status.get("operator") != self.operator or self.mode() != "armed":
+                continue  # not our lease: heartbeats would only be rejected and counted
+            v, omega = self._drive
+            if v or omega:
+                self._send("drive", v=v, omega=omega)
+            else:
+                self._send("heartbeat")
+
+    def _publish(self) -> None:
+        last = None
+        while not self._stop.wait(self._publish_period_s):
+            frame = self._frame
+            if frame is None or frame is last:
+                continue
+            last = frame
+            self._snapshot = self._make_snapshot()
+            for callback in list(self._subscribers):
+                try:
+                    callback(self._snapshot)
+                except Exception:  # noqa: BLE001 — one bad viewer must not stop the others
+                    log.exception("snapshot subscriber %r failed", callback)
+
+    def _make_snapshot(self) -> Snapshot:
+        frame, status, robot = self._frame, self._status, self._robot
+        qpos = self._qpos0.copy()
+        qvel = np.zeros(robot.mj_model.nv)
+        diag: dict[str, Any] = {}
+        if frame is not None:
+            qpos_r, qvel_r = robot.pin_to_mj(frame.q, frame.v)
+            qpos[: len(qpos_r)], qvel[: len(qvel_r)] = qpos_r, qvel_r
+            diag = {k: (v if np.isfinite(v) else None) for k, v in frame.diag_dict().items()}
+        diag["remote"] = {
+            "robot_id": self.keys.robot_id, "mode": status.get("mode"),
+            "operator": status.get("operator"), "bridge_alive": self.bridge_alive,
+            "bridge_restarts": self.bridge_restarts, "boot_id": status.get("boot_id"),
+            "rejected": status.get("rejected", {}), "stop_reason": status.get("stop_reason"),
+            "last_cmd_age_ms": status.get("last_cmd_age_ms"),
+        }
+        self._snap_seq += 1
+        qpos.setflags(write=False)
+        qvel.setflags(write=False)
+        v, omega = self._drive
+        return Snapshot(
+            seq=self._snap_seq, t_s=frame.t_sim_s if frame else 0.0, qpos=qpos, qvel=qvel,
+            paused=False, speed=1.0, realtime_factor=1.0 if frame else 0.0,
+            tick_us_p50=diag.get("tick_us") or 0.0, fallen=status.get("mode") == "fallen",
+            targets={"goal": None, "drive": {"v": v, "omega": omega}, "ee": {}, "gaze": None},
+            task_params={}, mpc_params={}, diagnostics=diag, ghost_qpos=None,
+            rejected_commands=int(status.get("rejected_total", 0)) + self.local_rejected,
+            robot=robot.name, tick_count=int(status.get("ticks", 0)),
+            overruns=int(status.get("deadline_misses", 0)),
+            accepted_commands=int(status.get("accepted", 0)), last_rejection=self.last_rejection,
+        )

@@ -1,0 +1,178 @@
+"""Helpers for the bridge tests: free ports, the bridge as a real subprocess, a status watcher,
+and a pausable TCP relay that plays the network (drop the link, stall it)."""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from server import protocol as proto
+from server.bridge import zenoh_config
+
+REPO = Path(__file__).resolve().parents[2]
+DEV_CONTROLLER = "tests.bridge.dev_controller:HoldController"
+
+
+def hierarchical_available() -> bool:
+    try:
+        import controllers.hierarchical  # noqa: F401
+    except ModuleNotFoundError:
+        return False
+    return True
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_bridge(port: int, robot_id: str, *, robot: str = "wip7",
+                 controller: str = DEV_CONTROLLER, extra: list[str] | None = None,
+                 listen: bool = True) -> subprocess.Popen:
+    args = [sys.executable, "-m", "server.cli", "bridge", "--robot", robot, "--robot-id",
+            robot_id, "--controller", controller, *(extra or [])]
+    if listen:
+        args += ["--listen", f"tcp/127.0.0.1:{port}"]
+    if controller == DEV_CONTROLLER:
+        args += ["--fall-pitch-rad", "100"]  # the stand-in does not balance
+    return subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def start_operator(endpoint: str, robot_id: str, name: str = "op", hz: float = 50.0,
+                   v: float = 0.3, extra: list[str] | None = None) -> subprocess.Popen:
+    args = [sys.executable, "-m", "tests.bridge.operator_proc", "--connect", endpoint,
+            "--robot-id", robot_id, "--name", name, "--hz", str(hz), "--v", str(v),
+            *(extra or [])]
+    return subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def wait_line(proc: subprocess.Popen, text: str, timeout_s: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if text in line:
+            return
+        if not line and proc.poll() is not None:
+            break
+    raise AssertionError(f"process never printed {text!r} (rc={proc.poll()})")
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class Watcher:
+    """A client session (or a given config) that keeps the bridge's latest status."""
+
+    def __init__(self, robot_id: str, endpoint: str | None = None,
+                 config: zenoh.Config | None = None):
+        self.keys = proto.Keys(robot_id)
+        if config is None:
+            config = zenoh_config(None, mode="client", listen=[], connect=[endpoint])
+        self.session = zenoh.open(config)
+        self.status: dict[str, Any] = {}
+        self.statuses: list[dict[str, Any]] = []
+        self.frames: list[proto.StateFrame] = []
+        self._subs = [
+            self.session.declare_subscriber(self.keys.status, self._on_status),
+            self.session.declare_subscriber(self.keys.state, self._on_state),
+        ]
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        self.status = proto.decode_status(sample.payload.to_bytes())
+        self.statuses.append(self.status)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        self.frames.append(proto.decode_state(sample.payload.to_bytes()))
+
+    def wait(self, pred: Callable[[dict[str, Any]], bool], timeout_s: float = 10.0) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            status = self.status
+            if status and pred(status):
+                return status
+            time.sleep(0.005)
+        raise AssertionError(f"status never matched; last: {self.status}")
+
+    def put(self, kind: str, payload: bytes) -> None:
+        self.session.put(self.keys.cmd(kind), payload)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.session.close()
+
+
+class Relay:
+    """TCP relay 127.0.0.1:listen_port → 127.0.0.1:target_port. `stall()` stops forwarding
+    (bytes queue up in the kernel), `resume()` flushes them, `drop()` closes every link."""
+
+    def __init__(self, target_port: int):
+        self.target_port = target_port
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self._flowing = threading.Event()
+        self._flowing.set()
+        self._conns: list[socket.socket] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.server.accept()
+            except OSError:
+                return
+            upstream = socket.create_connection(("127.0.0.1", self.target_port))
+            self._conns += [client, upstream]
+            for a, b in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+        while True:
+            self._flowing.wait()
+            try:
+                data = src.recv(65536)
+                if not data:
+                    break
+                self._flowing.wait()
+                dst.sendall(data)
+            except OSError:
+                break
+        for s in (src, dst):
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+
+    def stall(self) -> None:
+        self._flowing.clear()
+
+    def resume(self) -> None:
+        self._flowing.set()
+
+    def drop(self) -> None:
+        for s in self._conns:
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+        self._conns.clear()
+
+    def close(self) -> None:
+        self.drop()
+        self.server.close()
+
