@@ -120,13 +120,29 @@ def _make_loop(args: argparse.Namespace, robot: Any, scenario: Any, recorder: An
         raise _UsageError(str(exc)) from exc
 
 
-def _start_api(app: Any, host: str, port: int) -> tuple[Any, threading.Thread]:
+class ApiStartError(RuntimeError):
+    def __init__(self, host: str, port: int):
+        super().__init__(f"the API server could not listen on {host}:{port} (port in use?)")
+        self.host, self.port = host, port
+
+
+def _start_api(app: Any, host: str, port: int, timeout_s: float = 20.0
+               ) -> tuple[Any, threading.Thread]:
+    """uvicorn in a thread; returns once it listens, or raises ApiStartError."""
+    import time
+
     import uvicorn
 
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning"))
     server.install_signal_handlers = lambda: None  # the main thread handles Ctrl-C
     thread = threading.Thread(target=server.run, name="api", daemon=True)
     thread.start()
+    deadline = time.monotonic() + timeout_s
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            server.should_exit = True
+            raise ApiStartError(host, port)
+        time.sleep(0.02)
     return server, thread
 
 
@@ -149,8 +165,15 @@ def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: A
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        api_server, api_thread = _start_api(app, args.host, args.api_port)
+    except ApiStartError as exc:
+        print(f"wheelie serve: {exc}", file=sys.stderr)
+        jobs.close()
+        if recorder is not None:
+            recorder.close()
+        return 2
     loop.start()
-    api_server, api_thread = _start_api(app, args.host, args.api_port)
     ui = None if args.no_ui else _start_ui(loop, args.host, args.ui_port)
     if not is_loopback(args.host):
         print("warning: the browser UI (viser) has no authentication: anyone who reaches "
@@ -164,10 +187,9 @@ def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: A
     print("Ctrl-C to stop.", flush=True)
     while not stop.is_set() and api_thread.is_alive():
         stop.wait(0.2)
-    code = 0 if stop.is_set() else 1  # the API thread died (port in use...): say so
+    code = 0 if stop.is_set() else 1
     if code:
-        print(f"wheelie serve: the API server stopped (port {args.api_port} in use?)",
-              file=sys.stderr)
+        print("wheelie serve: the API server stopped unexpectedly", file=sys.stderr)
     _shutdown(ui, api_server, api_thread, loop, jobs, recorder)
     return code
 

@@ -39,6 +39,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 RUNS_DIR = Path("runs")
+STATE_DECIMALS = 7
 
 _NUMBERS = {"type": "array", "items": {"type": "number"}}
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -109,8 +110,9 @@ class Recorder:
 
     # --- producers (any thread) -------------------------------------------------------
     def record_state(self, t_s: float, qpos: np.ndarray, qvel: np.ndarray) -> None:
-        self._put("/state", t_s, {"t": t_s, "qpos": np.asarray(qpos).tolist(),
-                                  "qvel": np.asarray(qvel).tolist()})
+        """qpos/qvel rounded to STATE_DECIMALS: full float64 digits would double the file for
+        no visible difference (1e-7 m / rad)."""
+        self._put("/state", t_s, {"t": t_s, "qpos": _rounded(qpos), "qvel": _rounded(qvel)})
 
     def record_command(self, t_s: float, command: dict[str, Any], reason: str | None) -> None:
         self._put("/commands", t_s,
@@ -162,6 +164,10 @@ class Recorder:
         data = json.dumps(message, allow_nan=False, default=_json_default).encode()
         self._writer.add_message(self._channels[topic], log_time=int(round(t_s * 1e9)),
                                  data=data, publish_time=wall_ns)
+
+
+def _rounded(values: Any) -> list[float]:
+    return np.round(np.asarray(values, dtype=float), STATE_DECIMALS).tolist()
 
 
 def _json_default(value: Any) -> Any:

@@ -245,7 +245,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from server.app import _start_api, _start_ui, _url, is_loopback
+    from server.app import ApiStartError, _start_api, _start_ui, _url, is_loopback
 
     try:
         loop = ReplayLoop(Recording(args.file))
@@ -259,7 +259,12 @@ def main(args: argparse.Namespace) -> int:
     if args.api_port:
         from server.api import create_app
 
-        api = _start_api(create_app(loop, token=None, jobs=None), args.host, args.api_port)
+        try:
+            api = _start_api(create_app(loop, token=None, jobs=None), args.host, args.api_port)
+        except ApiStartError as exc:
+            print(f"wheelie replay: {exc}", file=sys.stderr)
+            loop.stop()
+            return 2
         print(f"API: {_url(args.host, args.api_port)}/api/state")
     ui = _start_ui(loop, args.host, args.ui_port)
     if ui is not None:

@@ -572,7 +572,7 @@ class ClientPanel:
     # --- Run ------------------------------------------------------------------------------
     def _build_run(self, snap: Any) -> None:
         robot = self.ui.robot
-        scenario = (getattr(self.ui.loop, "scenario", None) or {}).get("name") or "(none)"
+        scenario = _scenario_name(getattr(self.ui.loop, "scenario", None))
         with self.gui.add_folder("Run"):
             robots = list_robots() or [robot.name]
             if robot.name not in robots:
@@ -885,3 +885,12 @@ def mpc_weights(mpc: dict) -> dict[str, float]:
 
 
 __all__ = ["UiHandle", "WheelieUi", "diagnostics_markdown", "start_ui"]
+
+
+def _scenario_name(scenario) -> str:
+    """The loop's scenario: a server.scenarios.Scenario, a dict (replay metadata) or None."""
+    if scenario is None:
+        return "(none)"
+    if isinstance(scenario, dict):
+        return scenario.get("name") or "(none)"
+    return getattr(scenario, "name", None) or "(none)"

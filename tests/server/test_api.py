@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import textwrap
+from pathlib import Path
 
 import httpx
 import pytest
@@ -15,6 +16,7 @@ from server.loop import SimLoop
 from server.recording import Recorder
 
 TOKEN = "s3cret"
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
@@ -243,3 +245,63 @@ def test_recordings_are_listed(served, tmp_path):
         rec.record_state(0.0, [0.0], [0.0])
     names = [r["name"] for r in client.get("/api/recordings").json()]
     assert rec.path.name in names
+
+
+# --- `wheelie serve` ------------------------------------------------------------------------
+def serve_args(*argv: str):
+    from server.cli import build_parser
+
+    return build_parser().parse_args(["serve", *argv])
+
+
+def test_serve_refuses_bad_usage_with_exit_2(capsys):
+    from server import app
+
+    assert app.is_loopback("127.0.0.1") and app.is_loopback("::1") and app.is_loopback("localhost")
+    assert not app.is_loopback("0.0.0.0") and not app.is_loopback("example.org")
+    assert app.main(serve_args("--host", "0.0.0.0", "--token", "")) == 2
+    assert "--token" in capsys.readouterr().err
+    assert app.main(serve_args("--robot", "nope")) == 2
+    assert "unknown robot" in capsys.readouterr().err
+    assert app.main(serve_args("--robot", "wip7", "--scenario", "nope")) == 2
+    assert "unknown scenario" in capsys.readouterr().err
+
+
+def test_serve_end_to_end_and_ctrl_c_stops_cleanly(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from serverkit import free_port
+
+    port = free_port()
+    cmd = [sys.executable, "-m", "server.cli", "serve", "--robot", "wip7", "--scenario", "goal",
+           "--api-port", str(port), "--no-ui", "--runs-dir", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=str(REPO))
+    try:
+        url = f"http://127.0.0.1:{port}"
+
+        def health():
+            try:
+                return httpx.get(url + "/api/health", timeout=1).json()
+            except httpx.HTTPError:
+                return None
+
+        first = wait_for(health, timeout_s=60, interval_s=0.1)
+        assert first["robot"] == "wip7"
+        wait_for(lambda: health()["t_s"] > first["t_s"])
+        assert httpx.put(url + "/api/drive", json={"v": 0.2}).status_code == 202
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert f"API: {url}/api" in out
+    recordings = list(tmp_path.glob("*-wip7-goal.mcap"))
+    assert len(recordings) == 1
+    from server.recording import read_recording
+
+    commands = [m for m in read_recording(recordings[0]) if m[0] == "/commands"]
+    assert commands[-1][2]["command"] == {"type": "set_drive", "v": 0.2, "omega": 0.0}

@@ -201,3 +201,26 @@ def test_submit_from_many_threads_never_blocks(loop):
         t.join(5)
     wait_for(lambda: loop.snapshot().accepted_commands == 800)
     assert loop.snapshot().rejected_commands == 0
+
+
+def test_the_real_hierarchical_controller_in_the_loop():
+    """The product's factory and controller on Krang's cup-tray scenario: it balances."""
+    from robots import load_robot
+    from server.loop import make_controller
+    from server.scenarios import load_scenario
+
+    scenario = load_scenario("krang", "cup-tray")
+    krang = load_robot("krang", tray=scenario.tray, cup=scenario.cup)
+    loop = SimLoop(krang, make_controller, scenario=scenario)
+    loop.start()
+    try:
+        snap = wait_for(lambda: (s := loop.snapshot()).t_s > 0.5 and s, timeout_s=30)
+        assert not snap.fallen and snap.diagnostics.get("controller_error") is None
+        assert snap.targets["goal"]["x"] == scenario.goal.x_m
+        name = next(iter(snap.task_params))
+        loop.submit(cmds.SetTask(name=name, weight=snap.task_params[name]["weight"] + 1.0))
+        wait_for(lambda: loop.snapshot().task_params[name]["weight"]
+                 == snap.task_params[name]["weight"] + 1.0)
+        assert loop.snapshot().rejected_commands == 0
+    finally:
+        loop.stop()

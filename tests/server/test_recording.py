@@ -76,7 +76,7 @@ def test_a_killed_writer_leaves_a_readable_file(tmp_path):
     assert len(states) > 20  # ~0.5 s at ~1 kHz, minus at most the last unflushed 50 ms
     times = [t for _, t, _ in states]
     assert times == sorted(times)
-    assert all(abs(msg["qpos"][0] - t) < 1e-9 for _, t, msg in states)  # whole messages only
+    assert all(abs(msg["qpos"][0] - t) < 1e-6 for _, t, msg in states)  # whole messages only
 
 
 def test_loop_records_state_diagnostics_and_commands(robot, tmp_path):
