@@ -362,6 +362,7 @@ class SimLoop:
         self._pacer = _Pacer()
         self._rate = _RateMeter()
         self._tick_us: deque[float] = deque(maxlen=TICK_WINDOW)
+        self._tick_us_p50 = 0.0
         self._tick_count = 0
         self._rejected = 0
         self._accepted = 0
@@ -424,19 +425,29 @@ class SimLoop:
     def _run(self) -> None:
         self._pacer.reanchor(self._main.backend.t_s)
         while not self._stop.is_set():
-            changed = self._drain()
-            if self._paused and self._pending_steps == 0:
-                if changed:
-                    self._publish_snapshot()
-                self._idle_wait()
-                continue
-            self._tick()
-            if self._pending_steps > 0:
-                self._pending_steps -= 1
-                if self._pending_steps == 0:
-                    self._publish_snapshot()
-                continue  # single steps run as fast as they compute
-            self._pacer.wait(self._main.backend.t_s)
+            try:
+                self._iterate()
+            except Exception as exc:  # noqa: BLE001 — keep the thread (and the API) alive
+                log.exception("sim loop iteration failed; pausing")
+                self._paused, self._pending_steps = True, 0
+                self._diag_extra["loop_error"] = f"{type(exc).__name__}: {exc}"
+                self._publish_snapshot()
+
+    def _iterate(self) -> None:
+        """Drain the mailbox, then one tick (paced), one pending single step, or an idle wait."""
+        changed = self._drain()
+        if self._paused and self._pending_steps == 0:
+            if changed:
+                self._publish_snapshot()
+            self._idle_wait()
+            return
+        self._tick()
+        if self._pending_steps > 0:
+            self._pending_steps -= 1
+            if self._pending_steps == 0:
+                self._publish_snapshot()
+            return  # single steps run as fast as they compute
+        self._pacer.wait(self._main.backend.t_s)
 
     def _idle_wait(self) -> None:
         with self._wake:
@@ -699,7 +710,7 @@ class SimLoop:
             paused=self._paused,
             speed=self._pacer.speed,
             realtime_factor=0.0 if self._paused else self._rate.factor(),
-            tick_us_p50=float(np.median(self._tick_us)) if self._tick_us else 0.0,
+            tick_us_p50=self._tick_us_median(),
             fallen=self._fallen,
             targets=self._targets_summary(),
             task_params={k: dataclasses.asdict(v)
@@ -716,6 +727,12 @@ class SimLoop:
             accepted_commands=self._accepted,
             last_rejection=self._last_rejection,
         )
+
+    def _tick_us_median(self) -> float:
+        """Recomputed every 50 snapshots (~0.4 s): a median of 1000 values costs ~30 µs."""
+        if self._seq % 50 == 1 or self._tick_us_p50 == 0.0:
+            self._tick_us_p50 = float(np.median(self._tick_us)) if self._tick_us else 0.0
+        return self._tick_us_p50
 
     def _targets_summary(self) -> dict[str, Any]:
         t = self._targets

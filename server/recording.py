@@ -122,7 +122,7 @@ class Recorder:
         self._put("/diagnostics", t_s, {"t": t_s, **diagnostics})
 
     def _put(self, topic: str, t_s: float, message: dict[str, Any]) -> None:
-        if self._closed:
+        if self._closed or not self._thread.is_alive():  # closed, or the writer died (disk?)
             self.dropped += 1
             return
         self._queue.put((topic, t_s, time.time_ns(), message))

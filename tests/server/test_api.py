@@ -60,6 +60,9 @@ def test_each_command_changes_what_it_should(served):
     wait_for(lambda: state(client)["targets"]["goal"] == {"x": 3.0, "y": -1.0, "heading": 0.5})
     assert client.put("/api/drive", json={"v": 0.5, "omega": 0.2}).status_code == 202
     wait_for(lambda: state(client)["targets"]["drive"] == {"v": 0.5, "omega": 0.2})
+    assert client.delete("/api/drive").status_code == 202  # back to the goal
+    wait_for(lambda: state(client)["targets"]["drive"] is None)
+    assert state(client)["targets"]["goal"]["x"] == 3.0
     assert client.put("/api/ee-target", json={"name": "ee", "position": [0.3, 0, 1.2],
                                               "rpy": [0, 0, 0]}).status_code == 202
     wait_for(lambda: "ee" in state(client)["targets"]["ee"])

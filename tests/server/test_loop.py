@@ -224,3 +224,19 @@ def test_the_real_hierarchical_controller_in_the_loop():
         assert loop.snapshot().rejected_commands == 0
     finally:
         loop.stop()
+
+
+def test_a_raising_controller_gets_zero_torque_and_the_loop_goes_on(robot):
+    class Broken(HoldPostureController):
+        def step(self, state, targets):
+            raise RuntimeError("boom")
+
+    loop = SimLoop(robot, lambda robot_, kind: Broken(robot_))
+    loop.start()
+    try:
+        snap = wait_for(lambda: (s := loop.snapshot()).tick_count > 20 and s)
+        assert "RuntimeError: boom" in snap.diagnostics["controller_error"]
+        assert not loop._main.backend.data.ctrl.any()
+        wait_for(lambda: loop.snapshot().tick_count > snap.tick_count)
+    finally:
+        loop.stop()
