@@ -707,14 +707,49 @@ def lqr_initial_controls(dynamics: Dynamics, x0: np.ndarray, X_ref: np.ndarray, 
     return U if code == 0 else None
 
 
+def min_jerk(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """s(τ) = 10τ³ - 15τ⁴ + 6τ⁵ on [0, 1] (clipped outside) and ds/dτ."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau**3 * (10 - 15 * tau + 6 * tau**2), 30 * tau**2 * (1 - tau) ** 2
+
+
+def ramped_reference(x0: np.ndarray, ref: np.ndarray, N: int, dt: float,
+                     ramp_s: float) -> np.ndarray:
+    """X_ref(t) moving from x0 to the goal `ref` along a minimum-jerk profile over ramp_s.
+
+    The paper's X^ref is the goal itself from t = 0 (§III-B3); a quadratic cost on that step
+    gives an exponential approach that settles late unless θ is allowed to lean far. Ramping the
+    position reference (and feeding its speed to ẋ^ref) keeps the same cost and weights while
+    making the plan arrive by ~ramp_s with a lean set by the ramp's acceleration.
+    """
+    t = dt * np.arange(N + 1)
+    s, ds = min_jerk(t / ramp_s)
+    X_ref = np.tile(ref, (N + 1, 1))
+    if not wipm.is_spatial(x0):
+        dist = ref[wipm.PL_X] - x0[wipm.PL_X]
+        X_ref[:, wipm.PL_X] = x0[wipm.PL_X] + dist * s
+        X_ref[:, wipm.PL_X_DOT] = dist * ds / ramp_s
+        return X_ref
+    for i in (wipm.SP_X0, wipm.SP_Y0, wipm.SP_PSI):
+        X_ref[:, i] = x0[i] + (ref[i] - x0[i]) * s
+    dist = math.hypot(ref[wipm.SP_X0] - x0[wipm.SP_X0], ref[wipm.SP_Y0] - x0[wipm.SP_Y0])
+    X_ref[:, wipm.SP_X_DOT] = dist * ds / ramp_s
+    X_ref[:, wipm.SP_PSI_DOT] = (ref[wipm.SP_PSI] - x0[wipm.SP_PSI]) * ds / ramp_s
+    X_ref[:, wipm.SP_X] = x0[wipm.SP_X] + dist * s
+    return X_ref
+
+
 def plan_trajectory(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = 20.0,
                     dt: float = 0.01, weights: PlanWeights | None = None,
-                    options: DdpOptions | None = None) -> DdpResult:
+                    options: DdpOptions | None = None,
+                    ramp_s: float | None = None) -> DdpResult:
     """DDP reference trajectory over the full horizon t_f to a ground goal (§III-B3, §IV).
 
     x0 has 4 entries (planar, goal.x_m is the target x) or 8 (3D: target X0, Y0 and, when
     goal.heading_rad is set, ψ). λ(q) is frozen at `params` as in the paper. Starts from an
     LQR rollout. Raises ControllerError subclasses on non-finite/diverging inputs.
+    `ramp_s`: None tracks the goal itself (the paper); a duration ramps the reference to the
+    goal along a minimum-jerk profile (`ramped_reference`).
     """
     x0 = np.asarray(x0, dtype=float)
     _check_finite("x0", x0)
@@ -722,7 +757,10 @@ def plan_trajectory(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: fl
     weights = weights or PlanWeights.default(spatial)
     ref, weights = goal_reference(x0, goal, weights)
     N = int(round(t_f / dt))
-    X_ref = np.tile(ref, (N + 1, 1))
+    if ramp_s is not None and ramp_s <= 0.0:
+        raise InvalidParameterError("ramp must be positive", ramp_s=ramp_s)
+    X_ref = np.tile(ref, (N + 1, 1)) if ramp_s is None else ramped_reference(x0, ref, N, dt,
+                                                                              ramp_s)
     Q, R, Q_f = (np.diag(np.asarray(w, dtype=float))
                  for w in (weights.state, weights.control, weights.terminal))
     dynamics = Dynamics.wipm(params, spatial, dt)

@@ -29,8 +29,9 @@ import numpy as np
 from controllers import ddp, lqr, mpc, wipm
 from controllers.dynamics import WipData, WipModel, isolated_manipulator
 from controllers.errors import ControllerError
-from controllers.hierarchical import PLAN_DT_S, PLAN_HORIZON_S, HierarchicalController
+from controllers.hierarchical import HierarchicalController
 from controllers.interface import ControlOutput, Goal, RobotState, Targets, TaskParams
+from controllers.planning import PLAN_DT_S, Planner
 from robots import Robot
 
 TICK_DT_S = 0.001  # the LQR is discretized at the low-level rate
@@ -87,6 +88,7 @@ class DecoupledController:
         self.wip = WipModel.from_robot(robot)
         self.data: WipData = self.wip.create_data()
         self.spatial = not self.wip.planar
+        self.planner = Planner.from_robot(robot)  # the hierarchical controller's plan settings
         self.task_params = {name: _params_default(robot, name) for name in DEFAULT_PARAMS}
         if not self.spatial:
             del self.task_params["spin_pd"]
@@ -142,8 +144,7 @@ class DecoupledController:
 
     def _plan(self, t_s: float, goal: Goal) -> None:
         try:
-            self.plan = ddp.plan_trajectory(self.wipm_params(), self.wipm_state(), goal,
-                                            PLAN_HORIZON_S, PLAN_DT_S)
+            self.plan = self.planner.plan(self.wipm_params(), self.wipm_state(), goal)
             self.plan_goal, self.plan_t0 = goal, t_s
         except ControllerError:
             self.counters["plan_failures"] += 1

@@ -115,10 +115,19 @@ class WipModel:
         """(psi, q1) of the base: R_base = Rz(psi) Ry(q1) on flat ground."""
         if self.planar:
             return 0.0, float(q[2])
-        rot = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
-        psi = math.atan2(-rot[0, 1], rot[1, 1])
+        # The five entries of the quaternion's rotation matrix we need, with Eigen's
+        # toRotationMatrix operations in the same order (bit-identical, no Python objects).
+        x, y, z, w = float(q[3]), float(q[4]), float(q[5]), float(q[6])
+        tx, ty, tz = 2.0 * x, 2.0 * y, 2.0 * z
+        txx, tzz = tx * x, tz * z
+        r01 = ty * x - tz * w
+        r11 = 1.0 - (txx + tzz)
+        r02 = tz * x + ty * w
+        r12 = tz * y - tx * w
+        r22 = 1.0 - (txx + ty * y)
+        psi = math.atan2(-r01, r11)
         c, s = math.cos(psi), math.sin(psi)
-        return psi, math.atan2(rot[0, 2] * c + rot[1, 2] * s, rot[2, 2])
+        return psi, math.atan2(r02 * c + r12 * s, r22)
 
     def heading_config(self, q: np.ndarray, q1: float) -> np.ndarray:
         """Pinocchio q with the base on the origin, pitched by q1, heading 0 (module doc)."""
@@ -129,6 +138,13 @@ class WipModel:
             q_h[:3] = 0.0
             q_h[3:7] = [0.0, math.sin(q1 / 2), 0.0, math.cos(q1 / 2)]  # xyzw of Ry(q1)
         return q_h
+
+    def update_transform_jacobian(self, J: np.ndarray, q1: float) -> None:
+        """Refresh in place the only q1-dependent entries of a `transform_jacobian` matrix."""
+        if not self.planar:
+            c, s = math.cos(q1), math.sin(q1)
+            J[0, 0], J[2, 0] = c, s
+            J[3, 1], J[5, 1] = -s, c
 
     def transform_jacobian(self, q1: float) -> np.ndarray:
         """J_tf of eq 2: v_pin = J_tf @ qd_min under rolling without slip.
@@ -216,7 +232,14 @@ class WipData:
     Y0_m: float = 0.0
     q_body: np.ndarray = field(init=False)  # [q1, q2..qn]
     qd_min: np.ndarray = field(init=False)
-    J_tf: np.ndarray = field(init=False, repr=False)
+    J_tf: np.ndarray = field(init=False, repr=False)  # updated in place (eq 2)
+    J_tf_body: np.ndarray = field(init=False, repr=False)
+    M_sym: np.ndarray = field(init=False, repr=False)
+    lower_idx: tuple = field(init=False, repr=False)
+    zeros_nv: np.ndarray = field(init=False, repr=False)
+    iq_body: np.ndarray = field(init=False, repr=False)
+    iv_body: np.ndarray = field(init=False, repr=False)
+    frame_cache: dict = field(init=False, repr=False)
     A: np.ndarray = field(init=False, repr=False)
     h: np.ndarray = field(init=False, repr=False)  # C qd + Q - Γ_fric (eq 3, 6)
     B: np.ndarray = field(init=False, repr=False)
@@ -239,6 +262,15 @@ class WipData:
         self.q_body = np.zeros(m.n_body)
         self.qd_min = np.zeros(m.n_min)
         self.J_tf = m.transform_jacobian(0.0)
+        # Per-tick workspaces and index vectors (fancy indexing with lists costs a conversion).
+        k = m.n_wheel_coords
+        self.J_tf_body = np.ascontiguousarray(self.J_tf[:, k:])  # body columns: q1-independent
+        self.M_sym = np.zeros((m.pin_model.nv, m.pin_model.nv))
+        self.lower_idx = np.tril_indices(m.pin_model.nv, -1)
+        self.zeros_nv = np.zeros(m.pin_model.nv)
+        self.iq_body = np.array(m.iq_body, dtype=np.intp)
+        self.iv_body = np.array(m.iv_body, dtype=np.intp)
+        self.frame_cache = {}
         self.A = np.zeros((m.n_min, m.n_min))
         self.h = np.zeros(m.n_min)
         self.B = m.actuation_matrix()
@@ -252,8 +284,7 @@ class WipData:
     @property
     def v_body_pin(self) -> np.ndarray:
         """Pinocchio v of the heading-frame configuration moving with the body rates only."""
-        k = self.model.n_wheel_coords
-        return self.J_tf[:, k:] @ self.qd_min[k:]
+        return self.J_tf_body @ self.qd_min[self.model.n_wheel_coords :]
 
 
 def fill_minimal_state(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
@@ -261,8 +292,8 @@ def fill_minimal_state(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarra
     data.psi, data.q1 = wip.heading_pitch_from_q(q)
     data.X0_m, data.Y0_m = float(q[0]), (0.0 if wip.planar else float(q[1]))
     data.q_body[0] = data.q1
-    data.q_body[1:] = q[list(wip.iq_body)]
-    data.J_tf = wip.transform_jacobian(data.q1)
+    data.q_body[1:] = q[data.iq_body]
+    wip.update_transform_jacobian(data.J_tf, data.q1)
     k = wip.n_wheel_coords
     if wip.planar:
         data.qd_min[0] = v[0]
@@ -272,8 +303,18 @@ def fill_minimal_state(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarra
         data.qd_min[0] = c * v[0] + s * v[2]  # forward speed: v_local · (cos q1, 0, sin q1)
         data.qd_min[1] = -s * v[3] + c * v[5]  # yaw rate: ω_local · (-sin q1, 0, cos q1)
         data.qd_min[2] = v[4]
-    data.qd_min[k + 1 :] = v[list(wip.iv_body)]
-    data.q_h = wip.heading_config(q, data.q1)
+    data.qd_min[k + 1 :] = v[data.iv_body]
+    _fill_heading_config(wip, data.q_h, q, data.q1)
+
+
+def _fill_heading_config(wip: WipModel, q_h: np.ndarray, q: np.ndarray, q1: float) -> None:
+    """`WipModel.heading_config` written into a preallocated q_h (same values)."""
+    q_h[:] = q
+    if wip.planar:
+        q_h[0], q_h[1], q_h[2] = 0.0, 0.0, q1
+    else:
+        q_h[0] = q_h[1] = q_h[2] = 0.0
+        q_h[3], q_h[4], q_h[5], q_h[6] = 0.0, math.sin(q1 / 2), 0.0, math.cos(q1 / 2)
 
 
 def fill_dynamics(wip: WipModel, data: WipData) -> None:
@@ -283,8 +324,10 @@ def fill_dynamics(wip: WipModel, data: WipData) -> None:
     """
     pm, pd = wip.pin_model, data.pin_dyn
     v_full = data.J_tf @ data.qd_min
-    M = pin.crba(pm, pd, data.q_h)
-    M = np.triu(M) + np.triu(M, 1).T
+    M = data.M_sym
+    M[:] = pin.crba(pm, pd, data.q_h)
+    # the upper triangle mirrored (== np.triu(M) + np.triu(M, 1).T, one indexing op)
+    M[data.lower_idx] = M.T[data.lower_idx]
     nle = pin.nle(pm, pd, data.q_h, v_full)
     Jdv = wip.transform_jacobian_dot_v(data.q1, data.qd_min)
     data.A = data.J_tf.T @ M @ data.J_tf
@@ -300,14 +343,15 @@ def fill_kinematics(wip: WipModel, data: WipData) -> None:
     pm, pd = wip.pin_model, data.pin_kin
     k = wip.n_wheel_coords
     v_b = data.v_body_pin
-    pin.forwardKinematics(pm, pd, data.q_h, v_b, np.zeros(pm.nv))
+    pin.forwardKinematics(pm, pd, data.q_h, v_b, data.zeros_nv)
     pin.computeJointJacobians(pm, pd, data.q_h)
     pin.updateFramePlacements(pm, pd)
-    pin.centerOfMass(pm, pd, data.q_h, v_b, np.zeros(pm.nv), False)
+    pin.centerOfMass(pm, pd, data.q_h, v_b, data.zeros_nv, False)
     scale = (wip.mass_body_kg + wip.mass_wheels_kg) / wip.mass_body_kg
     Jc = pin.jacobianCenterOfMass(pm, pd, data.q_h, False)
-    data.axle_in_world_m = np.mean([pd.oMi[j].translation for j in wip.jid_wheels], axis=0)
-    data.J_com_body = scale * (Jc @ data.J_tf[:, k:])
+    data.frame_cache.clear()  # tasks' per-frame terms belong to this kinematics pass
+    data.axle_in_world_m = _axle_midpoint(pd, wip.jid_wheels)
+    data.J_com_body = scale * (Jc @ data.J_tf_body)
     data.com_body_in_heading_m = scale * (pd.com[0] - data.axle_in_world_m)
     data.com_body_vel_in_heading = scale * pd.vcom[0].copy()
     data.com_body_drift = scale * pd.acom[0].copy()
@@ -320,6 +364,13 @@ def fill_kinematics(wip: WipModel, data: WipData) -> None:
     data.theta_dot = (Z * Xd - X * Zd) / L2
     ax, az = data.com_body_drift[0], data.com_body_drift[2]
     data.theta_drift = (Z * ax - X * az) / L2 - 2 * data.theta_dot * (X * Xd + Z * Zd) / L2
+
+
+def _axle_midpoint(pd: pin.Data, jid_wheels: tuple[int, ...]) -> np.ndarray:
+    """Mean of the wheel joints' origins (== np.mean over them: (a + b) / 2 or a)."""
+    if len(jid_wheels) == 2:
+        return (pd.oMi[jid_wheels[0]].translation + pd.oMi[jid_wheels[1]].translation) / 2.0
+    return np.mean([pd.oMi[j].translation for j in jid_wheels], axis=0)
 
 
 def fill_wipm_lambda(wip: WipModel, data: WipData) -> None:

@@ -21,6 +21,7 @@ from controllers import ddp, mpc, wipm
 from controllers.dynamics import WipData, WipModel
 from controllers.errors import ControllerError
 from controllers.interface import ControlOutput, Goal, RobotState, Targets, TaskParams
+from controllers.planning import PLAN_DT_S, Planner
 from controllers.qp import WeightedTaskQp, task_errors, task_residuals
 from controllers.tasks import (
     ComAngleTask,
@@ -33,8 +34,6 @@ from controllers.tasks import (
 from robots import Robot
 
 MPC_PERIOD_S = 0.01
-PLAN_DT_S = 0.01
-PLAN_HORIZON_S = 20.0
 
 DEFAULT_TASKS = {
     "com_angle": TaskParams(weight=100.0, kp=400.0, kv=40.0),
@@ -70,8 +69,8 @@ class HierarchicalController:
         self.spatial = not self.wip.planar
         self.tasks = self._make_tasks()
         self.task_params = {name: _task_defaults(robot, name) for name in self.tasks}
-        self.mpc_params = mpc.MpcParams.default(self.spatial)
-        self.plan_weights = _plan_weights(robot, self.spatial)
+        self.mpc_params = _mpc_params(robot, self.spatial)
+        self.planner = Planner.from_robot(robot)
         self.mpc = mpc.Mpc(self.spatial, self.mpc_params)
         self.qp = WeightedTaskQp(self.wip, *self._joint_limits())
         self.plan: ddp.DdpResult | None = None
@@ -223,9 +222,7 @@ class HierarchicalController:
     def _plan(self, t_s: float, goal: Goal) -> None:
         x0 = self.wipm_state()
         try:
-            self.plan = ddp.plan_trajectory(
-                self.wipm_params(), x0, goal, PLAN_HORIZON_S, PLAN_DT_S, weights=self.plan_weights
-            )
+            self.plan = self.planner.plan(self.wipm_params(), x0, goal)
             self.plan_goal, self.plan_t0 = goal, t_s
         except ControllerError:
             self.counters["plan_failures"] += 1
@@ -316,16 +313,19 @@ class HierarchicalController:
 _HOLD = type("Hold", (), {"v_mps": 0.0, "omega_radps": 0.0})()
 
 
-def _plan_weights(robot: Robot, spatial: bool) -> ddp.PlanWeights:
-    """robot.toml [controller.plan] `state_weights` (8-state order [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0])
-    over the DDP defaults; planar robots use its [θ, θ̇, X0, ẋ] entries."""
-    default = ddp.PlanWeights.default(spatial)
-    cfg = robot.config.get("controller", {}).get("plan", {})
-    if "state_weights" not in cfg:
-        return default
-    w8 = [float(v) for v in cfg["state_weights"]]
-    state = tuple(w8) if spatial else tuple(w8[i] for i in ddp.PLANAR_FROM_SPATIAL)
-    return ddp.PlanWeights(state, default.control, default.terminal)
+def _mpc_params(robot: Robot, spatial: bool) -> mpc.MpcParams:
+    """robot.toml [controller.mpc] state_weights / terminal_weights (8-state order
+    [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0]; planar robots use θ, θ̇, X0, ẋ) over the authors' MPC weights."""
+    params = mpc.MpcParams.default(spatial)
+    cfg = robot.config.get("controller", {}).get("mpc", {})
+    for key, attr in (("state_weights", "Q"), ("terminal_weights", "Qf")):
+        if key in cfg:
+            w8 = [float(v) for v in cfg[key]]
+            setattr(params, attr, np.array(w8 if spatial else
+                                           [w8[i] for i in ddp.PLANAR_FROM_SPATIAL]))
+    if "horizon_steps" in cfg:
+        params.horizon_steps = int(cfg["horizon_steps"])
+    return params
 
 
 def _task_defaults(robot: Robot, name: str) -> TaskParams:

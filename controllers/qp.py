@@ -60,15 +60,25 @@ class WeightedTaskQp:
         self.solver: piqp.DenseSolver | None = None
         self.prev_qdd = np.zeros(wip.n_body)
         limits = wip.torque_limits_nm
-        self.tau_body_lim = limits[list(wip.act_body)]
-        self.tau_wheel_lim = limits[list(wip.act_wheels)]
+        self.act_body = np.array(wip.act_body, dtype=np.intp)
+        self.act_wheels = np.array(wip.act_wheels, dtype=np.intp)
+        self.tau_body_lim = limits[self.act_body]
+        self.tau_wheel_lim = limits[self.act_wheels]
+        # Per-tick constants, computed once (the tick path avoids numpy calls on scalars).
+        self._wheel_lim_min = float(self.tau_wheel_lim.min())
+        self._r_over_l = 0.0 if wip.planar else wip.wheel_radius_m / wip.track_width_m
+        self._tau0_cap = 0.0 if wip.planar else 0.5 * self._wheel_lim_min / self._r_over_l
+        self._gamma_lim = np.concatenate([[0.0], self.tau_body_lim])  # [|τ1|max, body limits]
+        self._active_lim = limits * (1 - ACTIVE_TOL)
+        self._status_names: dict = {}
+        self._H0 = TIKHONOV * np.eye(wip.n_body)
 
     # --- build ---------------------------------------------------------------------------
     def build(self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float) -> QpProblem:
         wip = self.wip
         tau0 = self.clamp_tau0(tau0)
         calA, p = isolated_manipulator(wip, data.A, data.h, tau0)
-        H = TIKHONOV * np.eye(wip.n_body)
+        H = self._H0.copy()
         c = np.zeros(wip.n_body)
         rows = []
         for task, params in tasks:
@@ -79,9 +89,10 @@ class WeightedTaskQp:
             H += w2 * P.T @ P
             c -= w2 * P.T @ b
             rows.append((task.name, params.weight, P, b, terms))
-        tau1_lim = self.tau1_limit(tau0)
-        g_hi = np.concatenate([[tau1_lim], self.tau_body_lim]) - p
-        g_lo = -np.concatenate([[tau1_lim], self.tau_body_lim]) - p
+        lim = self._gamma_lim
+        lim[0] = self.tau1_limit(tau0)
+        g_hi = lim - p
+        g_lo = -lim - p
         x_lo, x_hi = self.acceleration_bounds(data)
         return QpProblem(H, c, calA, g_lo, g_hi, x_lo, x_hi, p, tau0, rows)
 
@@ -89,36 +100,38 @@ class WeightedTaskQp:
         """|τ0| must leave room for τ1 within the wheel limits (eq 5)."""
         if self.wip.planar:
             return 0.0
-        k = self.wip.wheel_radius_m / self.wip.track_width_m
-        cap = 0.5 * float(self.tau_wheel_lim.min()) / k
-        return float(np.clip(tau0, -cap, cap))
+        cap = self._tau0_cap
+        return float(min(max(tau0, -cap), cap))  # == np.clip, NaN passes through alike
 
     def tau1_limit(self, tau0: float) -> float:
         """Largest |τ1| with both wheel torques -τ1/2 ∓ (R/L)τ0 within their limits (eq 5)."""
-        lim = float(self.tau_wheel_lim.min())
+        lim = self._wheel_lim_min
         if self.wip.planar:
             return lim
-        k = self.wip.wheel_radius_m / self.wip.track_width_m
-        return 2.0 * (lim - abs(k * tau0))
+        return 2.0 * (lim - abs(self._r_over_l * tau0))
 
     def acceleration_bounds(self, data: WipData) -> tuple[np.ndarray, np.ndarray]:
         """q̈ that stops each limited joint before its range ends within LIMIT_LOOKAHEAD_S."""
         n, k = self.wip.n_body, self.wip.n_wheel_coords
-        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
         q, qd = data.q_body[1:], data.qd_min[k + 1 :]
         T = LIMIT_LOOKAHEAD_S
-        lo[1:] = 2.0 * (self.joint_lo - q - qd * T) / T**2
-        hi[1:] = 2.0 * (self.joint_hi - q - qd * T) / T**2
-        # Already past a limit (or nearly): allow at least braking, never an empty box.
-        lo[1:], hi[1:] = np.minimum(lo[1:], np.maximum(hi[1:], 0.0)), np.maximum(hi[1:], lo[1:])
+        qd_T = qd * T
+        lo_b = 2.0 * (self.joint_lo - q - qd_T) / T**2
+        hi_b = 2.0 * (self.joint_hi - q - qd_T) / T**2
         big = 1e4
-        return np.clip(lo, -big, big), np.clip(hi, -big, big)
+        lo, hi = np.empty(n), np.empty(n)
+        lo[0], hi[0] = -big, big  # q1 is not limited (np.clip of ∓inf)
+        # Already past a limit (or nearly): allow at least braking, never an empty box.
+        # np.clip(x, -big, big) as its two ufuncs (np.clip's wrapper costs more than both)
+        np.minimum(np.maximum(np.minimum(lo_b, np.maximum(hi_b, 0.0)), -big), big, out=lo[1:])
+        np.minimum(np.maximum(np.maximum(hi_b, lo_b), -big), big, out=hi[1:])
+        return lo, hi
 
     # --- solve ---------------------------------------------------------------------------
     def solve(self, problem: QpProblem) -> QpSolution:
         t0 = time.perf_counter()
         status, iterations, qdd = self._piqp(problem)
-        fallback = status != "solved" or not np.all(np.isfinite(qdd))
+        fallback = status != "solved" or not _all_finite(qdd)
         if fallback:
             qdd = 0.5 * self.prev_qdd  # the previous solution, damped
         gamma = problem.G @ qdd + problem.p
@@ -145,31 +158,44 @@ class WeightedTaskQp:
             self.solver = None
             return f"error: {exc}", 0, self.prev_qdd
         result = self.solver.result
-        name = str(status).split(".")[-1].lower().replace("piqp_", "")
+        name = self._status_names.get(status)
+        if name is None:
+            name = str(status).split(".")[-1].lower().replace("piqp_", "")
+            self._status_names[status] = name
         return name, int(result.info.iter), np.array(result.x)
 
     def actuator_torques(self, gamma: np.ndarray, tau0: float) -> np.ndarray:
         """Γ and τ0 → actuator torques: body joints from Γ[1:], wheels from eq 5, clamped."""
         wip = self.wip
         tau = np.zeros(wip.n_act)
-        tau[list(wip.act_body)] = gamma[1:]
-        tau[list(wip.act_wheels)] = wip.wheels_from_tau01(tau0, gamma[0])
+        tau[self.act_body] = gamma[1:]
+        tau[self.act_wheels] = wip.wheels_from_tau01(tau0, float(gamma[0]))
         return np.clip(tau, -wip.torque_limits_nm, wip.torque_limits_nm)
 
     def active_limits(self, tau: np.ndarray, names: list[str]) -> list[str]:
-        lim = self.wip.torque_limits_nm
-        return [
-            n for n, t, m in zip(names, tau, lim, strict=True) if abs(t) >= m * (1 - ACTIVE_TOL)
-        ]
+        if len(names) != len(tau):
+            raise ValueError(f"{len(names)} actuator names for {len(tau)} torques")
+        hits = np.flatnonzero(np.abs(tau) >= self._active_lim)
+        return [names[i] for i in hits]
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """np.all(np.isfinite(x)), with a one-call fast path (a finite sum has finite terms)."""
+    return math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())
+
+
+def _norm(x: np.ndarray) -> float:
+    """np.linalg.norm of a vector (it computes sqrt(x·x) too), without its overhead."""
+    return math.sqrt(float(x.dot(x)))
 
 
 def task_residuals(problem: QpProblem, qdd: np.ndarray) -> dict[str, float]:
     """‖J q̈ - b‖ per task: how far each task is from its reference acceleration."""
-    return {name: float(np.linalg.norm(P @ qdd - b)) for name, _, P, b, _ in problem.task_rows}
+    return {name: _norm(P @ qdd - b) for name, _, P, b, _ in problem.task_rows}
 
 
 def task_errors(problem: QpProblem) -> dict[str, float]:
-    return {name: float(np.linalg.norm(terms.error)) for name, _, _, _, terms in problem.task_rows}
+    return {name: _norm(terms.error) for name, _, _, _, terms in problem.task_rows}
 
 
 def finite_or(value: float, default: float = 0.0) -> float:

@@ -39,7 +39,10 @@ class Task:
 
     def feedforward(self) -> np.ndarray:
         """ẍ^d, the desired task acceleration (zero unless a planner provides one)."""
-        return np.zeros(self.dim)
+        zero = getattr(self, "_zero_feedforward", None)
+        if zero is None or zero.shape[0] != self.dim:
+            zero = self._zero_feedforward = np.zeros(self.dim)  # read-only use: allocated once
+        return zero
 
     def rows(self, wip: WipModel, data: WipData, params: TaskParams):
         t = self.terms(wip, data)
@@ -69,6 +72,13 @@ class ComAngleTask(Task):
             np.array([data.theta_dot - self.theta_dot_ref]),
         )
 
+    def rows(self, wip, data, params):
+        """Task.rows in scalar arithmetic (the same IEEE operations on 1-vectors)."""
+        t = self.terms(wip, data)
+        error, velocity = data.theta - self.theta_ref, data.theta_dot - self.theta_dot_ref
+        a_ref = self.theta_ddot_ref - params.kp * error - params.kv * velocity
+        return t.J, np.array([a_ref - data.theta_drift]), t
+
 
 class _FrameTask(Task):
     """Shared kinematics of a MuJoCo site seen by Pinocchio as a frame (heading frame)."""
@@ -82,12 +92,18 @@ class _FrameTask(Task):
         self.frame_id = wip.pin_model.getFrameId(site)
 
     def _frame(self, wip: WipModel, data: WipData):
+        """(oMf, J6, vel, acc) of the frame; computed once per kinematics pass and shared by
+        the tasks on the same site (`data.frame_cache` is cleared by fill_kinematics)."""
+        cached = data.frame_cache.get(self.frame_id)
+        if cached is not None:
+            return cached
         pm, pd = wip.pin_model, data.pin_kin
-        k = wip.n_wheel_coords
-        J6 = pin.getFrameJacobian(pm, pd, self.frame_id, WORLD_ALIGNED) @ data.J_tf[:, k:]
+        J6 = pin.getFrameJacobian(pm, pd, self.frame_id, WORLD_ALIGNED) @ data.J_tf_body
         acc = pin.getFrameClassicalAcceleration(pm, pd, self.frame_id, WORLD_ALIGNED)
         vel = pin.getFrameVelocity(pm, pd, self.frame_id, WORLD_ALIGNED)
-        return pd.oMf[self.frame_id], J6, vel, acc
+        cached = (pd.oMf[self.frame_id], J6, vel, acc)
+        data.frame_cache[self.frame_id] = cached
+        return cached
 
     def pose_in_heading(self, wip: WipModel, data: WipData) -> tuple[np.ndarray, np.ndarray]:
         oMf = data.pin_kin.oMf[self.frame_id]

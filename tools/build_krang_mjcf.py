@@ -212,11 +212,17 @@ def add_wheel(base: ET.Element, joint: UrdfJoint, place: LinkPlacement) -> None:
     ET.SubElement(body, "inertial", pos="0 0 0", mass=fmt([WHEEL_MASS_KG]),
                   diaginertia=fmt([i_diam, i_axis, i_diam]))
     add_joint(body, joint, np.array([0.0, 1.0, 0.0]))
-    robot_geom(body, f"{joint.child}_tyre", type="cylinder",
-               size=fmt([WHEEL_RADIUS_M, WHEEL_HALF_WIDTH_M]), quat=fmt(mat_to_quat(
-                   np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]))),
+    # Contact: a sphere of the wheel radius touches the floor in ONE point under the axle. A
+    # cylinder touches at both rim edges, and turning then scrubs those points sideways: a yaw
+    # friction torque the rolling model (eq 2) has not got, which left Krang's heading short of
+    # its target. The cylinder stays as the visual.
+    robot_geom(body, f"{joint.child}_tyre", type="sphere", size=fmt([WHEEL_RADIUS_M]),
                friction="1.5 0.02 0.001", condim="3", priority="1", solref=TYRE_SOLREF,
-               material="tyre")
+               rgba="0 0 0 0")
+    ET.SubElement(body, "geom", name=f"{joint.child}_rim", type="cylinder", contype="0",
+                  conaffinity="0", size=fmt([WHEEL_RADIUS_M, WHEEL_HALF_WIDTH_M]),
+                  quat=fmt(mat_to_quat(np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]))),
+                  material="tyre")
 
 
 def add_link_body(parent: ET.Element, robot: UrdfRobot, joint: UrdfJoint,

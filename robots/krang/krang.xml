@@ -28,12 +28,14 @@
       <body name="LWheel" pos="0 0.3575 0">
         <inertial pos="0 0 0" mass="4.66" diaginertia="0.0728125 0.145625 0.0728125" />
         <joint name="JLWheel" type="hinge" axis="0 1 0" damping="0.5" armature="0" />
-        <geom name="LWheel_tyre" contype="2" conaffinity="1" type="cylinder" size="0.25 0.04" quat="0.707106781 0.707106781 0 0" friction="1.5 0.02 0.001" condim="3" priority="1" solref="0.005 1" material="tyre" />
+        <geom name="LWheel_tyre" contype="2" conaffinity="1" type="sphere" size="0.25" friction="1.5 0.02 0.001" condim="3" priority="1" solref="0.005 1" rgba="0 0 0 0" />
+        <geom name="LWheel_rim" type="cylinder" contype="0" conaffinity="0" size="0.25 0.04" quat="0.707106781 0.707106781 0 0" material="tyre" />
       </body>
       <body name="RWheel" pos="0 -0.3575 0">
         <inertial pos="0 0 0" mass="4.66" diaginertia="0.0728125 0.145625 0.0728125" />
         <joint name="JRWheel" type="hinge" axis="0 1 0" damping="0.5" armature="0" />
-        <geom name="RWheel_tyre" contype="2" conaffinity="1" type="cylinder" size="0.25 0.04" quat="0.707106781 0.707106781 0 0" friction="1.5 0.02 0.001" condim="3" priority="1" solref="0.005 1" material="tyre" />
+        <geom name="RWheel_tyre" contype="2" conaffinity="1" type="sphere" size="0.25" friction="1.5 0.02 0.001" condim="3" priority="1" solref="0.005 1" rgba="0 0 0 0" />
+        <geom name="RWheel_rim" type="cylinder" contype="0" conaffinity="0" size="0.25 0.04" quat="0.707106781 0.707106781 0 0" material="tyre" />
       </body>
       <body name="Spine" pos="0.091 -0.0225 0.499" quat="-0.5 -0.5 0.5 0.5">
         <joint name="JWaist" type="hinge" axis="-1 0 0" damping="0.5" armature="0" range="0 2.7" />

@@ -256,7 +256,7 @@ def test_balanced_stop_with_the_hierarchical_controller():
         w.wait(lambda s: s["mode"] == "idle", timeout_s=30.0)
         op = h.start_operator(f"tcp/127.0.0.1:{port}", robot_id, hz=50.0, v=0.3)
         h.wait_line(op, "armed")
-        moving = w.wait(lambda s: s["mode"] == "armed" and s["v"] > 0.1, timeout_s=15.0)
+        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1, timeout_s=30.0)
         kill(op)
         w.wait(lambda s: s["mode"] in ("stopping", "stopped"))
         stopped = w.wait(lambda s: s["mode"] in ("stopped", "fallen"), timeout_s=15.0)

@@ -110,6 +110,6 @@ def test_drives_toward_a_goal(wip7):
     ctrl, theta_max, out = _run(wip7, Targets(goal=Goal(2.0)), 5.0)
     assert ctrl.plan is not None
     assert ctrl.data.X0_m > 1.0
-    assert theta_max < 0.2
+    assert theta_max < 0.3  # the plan's own lean for a 2 m ramp of 2.5 s is ~0.23 rad
     # it tracks the same kind of DDP plan the hierarchical controller uses
     assert abs(ctrl.data.X0_m - out.diagnostics["x_ref"]) < 0.05

@@ -1,0 +1,70 @@
+"""Trajectory generation settings of one robot (III-B-3): DDP weights and the reference ramp.
+
+Both controllers plan through the same `Planner`, so the hierarchical controller and the
+decoupled baseline track the same DDP reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers import ddp, wipm
+from controllers.interface import Goal
+
+PLAN_DT_S = 0.01
+PLAN_HORIZON_S = 20.0
+# 8-state order [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0]. With a ramped reference the position can be
+# weighted much more than with the paper's step reference (the lean is bounded by the ramp's
+# acceleration, not by the θ weight): settles the 5 m task in ~6 s with |θ| ~0.1 rad.
+RAMPED_STATE_8 = (0.0, 50.0, 500.0, 30.0, 0.1, 0.1, 100.0, 100.0)
+
+
+@dataclass(frozen=True)
+class Planner:
+    """DDP weights and the ramp: ramp_s = max(min, distance / v_mean, |Δψ| / ω_mean)."""
+
+    weights_8: tuple[float, ...] = RAMPED_STATE_8
+    ramp: bool = True
+    ramp_mean_speed_mps: float = 0.8
+    ramp_mean_turn_radps: float = 0.25
+    ramp_min_s: float = 2.0
+
+    @classmethod
+    def from_robot(cls, robot) -> Planner:
+        """robot.toml [controller.plan]: state_weights, ramp, ramp_mean_speed_mps, ..."""
+        cfg = robot.config.get("controller", {}).get("plan", {})
+        base = cls()
+        return cls(
+            weights_8=tuple(float(v) for v in cfg.get("state_weights", base.weights_8)),
+            ramp=bool(cfg.get("ramp", base.ramp)),
+            ramp_mean_speed_mps=float(cfg.get("ramp_mean_speed_mps", base.ramp_mean_speed_mps)),
+            ramp_mean_turn_radps=float(cfg.get("ramp_mean_turn_radps",
+                                               base.ramp_mean_turn_radps)),
+            ramp_min_s=float(cfg.get("ramp_min_s", base.ramp_min_s)),
+        )
+
+    def weights(self, spatial: bool) -> ddp.PlanWeights:
+        default = ddp.PlanWeights.default(spatial)
+        w8 = self.weights_8
+        state = tuple(w8) if spatial else tuple(w8[i] for i in ddp.PLANAR_FROM_SPATIAL)
+        return ddp.PlanWeights(state, default.control, default.terminal)
+
+    def ramp_s(self, x0: np.ndarray, goal: Goal) -> float | None:
+        if not self.ramp:
+            return None
+        if wipm.is_spatial(x0):
+            dist = math.hypot(goal.x_m - x0[wipm.SP_X0], goal.y_m - x0[wipm.SP_Y0])
+            turn = 0.0 if goal.heading_rad is None else abs(goal.heading_rad - x0[wipm.SP_PSI])
+        else:
+            dist, turn = abs(goal.x_m - x0[wipm.PL_X]), 0.0
+        return max(self.ramp_min_s, dist / self.ramp_mean_speed_mps,
+                   turn / self.ramp_mean_turn_radps)
+
+    def plan(self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal) -> ddp.DdpResult:
+        """The DDP reference trajectory from x0 to the goal (raises ControllerError)."""
+        return ddp.plan_trajectory(params, x0, goal, PLAN_HORIZON_S, PLAN_DT_S,
+                                   weights=self.weights(wipm.is_spatial(x0)),
+                                   ramp_s=self.ramp_s(x0, goal))
