@@ -19,7 +19,7 @@ def write_plots(folder: Path, monitor, robot, ctrl) -> list[Path]:
         return []
     return [
         fig3a(folder / "fig3a_wipm_tracking.png", s, robot),
-        fig3b(folder / "fig3b_strobe.png", s, robot),
+        fig3b(folder / "fig3b_strobe.png", s, robot, monitor.body_edges),
     ]
 
 
@@ -55,16 +55,20 @@ def fig3a(path: Path, s: dict, robot) -> Path:
     return path
 
 
-def fig3b(path: Path, s: dict, robot) -> Path:
-    """Side view (world x-z) of the body origins at 6 instants, 5 recent poses shaded."""
+def fig3b(path: Path, s: dict, robot, edges: list[tuple[int, int]]) -> Path:
+    """Side view (world x-z) of the kinematic tree at 6 instants spread over the motion (until
+    the robot has stopped), each with its 5 most recent poses shaded (paper Fig. 3b)."""
     t = np.array(s["t"])
+    speed = np.abs(np.array(s["x_dot"]))
+    moving = np.nonzero(speed > 0.05)[0]
+    last = min(len(t) - 1, (moving[-1] + 50) if len(moving) else len(t) - 1)
     fig, ax = plt.subplots(figsize=(14, 4))
-    instants = np.linspace(0, len(t) - 1, 6).astype(int)
-    for i in instants:
+    for i in np.linspace(0, last, 6).astype(int):
         for back, alpha in zip(range(0, 25, 5), (1.0, 0.45, 0.3, 0.2, 0.1), strict=True):
-            k = max(i - back, 0)
-            pts = s["xpos"][k]
-            ax.plot(pts[:, 0], pts[:, 2], "-", color="0.2", alpha=alpha, lw=1.5)
+            pts = s["xpos"][max(i - back, 0)]
+            for child, parent in edges:
+                ax.plot(pts[[parent, child], 0], pts[[parent, child], 2], "-", color="0.2",
+                        alpha=alpha, lw=1.5)
         com = s["com"][i]
         ax.plot(com[0], com[2], "o", color="C0", ms=8)
         if s["tray"][i] is not None:

@@ -188,6 +188,10 @@ class RunMonitor:
         self.base = _id(m, mujoco.mjtObj.mjOBJ_BODY, robot.frames["base_body"])
         self.floor = _id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         self.robot_bodies = _robot_body_ids(robot)
+        order = sorted(self.robot_bodies)
+        # Tree edges (child, parent) as indices into the sampled body positions (Fig. 3b).
+        self.body_edges = [(order.index(b), order.index(int(m.body_parentid[b])))
+                           for b in order if int(m.body_parentid[b]) in self.robot_bodies]
         self.wheel_bodies = {
             _id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]
         }
