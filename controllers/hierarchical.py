@@ -19,7 +19,7 @@ import numpy as np
 
 from controllers import ddp, mpc, wipm
 from controllers.dynamics import WipData, WipModel
-from controllers.errors import ControllerError
+from controllers.errors import ControllerError, NonFiniteError
 from controllers.interface import ControlOutput, Goal, RobotState, Targets, TaskParams
 from controllers.planning import PLAN_DT_S, Planner
 from controllers.qp import WeightedTaskQp, task_errors, task_residuals
@@ -81,6 +81,7 @@ class HierarchicalController:
         self.psi_unwrapped = 0.0
         self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
         self.last_mpc: mpc.MpcResult | None = None
+        self.last_tau = np.zeros(self.wip.n_act)  # held when a tick fails
 
     # --- setup ---------------------------------------------------------------------------
     def _make_tasks(self) -> dict:
@@ -124,12 +125,19 @@ class HierarchicalController:
             self._plan(state.t_s, targets.goal)
 
     def step(self, state: RobotState, targets: Targets) -> ControlOutput:
+        """One tick. Never raises: a non-finite measurement or any failure holds the previous
+        tick's torques (a WIP cannot just cut torque) and is counted in the diagnostics."""
         try:
-            return self._step(state, targets)
+            if not (np.isfinite(state.q).all() and np.isfinite(state.v).all()):
+                raise NonFiniteError("non-finite measurement", t_s=state.t_s)
+            out = self._step(state, targets)
+            if not np.isfinite(out.tau).all():
+                raise NonFiniteError("non-finite torques", tau=out.tau.tolist())
         except (ControllerError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             self.counters["qp_failures"] += 1
-            tau = np.zeros(self.wip.n_act)
-            return ControlOutput(tau, {"error": str(exc), **self.counters})
+            return ControlOutput(self.last_tau.copy(), {"error": str(exc), **self.counters})
+        self.last_tau = out.tau
+        return out
 
     # --- internals -----------------------------------------------------------------------
     def _step(self, state: RobotState, targets: Targets) -> ControlOutput:
