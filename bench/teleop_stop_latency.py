@@ -1,7 +1,7 @@
 """Teleop stop latency: operator fault → bridge `stopping`, p50/p99 over N trials.
 
     .venv/bin/python -m bench.teleop_stop_latency [--trials 20] [--fault kill|freeze]
-        [--robot wip7] [--controller module:Class] [--hz 50]
+        [--robot wip7] [--controller module:Class] [--hz 50] [--drive-s 0.25] [--soak-s 0]
 
 One bridge process (the MuJoCo twin) on a free loopback port. Each trial starts an operator
 process that arms and drives at --hz, then injects the fault: `kill` = SIGKILL (its TCP link
@@ -9,6 +9,15 @@ closes: the bridge sees the liveliness token go), `freeze` = SIGSTOP (the link s
 the bridge's 200 ms watchdog can notice). Times are CLOCK_MONOTONIC, shared by all processes
 on the host: `fault→stop` = bridge's stop time − fault time; `cmd→stop` = bridge's stop time
 − its receive time of the operator's last accepted command (both on the bridge's clock).
+
+It also reports the bridge's 1 kHz loop over the whole run (from its last status): deadline
+misses (ticks that ended after their slot), overruns (ticks whose compute exceeded 1 ms),
+resyncs, and where a tick's time goes (`tick_profile_us`: read, safety, control, step, tick
+p50/p99/max over the last 1000 ticks; publish_state/publish_status of the publisher thread),
+plus the final mode of every trial (a balancing controller must never reach `fallen`).
+Trials spawn operator processes, which load the CPU; `--soak-s S` first measures the loop alone
+with one operator driving for S seconds (`soak`: the deltas over that window) — the figure
+for deadline misses.
 """
 
 from __future__ import annotations
@@ -100,14 +109,41 @@ def run(args: argparse.Namespace) -> dict:
         session = _client(endpoint)
         status = _Status(session, proto.Keys(robot_id))
         status.wait(lambda s: True)
+        soak = _soak(args, endpoint, robot_id, status) if args.soak_s > 0 else None
         for _ in range(args.trials):
             _trial(args, endpoint, robot_id, status, figures)
-        misses = status.latest["deadline_misses"], status.latest["ticks"]
+        misses = dict(status.latest)
         session.close()
     finally:
         bridge.send_signal(signal.SIGTERM)
         bridge.wait(10)
-    return _summary(args, figures, misses)
+    return {**_summary(args, figures, misses), "soak": soak}
+
+
+def _soak(args, endpoint, robot_id, status: _Status) -> dict:
+    """One operator driving for soak_s: the loop's deadline figures over that window only."""
+    op = subprocess.Popen([sys.executable, "-m", "bench.teleop_stop_latency", "--operator",
+                           endpoint, "--robot-id", robot_id, "--hz", str(args.hz)], cwd=REPO,
+                          stdout=subprocess.PIPE, text=True)
+    try:
+        _wait_line(op, "armed")
+        status.wait(lambda s: s["mode"] == "armed")
+        time.sleep(1.0)  # past the first ticks (JIT, caches)
+        before = dict(status.latest)
+        time.sleep(args.soak_s)
+        after = dict(status.latest)
+    finally:
+        op.kill()
+        op.wait()
+    status.wait(lambda s: s["mode"] != "armed")
+    delta = {k: after[k] - before[k] for k in ("ticks", "deadline_misses", "overruns", "resyncs",
+                                                "accepted", "rejected_total")}
+    wall_s = after["t"] - before["t"]
+    return {"seconds": wall_s, **delta, "tick_rate_hz": delta["ticks"] / wall_s,
+            "mode": after["mode"], "v": after["v"],
+            "miss_fraction": delta["deadline_misses"] / max(delta["ticks"], 1),
+            "overrun_fraction": delta["overruns"] / max(delta["ticks"], 1),
+            "tick_profile_us": after["tick_profile_us"]}
 
 
 def _trial(args, endpoint, robot_id, status: _Status, figures: dict) -> None:
@@ -117,7 +153,7 @@ def _trial(args, endpoint, robot_id, status: _Status, figures: dict) -> None:
     try:
         _wait_line(op, "armed")
         status.wait(lambda s: s["mode"] == "armed")
-        time.sleep(0.25)
+        time.sleep(args.drive_s)
         t_fault = time.monotonic()
         op.send_signal(signal.SIGKILL if args.fault == "kill" else signal.SIGSTOP)
         s = status.wait(lambda s: s["mode"] in ("stopping", "stopped", "fallen")
@@ -125,6 +161,9 @@ def _trial(args, endpoint, robot_id, status: _Status, figures: dict) -> None:
         figures["fault_to_stop_ms"].append((s["stop_since"] - t_fault) * 1e3)
         figures["cmd_to_stop_ms"].append((s["stop_since"] - s["last_cmd_rx"]) * 1e3)
         figures["reasons"].append(s["stop_reason"])
+        if args.controller:  # a balancing controller: wait for the stop to finish, not fall
+            end = status.wait(lambda s: s["mode"] in ("stopped", "fallen"))
+            figures.setdefault("final_modes", []).append(end["mode"])
     finally:
         op.kill()
         op.wait()
@@ -134,9 +173,16 @@ def _summary(args, figures: dict, misses) -> dict:
     out = {"trials": args.trials, "fault": args.fault, "robot": args.robot,
            "controller": args.controller or STAND_IN, "operator_hz": args.hz,
            "reasons": {r: figures["reasons"].count(r) for r in set(figures["reasons"])},
-           "deadline_misses": misses[0], "ticks": misses[1]}
+           "final_modes": {m: figures.get("final_modes", []).count(m)
+                           for m in set(figures.get("final_modes", []))},
+           "rejected": misses.get("rejected"),
+           **{k: misses.get(k) for k in ("ticks", "deadline_misses", "overruns", "resyncs",
+                                         "overrun_streak_max", "max_late_us", "tick_us_max",
+                                         "controller_errors", "tick_profile_us")}}
     for name in ("fault_to_stop_ms", "cmd_to_stop_ms"):
         values = np.array(figures[name])
+        if values.size == 0:
+            continue
         out[name] = {"p50": float(np.percentile(values, 50)),
                      "p99": float(np.percentile(values, 99)), "max": float(values.max())}
     return out
@@ -149,6 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot", default="wip7")
     parser.add_argument("--controller", default=None, help="module:Class (default: stand-in)")
     parser.add_argument("--hz", type=float, default=50.0, help="operator command rate")
+    parser.add_argument("--drive-s", type=float, default=0.25, help="driving before the fault")
+    parser.add_argument("--soak-s", type=float, default=0.0,
+                        help="first drive this long and report the loop's deadline figures")
     parser.add_argument("--operator", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--robot-id", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)

@@ -1,12 +1,19 @@
 """`wheelie serve`: the sim loop, the HTTP API (FastAPI on uvicorn) and the browser UI (viser).
 
     wheelie serve [--robot krang] [--scenario cup-tray] [--host 127.0.0.1] [--ui-port 8080]
-                  [--api-port 8000] [--token T] [--remote ROBOT_ID]
+                  [--api-port 8000] [--token T]
+                  [--remote ROBOT_ID [--zenoh-config FILE] [--zenoh-connect EP] [--operator NAME]]
 
 Binding is loopback by default. A non-loopback --host needs --token (or WHEELIE_TOKEN): every
 mutating API call then needs `Authorization: Bearer <token>`. viser itself has no
 authentication, so the UI is open to whoever reaches its port (a warning says so); viser's
 share-URL feature is never enabled. Every session is recorded under runs/ (MCAP).
+
+With --remote the app drives a robot bridge (`wheelie bridge`, docs/protocol.md) instead of its
+local sim: server.remote.RemoteLoop takes SimLoop's place behind the same UI and API (commands
+go over Zenoh, the browser shows the bridge's telemetry), and server.api_teleop adds the
+operator's lease and e-stop endpoints under /api/teleop. Scenarios are the bridge's business:
+the app loads the robot with its default scene, as the bridge does.
 """
 
 from __future__ import annotations
@@ -35,6 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--remote", metavar="ROBOT_ID", default=None,
                         help="drive a robot bridge over Zenoh instead of the local sim")
     parser.add_argument("--zenoh-config", default=None, help="Zenoh config file (with --remote)")
+    parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                        help="Zenoh endpoint of the bridge or router (with --remote; default "
+                             "the profile's, or tcp/127.0.0.1:7447)")
+    parser.add_argument("--operator", default="app",
+                        help="operator name on the bridge's lease (with --remote)")
     parser.add_argument("--runs-dir", default="runs", help="where recordings and runs go")
     parser.add_argument("--no-record", action="store_true", help="do not record the session")
     parser.add_argument("--no-ui", action="store_true", help="serve the API only")
@@ -76,7 +88,7 @@ def _build(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.robot not in list_robots():
         raise _UsageError(f"unknown robot {args.robot!r}; known: {', '.join(list_robots())}")
-    scenario = _pick_scenario(args.scenario, list_scenarios(args.robot))
+    scenario = None if args.remote else _pick_scenario(args.scenario, list_scenarios(args.robot))
     try:
         if scenario is not None:
             scenario = load_scenario(args.robot, scenario)
@@ -92,6 +104,10 @@ def _build(args: argparse.Namespace) -> dict[str, Any]:
     loop = _make_loop(args, robot, scenario, recorder)
     jobs = JobManager(args.runs_dir)
     app = create_app(loop, args.token, jobs, runs_dir=args.runs_dir)
+    if args.remote:
+        from server.api_teleop import create_teleop_router
+
+        app.include_router(create_teleop_router(loop, args.token))
     return {"loop": loop, "app": app, "jobs": jobs, "recorder": recorder}
 
 
@@ -111,7 +127,13 @@ def _make_loop(args: argparse.Namespace, robot: Any, scenario: Any, recorder: An
             from server.remote import RemoteLoop
         except ImportError as exc:
             raise _UsageError(f"--remote needs server.remote.RemoteLoop: {exc}") from exc
-        return RemoteLoop(robot, args.remote, args.zenoh_config)
+        from server import protocol as proto
+
+        try:
+            return RemoteLoop(robot, args.remote, args.zenoh_config, operator=args.operator,
+                              connect=args.zenoh_connect, recorder=recorder)
+        except proto.ProtocolError as exc:  # a robot id or operator name that is not a key chunk
+            raise _UsageError(str(exc)) from exc
     from server.loop import ControllerUnavailableError, SimLoop, make_controller
 
     try:
@@ -156,6 +178,20 @@ def _start_ui(loop: Any, host: str, port: int) -> Any:
     return start_ui(loop, host, port)
 
 
+def _check_bridge(remote: Any, timeout_s: float = 2.0) -> None:
+    """Say which bridge answered (or that none did yet: the app keeps waiting for it)."""
+    config = remote.query_config(timeout_s)
+    if config is None:
+        print(f"warning: no bridge {remote.keys.robot_id!r} answered yet; the app shows it "
+              "once its liveliness token appears", file=sys.stderr)
+        return
+    print(f"bridge: {config.get('robot')} as {config.get('robot_id')} "
+          f"(boot {config.get('boot_id')}, backend {config.get('backend')})")
+    if config.get("robot") != remote.robot.name:
+        print(f"warning: the bridge runs {config.get('robot')!r} but the app loaded "
+              f"{remote.robot.name!r}; pass --robot {config.get('robot')}", file=sys.stderr)
+
+
 def _url(host: str, port: int) -> str:
     shown = f"[{host}]" if ":" in host else host
     return f"http://{shown}:{port}"
@@ -174,6 +210,8 @@ def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: A
             recorder.close()
         return 2
     loop.start()
+    if args.remote:
+        _check_bridge(loop)
     ui = None if args.no_ui else _start_ui(loop, args.host, args.ui_port)
     if not is_loopback(args.host):
         print("warning: the browser UI (viser) has no authentication: anyone who reaches "

@@ -43,6 +43,7 @@ REPO = Path(__file__).resolve().parent.parent
 DEFAULT_ZENOH_CONFIG = REPO / "config" / "zenoh" / "default.json5"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_CONTROLLER = "controllers.hierarchical:HierarchicalController"
+RESYNC_SLOTS = 50  # this many ticks behind the schedule: resync (and the overrun policy acts)
 
 
 class BridgeError(Exception):
@@ -66,29 +67,48 @@ def zenoh_config(path: str | Path | None, *, mode: str | None = None,
 # --- body figures for status and fall detection ------------------------------------------------
 class BodyMetrics:
     """x, y, heading ψ, forward speed, yaw rate and base pitch (w.r.t. the initial keyframe's
-    base orientation, positive forward) from a RobotState in Pinocchio conventions."""
+    base orientation, positive forward) from a RobotState in Pinocchio conventions.
+
+    Called every 1 kHz tick (fall detection, the stopped test): scalar math on Python floats,
+    a few µs, where 3×3 numpy products cost ~12 µs on Krang."""
 
     def __init__(self, robot: Robot):
         self.planar = not robot.has_free_root
         q0, _ = robot.mj_to_pin(robot.initial_qpos(), np.zeros(robot.mj_model.nv))
         self._q0 = q0
-        self._R0 = None if self.planar else _rot_xyzw(q0[3:7])
+        self._pitch0 = float(q0[2]) if self.planar else 0.0
+        self._R0 = None if self.planar else _rot_xyzw(q0[3:7]).tolist()
 
     def __call__(self, state: RobotState) -> dict[str, float]:
         q, v = state.q, state.v
         if self.planar:  # composite root: x, z, pitch (slides/hinge in world axes)
             return {"x": float(q[0]), "y": 0.0, "psi": 0.0, "v": float(v[0]), "omega": 0.0,
-                    "pitch": float(q[2] - self._q0[2])}
-        R = _rot_xyzw(q[3:7])
-        R_rel = R @ self._R0.T  # base rotation since the keyframe, world frame
-        psi = math.atan2(R_rel[1, 0], R_rel[0, 0])
-        heading = np.array([math.cos(psi), math.sin(psi), 0.0])
-        up_now = R_rel[:, 2]
-        pitch = math.atan2(float(heading @ up_now), float(up_now[2]))
-        v_world = R @ v[:3]
-        omega_world = R @ v[3:6]
-        return {"x": float(q[0]), "y": float(q[1]), "psi": psi,
-                "v": float(heading @ v_world), "omega": float(omega_world[2]), "pitch": pitch}
+                    "pitch": float(q[2]) - self._pitch0}
+        x_m, y_m, _, qx, qy, qz, qw = q[:7].tolist()
+        R = _rot_rows(qx, qy, qz, qw)
+        R0 = self._R0
+        # base rotation since the keyframe, world frame: R_rel = R R0ᵀ (only the entries used)
+        r00, r10 = _dot(R[0], R0[0]), _dot(R[1], R0[0])
+        r02, r12, r22 = _dot(R[0], R0[2]), _dot(R[1], R0[2]), _dot(R[2], R0[2])
+        psi = math.atan2(r10, r00)
+        c, s = math.cos(psi), math.sin(psi)
+        pitch = math.atan2(c * r02 + s * r12, r22)  # heading · up_now vs up_now.z
+        vx, vy, vz, wx, wy, wz = v[:6].tolist()
+        v_fwd = c * (R[0][0] * vx + R[0][1] * vy + R[0][2] * vz) + s * (
+            R[1][0] * vx + R[1][1] * vy + R[1][2] * vz)
+        omega_z = R[2][0] * wx + R[2][1] * wy + R[2][2] * wz
+        return {"x": x_m, "y": y_m, "psi": psi, "v": v_fwd, "omega": omega_z, "pitch": pitch}
+
+
+def _rot_rows(x: float, y: float, z: float, w: float) -> tuple[tuple[float, ...], ...]:
+    """Rotation matrix rows of a unit quaternion (x, y, z, w)."""
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+            (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+            (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)))
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def _rot_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
@@ -99,12 +119,47 @@ def _rot_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
 @dataclass
 class LoopStats:
     ticks: int = 0
-    deadline_misses: int = 0
+    deadline_misses: int = 0  # ticks that ended after their slot on the 1 kHz schedule
     max_late_us: float = 0.0
     resyncs: int = 0
+    overruns: int = 0  # ticks whose own compute took longer than dt
+    overrun_streak_max: int = 0
+    overrun_stops: int = 0  # balanced stops the overrun policy asked for
     controller_errors: int = 0
     tick_us: float = 0.0
     tick_us_max: float = 0.0
+
+
+PHASES = ("read", "safety", "control", "step", "tick")  # tick = the whole of one tick
+
+
+class TickProfile:
+    """Where one tick's time goes: per-phase µs of the last `n` ticks in preallocated rings
+    (written by the 1 kHz thread without allocating, summarised by the publisher at 20 Hz)."""
+
+    def __init__(self, n: int = 1000):
+        self._us = np.zeros((len(PHASES), n))
+        self._n, self._i, self._filled = n, 0, 0
+
+    def record(self, t0: float, t1: float, t2: float, t3: float, t4: float) -> None:
+        """perf_counter stamps: start, after read, after safety, after control, after step."""
+        i, us = self._i, self._us
+        us[0, i] = (t1 - t0) * 1e6
+        us[1, i] = (t2 - t1) * 1e6
+        us[2, i] = (t3 - t2) * 1e6
+        us[3, i] = (t4 - t3) * 1e6
+        us[4, i] = (t4 - t0) * 1e6
+        self._i = (i + 1) % self._n
+        self._filled = min(self._filled + 1, self._n)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        window = self._us[:, : self._filled].copy()  # the loop keeps writing meanwhile
+        if window.shape[1] == 0:
+            return {}
+        p50, p99 = np.percentile(window, [50, 99], axis=1)
+        peak = window.max(axis=1)
+        return {name: {"p50": round(float(p50[k]), 1), "p99": round(float(p99[k]), 1),
+                       "max": round(float(peak[k]), 1)} for k, name in enumerate(PHASES)}
 
 
 @dataclass
@@ -124,13 +179,20 @@ class ControlLoop:
     """
 
     def __init__(self, robot: Robot, backend, controller, safety: SafetySupervisor,
-                 fall_pitch_rad: float = 1.0):
+                 fall_pitch_rad: float = 1.0, overrun_stop: bool = False,
+                 max_controller_errors: int = 50):
         self.robot, self.backend, self.controller, self.safety = robot, backend, controller, safety
         self.metrics = BodyMetrics(robot)
         self.fall_pitch_rad = fall_pitch_rad
+        self.overrun_stop = overrun_stop  # docs/protocol.md "Deadline": on for real hardware
+        self.max_controller_errors = max_controller_errors
         self.lock = threading.Lock()
         self.latest = Latest()
         self.stats = LoopStats()
+        self.profile = TickProfile()
+        self._overrun_streak = 0
+        self._error_streak = 0
+        self._last_tau = np.zeros(robot.mj_model.nu)
         self._reset_requested = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="bridge-1khz", daemon=True)
@@ -168,20 +230,42 @@ class ControlLoop:
             if late > 0:
                 self.stats.deadline_misses += 1
                 self.stats.max_late_us = max(self.stats.max_late_us, late * 1e6)
-                if late > 50 * dt:  # hopelessly behind: start a fresh schedule
-                    self.stats.resyncs += 1
+                if late > RESYNC_SLOTS * dt:  # hopelessly behind: start a fresh schedule
+                    self._resync()
                     next_s = time.monotonic()
             else:
                 time.sleep(-late)
 
+    def _resync(self) -> None:
+        """Sustained overrun: 50 ticks behind. A real robot's drivers held the previous torque
+        meanwhile; with `overrun_stop` the supervisor brings the robot to a balanced stop."""
+        self.stats.resyncs += 1
+        if self.overrun_stop:
+            with self.lock:
+                before = self.safety.mode
+                self.safety.on_overrun(time.monotonic())
+                if self.safety.mode != before:
+                    self.stats.overrun_stops += 1
+
     def _account(self, start: float, dt: float) -> None:
-        tick_us = (time.perf_counter() - start) * 1e6
-        self.stats.ticks += 1
-        self.stats.tick_us = tick_us
-        self.stats.tick_us_max = max(self.stats.tick_us_max, tick_us)
+        tick_s = time.perf_counter() - start
+        stats = self.stats
+        stats.ticks += 1
+        stats.tick_us = tick_s * 1e6
+        if stats.tick_us > stats.tick_us_max:
+            stats.tick_us_max = stats.tick_us
+        if tick_s > dt:
+            stats.overruns += 1
+            self._overrun_streak += 1
+            if self._overrun_streak > stats.overrun_streak_max:
+                stats.overrun_streak_max = self._overrun_streak
+        else:
+            self._overrun_streak = 0
 
     def tick(self) -> None:
+        t0 = time.perf_counter()
         state = self.backend.read()
+        t1 = time.perf_counter()
         metrics = self.metrics(state)
         now_s = time.monotonic()
         with self.lock:
@@ -190,25 +274,43 @@ class ControlLoop:
             self.safety.tick(now_s, metrics["v"], metrics["omega"])
             targets = self.safety.effective_targets()
             zero = self.safety.zero_torque
+        t2 = time.perf_counter()
         tau, diagnostics = self._control(state, targets, zero)
+        t3 = time.perf_counter()
         self.backend.write(tau)
         try:
             self.backend.step()
         except SimDivergedError:
             with self.lock:
                 self.safety.on_fall(now_s)
+        t4 = time.perf_counter()
+        self.profile.record(t0, t1, t2, t3, t4)
+        latest = Latest(state, tau, metrics, diagnostics)
         with self.lock:
-            self.latest = Latest(state, tau, metrics, diagnostics)
+            self.latest = latest
 
     def _control(self, state: RobotState, targets: Targets, zero: bool):
         if zero:
             return self._zero_tau, {}
         try:
             out = self.controller.step(state, targets)
+            tau = np.asarray(out.tau, dtype=float)
         except Exception as exc:  # a controller must not raise; if it does, count and hold
-            self.stats.controller_errors += 1
+            return self._controller_failed(exc, state.t_s)
+        self._error_streak = 0
+        self._last_tau = tau
+        return tau, out.diagnostics
+
+    def _controller_failed(self, exc: Exception, t_s: float):
+        """Hold the previous torque (what motor drivers do between commands) for a few ticks;
+        a controller that keeps failing cannot balance the robot: zero torque, `fallen`."""
+        self.stats.controller_errors += 1
+        self._error_streak += 1
+        if self._error_streak >= self.max_controller_errors:
+            with self.lock:
+                self.safety.on_fall(time.monotonic(), reason="controller_failed")
             return self._zero_tau, {"error": repr(exc)[:200]}
-        return np.asarray(out.tau, dtype=float), out.diagnostics
+        return self._last_tau, {"error": repr(exc)[:200], "held_previous_tau": True}
 
 
 # --- the Zenoh adapter ------------------------------------------------------------------------
@@ -223,6 +325,10 @@ class ZenohBridge:
         self.boot_id = uuid.uuid4().hex[:12]
         self.status_period_s, self.state_period_s = 1.0 / status_hz, 1.0 / state_hz
         self._pin_data = loop.robot.pin_model.createData()
+        model = loop.robot.pin_model
+        self._encoder = proto.StateEncoder(model.nq, model.nv, loop.robot.mj_model.nu)
+        self._publish_us = {"publish_state": 0.0, "publish_status": 0.0}  # last, µs
+        self._publish_us_max = dict(self._publish_us)
         self._seq = 0
         self._max_applied_delay_s = 0.0
         self._stop = threading.Event()
@@ -304,11 +410,22 @@ class ZenohBridge:
             now = time.monotonic()
             if now >= next_state:
                 next_state += self.state_period_s
-                self._publish_state()
+                self._timed("publish_state", self._publish_state)
             if now >= next_status:
                 next_status += self.status_period_s
-                self._status_pub.put(proto.encode_status(self.status()))
+                self._timed("publish_status", self._publish_status)
             time.sleep(max(0.0, min(next_state, next_status) - time.monotonic()))
+
+    def _timed(self, name: str, publish) -> None:
+        """The publisher runs in its own thread but shares the GIL with the 1 kHz loop."""
+        start = time.perf_counter()
+        publish()
+        us = (time.perf_counter() - start) * 1e6
+        self._publish_us[name] = us
+        self._publish_us_max[name] = max(self._publish_us_max[name], us)
+
+    def _publish_status(self) -> None:
+        self._status_pub.put(proto.encode_status(self.status()))
 
     def status(self) -> dict[str, Any]:
         now_s = time.monotonic()
@@ -333,7 +450,12 @@ class ZenohBridge:
             "ticks": stats.ticks, "deadline_misses": stats.deadline_misses,
             "max_late_us": stats.max_late_us, "tick_us_max": stats.tick_us_max,
             "resyncs": stats.resyncs, "controller_errors": stats.controller_errors,
+            "overruns": stats.overruns, "overrun_streak_max": stats.overrun_streak_max,
+            "overrun_stops": stats.overrun_stops,
             "max_applied_delay_ms": self._max_applied_delay_s * 1e3,
+            "tick_profile_us": {**loop.profile.summary(), **{
+                name: {"last": round(us, 1), "max": round(self._publish_us_max[name], 1)}
+                for name, us in self._publish_us.items()}},
         }
 
     def _publish_state(self) -> None:
@@ -347,7 +469,7 @@ class ZenohBridge:
         com = pin.centerOfMass(loop.robot.pin_model, self._pin_data, latest.state.q)
         self._seq += 1
         frame = self._frame(latest, mode, leased, rejected_total, com)
-        self._state_pub.put(proto.encode_state(frame))
+        self._state_pub.put(self._encoder.encode(frame))
 
     def _frame(self, latest: Latest, mode: str, leased: bool, rejected_total: int,
                com: np.ndarray) -> proto.StateFrame:
@@ -413,6 +535,7 @@ def build_info(args, robot: Robot, dt_s: float) -> dict[str, Any]:
         "backend": args.backend, "controller": args.controller, "dt_s": dt_s,
         "status_hz": args.status_hz, "state_hz": args.state_hz,
         "watchdog_ms": args.watchdog_ms, "fall_pitch_rad": args.fall_pitch_rad,
+        "overrun_stop": args.overrun_stop,
         "nq": robot.pin_model.nq, "nv": robot.pin_model.nv,
         "actuators": robot.actuator_names, "torque_limits_nm": robot.torque_limits_nm.tolist(),
         "diag_names": list(proto.DIAG_NAMES), "modes": list(proto.MODES),
@@ -435,6 +558,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--watchdog-ms", type=float, default=200.0)
     parser.add_argument("--max-delay-ms", type=float, default=100.0)
     parser.add_argument("--fall-pitch-rad", type=float, default=1.0)
+    parser.add_argument("--overrun-stop", choices=("auto", "on", "off"), default="auto",
+                        help="balanced stop when the loop falls 50 ticks behind its deadline "
+                             "(auto: on for hardware, off for the sim twin, whose time waits)")
     parser.add_argument("--status-hz", type=float, default=20.0)
     parser.add_argument("--state-hz", type=float, default=100.0)
     parser.add_argument("--no-tray", action="store_true")
@@ -450,7 +576,10 @@ def main(args: argparse.Namespace) -> int:
     backend = make_backend(args.backend, robot)
     controller = load_controller(args.controller, robot)
     params = SafetyParams(watchdog_s=args.watchdog_ms / 1e3, max_delay_s=args.max_delay_ms / 1e3)
-    loop = ControlLoop(robot, backend, controller, SafetySupervisor(params), args.fall_pitch_rad)
+    overrun_stop = args.overrun_stop == "on" or (args.overrun_stop == "auto"
+                                                  and args.backend != "sim")
+    loop = ControlLoop(robot, backend, controller, SafetySupervisor(params), args.fall_pitch_rad,
+                       overrun_stop=overrun_stop)
     session = zenoh.open(zenoh_config(args.zenoh_config, listen=args.listen,
                                       connect=args.connect))
     bridge = ZenohBridge(loop, args.robot_id, session, build_info(args, robot, backend.dt_s),

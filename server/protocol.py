@@ -84,7 +84,13 @@ class Keys:
 
 
 def _valid_chunk(name: str) -> bool:
-    return bool(name) and len(name) <= 64 and all(c.isalnum() or c in "_.-" for c in name)
+    return bool(name) and len(name) <= 64 and all(c.isascii() and (c.isalnum() or c in "_.-")
+                                                  for c in name)
+
+
+def valid_name(name: str) -> bool:
+    """A robot id or operator name usable as one key-expression chunk (sc.NAME_PATTERN)."""
+    return _valid_chunk(name)
 
 
 # --- commands -------------------------------------------------------------------------------
@@ -254,6 +260,32 @@ def encode_state(frame: StateFrame) -> bytes:
     )
     body = np.concatenate([frame.q, frame.v, frame.tau_nm, frame.com_world_m, frame.diag])
     return header + body.astype("<f8").tobytes()
+
+
+class StateEncoder:
+    """`encode_state` into one preallocated buffer for fixed sizes (the bridge's 100 Hz path):
+    the header is packed in place and the arrays are copied into a float64 view of the body."""
+
+    def __init__(self, nq: int, nv: int, nu: int, ndiag: int = len(DIAG_NAMES)):
+        self.sizes = (nq, nv, nu, ndiag)
+        n = nq + nv + nu + 3 + ndiag
+        self._buf = bytearray(STATE_HEADER.size + 8 * n)
+        self._body = np.frombuffer(self._buf, dtype="<f8", offset=STATE_HEADER.size)
+        cuts = np.cumsum([0, nq, nv, nu, 3, ndiag])
+        self._slices = [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+
+    def encode(self, frame: StateFrame) -> bytes:
+        arrays = (frame.q, frame.v, frame.tau_nm, frame.com_world_m, frame.diag)
+        sizes = tuple(len(a) for a in arrays)
+        if sizes[:3] + sizes[4:] != self.sizes or sizes[3] != 3:
+            raise ProtocolError("bad_size", f"frame sizes {sizes}, encoder {self.sizes}")
+        nq, nv, nu, nd = self.sizes
+        STATE_HEADER.pack_into(self._buf, 0, STATE_MAGIC, PROTOCOL_VERSION,
+                               MODE_CODES[frame.mode], frame.flags, nq, nv, nu, nd, frame.seq,
+                               frame.t_sim_s, frame.t_bridge_s)
+        for part, values in zip(self._slices, arrays, strict=True):
+            self._body[part] = values
+        return bytes(self._buf)
 
 
 def decode_state(payload: bytes) -> StateFrame:

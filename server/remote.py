@@ -31,13 +31,19 @@ from server.bridge import DEFAULT_ENDPOINT, zenoh_config
 from server.loop import Snapshot
 
 log = logging.getLogger(__name__)
+STALE_STATUS_S = 0.5  # no status for this long (10 periods at 20 Hz): the link is down
+ARM_GRACE_S = 0.5
 
 
 class RemoteLoop:
     def __init__(self, robot: Robot, robot_id: str, zenoh_config_path: str | Path | None = None,
                  *, operator: str = "app", connect: list[str] | None = None,
-                 heartbeat_hz: float = 20.0, publish_hz: float = 60.0, auto_arm: bool = False):
+                 heartbeat_hz: float = 20.0, publish_hz: float = 60.0, auto_arm: bool = False,
+                 recorder: Any = None):
+        if not proto.valid_name(operator):
+            raise proto.ProtocolError("bad_operator", f"{operator!r} must match {sc.NAME_PATTERN}")
         self._robot, self.keys, self.operator = robot, proto.Keys(robot_id), operator
+        self._recorder = recorder  # server.recording.Recorder or None: what the app saw/sent
         self._config_path, self._connect = zenoh_config_path, connect
         self._heartbeat_period_s, self._publish_period_s = 1 / heartbeat_hz, 1 / publish_hz
         self.auto_arm = auto_arm
@@ -45,6 +51,9 @@ class RemoteLoop:
         self._seq = 0
         self._drive: tuple[float, float] = (0.0, 0.0)
         self._status: dict[str, Any] = {}
+        self._status_rx_s: float | None = None  # our monotonic clock at the last status
+        self._arm_sent_s: float | None = None
+        self._changes = 0  # bumped by every status / liveliness change: snapshot is stale
         self._frame: proto.StateFrame | None = None
         self._boot_ids: list[str] = []
         self.bridge_alive = False
@@ -104,6 +113,10 @@ class RemoteLoop:
     def snapshot(self) -> Snapshot:
         return self._snapshot
 
+    @property
+    def robot(self) -> Robot:
+        return self._robot
+
     def subscribe(self, callback: Callable[[Snapshot], None]) -> Callable[[], None]:
         self._subscribers.append(callback)
         return lambda: self._subscribers.remove(callback) if callback in self._subscribers else None
@@ -111,6 +124,7 @@ class RemoteLoop:
     # --- operator actions ---------------------------------------------------------------------
     def arm(self) -> None:
         self._drive = (0.0, 0.0)
+        self._arm_sent_s = time.monotonic()  # heartbeats start now, before status confirms
         self._send("arm")
 
     def estop(self) -> None:
@@ -131,6 +145,30 @@ class RemoteLoop:
     def bridge_restarts(self) -> int:
         return max(0, len(self._boot_ids) - 1)
 
+    def status_age_s(self) -> float | None:
+        """Seconds since the bridge's last status (our clock); None before the first."""
+        return None if self._status_rx_s is None else time.monotonic() - self._status_rx_s
+
+    def teleop_status(self) -> dict[str, Any]:
+        """The operator's view of the link and the lease (GET /api/teleop/status)."""
+        status, age_s = self._status, self.status_age_s()
+        return {
+            "robot_id": self.keys.robot_id, "app_operator": self.operator,
+            "bridge_alive": self.bridge_alive, "bridge_restarts": self.bridge_restarts,
+            "boot_id": status.get("boot_id"),
+            "connected": self.bridge_alive and age_s is not None and age_s < STALE_STATUS_S,
+            "status_age_ms": None if age_s is None else age_s * 1e3,
+            "mode": status.get("mode"), "operator": status.get("operator"),  # the leaseholder
+            "we_hold_lease": status.get("operator") == self.operator,
+            "stop_reason": status.get("stop_reason"),
+            "last_cmd_age_ms": status.get("last_cmd_age_ms"),
+            "rejected": status.get("rejected", {}),
+            "rejected_total": status.get("rejected_total", 0),
+            "local_rejected": self.local_rejected, "last_rejection": self.last_rejection,
+            "deadline_misses": status.get("deadline_misses"), "ticks": status.get("ticks"),
+            "drive": {"v": self._drive[0], "omega": self._drive[1]},
+        }
+
     def query_config(self, timeout_s: float = 2.0) -> dict[str, Any] | None:
         for reply in self._session.get(self.keys.config, timeout=timeout_s):
             if reply.ok is not None:
@@ -146,9 +184,13 @@ class RemoteLoop:
             payload = proto.encode_command(kind, self.operator, self._seq, time.time(), **body)
         self._session.put(self.keys.cmd(kind), payload,
                           congestion_control=zenoh.CongestionControl.DROP)
+        if self._recorder is not None and kind != "heartbeat":
+            t_s = self._frame.t_sim_s if self._frame is not None else 0.0
+            self._recorder.record_command(t_s, {"type": f"remote/{kind}", **body}, None)
 
     def _on_bridge_token(self, sample: zenoh.Sample) -> None:
         self.bridge_alive = sample.kind == zenoh.SampleKind.PUT
+        self._changes += 1
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
@@ -159,6 +201,8 @@ class RemoteLoop:
         if boot and (not self._boot_ids or self._boot_ids[-1] != boot):
             self._boot_ids.append(boot)
         self._status = status
+        self._status_rx_s = time.monotonic()
+        self._changes += 1
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         try:
@@ -169,7 +213,7 @@ class RemoteLoop:
     # --- threads ------------------------------------------------------------------------------
     def _heartbeat(self) -> None:
         while not self._stop.wait(self._heartbeat_period_s):
-            if self._status.get("operator") != self.operator or self.mode() != "armed":
+            if not self._holds_lease():
                 continue  # not our lease: heartbeats would only be rejected and counted
             v, omega = self._drive
             if v or omega:
@@ -177,19 +221,36 @@ class RemoteLoop:
             else:
                 self._send("heartbeat")
 
+    def _holds_lease(self) -> bool:
+        """Ours per the bridge's status, or an arm just sent that status has not shown yet
+        (the 200 ms watchdog starts at the arm; status comes every 50 ms)."""
+        if self._status.get("operator") == self.operator:
+            return True
+        armed_s = self._arm_sent_s
+        return armed_s is not None and time.monotonic() - armed_s < ARM_GRACE_S
+
     def _publish(self) -> None:
         last = None
         while not self._stop.wait(self._publish_period_s):
-            frame = self._frame
-            if frame is None or frame is last:
+            # a new frame, a new status or a liveliness change: a dead bridge sends no frames,
+            # and the app must still show that it went away
+            mark = (id(self._frame), self._changes, self.status_age_s() is not None
+                    and self.status_age_s() > STALE_STATUS_S)
+            if mark == last:
                 continue
-            last = frame
+            last = mark
             self._snapshot = self._make_snapshot()
+            self._record(self._snapshot)
             for callback in list(self._subscribers):
                 try:
                     callback(self._snapshot)
                 except Exception:  # noqa: BLE001 — one bad viewer must not stop the others
                     log.exception("snapshot subscriber %r failed", callback)
+
+    def _record(self, snap: Snapshot) -> None:
+        if self._recorder is not None and self._frame is not None:
+            self._recorder.record_state(snap.t_s, snap.qpos, snap.qvel)
+            self._recorder.record_diagnostics(snap.t_s, snap.diagnostics)
 
     def _make_snapshot(self) -> Snapshot:
         frame, status, robot = self._frame, self._status, self._robot
@@ -200,13 +261,7 @@ class RemoteLoop:
             qpos_r, qvel_r = robot.pin_to_mj(frame.q, frame.v)
             qpos[: len(qpos_r)], qvel[: len(qvel_r)] = qpos_r, qvel_r
             diag = {k: (v if np.isfinite(v) else None) for k, v in frame.diag_dict().items()}
-        diag["remote"] = {
-            "robot_id": self.keys.robot_id, "mode": status.get("mode"),
-            "operator": status.get("operator"), "bridge_alive": self.bridge_alive,
-            "bridge_restarts": self.bridge_restarts, "boot_id": status.get("boot_id"),
-            "rejected": status.get("rejected", {}), "stop_reason": status.get("stop_reason"),
-            "last_cmd_age_ms": status.get("last_cmd_age_ms"),
-        }
+        diag["remote"] = self.teleop_status()
         self._snap_seq += 1
         qpos.setflags(write=False)
         qvel.setflags(write=False)

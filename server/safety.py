@@ -73,6 +73,7 @@ class SafetySupervisor:
     _alive: set[str] = field(default_factory=set)
     _slow_since_s: float | None = None
     _frozen_ee: dict[str, PoseTarget] = field(default_factory=dict)
+    _hold: tuple | None = None  # (targets, frozen_ee, hold Targets): see effective_targets
 
     # --- queries ----------------------------------------------------------------------------
     @property
@@ -90,9 +91,15 @@ class SafetySupervisor:
         """What the controller gets this tick: the operator's targets only while armed."""
         if self.mode == ARMED:
             return self.targets
-        ee = dict(self._frozen_ee or self.targets.ee)
-        return Targets(goal=None, drive=Drive(0.0, 0.0), ee=ee,
-                       gaze_point_world_m=self.targets.gaze_point_world_m)
+        # built once per halt, not once per 1 kHz tick: the key changes only when a halt,
+        # an arm or a reset swaps the targets or the frozen end-effector goals
+        hold = self._hold
+        if hold is None or hold[0] is not self.targets or hold[1] is not self._frozen_ee:
+            ee = dict(self._frozen_ee or self.targets.ee)
+            hold = self._hold = (self.targets, self._frozen_ee, Targets(
+                goal=None, drive=Drive(0.0, 0.0), ee=ee,
+                gaze_point_world_m=self.targets.gaze_point_world_m))
+        return hold[2]
 
     # --- inputs -----------------------------------------------------------------------------
     def on_liveliness(self, operator: str, alive: bool, now_s: float) -> None:
@@ -129,9 +136,15 @@ class SafetySupervisor:
         self.accepted += 1
         return self._act(kind, now_s, apply)
 
-    def on_fall(self, now_s: float) -> None:
+    def on_fall(self, now_s: float, reason: str = "fall") -> None:
         if self.mode != FALLEN:
-            self.mode, self.stop_reason, self.stop_since_s = FALLEN, "fall", now_s
+            self.mode, self.stop_reason, self.stop_since_s = FALLEN, reason, now_s
+
+    def on_overrun(self, now_s: float) -> None:
+        """The control loop fell hopelessly behind its deadline: balanced stop (`overrun`),
+        latched like the watchdog's. Idle or halted robots are already holding."""
+        if self.mode == ARMED:
+            self._halt(STOPPING, "overrun", now_s)
 
     def tick(self, now_s: float, speed_mps: float, rate_radps: float) -> str:
         """Advance the watchdog and the stopping → stopped transition; returns the mode."""

@@ -256,7 +256,8 @@ def test_balanced_stop_with_the_hierarchical_controller():
         w.wait(lambda s: s["mode"] == "idle", timeout_s=30.0)
         op = h.start_operator(f"tcp/127.0.0.1:{port}", robot_id, hz=50.0, v=0.3)
         h.wait_line(op, "armed")
-        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1, timeout_s=30.0)
+        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1,
+                        timeout_s=30.0)
         kill(op)
         w.wait(lambda s: s["mode"] in ("stopping", "stopped"))
         stopped = w.wait(lambda s: s["mode"] in ("stopped", "fallen"), timeout_s=15.0)
@@ -264,6 +265,36 @@ def test_balanced_stop_with_the_hierarchical_controller():
         assert abs(stopped["v"]) < 0.03 and abs(stopped["pitch"]) < 0.5
         assert stopped["x"] > moving["x"]  # it drove forward before stopping
         assert np.isfinite(stopped["x"])
+    finally:
+        w.close()
+        h.stop(proc)
+
+
+@pytest.mark.skipif(not h.hierarchical_available(),
+                    reason="needs controllers.hierarchical (balancing)")
+def test_krang_drives_and_stops_balanced_after_operator_sigkill():
+    """Krang (3D, 19 DoF) through the bridge: drive, SIGKILL the operator, stop without falling."""
+    port = h.free_port()
+    robot_id = "krang-e2e"
+    proc = h.start_bridge(port, robot_id, robot="krang", controller="controllers.hierarchical:"
+                          "HierarchicalController")
+    h.wait_line(proc, "wheelie bridge:", timeout_s=60.0)
+    w = h.Watcher(robot_id, f"tcp/127.0.0.1:{port}")
+    try:
+        w.wait(lambda s: s["mode"] == "idle", timeout_s=30.0)
+        op = h.start_operator(f"tcp/127.0.0.1:{port}", robot_id, hz=50.0, v=0.3)
+        h.wait_line(op, "armed")
+        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1,
+                        timeout_s=60.0)
+        kill(op)
+        halted = w.wait(lambda s: s["mode"] in ("stopping", "stopped", "fallen"))
+        assert halted["stop_reason"] in ("lease_lost", "watchdog")
+        # a loaded machine runs Krang's twin slower than real time: generous wall-clock waits
+        stopped = w.wait(lambda s: s["mode"] in ("stopped", "fallen"), timeout_s=60.0)
+        assert stopped["mode"] == "stopped", stopped
+        assert abs(stopped["v"]) < 0.03 and abs(stopped["pitch"]) < 0.5
+        assert stopped["x"] > moving["x"] and stopped["controller_errors"] == 0
+        assert set(stopped["tick_profile_us"]) >= {"read", "safety", "control", "step", "tick"}
     finally:
         w.close()
         h.stop(proc)

@@ -1,0 +1,76 @@
+"""Remote-only operator endpoints (`wheelie serve --remote ID`): the lease and the e-stop.
+
+A local SimLoop has no lease and no e-stop; a remote bridge does (docs/protocol.md). These
+endpoints ask the app's RemoteLoop to send `cmd/arm`, `cmd/release`, `cmd/estop` over Zenoh and
+show the operator's view of the link. Like every mutating call of server.api they answer 202:
+the bridge decides (it may refuse: lease held by someone else, no liveliness, fallen), and
+`GET /api/teleop/status` shows what it decided within one status period (50 ms).
+
+    POST /api/teleop/arm       take the lease / re-arm after a stop (drive starts from a hold)
+    POST /api/teleop/release   give the lease back (balanced stop if armed)
+    POST /api/teleop/estop     balanced stop, latched until arm
+    GET  /api/teleop/status    bridge_alive, connected, bridge_restarts, boot_id, mode, ...
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import Any
+
+from fastapi import APIRouter, Depends, HTTPException
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+_bearer = HTTPBearer(auto_error=False, description="required when the server has a --token")
+
+
+def create_teleop_router(remote: Any, token: str | None = None) -> APIRouter:
+    """`remote`: a server.remote.RemoteLoop (arm(), release(), estop(), teleop_status())."""
+    router = APIRouter(prefix="/api/teleop", tags=["teleop"])
+    auth = Depends(_auth(token))
+
+    def queued(action: str) -> dict[str, Any]:
+        return {"queued": action, "status": remote.teleop_status()}
+
+    @router.post("/arm", status_code=202, dependencies=[auth])
+    def arm() -> dict[str, Any]:
+        _require_bridge(remote)
+        remote.arm()
+        return queued("arm")
+
+    @router.post("/release", status_code=202, dependencies=[auth])
+    def release() -> dict[str, Any]:
+        remote.release()
+        return queued("release")
+
+    @router.post("/estop", status_code=202, dependencies=[auth])
+    def estop() -> dict[str, Any]:
+        # sent even when the bridge looks gone: a stale view must never swallow an e-stop
+        remote.estop()
+        return queued("estop")
+
+    @router.get("/status")
+    def status() -> dict[str, Any]:
+        return remote.teleop_status()
+
+    return router
+
+
+def _require_bridge(remote: Any) -> None:
+    view = remote.teleop_status()
+    if not view["bridge_alive"]:
+        raise HTTPException(503, f"bridge {view['robot_id']!r} is not reachable (no liveliness "
+                                 "token); nothing to arm")
+
+
+def _auth(token: str | None):
+    """The same bearer rule as server.api: only when the server has a token."""
+
+    def check(creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:  # noqa: B008
+        if token is None:
+            return
+        given = "" if creds is None else creds.credentials
+        if not hmac.compare_digest(given.encode(), token.encode()):
+            raise HTTPException(401, "missing or wrong bearer token",
+                                headers={"WWW-Authenticate": "Bearer"})
+
+    return check
