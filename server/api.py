@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hmac
 import math
+from pathlib import Path
 from typing import Any, Literal
 
 import mujoco
@@ -23,8 +24,9 @@ from fastapi import Body, Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from robots import list_robots, list_scenarios
 from server import commands as cmds
 from server.jobs import BadJobError, JobManager, UnknownJobError
 from server.recording import RUNS_DIR, list_recordings
@@ -43,8 +45,9 @@ class RunRequest(BaseModel):
 
 
 def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = None,
-               runs_dir: str = str(RUNS_DIR)) -> FastAPI:
-    """`loop`: anything with submit(cmd), snapshot() and robot (SimLoop, RemoteLoop, ReplayLoop)."""
+               runs_dir: str = str(RUNS_DIR), presets_dir: str | Path = "presets") -> FastAPI:
+    """`loop`: anything with submit(cmd), snapshot() and robot (SimLoop, RemoteLoop, ReplayLoop).
+    `presets_dir`: where the task presets live (the UI's folder: web.ui.DEFAULT_PRESETS_DIR)."""
     app = FastAPI(title="Wheelie", version="0.1.0",
                   description="Whole-body control of wheeled humanoids: sim loop API.")
     app.add_exception_handler(RequestValidationError, _validation_error)
@@ -72,6 +75,26 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
     @app.get("/api/tasks")
     def get_tasks() -> dict[str, Any]:
         return snapshot().task_params
+
+    @app.get("/api/scenario")
+    def get_scenario() -> dict[str, Any]:
+        """The served robot and scenario, and the choices of `PUT /api/scenario`."""
+        snap = snapshot()
+        robot = snap.robot or loop.robot.name
+        return {"robot": robot, "scenario": getattr(snap, "scenario", None),
+                "robots": list_robots(), "scenarios": list_scenarios(robot)}
+
+    # --- robot and scenario -----------------------------------------------------------
+    @app.put("/api/scenario", status_code=202, dependencies=[auth])
+    def put_scenario(cmd: cmds.LoadScenario) -> dict[str, Any]:
+        """Switch robot and scenario (the UI's Robot / Scenario dropdowns); `scenario` null: a
+        free session. The loop rebuilds robot, backend and controller between ticks."""
+        robots = list_robots()
+        _require(cmd.robot in robots, "robot", cmd.robot, f"unknown robot; known: {robots}")
+        known = list_scenarios(cmd.robot)
+        _require(cmd.scenario is None or cmd.scenario in known, "scenario", cmd.scenario,
+                 f"unknown scenario of {cmd.robot}; known: {known}")
+        return submit(cmd)
 
     # --- controller targets and parameters --------------------------------------------
     @app.put("/api/tasks", status_code=202, dependencies=[auth])
@@ -155,6 +178,46 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
     def seek(cmd: cmds.Seek) -> dict[str, Any]:
         """Replay only (`wheelie replay`); a live loop rejects it."""
         return submit(cmd)
+
+    # --- task presets (the UI's Presets folder) ---------------------------------------
+    @app.get("/api/presets")
+    def get_presets() -> list[str]:
+        from web import presets
+
+        return presets.list_presets(Path(presets_dir))
+
+    @app.put("/api/presets/{name}", dependencies=[auth])
+    def save_preset(name: str) -> dict[str, Any]:
+        """Save the live task parameters and MPC settings as presets/<name>.toml."""
+        from web import presets
+
+        snap = snapshot()
+        try:
+            path = presets.preset_path(Path(presets_dir), name)
+            preset = presets.preset_from_snapshot(snap.robot, snap.task_params, snap.mpc_params)
+            presets.save_preset(path, preset)
+        except presets.PresetError as exc:
+            raise _BadValueError("name", name, str(exc)) from exc
+        return {"saved": str(path), "tasks": sorted(preset.tasks)}
+
+    @app.post("/api/presets/{name}/load", status_code=202, dependencies=[auth])
+    def load_preset(name: str) -> dict[str, Any]:
+        """Apply presets/<name>.toml: one SetTask per task and a SetMpc, as the UI does."""
+        from web import presets
+
+        try:
+            preset = presets.load_preset(presets.preset_path(Path(presets_dir), name))
+            commands = presets.preset_commands(preset)
+        except presets.PresetError as exc:
+            raise _BadValueError("name", name, str(exc)) from exc
+        except ValidationError as exc:
+            raise _BadValueError("name", name, cmds.describe_error(exc)) from exc
+        known = snapshot().task_params
+        for cmd in commands:
+            if isinstance(cmd, cmds.SetTask):
+                _require(cmd.name in known, "name", name,
+                         f"preset task {cmd.name!r} unknown; known: {list(known)}")
+        return {"queued": [submit(cmd)["queued"] for cmd in commands]}
 
     # --- runs and recordings ----------------------------------------------------------
     @app.post("/api/runs", status_code=202, dependencies=[auth])

@@ -214,10 +214,11 @@ def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: A
         _check_bridge(loop)
     ui = None if args.no_ui else _start_ui(loop, args.host, args.ui_port)
     if not is_loopback(args.host):
+        ui_url = ui.url if ui else _url(args.host, args.ui_port)
         print("warning: the browser UI (viser) has no authentication: anyone who reaches "
-              f"{_url(args.host, args.ui_port)} can operate the robot", file=sys.stderr)
+              f"{ui_url} can operate the robot", file=sys.stderr)
     if ui is not None:
-        print(f"UI:  {_url(args.host, args.ui_port)}")
+        print(f"UI:  {ui.url}")
     print(f"API: {_url(args.host, args.api_port)}/api  (docs: {_url(args.host, args.api_port)}"
           "/docs)")
     if recorder is not None:

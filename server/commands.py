@@ -183,6 +183,15 @@ class SetCompare(_Command):
     enabled: bool
 
 
+class LoadScenario(_Command):
+    """Switch robot and scenario (robots/<robot>/scenarios/<scenario>.toml; None: a free session
+    holding position). The loop rebuilds robot, backend and controller between ticks; names the
+    model cannot know (which robots and scenarios exist) are checked by the loop and the API."""
+
+    robot: Name
+    scenario: Name | None = None
+
+
 class Seek(_Command):
     """Replay only: jump to recording time t_s."""
 
@@ -191,7 +200,7 @@ class Seek(_Command):
 
 Command = (
     SetTask | SetGoal | SetEeTarget | SetGaze | SetDrive | ClearDrive | SetMpc | Reset | Pause
-    | Resume | Step | SetSpeed | Push | SetController | SetCompare | Seek
+    | Resume | Step | SetSpeed | Push | SetController | SetCompare | LoadScenario | Seek
 )
 
 COMMAND_TYPES: dict[str, type[_Command]] = {
@@ -210,6 +219,7 @@ COMMAND_TYPES: dict[str, type[_Command]] = {
     "push": Push,
     "set_controller": SetController,
     "set_compare": SetCompare,
+    "load_scenario": LoadScenario,
     "seek": Seek,
 }
 COMMAND_NAMES: dict[type[_Command], str] = {cls: name for name, cls in COMMAND_TYPES.items()}

@@ -22,12 +22,29 @@ the recording — never raised in the loop.
 Compare mode (issue 5): a second SimBackend and a decoupled controller, started from the main
 sim's state and stepped in lockstep with the same pushes; its qpos is `Snapshot.ghost_qpos`.
 
+Views for the UI (issue 5), in every snapshot: the DDP plan's ground path (`plan_xy`, world
+x, y; paper III-B-3) and the MPC prediction's (`mpc_pred_xy`, from `controller.last_mpc.X_pred`),
+both rebuilt only when the controller holds a new plan / MPC result (object identity); the path
+coordinate x and the plan's x at the same time (`x_m`, `x_plan_m`), the last torques and their
+limits, the robot's CoM in the world, and the cup state (server.monitors.CupWatch).
+
+Scenario switch: `LoadScenario(robot, scenario)` rebuilds robot, backend and controller (of the
+current kind) between ticks; `Snapshot.scene_version` counts the switches so viewers know to
+rebuild their scene. A recorder opened with `Recorder.open_session` is rotated: the new robot's
+qpos has another length, so it gets its own file (`loop.recorder` is the current one).
+
+Teleop safety: a non-zero drive expires `drive_timeout_s` (wall clock, default 0.5 s, like
+ros2_control's cmd_vel_timeout) after the last SetDrive that set it; the loop then brakes to a
+balanced stop (Drive(0, 0)), counts it in `Snapshot.drive_timeouts` and records it as a
+`set_drive` command with `"source": "drive_timeout"`. Clients refresh a held speed at >= 10 Hz.
+
 Recording: state and diagnostics at `RECORD_HZ` (100 Hz sim time, not 1 kHz: files stay small,
 and 10 ms resolves the MPC rate), every command as it is drained.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import math
@@ -37,11 +54,13 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import mujoco
 import numpy as np
 
+from controllers import wipm
 from controllers.interface import (
     Controller,
     ControlOutput,
@@ -51,10 +70,11 @@ from controllers.interface import (
     Targets,
     TaskParams,
 )
-from robots import Robot
+from robots import Robot, RobotError, list_robots, list_scenarios, load_robot
 from server import commands as cmds
 from server.backends import BackendError, SimBackend, make_backend
-from server.scenarios import Scenario, load_scenario
+from server.monitors import CupWatch
+from server.scenarios import Scenario, ScenarioError, load_scenario
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +87,8 @@ SNAPSHOT_EVERY_TICKS = 8  # 125 Hz of fresh snapshots: 2x what viewers read; ~12
 RECORD_HZ = 100.0
 TICK_WINDOW = 1000  # ticks in the rolling tick-time median (1 s at 1 kHz)
 CONTROLLER_KINDS = ("hierarchical", "decoupled")
+DRIVE_TIMEOUT_S = 0.5  # a non-zero drive not refreshed for this long brakes to Drive(0, 0)
+MAX_PATH_POINTS = 400  # ground paths in snapshots are decimated to this (the UI draws <= 400)
 
 
 class LoopError(Exception):
@@ -126,13 +148,25 @@ class Snapshot:
     overruns: int = 0
     accepted_commands: int = 0
     last_rejection: str | None = None
+    scenario: str | None = None
+    scene_version: int = 0  # +1 at every LoadScenario: viewers rebuild their scene
+    plan_xy: np.ndarray | None = None  # (N, 2) DDP plan ground path, world x, y [m]
+    mpc_pred_xy: np.ndarray | None = None  # (N+1, 2) MPC prediction ground path [m]
+    x_m: float | None = None  # WIPM path coordinate x (paper eq 3) [m]
+    x_plan_m: float | None = None  # the DDP plan's x at t_s [m]
+    tau_nm: np.ndarray | None = None  # last torques written, MJCF actuator order [N·m]
+    tau_limit_nm: np.ndarray | None = None
+    com_world_m: np.ndarray | None = None  # whole-robot CoM in the world [m]
+    cup_on_tray: bool | None = None  # None: no cup in the scene
+    drive_timeouts: int = 0
+    drive_timeout_s: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able (for /api/state and recordings)."""
-        out = dataclasses.asdict(self)
-        for key in ("qpos", "qvel", "ghost_qpos"):
-            value = getattr(self, key)
-            out[key] = None if value is None else value.tolist()
+        """JSON-able (for /api/state and recordings): arrays become lists."""
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = value.tolist() if isinstance(value, np.ndarray) else copy.deepcopy(value)
         return out
 
 
@@ -184,6 +218,7 @@ class _SimRig:
     controller: Controller
     kind: str
     last_output: ControlOutput | None = None
+    last_tau: np.ndarray | None = None  # what was written (clamped)
 
 
 class FallDetector:
@@ -202,6 +237,10 @@ class FallDetector:
         is_robot = m.body_rootid[geom_body] == robot_root
         is_wheel = np.isin(geom_body, self._wheel_ids)
         self._is_robot_nonwheel = is_robot & ~is_wheel
+
+    def com_world_m(self, data: mujoco.MjData) -> np.ndarray:
+        """Whole-robot CoM: the base body's subtree (the free cup is not in it)."""
+        return data.subtree_com[self._base_id]
 
     def com_lean_rad(self, data: mujoco.MjData) -> float:
         com = data.subtree_com[self._base_id]
@@ -264,6 +303,68 @@ class _RateMeter:
             return 0.0
         (w0, s0), (w1, s1) = self._samples[0], self._samples[-1]
         return (s1 - s0) / (w1 - w0) if w1 > w0 else 0.0
+
+
+def decimated(points: np.ndarray, max_points: int = MAX_PATH_POINTS) -> np.ndarray:
+    """Every k-th row so that at most max_points remain; the last row (the goal) is kept."""
+    if len(points) <= max_points:
+        return points
+    stride = int(math.ceil((len(points) - 1) / (max_points - 1)))
+    picked = points[::stride]
+    return picked if picked.shape[0] and np.array_equal(picked[-1], points[-1]) else \
+        np.vstack([picked, points[-1:]])
+
+
+def mpc_ground_path(result: Any) -> np.ndarray | None:
+    """The MPC prediction's ground path: 8-state [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0] → (X0, Y0);
+    planar [θ, θ̇, x, ẋ] → (x, 0) (controllers.wipm state orders)."""
+    X = getattr(result, "X_pred", None)
+    if X is None:
+        return None
+    X = np.asarray(X, dtype=float)
+    if X.ndim != 2 or X.shape[0] < 2:
+        return None
+    spatial = bool(getattr(result, "spatial", X.shape[1] == 8))
+    if spatial:
+        return X[:, [wipm.SP_X0, wipm.SP_Y0]]
+    return np.column_stack([X[:, wipm.PL_X], np.zeros(len(X))])
+
+
+class _ControllerViews:
+    """What the UI draws of a controller, rebuilt only when it holds a new plan or MPC result
+    (compared by identity with `controller.plan` / `controller.last_mpc`)."""
+
+    def __init__(self):
+        self._controller: Any = None
+        self._plan: Any = None
+        self._mpc: Any = None
+        self.plan_xy: np.ndarray | None = None
+        self.mpc_pred_xy: np.ndarray | None = None
+
+    def update(self, controller: Any) -> None:
+        plan = getattr(controller, "plan", None)
+        if controller is not self._controller or plan is not self._plan:
+            self._plan = plan
+            xy = controller.plan_xy() if callable(getattr(controller, "plan_xy", None)) else None
+            self.plan_xy = _frozen_or_none(None if xy is None else decimated(np.asarray(xy)))
+        result = getattr(controller, "last_mpc", None)
+        if controller is not self._controller or result is not self._mpc:
+            self._mpc = result
+            self.mpc_pred_xy = _frozen_or_none(mpc_ground_path(result))
+        self._controller = controller
+
+
+def x_and_plan_m(controller: Any, t_s: float) -> tuple[float | None, float | None]:
+    """The WIPM path coordinate x (spatial index SP_X, planar PL_X) now and in the DDP plan at
+    t_s, from the controller's public views `wipm_state()` and `plan_state_at(t_s)`."""
+    wipm_state = getattr(controller, "wipm_state", None)
+    if not callable(wipm_state):
+        return None, None
+    x_now = np.asarray(wipm_state(), dtype=float)
+    index = wipm.SP_X if len(x_now) == 8 else wipm.PL_X
+    plan_at = getattr(controller, "plan_state_at", None)
+    plan = plan_at(t_s) if callable(plan_at) else None
+    return _finite(x_now[index]), None if plan is None else _finite(plan[index])
 
 
 class SnapshotPublisher:
@@ -336,13 +437,21 @@ class SimLoop:
         recorder: Any | None = None,
         controller_kind: str = "hierarchical",
         publish_hz: float = 60.0,
+        drive_timeout_s: float | None = DRIVE_TIMEOUT_S,
     ):
         self._robot = robot
         self._factory = controller_factory
+        self._backend_kind = backend_kind
         if isinstance(scenario, str):
             scenario = load_scenario(robot.name, scenario)
         self._scenario: Scenario | None = scenario
         self._recorder = recorder
+        self._owns_recorder = False  # True once rotated: the loop opened it, the loop closes it
+        self._drive_timeout_s = drive_timeout_s
+        self._drive_deadline_s = math.inf
+        self._drive_timeouts = 0
+        self._scene_version = 0
+        self._views = _ControllerViews()
         self._mailbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -353,6 +462,8 @@ class SimLoop:
         self._main = _SimRig(backend, controller_factory(robot, controller_kind), controller_kind)
         self._ghost: _SimRig | None = None
         self._fall = FallDetector(robot)
+        self._cup = CupWatch(robot.mj_model)
+        self._tau_limit_nm = _frozen(robot.torque_limits_nm)
         self._targets = self._initial_targets()
         self._pushes: list[_Push] = []
         self._scheduled_pushes: list[Any] = []  # server.scenarios.Push, by t_s
@@ -390,6 +501,11 @@ class SimLoop:
     def scenario(self) -> Scenario | None:
         return self._scenario
 
+    @property
+    def recorder(self) -> Any | None:
+        """The current recorder (a scenario switch opens a new file)."""
+        return self._recorder
+
     def start(self) -> None:
         if self._threads:
             return
@@ -406,6 +522,8 @@ class SimLoop:
             thread.join(timeout_s)
         self._threads = []
         self._publisher.stop(timeout_s)
+        if self._owns_recorder and self._recorder is not None:
+            self._recorder.close()
 
     def submit(self, cmd: cmds.Command) -> None:
         """Queue a command for the loop (thread-safe, never blocks, never raises)."""
@@ -436,6 +554,7 @@ class SimLoop:
     def _iterate(self) -> None:
         """Drain the mailbox, then one tick (paced), one pending single step, or an idle wait."""
         changed = self._drain()
+        changed = self._expire_drive() or changed
         if self._paused and self._pending_steps == 0:
             if changed:
                 self._publish_snapshot()
@@ -476,6 +595,7 @@ class SimLoop:
         self._rate.add(main.backend.t_s)
         if self._tick_count % SNAPSHOT_EVERY_TICKS == 0:
             self._fallen = self._fallen or self._fall.fallen(main.backend.data)
+            self._cup.observe(main.backend.data)
             self._publish_snapshot()
         self._maybe_record()
 
@@ -490,7 +610,8 @@ class SimLoop:
             tau = np.zeros(self._robot.mj_model.nu)
             out = ControlOutput(tau, {"controller_error": f"{type(exc).__name__}: {exc}"})
         rig.last_output = out
-        rig.backend.write(np.clip(tau, -self._robot.torque_limits_nm, self._robot.torque_limits_nm))
+        rig.last_tau = np.clip(tau, -self._tau_limit_nm, self._tau_limit_nm)
+        rig.backend.write(rig.last_tau)
         rig.backend.step()
 
     def _apply_pushes(self, t_s: float) -> None:
@@ -563,6 +684,7 @@ class SimLoop:
             cmds.Push: self._on_push,
             cmds.SetController: self._on_set_controller,
             cmds.SetCompare: self._on_set_compare,
+            cmds.LoadScenario: self._on_load_scenario,
         }
 
     def _on_set_task(self, cmd: cmds.SetTask) -> None:
@@ -580,6 +702,7 @@ class SimLoop:
     def _on_set_goal(self, cmd: cmds.SetGoal) -> None:
         self._targets.goal = Goal(cmd.x, cmd.y, cmd.heading)  # a new object: the controller replans
         self._targets.drive = None  # the goal drives the wheels again
+        self._drive_deadline_s = math.inf
 
     def _on_set_ee_target(self, cmd: cmds.SetEeTarget) -> None:
         known = dict(self._robot.frames.get("end_effectors", {}))
@@ -596,9 +719,27 @@ class SimLoop:
 
     def _on_set_drive(self, cmd: cmds.SetDrive) -> None:
         self._targets.drive = Drive(cmd.v, cmd.omega)
+        moving = cmd.v != 0.0 or cmd.omega != 0.0
+        expires = moving and self._drive_timeout_s is not None
+        self._drive_deadline_s = time.perf_counter() + self._drive_timeout_s if expires \
+            else math.inf
 
     def _on_clear_drive(self, cmd: cmds.ClearDrive) -> None:
         self._targets.drive = None if self._targets.goal is not None else Drive()
+        self._drive_deadline_s = math.inf
+
+    def _expire_drive(self) -> bool:
+        """A non-zero drive not refreshed within drive_timeout_s: balanced stop (Drive(0, 0))."""
+        if time.perf_counter() <= self._drive_deadline_s:
+            return False
+        self._drive_deadline_s = math.inf
+        self._targets.drive = Drive(0.0, 0.0)
+        self._drive_timeouts += 1
+        if self._recorder is not None:
+            self._recorder.record_command(
+                self._main.backend.t_s,
+                {"type": "set_drive", "v": 0.0, "omega": 0.0, "source": "drive_timeout"}, None)
+        return True
 
     def _on_set_mpc(self, cmd: cmds.SetMpc) -> None:
         """Checks every value against the current one (name, scalar vs array, length) before
@@ -650,6 +791,46 @@ class SimLoop:
         controller.reset(backend.read(), self._targets)
         self._ghost = _SimRig(backend, controller, "decoupled")
 
+    def _on_load_scenario(self, cmd: cmds.LoadScenario) -> None:
+        """Rebuild robot, backend and controller (same kind) for another robot / scenario; the
+        pause state and the speed stay, compare mode is rebuilt on the new robot."""
+        robot, scenario = _load_robot_scenario(cmd.robot, cmd.scenario)
+        try:
+            controller = self._factory(robot, self._main.kind)
+            backend = make_backend(self._backend_kind, robot)
+        except (ControllerUnavailableError, BackendError) as exc:
+            raise CommandRejectedError(f"load_scenario {cmd.robot}/{cmd.scenario}: {exc}") from exc
+        compare = self._ghost is not None
+        self._robot, self._scenario, self._ghost = robot, scenario, None
+        self._main = _SimRig(backend, controller, self._main.kind)
+        self._fall = FallDetector(robot)
+        self._cup = CupWatch(robot.mj_model)
+        self._tau_limit_nm = _frozen(robot.torque_limits_nm)
+        self._targets = self._initial_targets()
+        self._drive_deadline_s = math.inf
+        self._reset_rig_state()
+        self._rotate_recorder()
+        self._scene_version += 1
+        if compare:
+            self._on_set_compare(cmds.SetCompare(enabled=True))
+        self._pacer.reanchor(backend.t_s)
+        self._rate.clear()
+
+    def _rotate_recorder(self) -> None:
+        """A new session file for the new robot (its qpos has another length). Only a recorder
+        with `open_session` and a `path` (server.recording.Recorder) is rotated."""
+        old = self._recorder
+        open_session = getattr(type(old), "open_session", None)
+        path = getattr(old, "path", None)
+        if old is None or open_session is None or path is None:
+            return
+        robot, scenario = self._robot, self._scenario
+        self._recorder = open_session(
+            robot.name, None if scenario is None else scenario.name, Path(path).parent,
+            tray=robot.scene.tray, cup=robot.scene.cup, controller=self._main.kind)
+        old.close()
+        self._owns_recorder = True
+
     def _new_controller(self, kind: str) -> Controller:
         try:
             return self._factory(self._robot, kind)
@@ -666,6 +847,7 @@ class SimLoop:
     def _reset(self) -> None:
         self._main.backend.reset()
         self._targets = self._initial_targets()
+        self._drive_deadline_s = math.inf
         self._reset_rig_state()
         if self._ghost is not None:
             _copy_state(self._main.backend.data, self._ghost.backend.data, self._robot.mj_model)
@@ -679,10 +861,12 @@ class SimLoop:
         pushes = self._scenario.pushes if self._scenario is not None else ()
         self._scheduled_pushes = sorted(pushes, key=lambda p: p.t_s)
         self._fallen = False
+        self._cup.reset()
         self._pending_steps = 0
         self._diag_extra = {}
         self._next_record_t_s = 0.0
         self._main.last_output = None
+        self._main.last_tau = None
         self._main.controller.reset(self._main.backend.read(), self._targets)
 
     def _initial_targets(self) -> Targets:
@@ -697,7 +881,10 @@ class SimLoop:
 
     def _make_snapshot(self) -> Snapshot:
         data = self._main.backend.data
+        controller = self._main.controller
         self._seq += 1
+        self._views.update(controller)
+        x_m, x_plan_m = x_and_plan_m(controller, float(data.time))
         diagnostics = dict(self._main.last_output.diagnostics) if self._main.last_output else {}
         diagnostics.update(self._diag_extra)
         if self._ghost is not None and self._ghost.last_output is not None:
@@ -726,6 +913,18 @@ class SimLoop:
             overruns=self._pacer.overruns,
             accepted_commands=self._accepted,
             last_rejection=self._last_rejection,
+            scenario=None if self._scenario is None else self._scenario.name,
+            scene_version=self._scene_version,
+            plan_xy=self._views.plan_xy,
+            mpc_pred_xy=self._views.mpc_pred_xy,
+            x_m=x_m,
+            x_plan_m=x_plan_m,
+            tau_nm=_frozen_or_none(self._main.last_tau),
+            tau_limit_nm=self._tau_limit_nm,
+            com_world_m=_frozen(self._fall.com_world_m(data)),
+            cup_on_tray=self._cup.on_tray,
+            drive_timeouts=self._drive_timeouts,
+            drive_timeout_s=self._drive_timeout_s,
         )
 
     def _tick_us_median(self) -> float:
@@ -754,7 +953,11 @@ class SimLoop:
             return
         self._next_record_t_s = data.time + 1.0 / RECORD_HZ
         self._recorder.record_state(float(data.time), data.qpos, data.qvel)
-        diag = self._main.last_output.diagnostics if self._main.last_output else {}
+        diag = dict(self._main.last_output.diagnostics) if self._main.last_output else {}
+        diag.update(self._diag_extra)
+        diag["drive_timeouts"] = self._drive_timeouts
+        if self._cup.active:
+            diag["cup_on_tray"] = self._cup.on_tray
         self._recorder.record_diagnostics(float(data.time), jsonable(diag))
 
     def _record_command(self, cmd: Any, reason: str | None) -> None:
@@ -771,6 +974,34 @@ def _frozen(array: np.ndarray) -> np.ndarray:
     out = np.array(array, dtype=float)
     out.flags.writeable = False
     return out
+
+
+def _frozen_or_none(array: np.ndarray | None) -> np.ndarray | None:
+    return None if array is None else _frozen(array)
+
+
+def _finite(value: Any) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _load_robot_scenario(robot_name: str, scenario_name: str | None
+                         ) -> tuple[Robot, Scenario | None]:
+    """The robot (with the scenario's scene options) and scenario a LoadScenario names."""
+    robots = list_robots()
+    if robot_name not in robots:
+        raise CommandRejectedError(f"unknown robot {robot_name!r}; known: {', '.join(robots)}")
+    known = list_scenarios(robot_name)
+    if scenario_name is not None and scenario_name not in known:
+        raise CommandRejectedError(f"unknown scenario {scenario_name!r} of {robot_name}; known: "
+                                   f"{', '.join(known) or '(none)'}")
+    try:
+        if scenario_name is None:
+            return load_robot(robot_name), None
+        scenario = load_scenario(robot_name, scenario_name)
+        return load_robot(robot_name, tray=scenario.tray, cup=scenario.cup), scenario
+    except (RobotError, ScenarioError) as exc:
+        raise CommandRejectedError(f"load_scenario {robot_name}/{scenario_name}: {exc}") from exc
 
 
 def _copy_state(src: mujoco.MjData, dst: mujoco.MjData, model: mujoco.MjModel) -> None:
@@ -818,5 +1049,8 @@ __all__ = [
     "SimLoop",
     "SnapshotPublisher",
     "Snapshot",
+    "decimated",
     "make_controller",
+    "mpc_ground_path",
+    "x_and_plan_m",
 ]

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import queue
+import signal
 import sys
 import threading
 import time
@@ -120,6 +121,11 @@ class ReplayLoop:
         return self._speed
 
     @property
+    def scenario(self) -> str | None:
+        """The recorded scenario's name (the UI shows it; replay cannot switch it)."""
+        return self.recording.meta.get("scenario")
+
+    @property
     def t_start_s(self) -> float:
         return float(self.recording.t_s[0])
 
@@ -219,6 +225,8 @@ class ReplayLoop:
             rejected_commands=self._rejected, robot=self._robot.name,
             controller_kind=str(rec.meta.get("controller", "hierarchical")),
             tick_count=i, last_rejection=self._last_rejection,
+            scenario=rec.meta.get("scenario"), cup_on_tray=diagnostics.get("cup_on_tray"),
+            drive_timeouts=int(diagnostics.get("drive_timeouts") or 0),
         )
 
 
@@ -245,6 +253,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    """Serve the recording: the UI (timeline) and, unless --api-port 0, the API (its timeline
+    commands: pause, resume, speed, step, reset, seek). SIGINT / SIGTERM stop it (exit 0)."""
     from server.app import ApiStartError, _start_api, _start_ui, _url, is_loopback
 
     try:
@@ -254,6 +264,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if not is_loopback(args.host):
         print("warning: the browser UI (viser) has no authentication", file=sys.stderr)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     loop.start()
     api = None
     if args.api_port:
@@ -268,13 +281,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"API: {_url(args.host, args.api_port)}/api/state")
     ui = _start_ui(loop, args.host, args.ui_port)
     if ui is not None:
-        print(f"UI:  {_url(args.host, args.ui_port)}")
+        print(f"UI:  {ui.url}")  # the port viser bound (it moves on when the one asked is busy)
     print(f"replaying {args.file}: {loop.duration_s:.2f} s; Ctrl-C to stop.", flush=True)
-    try:
-        while True:
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
+    while not stop.is_set():
+        stop.wait(0.2)
     if ui is not None and callable(getattr(ui, "stop", None)):
         ui.stop()
     if api is not None:

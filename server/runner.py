@@ -20,6 +20,7 @@ import numpy as np
 from controllers.interface import Targets
 from robots import RobotError, list_robots, load_robot
 from server.backends import SimBackend, SimDivergedError
+from server.monitors import CupWatch, cup_in_tray_m
 from server.scenarios import Scenario, ScenarioError, load_scenario
 
 FALL_THETA_RAD = 1.0
@@ -197,13 +198,13 @@ class RunMonitor:
         }
         self.psi0 = self._heading()
         self.ee0 = {k: self._ee_in_heading(i) for k, i in self.site_ids.items()}
-        self.cup0 = self._cup_in_tray() if self.cup_site >= 0 else None
+        self.cup = CupWatch(m)
+        self.cup0 = cup_in_tray_m(d, self.tray_site, self.cup_site) if self.cup.active else None
         self.tick_us: list[float] = []
         self.mpc_ms: list[float] = []
         self._last_mpc_t = None
         self.qp_failures = 0
         self.fell = False
-        self.cup_off = False
         self.ee_pos_err_max = 0.0
         self.ee_ori_err_max = 0.0
         self.tray_tilt_max = 0.0
@@ -246,10 +247,6 @@ class RunMonitor:
         pos = Rh.T @ (self.d.site_xpos[site] - self._axle())
         return pos, Rh.T @ self.d.site_xmat[site].reshape(3, 3)
 
-    def _cup_in_tray(self) -> np.ndarray:
-        Rt = self.d.site_xmat[self.tray_site].reshape(3, 3)
-        return Rt.T @ (self.d.site_xpos[self.cup_site] - self.d.site_xpos[self.tray_site])
-
     def _touches_floor(self) -> bool:
         for c in self.d.contact[: self.d.ncon]:
             other = c.geom2 if c.geom1 == self.floor else c.geom1 if c.geom2 == self.floor else -1
@@ -290,24 +287,9 @@ class RunMonitor:
             self._sample(ctrl, output)
 
     def _observe_cup(self) -> None:
-        rel = self._cup_in_tray()
+        rel = cup_in_tray_m(self.d, self.tray_site, self.cup_site)
         self.cup_slip_max = max(self.cup_slip_max, float(np.linalg.norm(rel[:2] - self.cup0[:2])))
-        tray_half = self._tray_half_extent()
-        cup_z = self.d.site_xmat[self.cup_site].reshape(3, 3)[:, 2]
-        tray_z = self.d.site_xmat[self.tray_site].reshape(3, 3)[:, 2]
-        tipped = float(cup_z @ tray_z) < math.cos(0.5)
-        off_edge = np.any(np.abs(rel[:2]) > tray_half) or rel[2] < -0.02
-        if tipped or off_edge:
-            self.cup_off = True
-
-    def _tray_half_extent(self) -> np.ndarray:
-        body = self.m.site_bodyid[self.tray_site]
-        halves = [
-            self.m.geom_size[g][:2]
-            for g in range(self.m.ngeom)
-            if self.m.geom_bodyid[g] == body and self.m.geom_type[g] == 6
-        ]  # boxes
-        return np.max(halves, axis=0) if halves else np.array([0.2, 0.15])
+        self.cup.observe(self.d)
 
     def _sample(self, ctrl, output) -> None:
         s = self.series
@@ -358,7 +340,7 @@ class RunMonitor:
             "ee_pos_err_max_m": _r(self.ee_pos_err_max),
             "ee_ori_err_max_rad": _r(self.ee_ori_err_max),
             "tray_tilt_max_rad": _r(self.tray_tilt_max),
-            "cup_on_tray": None if self.cup0 is None else not self.cup_off,
+            "cup_on_tray": self.cup.on_tray,
             "cup_slip_max_m": None if self.cup0 is None else _r(self.cup_slip_max),
             "theta_track_err_rms_rad": _r(math.sqrt(np.mean(self.theta_err_sq)))
             if self.theta_err_sq

@@ -111,6 +111,10 @@ class PlotHistory:
                 for d in self._values.values():
                     d.popleft()
 
+    def clear(self) -> None:
+        with self._lock:
+            self._clear()
+
     def _clear(self) -> None:
         self._t.clear()
         for d in self._values.values():

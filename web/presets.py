@@ -105,6 +105,17 @@ def load_preset(path: Path) -> Preset:
     return Preset(str(doc.get("robot", "")), tasks, mpc)
 
 
+def preset_commands(preset: Preset) -> list[Any]:
+    """The commands that apply a preset (SetTask per task, then SetMpc): what the UI's "Load
+    preset" and `POST /api/presets/{name}/load` submit. Raises pydantic.ValidationError."""
+    from server import commands as cmds
+
+    out: list[Any] = [cmds.SetTask(name=name, **values) for name, values in preset.tasks.items()]
+    if preset.mpc:
+        out.append(cmds.SetMpc(**preset.mpc))
+    return out
+
+
 def _check_task(path: Path, name: str, values: Any) -> None:
     if not isinstance(values, dict):
         raise PresetError(f"preset {path}: tasks.{name} must be a table")

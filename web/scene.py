@@ -179,6 +179,9 @@ class RobotScene:
     ):
         self.scene, self.kin, self.root = scene, kinematics, root
         model = kinematics.model
+        # An explicit root: removing it removes every body and geom (viser cascades), so the
+        # scene can be rebuilt for another robot.
+        self.root_frame = scene.add_frame(root, show_axes=False)
         self.body_frames: dict[int, viser.FrameHandle] = {}
         for body_id in range(1, model.nbody):
             self.body_frames[body_id] = scene.add_frame(
@@ -229,9 +232,12 @@ class RobotScene:
             frame.wxyz = data.xquat[body_id]
 
     def set_visible(self, visible: bool) -> None:
-        for frame in self.body_frames.values():
-            if frame.visible != visible:
-                frame.visible = visible
+        if self.root_frame.visible != visible:
+            self.root_frame.visible = visible
+
+    def remove(self) -> None:
+        self.root_frame.remove()
+        self.body_frames = {}
 
 
 def mesh_arrays(model: mujoco.MjModel, mesh_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -265,6 +271,15 @@ class PathLine:
         self.scene, self.name, self.color, self.thickness_m = scene, name, color, thickness_m
         self.handle: viser.LineSegmentsHandle | None = None
         self._last: np.ndarray | None = None
+        self._source: object = None
+
+    def set_xy(self, xy) -> None:
+        """A path given as [[x, y], ...]; the same object as last time costs nothing (snapshots
+        share one array until the controller has a new plan / MPC result)."""
+        if xy is not None and xy is self._source:
+            return
+        self._source = xy
+        self.set(ground_path(xy))
 
     def set(self, points: np.ndarray | None) -> None:
         if points is None:
@@ -299,12 +314,14 @@ class Overlays:
         self.plan = PathLine(scene, "/overlay/ddp_plan", PLAN_COLOR, 0.02)
         self.mpc = PathLine(scene, "/overlay/mpc_prediction", MPC_COLOR, 0.035)
 
-    def update(self, com_world_m: np.ndarray, diagnostics: dict) -> None:
+    def update(self, com_world_m: np.ndarray, plan_xy, mpc_pred_xy) -> None:
+        """CoM [m, world]; the DDP plan's and the MPC prediction's ground paths ([[x, y], ...],
+        world frame, or None)."""
         if np.isfinite(com_world_m).all():
             self.com.position = com_world_m
             self.com_ground.position = (com_world_m[0], com_world_m[1], 0.003)
-        self.plan.set(ground_path(diagnostics.get("ddp_plan_xy")))
-        self.mpc.set(ground_path(diagnostics.get("mpc_pred_xy")))
+        self.plan.set_xy(plan_xy)
+        self.mpc.set_xy(mpc_pred_xy)
 
 
 def add_environment(server: viser.ViserServer, look_at_m: np.ndarray) -> None:

@@ -16,6 +16,14 @@ Scene: shared by every browser (web/scene.py). GUI: built per client (`client.gu
 observer's controls can be disabled while the operator's stay live (web/roles.py). Values a
 client sends are not re-checked by viser against slider bounds (field notes): every command is
 built through pydantic and a ValidationError becomes a notification, never an exception.
+
+Robot / scenario switch: the Run folder's dropdowns send `LoadScenario`; when the snapshot's
+`scene_version` moves on, the render thread rebuilds the robot's scene and gizmos, and every
+client's panel (also rebuilt when the controller's task or MPC parameter names change).
+
+Teleop: while this client's operator holds a non-zero speed, the render thread re-sends it every
+`TELEOP_REFRESH_S` (12.5 Hz): the loop brakes to a stop when a drive is not refreshed within
+its timeout (0.5 s), so a closed tab or a lost connection stops the robot.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ from pydantic import ValidationError
 
 from robots import list_robots, list_scenarios
 from server import commands as cmds
-from web import presets
+from web import WebError, presets
 from web.plots import PLOTS, PlotHistory, sample_from_diagnostics, uplot_kwargs
 from web.roles import RoleManager
 from web.scene import (
@@ -59,17 +67,37 @@ GOAL_SUBMIT_PERIOD_S = 0.3  # while dragging the goal: a replan (DDP) at most th
 CAMERA_REAIM_M = 0.25
 EDIT_HOLD_S = 2.0  # after a client edits a control, the snapshot does not overwrite it for this
 TELEOP_DV_MPS, TELEOP_DOMEGA_RADPS = 0.1, 0.2
+TELEOP_REFRESH_S = 0.08  # re-send a held drive at 12.5 Hz (the loop's drive timeout is 0.5 s)
+TELEOP_TAKEOVER_S = 0.5  # the loop's drive differs this long (API, timeout): stop refreshing
+NO_SCENARIO = "(none)"
+DEFAULT_SCENARIO = "cup-tray"
 CONTROLLER_KINDS = ("hierarchical", "decoupled")
 DEFAULT_PRESETS_DIR = Path("presets")
 
 
+class UiPortBusyError(WebError):
+    """The UI could not listen on the port asked for (strict_port=True)."""
+
+    def __init__(self, host: str, requested: int, bound: int):
+        super().__init__(f"the UI port {host}:{requested} is in use (viser would have taken "
+                         f"{bound}); pass another --ui-port")
+        self.host, self.requested, self.bound = host, requested, bound
+
+
 @dataclass
 class UiHandle:
-    """A running UI. `url` is what to open in a browser."""
+    """A running UI. `url` is what to open in a browser: the port viser actually bound."""
 
     server: viser.ViserServer
     url: str
     ui: WheelieUi
+    port: int = 0
+    requested_port: int = 0
+
+    @property
+    def moved(self) -> bool:
+        """True when the requested port was busy and viser took the next free one."""
+        return self.port != self.requested_port
 
     def stop(self) -> None:
         self.ui.stop()
@@ -81,11 +109,23 @@ def start_ui(
     port: int = 8080,
     presets_dir: Path | None = None,
     scene_hz: float = 60.0,
+    strict_port: bool = False,
 ) -> UiHandle:
-    """Serve the UI of `loop` (a `server.loop.SimLoop`) on host:port (no share URL)."""
+    """Serve the UI of `loop` (a `server.loop.SimLoop`) on host:port (no share URL).
+
+    viser moves on to the next free port when `port` is busy: the handle's `url` and `port` say
+    where it really listens (a warning is logged). `strict_port=True` raises UiPortBusyError
+    instead. port 0: any free port."""
     ui = WheelieUi(loop, host, port, presets_dir or DEFAULT_PRESETS_DIR, scene_hz)
+    bound = int(ui.server.get_port())
+    if port and bound != port:
+        if strict_port:
+            ui.server.stop()
+            raise UiPortBusyError(host, port, bound)
+        log.warning("UI port %s:%d is in use; the UI listens on %d instead", host, port, bound)
     ui.start()
-    return UiHandle(ui.server, f"http://{host}:{ui.server.get_port()}", ui)
+    shown = f"[{host}]" if ":" in host else host
+    return UiHandle(ui.server, f"http://{shown}:{bound}", ui, bound, port)
 
 
 def _fmt(value: Any, spec: str = ".3g") -> str:
@@ -101,12 +141,17 @@ def _fmt(value: Any, spec: str = ".3g") -> str:
 def diagnostics_markdown(snap: Any) -> str:
     """The Diagnostics folder: QP, limits, residuals, MPC, rate, fall / cup state."""
     d = snap.diagnostics or {}
+    cup = getattr(snap, "cup_on_tray", None)
+    cup = d.get("cup_on_tray") if cup is None else cup
+    timeouts = getattr(snap, "drive_timeouts", 0)
     residuals = d.get("task_residuals") or {}
     res_lines = "".join(f"| {k} | {_fmt(v)} |\n" for k, v in sorted(residuals.items()))
     active = d.get("active_limits") or []
     lines = [
         f"**t** {snap.t_s:.3f} s · **RTF** {snap.realtime_factor:.2f} · "
         f"**tick** {snap.tick_us_p50:.0f} µs · {'**paused**' if snap.paused else 'running'}",
+        f"**robot** {getattr(snap, 'robot', '?')} · **scenario** "
+        f"{getattr(snap, 'scenario', None) or NO_SCENARIO} · "
         f"**controller** {getattr(snap, 'controller_kind', '?')}"
         + (" · compare on" if getattr(snap, "compare", False) else ""),
         f"**QP** {_fmt(d.get('qp_status'))} · iter {_fmt(d.get('qp_iter'))} · "
@@ -114,7 +159,9 @@ def diagnostics_markdown(snap: Any) -> str:
         f"**MPC** cost {_fmt(d.get('mpc_cost'))} · {_fmt(d.get('mpc_solve_ms'), '.2f')} ms",
         f"**torque limits active** {', '.join(map(str, active)) if active else 'none'}",
         f"**fallen** {'**YES**' if snap.fallen else 'no'} · "
-        f"**cup on tray** {_fmt(d.get('cup_on_tray'))}",
+        f"**cup on tray** {_fmt(cup)}",
+        f"**drive timeouts** {timeouts}" + (" (teleop not refreshed: braked to a stop)"
+                                            if timeouts else ""),
         f"**commands** rejected {snap.rejected_commands}"
         + (f" — last: {snap.last_rejection}" if getattr(snap, "last_rejection", None) else ""),
     ]
@@ -139,24 +186,16 @@ class WheelieUi:
             control_layout="floating", control_width="large", show_share_button=False,
             brand_color=(40, 120, 230), titlebar_content=None,
         )
-        self.kin = Kinematics(self.robot)
-        self.ghost_kin = Kinematics(self.robot)
-        # The initial camera is re-aimed as the robot travels (new clients see it); each
-        # client's camera then follows the robot from there (ClientPanel._follow_robot).
-        self.camera_aim_xy_m = self.kin.base_ground_xy_m()
+        self._latest = loop.snapshot()
+        self.scene_version = getattr(self._latest, "scene_version", 0)
+        self._build_robot_views()
         add_environment(self.server, self.kin.com_world_m())
-        self.robot_scene = RobotScene(self.server.scene, self.kin, "/robot")
-        self.ghost_scene = RobotScene(self.server.scene, self.ghost_kin, "/ghost",
-                                      color=GHOST_COLOR, opacity=0.35)
-        self.ghost_scene.set_visible(False)
         self.overlays = Overlays(self.server.scene)
-        self.gizmos = Gizmos(self)
         self.history = PlotHistory()
         self.roles = RoleManager()
         self.roles.on_change(self._on_role_change)
         self.panels: dict[int, ClientPanel] = {}
         self._panels_lock = threading.Lock()
-        self._latest = loop.snapshot()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._render_loop, name="web-render", daemon=True)
@@ -165,6 +204,50 @@ class WheelieUi:
         self.render_cpu_s = 0.0
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
+
+    def _build_robot_views(self) -> None:
+        """Kinematics, robot + ghost scene and gizmos of `self.robot` (again after a switch)."""
+        self.kin = Kinematics(self.robot)
+        self.ghost_kin = Kinematics(self.robot)
+        # The initial camera is re-aimed as the robot travels (new clients see it); each
+        # client's camera then follows the robot from there (ClientPanel._follow_robot).
+        self.camera_aim_xy_m = self.kin.base_ground_xy_m()
+        self.robot_scene = RobotScene(self.server.scene, self.kin, "/robot")
+        self.ghost_scene = RobotScene(self.server.scene, self.ghost_kin, "/ghost",
+                                      color=GHOST_COLOR, opacity=0.35)
+        self.ghost_scene.set_visible(False)
+        self.gizmos = Gizmos(self)
+
+    def _rebuild_for_new_robot(self, snap: Any) -> bool:
+        """The loop switched robot / scenario: rebuild scene, gizmos and every panel. False
+        while the loop's robot does not match the snapshot yet (try again next frame)."""
+        robot = self.loop.robot
+        if robot.mj_model.nq != len(snap.qpos):
+            return False
+        with self.server.atomic():
+            self.robot_scene.remove()
+            self.ghost_scene.remove()
+            self.gizmos.remove()
+            self.robot = robot
+            self._build_robot_views()
+        self.scene_version = snap.scene_version
+        self.history.clear()
+        aim_initial_camera(self.server, self.kin.com_world_m())
+        for panel in self._panel_list():
+            self._rebuild_panel(panel, snap)
+        return True
+
+    def _rebuild_panel(self, panel: ClientPanel, snap: Any) -> None:
+        """A fresh GUI for one client (another robot, or another controller's parameters)."""
+        panel.closed = True
+        client = panel.client
+        client.gui.reset()
+        new = ClientPanel(self, client, snap)
+        new.camera_anchor_xy = panel.camera_anchor_xy
+        with self._panels_lock:
+            if self.panels.get(client.client_id) is panel:
+                self.panels[client.client_id] = new
+        new.set_operator(self.roles.is_operator(client.client_id))
 
     # --- lifecycle --------------------------------------------------------------------
     def start(self) -> None:
@@ -236,7 +319,7 @@ class WheelieUi:
 
     # --- rendering ------------------------------------------------------------------------
     def _render_loop(self) -> None:
-        last_seq, last_gui, last_plot = None, 0.0, 0.0
+        last_seq, last_gui, last_plot, last_teleop = None, 0.0, 0.0, 0.0
         while not self._stop.is_set():
             self._wake.wait(0.25)
             self._wake.clear()
@@ -253,22 +336,28 @@ class WheelieUi:
                 if t0 - last_plot >= PLOT_PERIOD_S:
                     last_plot = t0
                     self._render_plots()
+                if t0 - last_teleop >= TELEOP_REFRESH_S:
+                    last_teleop = t0
+                    self._refresh_teleop()
             except Exception:  # noqa: BLE001 — the view must survive anything a snapshot holds
                 log.exception("web render failed at t=%s", getattr(snap, "t_s", "?"))
             self._stop.wait(max(0.0, self.scene_period_s - (time.perf_counter() - t0)))
 
     def _render_scene(self, snap: Any) -> None:
+        if getattr(snap, "scene_version", 0) != self.scene_version and \
+                not self._rebuild_for_new_robot(snap):
+            return
         self.kin.update(snap.qpos)
         diag = snap.diagnostics or {}
-        sample = sample_from_diagnostics(diag, self.robot.torque_limits_nm, self.gizmos.wheel_idx)
-        if sample.get("x") is None:  # not every controller reports x, ẋ: take them from the state
-            sample["x"] = float(self.kin.base_ground_xy_m()[0])
-        if sample.get("xdot") is None and len(snap.qvel) == self.robot.mj_model.nv:
-            sample["xdot"] = self.kin.forward_speed_mps(snap.qvel)
-        self.history.append(snap.t_s, sample)
+        self.history.append(snap.t_s, self._plot_sample(snap, diag))
+        com = getattr(snap, "com_world_m", None)
+        com = self.kin.com_world_m() if com is None else np.asarray(com, dtype=float)
+        plan_xy = getattr(snap, "plan_xy", None)
+        mpc_xy = getattr(snap, "mpc_pred_xy", None)
         with self.server.atomic():
             self.robot_scene.update()
-            self.overlays.update(self.kin.com_world_m(), diag)
+            self.overlays.update(com, diag.get("ddp_plan_xy") if plan_xy is None else plan_xy,
+                                 diag.get("mpc_pred_xy") if mpc_xy is None else mpc_xy)
             if snap.ghost_qpos is not None:
                 self.ghost_kin.update(snap.ghost_qpos)
                 self.ghost_scene.update()
@@ -277,12 +366,37 @@ class WheelieUi:
                 self.ghost_scene.set_visible(False)
             self.gizmos.refresh(snap)
 
+    def _plot_sample(self, snap: Any, diag: dict) -> dict[str, float | None]:
+        """The plots' channels: the snapshot's views (x, plan x, torques vs limits) first, the
+        controller's diagnostics where a loop has no such view, the state last."""
+        tau = getattr(snap, "tau_nm", None)
+        limits = getattr(snap, "tau_limit_nm", None)
+        limits = self.robot.torque_limits_nm if limits is None else np.asarray(limits)
+        sample = sample_from_diagnostics(diag if tau is None else {**diag, "tau": tau},
+                                         limits, self.gizmos.wheel_idx)
+        for key, attr in (("x", "x_m"), ("x_plan", "x_plan_m")):
+            if getattr(snap, attr, None) is not None:
+                sample[key] = float(getattr(snap, attr))
+        if sample.get("x") is None:  # not every controller reports x, ẋ: take them from the state
+            sample["x"] = float(self.kin.base_ground_xy_m()[0])
+        if sample.get("xdot") is None and len(snap.qvel) == self.robot.mj_model.nv:
+            sample["xdot"] = self.kin.forward_speed_mps(snap.qvel)
+        return sample
+
+    def _refresh_teleop(self) -> None:
+        """Re-send the operator's held drive (the loop's drive timeout stops a stale one)."""
+        for panel in self._panel_list():
+            panel.refresh_drive()
+
     def _render_gui(self, snap: Any) -> None:
         self._reaim_initial_camera()
         text = diagnostics_markdown(snap)
         rejected_now = snap.rejected_commands > self._last_rejected
         self._last_rejected = snap.rejected_commands
         for panel in self._panel_list():
+            if panel.layout_key != layout_key(snap):
+                self._rebuild_panel(panel, snap)
+                continue
             try:
                 panel.update(snap, text)
                 if rejected_now and self.roles.is_operator(panel.client_id):
@@ -323,6 +437,7 @@ class Gizmos:
         self._dragging: dict[str, set[int]] = {}
         self._last_goal_submit_s = 0.0
         self._goal_yaw_shown = 0.0
+        self.root = scene.add_frame("/gizmo", show_axes=False)  # remove() takes every gizmo
         planar = robot.planar
         self.goal = scene.add_transform_controls(
             "/gizmo/goal", scale=0.7, line_width=3.0,
@@ -348,6 +463,10 @@ class Gizmos:
             )
             scene.add_icosphere("/gizmo/gaze/dot", radius=0.04, color=(40, 80, 230))
             self._wire(self.gaze, "gaze", self._on_gaze)
+
+    def remove(self) -> None:
+        self.root.remove()
+        self.ee, self.gaze, self._dragging = {}, None, {}
 
     # --- drag bookkeeping ---------------------------------------------------------------
     def _wire(self, handle, key: str, on_pose: Callable[[Any], None]) -> None:
@@ -485,8 +604,11 @@ class ClientPanel:
         self._notified_s: dict[str, float] = {}
         self._markdown = ""
         self._is_operator: bool | None = None
+        self.layout_key = layout_key(snap)
         self.drive_v, self.drive_omega = 0.0, 0.0
-        self._camera_anchor_xy: np.ndarray | None = ui.camera_aim_xy_m.copy()
+        self.teleop_active = False  # this client holds a non-zero drive: refresh it
+        self._drive_mismatch_s: float | None = None
+        self.camera_anchor_xy: np.ndarray | None = ui.camera_aim_xy_m.copy()
         with client.atomic():
             self._build_role()
             self.follow = self.gui.add_checkbox(
@@ -573,17 +695,30 @@ class ClientPanel:
     def _build_run(self, snap: Any) -> None:
         robot = self.ui.robot
         scenario = _scenario_name(getattr(self.ui.loop, "scenario", None))
+        replay = hasattr(self.ui.loop, "duration_s")
         with self.gui.add_folder("Run"):
             robots = list_robots() or [robot.name]
             if robot.name not in robots:
                 robots.append(robot.name)
-            self.gui.add_dropdown("Robot", robots, initial_value=robot.name, disabled=True,
-                                  hint="Restart with `wheelie serve --robot NAME` to change.")
-            scenarios = list_scenarios(robot.name) if robot.name in list_robots() else []
+            scenarios = [NO_SCENARIO, *list_scenarios(robot.name)] \
+                if robot.name in list_robots() else [NO_SCENARIO]
             if scenario not in scenarios:
-                scenarios = [scenario, *scenarios]
-            self.gui.add_dropdown("Scenario", scenarios, initial_value=scenario, disabled=True,
-                                  hint="Restart with `--scenario NAME` to change.")
+                scenarios.append(scenario)
+            if replay:  # a recording cannot switch its robot
+                self.gui.add_dropdown("Robot", robots, initial_value=robot.name, disabled=True)
+                self.gui.add_dropdown("Scenario", scenarios, initial_value=scenario,
+                                      disabled=True)
+            else:
+                self.robot_dropdown = self._control(
+                    self.gui.add_dropdown("Robot", robots, initial_value=robot.name,
+                                          hint="Loads the robot with its default scenario."),
+                    lambda e: self._load(e, str(e.target.value), None),
+                )
+                self.scenario_dropdown = self._control(
+                    self.gui.add_dropdown("Scenario", scenarios, initial_value=scenario,
+                                          hint="Reloads the robot with this scenario."),
+                    lambda e: self._load(e, self.ui.robot.name, str(e.target.value)),
+                )
             self._build_timeline()
             for label, build, icon in (
                 ("Play", cmds.Resume, viser.Icon.PLAYER_PLAY),
@@ -625,6 +760,19 @@ class ClientPanel:
             self.gui.add_slider("Timeline [s]", t0, t0 + span, span / 1000.0, t0),
             lambda e: self._submit(e, lambda: cmds.Seek(t_s=float(e.target.value))),
         )
+
+    def _load(self, event, robot: str, scenario: str | None) -> bool:
+        """LoadScenario; a robot alone gets its default scenario (cup-tray, else the first)."""
+        if scenario is None:
+            known = list_scenarios(robot) if robot in list_robots() else []
+            scenario = DEFAULT_SCENARIO if DEFAULT_SCENARIO in known else \
+                (known[0] if known else NO_SCENARIO)
+        if robot == self.ui.robot.name and scenario == _scenario_name(
+                getattr(self.ui.loop, "scenario", None)):
+            return True  # the panel showing the loop's value again: nothing to load
+        name = None if scenario == NO_SCENARIO else scenario
+        self.notify("Loading", f"{robot} / {scenario}…")
+        return self._submit(event, lambda: cmds.LoadScenario(robot=robot, scenario=name))
 
     def _on_step(self, event) -> None:
         self._submit(event, lambda: cmds.Step(n=int(self.step_ticks.value)))
@@ -690,10 +838,11 @@ class ClientPanel:
         except presets.PresetError as exc:
             self.notify("Preset not loaded", str(exc), "red")
             return
-        for name, values in preset.tasks.items():
-            self._submit(event, lambda n=name, v=values: cmds.SetTask(name=n, **v))
-        if preset.mpc:
-            self._submit(event, lambda: cmds.SetMpc(**preset.mpc))
+        known = self.ui._latest.task_params or {}
+        for cmd in presets_commands_or_notify(self, preset):
+            if isinstance(cmd, cmds.SetTask) and cmd.name not in known:
+                continue  # another controller's task: skip it, load the others
+            self._submit(event, lambda c=cmd: c)
         self._edited_s.clear()  # show the loaded values as soon as the loop has them
         self.notify("Preset loaded", str(path), "green")
 
@@ -744,8 +893,7 @@ class ClientPanel:
                                   ("Right ▶", "▶"), ("Stop ■", "■")):
                 self._control(self.gui.add_button(label),
                               lambda e, a=action: self._drive_action(e, a))
-            self._control(self.gui.add_button("Follow goal (clear drive)"),
-                          lambda e: self._submit(e, cmds.ClearDrive))
+            self._control(self.gui.add_button("Follow goal (clear drive)"), self._follow_goal)
         for label, key, action in (
             ("Drive faster", "W", "▲"), ("Drive slower", "S", "▼"),
             ("Turn left", "A", "◀"), ("Turn right", "D", "▶"), ("Stop", "X", "■"),
@@ -755,7 +903,11 @@ class ClientPanel:
             command.on_trigger(lambda e, a=action: self._drive_action(e, a))
         goal_cmd = self.gui.add_command("Follow goal", hotkey="G", description="teleop")
         self._control(goal_cmd, None)
-        goal_cmd.on_trigger(lambda e: self._submit(e, cmds.ClearDrive))
+        goal_cmd.on_trigger(self._follow_goal)
+
+    def _follow_goal(self, event) -> bool:
+        self.teleop_active = False
+        return self._submit(event, cmds.ClearDrive)
 
     def _drive_action(self, event, action: str) -> None:
         v, w = self.drive_v, self.drive_omega
@@ -775,7 +927,36 @@ class ClientPanel:
     def _drive(self, event, v: float, omega: float) -> None:
         if self._submit(event, lambda: cmds.SetDrive(v=round(v, 3), omega=round(omega, 3))):
             self.drive_v, self.drive_omega = round(v, 3), round(omega, 3)
+            self.teleop_active = (self.drive_v, self.drive_omega) != (0.0, 0.0)
+            self._drive_mismatch_s = None
             self._edited_s[id(self.v_slider)] = self._edited_s[id(self.omega_slider)] = 0.0
+
+    def refresh_drive(self) -> None:
+        """Render thread, every TELEOP_REFRESH_S: re-send the held drive while this client is
+        the operator (the loop brakes a drive that is not refreshed)."""
+        if not self.teleop_active or self.closed:
+            return
+        if not self.ui.roles.is_operator(self.client_id):
+            self.teleop_active = False
+            return
+        self.ui.loop.submit(cmds.SetDrive(v=self.drive_v, omega=self.drive_omega))
+
+    def _sync_drive(self, snap: Any) -> None:
+        """Sliders show the loop's drive; while teleoperating, this client's drive is the
+        source, until the loop's differs for TELEOP_TAKEOVER_S (another client, the API, a
+        goal, or a timeout took over)."""
+        drive = (snap.targets or {}).get("drive")
+        loop_vw = (0.0, 0.0) if drive is None else (float(drive["v"]), float(drive["omega"]))
+        if self.teleop_active:
+            now = time.perf_counter()
+            if loop_vw == (self.drive_v, self.drive_omega):
+                self._drive_mismatch_s = None
+            elif self._drive_mismatch_s is None:
+                self._drive_mismatch_s = now
+            elif now - self._drive_mismatch_s > TELEOP_TAKEOVER_S:
+                self.teleop_active = False
+        if not self.teleop_active:
+            self.drive_v, self.drive_omega = loop_vw
 
     # --- Perturb ------------------------------------------------------------------------------
     def _build_perturb(self) -> None:
@@ -831,12 +1012,12 @@ class ClientPanel:
 
     def _follow_robot(self, base_xy_m: np.ndarray) -> None:
         """Translate this client's camera by the robot's ground displacement (orbit kept)."""
-        anchor, self._camera_anchor_xy = self._camera_anchor_xy, base_xy_m
+        anchor, self.camera_anchor_xy = self.camera_anchor_xy, base_xy_m
         if anchor is None or not self.follow.value:
             return
         delta = np.array([*(base_xy_m - anchor), 0.0])
         if np.abs(delta).max() < 1e-3 or not np.isfinite(delta).all():
-            self._camera_anchor_xy = anchor  # accumulate small moves
+            self.camera_anchor_xy = anchor  # accumulate small moves
             return
         camera = self.client.camera
         look_at = camera.look_at + delta
@@ -861,9 +1042,7 @@ class ClientPanel:
             value = mpc.get("horizon_steps") if name == "horizon_steps" else weights.get(name)
             if isinstance(value, int | float):
                 self._sync(handle, type(handle.value)(value))
-        drive = (snap.targets or {}).get("drive")
-        if drive is not None:
-            self.drive_v, self.drive_omega = float(drive["v"]), float(drive["omega"])
+        self._sync_drive(snap)
         self._sync(self.v_slider, self.drive_v)
         self._sync(self.omega_slider, self.drive_omega)
 
@@ -884,13 +1063,31 @@ def mpc_weights(mpc: dict) -> dict[str, float]:
     }
 
 
-__all__ = ["UiHandle", "WheelieUi", "diagnostics_markdown", "start_ui"]
+def layout_key(snap: Any) -> tuple:
+    """What a panel's layout depends on: the robot (scene version), the controller's task and
+    MPC parameter names. A change rebuilds the panel."""
+    return (getattr(snap, "scene_version", 0), tuple(sorted(snap.task_params or {})),
+            tuple(sorted(snap.mpc_params or {})))
+
+
+def presets_commands_or_notify(panel: ClientPanel, preset: presets.Preset) -> list[Any]:
+    try:
+        return presets.preset_commands(preset)
+    except ValidationError as exc:
+        panel.notify("Preset not loaded", cmds.describe_error(exc), "red")
+        return []
+
+
+__all__ = ["UiHandle", "UiPortBusyError", "WheelieUi", "diagnostics_markdown", "layout_key",
+           "start_ui"]
 
 
 def _scenario_name(scenario) -> str:
     """The loop's scenario: a server.scenarios.Scenario, a dict (replay metadata) or None."""
     if scenario is None:
-        return "(none)"
+        return NO_SCENARIO
+    if isinstance(scenario, str):
+        return scenario or NO_SCENARIO
     if isinstance(scenario, dict):
-        return scenario.get("name") or "(none)"
-    return getattr(scenario, "name", None) or "(none)"
+        return scenario.get("name") or NO_SCENARIO
+    return getattr(scenario, "name", None) or NO_SCENARIO

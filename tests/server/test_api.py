@@ -25,7 +25,8 @@ def served(robot, tmp_path):
     loop = SimLoop(robot, hold_factory)
     loop.start()
     jobs = JobManager(runs_dir=tmp_path, runner="no_such_module_here:run_scenario")
-    with LiveServer(create_app(loop, TOKEN, jobs, runs_dir=str(tmp_path))) as server, \
+    app = create_app(loop, TOKEN, jobs, runs_dir=str(tmp_path), presets_dir=tmp_path / "presets")
+    with LiveServer(app) as server, \
             httpx.Client(base_url=server.url, timeout=10,
                          headers={"Authorization": f"Bearer {TOKEN}"}) as client:
         yield client, server.url, loop, jobs
@@ -306,5 +307,51 @@ def test_serve_end_to_end_and_ctrl_c_stops_cleanly(tmp_path):
     assert len(recordings) == 1
     from server.recording import read_recording
 
-    commands = [m for m in read_recording(recordings[0]) if m[0] == "/commands"]
-    assert commands[-1][2]["command"] == {"type": "set_drive", "v": 0.2, "omega": 0.0}
+    commands = [m[2]["command"] for m in read_recording(recordings[0]) if m[0] == "/commands"]
+    sent = [c for c in commands if c.get("source") != "drive_timeout"]  # the loop's own stop
+    assert sent[-1] == {"type": "set_drive", "v": 0.2, "omega": 0.0}
+
+
+# --- robot / scenario switch, presets, teleop timeout (issue 5) -----------------------------
+def test_put_scenario_switches_robot_and_scenario(served):
+    client, *_ = served
+    current = client.get("/api/scenario").json()
+    assert current["robot"] == "wip7" and current["scenario"] is None
+    assert "krang" in current["robots"] and "goal" in current["scenarios"]
+    for body, field in ((
+            {"robot": "r2d2"}, "robot"), ({"robot": "wip7", "scenario": "cup-tray"}, "scenario"),
+            ({"robot": "wip7", "scenario": "goal", "x": 1}, "x"), ({"robot": "../krang"}, "robot")):
+        response = client.put("/api/scenario", json=body)
+        assert response.status_code == 422 and field in response.json()["message"], body
+    assert client.put("/api/scenario", json={"robot": "wip7", "scenario": "goal"}).status_code \
+        == 202
+    snap = wait_for(lambda: (s := state(client))["scene_version"] == 1 and s, timeout_s=30)
+    assert snap["scenario"] == "goal" and snap["targets"]["goal"]["x"] == 5.0
+    assert client.get("/api/scenario").json()["scenario"] == "goal"
+    assert snap["rejected_commands"] == 0
+
+
+def test_presets_save_and_load_through_the_api(served, tmp_path):
+    client, url, loop, _ = served
+    assert client.put("/api/tasks", json={"name": "posture", "kp": 123.0}).status_code == 202
+    wait_for(lambda: client.get("/api/tasks").json()["posture"]["kp"] == 123.0)
+    saved = client.put("/api/presets/stiff")
+    assert saved.status_code == 200, saved.text
+    assert "posture" in saved.json()["tasks"]
+    assert "stiff" in client.get("/api/presets").json()
+    assert client.put("/api/tasks", json={"name": "posture", "kp": 5.0}).status_code == 202
+    wait_for(lambda: client.get("/api/tasks").json()["posture"]["kp"] == 5.0)
+    assert client.post("/api/presets/stiff/load").status_code == 202
+    wait_for(lambda: client.get("/api/tasks").json()["posture"]["kp"] == 123.0)
+    assert client.post("/api/presets/missing/load").status_code == 422
+    assert client.put("/api/presets/bad.name").status_code == 422
+    with httpx.Client(base_url=url) as anonymous:
+        assert anonymous.put("/api/presets/x").status_code == 401
+
+
+def test_api_drive_expires_unless_refreshed(served):
+    client, *_ = served
+    assert client.put("/api/drive", json={"v": 0.4, "omega": 0.0}).status_code == 202
+    snap = wait_for(lambda: (s := state(client))["drive_timeouts"] == 1 and s, timeout_s=10)
+    assert snap["targets"]["drive"] == {"v": 0.0, "omega": 0.0}
+    assert snap["drive_timeout_s"] == 0.5

@@ -240,3 +240,125 @@ def test_a_raising_controller_gets_zero_torque_and_the_loop_goes_on(robot):
         wait_for(lambda: loop.snapshot().tick_count > snap.tick_count)
     finally:
         loop.stop()
+
+
+# --- views for the UI, teleop timeout, scenario switch (issue 5) ---------------------------
+def test_snapshot_views_of_the_real_controller_on_wip7():
+    """The product's controller on wip7's goal scenario: plan and MPC paths, x vs plan, torques
+    and their limits, CoM — and the path arrays are shared until a new plan / MPC result."""
+    from robots import load_robot
+    from server.loop import MAX_PATH_POINTS, make_controller
+    from server.scenarios import load_scenario
+
+    scenario = load_scenario("wip7", "goal")
+    wip7 = load_robot("wip7", tray=scenario.tray, cup=scenario.cup)
+    loop = SimLoop(wip7, make_controller, scenario=scenario)
+    loop.submit(cmds.Pause())
+    loop.submit(cmds.Step(n=105))
+    loop.start()
+    try:
+        snap = paused_at(loop, 0.105)
+        plan = snap.plan_xy
+        assert plan is not None and plan.shape[1] == 2 and 2 <= len(plan) <= MAX_PATH_POINTS + 1
+        assert not plan.flags.writeable
+        assert np.all(plan[:, 1] == 0.0)  # planar: y = 0
+        assert plan[-1, 0] == pytest.approx(scenario.goal.x_m, abs=0.05)  # the plan ends at goal
+        mpc = snap.mpc_pred_xy
+        assert mpc is not None and mpc.shape == (loop._main.controller.mpc_params.horizon_steps
+                                                 + 1, 2)
+        np.testing.assert_allclose(mpc[:, 0], loop._main.controller.last_mpc.X_pred[:, 2])
+        assert snap.x_m is not None and snap.x_plan_m is not None
+        assert snap.x_m == pytest.approx(snap.x_plan_m, abs=0.05)  # 0.1 s in: on the plan
+        assert snap.tau_nm.shape == snap.tau_limit_nm.shape == (wip7.mj_model.nu,)
+        assert np.all(np.abs(snap.tau_nm) <= snap.tau_limit_nm)
+        assert snap.com_world_m.shape == (3,) and snap.com_world_m[2] > wip7.wheel_radius_m
+        assert snap.cup_on_tray is None  # no cup in this scene
+        # one more tick without a new MPC result: the same arrays (no rebuild)
+        loop.submit(cmds.Step(n=1))
+        again = paused_at(loop, 0.106, snap.seq)
+        assert again.plan_xy is snap.plan_xy
+        json_state = again.to_dict()
+        assert isinstance(json_state["plan_xy"], list)
+        assert len(json_state["tau_nm"]) == wip7.mj_model.nu
+        assert json_state["plan_xy"][0] == list(plan[0])
+    finally:
+        loop.stop()
+
+
+def test_a_drive_not_refreshed_brakes_to_a_stop(robot, tmp_path):
+    from server.recording import Recorder, read_recording
+
+    rec = Recorder(tmp_path / "drive.mcap", {"robot": "wip7"})
+    loop = SimLoop(robot, hold_factory, recorder=rec, drive_timeout_s=0.2)
+    loop.start()
+    try:
+        loop.submit(cmds.SetDrive(v=0.3, omega=0.1))
+        wait_for(lambda: loop.snapshot().targets["drive"] == {"v": 0.3, "omega": 0.1})
+        snap = wait_for(lambda: (s := loop.snapshot()).drive_timeouts == 1 and s)
+        assert snap.targets["drive"] == {"v": 0.0, "omega": 0.0}  # balanced stop, not "none"
+        assert snap.drive_timeout_s == 0.2
+        # refreshed faster than the timeout: it holds
+        deadline = time.monotonic() + 0.6
+        while time.monotonic() < deadline:
+            loop.submit(cmds.SetDrive(v=0.2, omega=0.0))
+            time.sleep(0.05)
+            assert loop.snapshot().drive_timeouts == 1
+        # a zero drive is the safe state: it never expires
+        loop.submit(cmds.SetDrive(v=0.0, omega=0.0))
+        time.sleep(0.4)
+        assert loop.snapshot().drive_timeouts == 1
+    finally:
+        loop.stop()
+        rec.close()
+    expired = [m[2]["command"] for m in read_recording(rec.path) if m[0] == "/commands"
+               and m[2]["command"].get("source") == "drive_timeout"]
+    assert expired == [{"type": "set_drive", "v": 0.0, "omega": 0.0, "source": "drive_timeout"}]
+
+
+def test_load_scenario_rebuilds_robot_backend_controller_and_rotates_the_recording(robot,
+                                                                                   tmp_path):
+    from server.recording import Recorder, read_recording
+
+    made: list[tuple[str, str]] = []
+
+    def factory(robot_, kind):
+        made.append((robot_.name, kind))
+        return hold_factory(robot_, kind)
+
+    first = Recorder.open_session("wip7", None, tmp_path, tray=robot.scene.tray,
+                                  cup=robot.scene.cup)
+    loop = SimLoop(robot, factory, recorder=first)
+    loop.start()
+    try:
+        loop.submit(cmds.LoadScenario(robot="wip7", scenario="nope"))
+        snap = wait_for(lambda: (s := loop.snapshot()).rejected_commands == 1 and s)
+        assert "unknown scenario 'nope'" in snap.last_rejection
+        loop.submit(cmds.LoadScenario(robot="r2d2", scenario=None))
+        snap = wait_for(lambda: (s := loop.snapshot()).rejected_commands == 2 and s)
+        assert "unknown robot 'r2d2'" in snap.last_rejection and snap.scene_version == 0
+        loop.submit(cmds.SetCompare(enabled=True))
+        loop.submit(cmds.LoadScenario(robot="krang", scenario="cup-tray"))
+        snap = wait_for(lambda: (s := loop.snapshot()).scene_version == 1 and s, timeout_s=30)
+        assert loop.robot.name == snap.robot == "krang" and snap.scenario == "cup-tray"
+        krang_nq = loop.robot.mj_model.nq
+        assert snap.qpos.shape == (krang_nq,) and loop.robot.scene.cup
+        assert snap.targets["goal"]["x"] == loop.scenario.goal.x_m
+        assert snap.ghost_qpos is not None and snap.ghost_qpos.shape == snap.qpos.shape
+        assert snap.cup_on_tray is True
+        wait_for(lambda: loop.snapshot().t_s > 0.05)  # the new sim runs
+        assert loop.recorder is not first and loop.recorder.path != first.path
+        loop.submit(cmds.LoadScenario(robot="wip7"))  # a free session: hold position
+        snap = wait_for(lambda: (s := loop.snapshot()).scene_version == 2 and s, timeout_s=30)
+        assert snap.scenario is None and snap.targets["drive"] == {"v": 0.0, "omega": 0.0}
+        assert snap.rejected_commands == 2
+    finally:
+        loop.stop()
+    # main + ghost (compare stays on across the switches)
+    assert [name for name, _ in made] == ["wip7", "wip7", "krang", "krang", "wip7", "wip7"]
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) == 3
+    metas = [next(m[2] for m in read_recording(f) if m[0] == "/meta") for f in files]
+    assert [(m["robot"], m["scenario"]) for m in metas] == [
+        ("wip7", None), ("krang", "cup-tray"), ("wip7", None)]
+    krang_states = [m[2] for m in read_recording(files[1]) if m[0] == "/state"]
+    assert krang_states and len(krang_states[0]["qpos"]) == krang_nq
