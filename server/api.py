@@ -52,7 +52,7 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
                   description="Whole-body control of wheeled humanoids: sim loop API.")
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(_BadValueError, _bad_value)
-    auth = Depends(_auth_dependency(token))
+    auth = Depends(bearer_auth(token))
 
     def submit(cmd: cmds.Command) -> dict[str, Any]:
         loop.submit(cmd)
@@ -270,7 +270,8 @@ async def _bad_value(request: Request, exc: _BadValueError) -> JSONResponse:
     return JSONResponse(status_code=422, content={"message": str(exc), "detail": detail})
 
 
-def _auth_dependency(token: str | None):
+def bearer_auth(token: str | None):
+    """FastAPI dependency: the bearer token is required only when the server has one."""
     def check(creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:  # noqa: B008
         if token is None:
             return

@@ -14,19 +14,17 @@ the bridge decides (it may refuse: lease held by someone else, no liveliness, fa
 
 from __future__ import annotations
 
-import hmac
 from typing import Any
 
 from fastapi import APIRouter, Depends, HTTPException
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-_bearer = HTTPBearer(auto_error=False, description="required when the server has a --token")
+from server.api import bearer_auth
 
 
 def create_teleop_router(remote: Any, token: str | None = None) -> APIRouter:
     """`remote`: a server.remote.RemoteLoop (arm(), release(), estop(), teleop_status())."""
     router = APIRouter(prefix="/api/teleop", tags=["teleop"])
-    auth = Depends(_auth(token))
+    auth = Depends(bearer_auth(token))
 
     def queued(action: str) -> dict[str, Any]:
         return {"queued": action, "status": remote.teleop_status()}
@@ -62,15 +60,3 @@ def _require_bridge(remote: Any) -> None:
                                  "token); nothing to arm")
 
 
-def _auth(token: str | None):
-    """The same bearer rule as server.api: only when the server has a token."""
-
-    def check(creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:  # noqa: B008
-        if token is None:
-            return
-        given = "" if creds is None else creds.credentials
-        if not hmac.compare_digest(given.encode(), token.encode()):
-            raise HTTPException(401, "missing or wrong bearer token",
-                                headers={"WWW-Authenticate": "Bearer"})
-
-    return check

@@ -638,14 +638,7 @@ class SimLoop:
 
     # --- commands ---------------------------------------------------------------------
     def _drain(self) -> bool:
-        changed = False
-        while True:
-            try:
-                cmd = self._mailbox.get_nowait()
-            except queue.Empty:
-                return changed
-            changed = True
-            self._handle(cmd)
+        return drain_mailbox(self._mailbox, self._handle)
 
     def _handle(self, cmd: Any) -> None:
         handler = self._handlers().get(type(cmd))
@@ -1054,3 +1047,15 @@ __all__ = [
     "mpc_ground_path",
     "x_and_plan_m",
 ]
+
+
+def drain_mailbox(mailbox: queue.Queue, apply) -> bool:
+    """Apply every queued command (between ticks); True when there was any."""
+    changed = False
+    while True:
+        try:
+            cmd = mailbox.get_nowait()
+        except queue.Empty:
+            return changed
+        changed = True
+        apply(cmd)

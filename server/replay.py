@@ -27,7 +27,7 @@ import numpy as np
 
 from robots import Robot, load_robot
 from server import commands as cmds
-from server.loop import Snapshot, SnapshotPublisher
+from server.loop import Snapshot, SnapshotPublisher, drain_mailbox
 from server.recording import read_recording
 
 PLAYBACK_HZ = 120.0  # snapshot refreshes while playing (viewers read at 60 Hz)
@@ -179,14 +179,7 @@ class ReplayLoop:
             self._stop.wait(period_s)
 
     def _drain(self) -> bool:
-        changed = False
-        while True:
-            try:
-                cmd = self._mailbox.get_nowait()
-            except queue.Empty:
-                return changed
-            changed = True
-            self._apply(cmd)
+        return drain_mailbox(self._mailbox, self._apply)
 
     def _apply(self, cmd: Any) -> None:
         rec = self.recording
