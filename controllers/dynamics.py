@@ -341,7 +341,6 @@ def fill_kinematics(wip: WipModel, data: WipData) -> None:
     total CoM scaled by M_total / M_body (paper III-B-2 sums the body links only).
     """
     pm, pd = wip.pin_model, data.pin_kin
-    k = wip.n_wheel_coords
     v_b = data.v_body_pin
     pin.forwardKinematics(pm, pd, data.q_h, v_b, data.zeros_nv)
     pin.computeJointJacobians(pm, pd, data.q_h)
@@ -411,14 +410,15 @@ def isolated_manipulator(wip: WipModel, A: np.ndarray, h: np.ndarray, tau0: floa
         rhs = rhs + G[:, 1] * tau0
     b = G[:, 0] / R  # B's first column; α = b[0]
     beta = 1.0 / (1.0 + b[0])
-    calA = A_star - beta * np.outer(b, A_star[0])
+    calA = A_star - beta * (b[:, None] * A_star[0][None, :])  # == np.outer, less overhead
     p = rhs - beta * b * rhs[0]
     return calA, p
 
 
 def _inv2(M: np.ndarray) -> np.ndarray:
-    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-    return np.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]]) / det
+    m00, m01, m10, m11 = (float(v) for v in M.ravel())
+    det = m00 * m11 - m01 * m10
+    return np.array([[m11, -m01], [-m10, m00]]) / det
 
 
 def wheel_accelerations(

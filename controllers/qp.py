@@ -85,9 +85,9 @@ class WeightedTaskQp:
             if not params.enabled or params.weight <= 0.0:
                 continue
             P, b, terms = task.rows(wip, data, params)
-            w2 = params.weight**2  # eq 8 scales the rows by w
-            H += w2 * P.T @ P
-            c -= w2 * P.T @ b
+            w2_Pt = params.weight**2 * P.T  # eq 8 scales the rows by w
+            H += w2_Pt @ P  # == w2 * P.T @ P (numpy evaluates (w2 * P.T) @ P)
+            c -= w2_Pt @ b
             rows.append((task.name, params.weight, P, b, terms))
         lim = self._gamma_lim
         lim[0] = self.tau1_limit(tau0)

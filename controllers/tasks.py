@@ -175,12 +175,13 @@ class PostureTask(Task):
         self.q_ref = np.zeros(self.dim)
         self.joint_weights = np.ones(self.dim) if joint_weights is None else joint_weights
         self._J = np.hstack([np.zeros((self.dim, 1)), np.eye(self.dim)])
+        self._zero = np.zeros(self.dim)  # the drift (read-only)
 
     def terms(self, wip, data):
         k = wip.n_wheel_coords
         error = self.joint_weights * (data.q_body[1:] - self.q_ref)
         velocity = self.joint_weights * data.qd_min[k + 1 :]
-        return TaskTerms(self.joint_weights[:, None] * self._J, np.zeros(self.dim), error, velocity)
+        return TaskTerms(self.joint_weights[:, None] * self._J, self._zero, error, velocity)
 
 
 class RegularizationTask(Task):
@@ -191,7 +192,8 @@ class RegularizationTask(Task):
     def __init__(self, wip: WipModel):
         self.dim = wip.n_body
         self._J = np.eye(self.dim)
+        self._zero = np.zeros(self.dim)  # drift and error (read-only)
 
     def terms(self, wip, data):
         k = wip.n_wheel_coords
-        return TaskTerms(self._J, np.zeros(self.dim), np.zeros(self.dim), data.qd_min[k:].copy())
+        return TaskTerms(self._J, self._zero, self._zero, data.qd_min[k:].copy())
