@@ -1,0 +1,106 @@
+"""The floor of one Krang tick: the compiled calls it cannot avoid, each timed alone.
+
+From a closed-loop state (after `settle_s` of the cup-tray scenario) this times, in tight loops
+(median of many calls, warm caches), the calls one tick makes into compiled code: mj_step,
+the Pinocchio passes of `controllers.dynamics` (crba, nle, forward kinematics, joint Jacobians,
+frame placements, CoM, CoM Jacobian), the frame queries of the end-effector tasks, PIQP update +
+solve of that tick's QP, and the MPC's numba kernel amortized over its 10 ms period. What a
+tick costs above the sum is Python and numpy glue.
+"""
+
+from __future__ import annotations
+
+import time
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+
+from controllers import ddp
+from controllers.dynamics import WORLD_ALIGNED
+from controllers.hierarchical import HierarchicalController
+from controllers.interface import Targets
+from robots import load_robot
+from server.backends import SimBackend
+from server.scenarios import load_scenario
+
+
+def _median_us(fn, n: int) -> float:
+    fn()
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out[i] = time.perf_counter() - t0
+    return 1e6 * float(np.median(out))
+
+
+def krang_floor(settle_s: float = 1.0, n: int = 2000) -> dict:
+    scenario = load_scenario("krang", "cup-tray")
+    robot = load_robot("krang", tray=scenario.tray, cup=scenario.cup)
+    backend = SimBackend(robot)
+    ctrl = HierarchicalController(robot)
+    targets = Targets(goal=scenario.goal)
+    ctrl.reset(backend.read(), targets)
+    kernel_s: list[float] = []
+    kernel = ddp._solve_kernel
+
+    def timed_kernel(*args):
+        t0 = time.perf_counter()
+        kernel(*args)
+        kernel_s.append(time.perf_counter() - t0)
+
+    ddp._solve_kernel = timed_kernel  # the MPC resolves through it (module attribute)
+    problem = None
+    try:
+        for _ in range(int(round(settle_s / backend.dt_s))):
+            state = backend.read()
+            out = ctrl.step(state, targets)
+            backend.write(out.tau)
+            backend.step()
+        wip, data = ctrl.wip, ctrl.data
+        tasks = [(t, ctrl.task_params[name]) for name, t in ctrl.tasks.items()]
+        problem = ctrl.qp.build(data, tasks, ctrl.hl.tau0)
+    finally:
+        ddp._solve_kernel = kernel
+    m, d = backend.model, backend.data
+    snap = mujoco.MjData(m)
+    mujoco.mj_copyData(snap, m, d)
+    work = mujoco.MjData(m)
+
+    def mj():
+        mujoco.mj_copyData(work, m, snap)
+        mujoco.mj_step(m, work)
+
+    pm, pd = wip.pin_model, data.pin_kin
+    q, v, z = data.q_h, data.v_body_pin, data.zeros_nv
+    frames = sorted({t.frame_id for t in ctrl.tasks.values() if hasattr(t, "frame_id")})
+
+    def pinocchio_passes():
+        pin.crba(pm, data.pin_dyn, q)
+        pin.nle(pm, data.pin_dyn, q, v)
+        pin.forwardKinematics(pm, pd, q, v, z)
+        pin.computeJointJacobians(pm, pd, q)
+        pin.updateFramePlacements(pm, pd)
+        pin.centerOfMass(pm, pd, q, v, z, False)
+        pin.jacobianCenterOfMass(pm, pd, q, False)
+
+    def frame_queries():
+        for f in frames:
+            pin.getFrameJacobian(pm, pd, f, WORLD_ALIGNED)
+            pin.getFrameClassicalAcceleration(pm, pd, f, WORLD_ALIGNED)
+            pin.getFrameVelocity(pm, pd, f, WORLD_ALIGNED)
+
+    copy_mj = _median_us(lambda: mujoco.mj_copyData(work, m, snap), n)
+    figures = {
+        "mj_step": _median_us(mj, n) - copy_mj,
+        "pinocchio_passes": _median_us(pinocchio_passes, n),
+        "pinocchio_frame_queries": _median_us(frame_queries, n),
+        "piqp_update_solve": _median_us(lambda: ctrl.qp._piqp(problem), n),
+        # the MPC runs every 10th tick (T_s = 10 ms)
+        "mpc_kernel_amortized": 1e6 * float(np.median(kernel_s)) / 10.0 if kernel_s else 0.0,
+    }
+    figures["sum"] = float(sum(figures.values()))
+    out = {f"floor_{k}_us": v for k, v in figures.items()}
+    out["floor_over_mjstep"] = figures["sum"] / figures["mj_step"]
+    return out

@@ -1,0 +1,210 @@
+"""`wheelie bench [--json] [--quick]`: the control loop and its parts, with peers side by side.
+
+Figures (docs/performance.md explains each and records dated runs):
+- krang.* / wip7.*: closed loop (MuJoCo 1 kHz + hierarchical controller, MPC amortized) on the
+  cup-tray / goal scenarios: realtime_factor = sim time / wall time, tick_us_p50/p99 (read →
+  controller → write → mj_step), mjstep_us_p50 (bare mj_step of the same model, same run),
+  tick_over_mjstep.
+- qp_*: PIQP (the controller's path) vs scipy SLSQP on QPs recorded from a Krang cup-tray run.
+- mpc_resolve_ms_p50/p99: the MPC's warm re-solves (8-state WIPM, 1 s horizon) in the Krang run.
+- ddp_full_ms: the controller's 20 s / 2000-step plan; ddp_speedup_vs_ipopt, ddp_cost_rel_diff:
+  the same OCP with CasADi + IPOPT.
+- krang.floor_*_us: the compiled calls of one tick timed alone (bench/floor.py); their sum
+  over mj_step is the best tick_over_mjstep Python glue could reach.
+- startup_s: process start to the first control tick (numba cache warm); startup_cold_cache_s:
+  the same with an empty numba cache (JIT compilation included).
+`--quick` shrinks every count (CI smoke test of the harness, < ~60 s); its figures are not the
+record. Exit status 0 (figures are reported, not judged).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench import floor, loop_bench, ocp_bench, qp_bench
+from controllers.hierarchical import HierarchicalController
+from controllers.interface import Targets
+from robots import load_robot
+from server.backends import SimBackend
+from server.scenarios import load_scenario
+
+REPO = Path(__file__).resolve().parent.parent
+
+FULL = {"krang_s": 15.0, "wip7_s": 12.0, "qp_record_s": 3.0, "qp_every": 10,
+        "ddp_repeats": 5, "ocp_t_f": 20.0, "startup_runs": 3, "cold": True}
+QUICK = {"krang_s": 0.5, "wip7_s": 0.5, "qp_record_s": 0.2, "qp_every": 10,
+         "ddp_repeats": 1, "ocp_t_f": 0.5, "startup_runs": 1, "cold": False}
+
+# (key, target, "min" | "max") of the issue's table; ratios are checked against their figure.
+TARGETS = [
+    ("krang.realtime_factor", 10.0, "min"),
+    ("krang.tick_over_mjstep", 5.5, "max"),
+    ("wip7.realtime_factor", 20.0, "min"),
+    ("mpc_resolve_ms_p50", 0.5, "max"),
+    ("ddp_full_ms", 50.0, "max"),
+    ("qp_speedup_vs_slsqp", 20.0, "min"),
+    ("qp_max_abs_diff", 1e-6, "max"),
+    ("ddp_speedup_vs_ipopt", 20.0, "min"),
+    ("ddp_cost_rel_diff", 1e-3, "max"),
+]
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--quick", action="store_true", help="small counts (CI smoke test)")
+
+
+def main(args) -> int:
+    results = run_all(quick=bool(args.quick), log=lambda msg: print(msg, file=sys.stderr))
+    if args.json:
+        print(json.dumps(results, indent=2, default=_jsonable))
+    else:
+        print(table(results))
+    return 0
+
+
+def run_all(quick: bool = False, log=lambda msg: None) -> dict:
+    cfg = QUICK if quick else FULL
+    out: dict = {"quick": quick, "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+                 "machine": machine()}
+    log("startup ...")
+    out.update(startup(cfg["startup_runs"], cfg["cold"]))
+    log("krang cup-tray loop ...")
+    krang = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"])
+    out["krang"] = krang.figures()
+    out["krang"].update(floor.krang_floor(settle_s=0.2 if quick else 1.0,
+                                          n=200 if quick else 2000))
+    out["mpc_resolve_ms_p50"] = _pct(krang.mpc_ms, 50)
+    out["mpc_resolve_ms_p99"] = _pct(krang.mpc_ms, 99)
+    out["mpc_solves"] = int(len(krang.mpc_ms))
+    log("wip7 goal loop ...")
+    out["wip7"] = loop_bench.run_loop("wip7", "goal", cfg["wip7_s"]).figures()
+    log("QPs: record, PIQP, SLSQP ...")
+    rec = loop_bench.run_loop("krang", "cup-tray", cfg["qp_record_s"],
+                              record_qp_every=cfg["qp_every"])
+    out.update(qp_bench.compare(_krang_controller()[0].qp, rec.qp_problems))
+    log("DDP full plan, DDP vs IPOPT ...")
+    ctrl, goal = _krang_controller()
+    ocp_bench.time_full_plan(ctrl, goal, 1)  # numba cache load / JIT out of the timing
+    plan_ms = ocp_bench.time_full_plan(ctrl, goal, cfg["ddp_repeats"])
+    out["ddp_full_ms"] = float(np.median(plan_ms))
+    out.update(ocp_bench.compare(ocp_bench.controller_ocp(ctrl, goal, cfg["ocp_t_f"])))
+    out["targets"] = check_targets(out)
+    out["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
+    return out
+
+
+def _krang_controller() -> tuple[HierarchicalController, object]:
+    """A Krang cup-tray controller at the initial state (no plan yet) and the scenario goal."""
+    scenario = load_scenario("krang", "cup-tray")
+    robot = load_robot("krang", tray=scenario.tray, cup=scenario.cup)
+    ctrl = HierarchicalController(robot)
+    ctrl.reset(SimBackend(robot).read(), Targets())
+    return ctrl, scenario.goal
+
+
+def startup(runs: int, cold: bool) -> dict:
+    """Process start → first control tick, median of `runs` (numba cache as it is), and once
+    with an empty numba cache (NUMBA_CACHE_DIR pointed at a new folder)."""
+    warm = [_startup_once({}) for _ in range(runs)]
+    result = {"startup_s": float(np.median(warm)), "startup_cold_cache_s": None}
+    if cold:
+        with tempfile.TemporaryDirectory() as cache:
+            result["startup_cold_cache_s"] = _startup_once({"NUMBA_CACHE_DIR": cache})
+    return result
+
+
+def _startup_once(extra_env: dict) -> float:
+    env = {**os.environ, **extra_env}
+    t0 = time.time()
+    done = subprocess.run([sys.executable, "-m", "bench.startup_probe"], cwd=REPO, env=env,
+                          capture_output=True, text=True, check=True, timeout=600)
+    return float(done.stdout.strip().splitlines()[-1]) - t0
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    # other work on the machine shows up in every wall-clock figure: keep the load with them
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "platform": platform.platform(), "load_avg_1m_start": os.getloadavg()[0]}
+
+
+def check_targets(results: dict) -> dict:
+    out = {}
+    for key, target, kind in TARGETS:
+        value = _get(results, key)
+        ok = None if value is None else (value >= target if kind == "min" else value <= target)
+        out[key] = {"value": value, "target": target, "kind": kind, "met": ok}
+    p50, p99 = _get(results, "krang.tick_us_p50"), _get(results, "krang.tick_us_p99")
+    out["krang.tick_us_p99"] = {"value": p99, "target": 2.0 * p50, "kind": "max",
+                                "met": p99 <= 2.0 * p50}
+    return out
+
+
+def table(results: dict) -> str:
+    rows = [f"wheelie bench ({'quick' if results['quick'] else 'full'}) {results['date']}",
+            f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, load "
+            f"{results['machine']['load_avg_1m_start']:.2f} → "
+            f"{results['machine'].get('load_avg_1m_end', float('nan')):.2f}",
+            f"{'figure':32s} {'value':>14s}  target"]
+    targets = results["targets"]
+    for key in _flat_keys(results):
+        value = _get(results, key)
+        t = targets.get(key)
+        mark = "" if t is None else (f"{'>=' if t['kind'] == 'min' else '<='} {t['target']:.3g}"
+                                     f"  {'ok' if t['met'] else 'MISSED'}")
+        rows.append(f"{key:32s} {_fmt(value):>14s}  {mark}")
+    return "\n".join(rows)
+
+
+def _flat_keys(results: dict) -> list[str]:
+    keys = []
+    for k, v in results.items():
+        if k in ("targets", "machine", "date", "quick"):
+            continue
+        if isinstance(v, dict):
+            keys += [f"{k}.{kk}" for kk in v]
+        else:
+            keys.append(k)
+    return keys
+
+
+def _get(results: dict, key: str):
+    node = results
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def _pct(values: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)

@@ -1,0 +1,86 @@
+"""The low-level QP (eq 8, 16) on PIQP vs scipy's SLSQP, on QPs recorded from a closed-loop run.
+
+PIQP runs through the controller's own code path (`WeightedTaskQp._piqp`: one solver kept
+between problems, `update` then `solve`, eps_abs 1e-8). SLSQP is the algorithm the paper's
+authors used (through NLopt), warm-started from its previous optimum as they did; its tolerance
+is tightened (ftol 1e-12) so that both optima can be compared at 1e-6.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+from scipy.optimize import minimize
+
+from controllers.qp import QpProblem, WeightedTaskQp
+
+SLSQP_FTOL = 1e-12
+SLSQP_FTOL_LOOSE = 1e-6  # a tolerance of the authors' order (NLopt xtol_rel 1e-3): timing only
+
+
+def _problem(rec: dict) -> QpProblem:
+    return QpProblem(rec["H"], rec["c"], rec["G"], rec["g_lo"], rec["g_hi"], rec["x_lo"],
+                     rec["x_hi"], np.zeros(len(rec["g_lo"])), 0.0, [])
+
+
+def piqp_solutions(qp: WeightedTaskQp, records: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(x per problem, µs per update+solve) through the controller's PIQP path."""
+    qp.solver = None
+    xs, us = [], []
+    for rec in records:
+        pb = _problem(rec)
+        t0 = time.perf_counter()
+        status, _, x = qp._piqp(pb)
+        us.append(1e6 * (time.perf_counter() - t0))
+        xs.append(x if status == "solved" else np.full(len(x), np.nan))
+    return np.array(xs), np.array(us)
+
+
+def slsqp_solutions(records: list[dict],
+                    ftol: float = SLSQP_FTOL) -> tuple[np.ndarray, np.ndarray]:
+    """(x per problem, µs per solve) with SLSQP, analytic gradients, warm-started."""
+    xs, us = [], []
+    x_prev = np.zeros(len(records[0]["c"]))
+    for rec in records:
+        H, c, G = rec["H"], rec["c"], rec["G"]
+        lo, hi = rec["g_lo"], rec["g_hi"]
+        cons = [
+            {"type": "ineq", "fun": lambda x, G=G, lo=lo: G @ x - lo, "jac": lambda x, G=G: G},
+            {"type": "ineq", "fun": lambda x, G=G, hi=hi: hi - G @ x, "jac": lambda x, G=G: -G},
+        ]
+        x0 = np.clip(x_prev, rec["x_lo"], rec["x_hi"])
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = minimize(
+                lambda x, H=H, c=c: 0.5 * x @ H @ x + c @ x, x0,
+                jac=lambda x, H=H, c=c: H @ x + c, method="SLSQP",
+                bounds=list(zip(rec["x_lo"], rec["x_hi"], strict=True)), constraints=cons,
+                options={"ftol": ftol, "maxiter": 500},
+            )
+        us.append(1e6 * (time.perf_counter() - t0))
+        xs.append(res.x)
+        x_prev = res.x
+    return np.array(xs), np.array(us)
+
+
+def compare(qp: WeightedTaskQp, records: list[dict]) -> dict:
+    x_piqp, us_piqp = piqp_solutions(qp, records)
+    x_slsqp, us_slsqp = slsqp_solutions(records)
+    x_loose, us_loose = slsqp_solutions(records, SLSQP_FTOL_LOOSE)
+    p50_piqp = float(np.percentile(us_piqp, 50))
+    p50_slsqp = float(np.percentile(us_slsqp, 50))
+    return {
+        "qp_us_p50": p50_piqp,
+        "qp_us_p99": float(np.percentile(us_piqp, 99)),
+        "qp_slsqp_us_p50": p50_slsqp,
+        "qp_speedup_vs_slsqp": p50_slsqp / p50_piqp,
+        "qp_max_abs_diff": float(np.nanmax(np.abs(x_piqp - x_slsqp))),
+        "qp_slsqp_loose_us_p50": float(np.percentile(us_loose, 50)),
+        "qp_speedup_vs_slsqp_loose": float(np.percentile(us_loose, 50)) / p50_piqp,
+        "qp_slsqp_loose_max_abs_diff": float(np.nanmax(np.abs(x_piqp - x_loose))),
+        "qp_problems": len(records),
+        "qp_n": int(len(records[0]["c"])),
+    }

@@ -1,0 +1,36 @@
+"""`wheelie bench --quick --json` end to end: the harness runs and reports every figure.
+
+A smoke test of the harness only (real MuJoCo, Pinocchio, PIQP, SLSQP, numba DDP, IPOPT):
+no timing assertions — the figures live in docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+from server.cli import main as cli_main
+
+PER_ROBOT = {"realtime_factor", "tick_us_p50", "tick_us_p99", "mjstep_us_p50",
+             "tick_over_mjstep"}
+TOP = {"qp_us_p50", "qp_speedup_vs_slsqp", "qp_max_abs_diff", "mpc_resolve_ms_p50",
+       "mpc_resolve_ms_p99", "ddp_full_ms", "ddp_speedup_vs_ipopt", "ddp_cost_rel_diff",
+       "startup_s"}
+
+
+def test_quick_bench_reports_every_figure(capsys):
+    assert cli_main(["bench", "--quick", "--json"]) == 0
+    results = json.loads(capsys.readouterr().out)
+    for robot in ("krang", "wip7"):
+        assert set(results[robot]) >= PER_ROBOT
+        assert not results[robot]["fell"]
+        for key in PER_ROBOT:
+            assert math.isfinite(results[robot][key]) and results[robot][key] > 0.0
+    assert set(results) >= TOP
+    for key in TOP:
+        assert results[key] is not None and math.isfinite(results[key]), key
+    # the peers solved the same problems: optima agree (correctness, not speed)
+    assert results["qp_max_abs_diff"] < 1e-4
+    assert results["ddp_cost_rel_diff"] < 1e-2
+    assert results["ocp_casadi_model_check_max_abs"] < 1e-12
+    assert set(results["targets"]) >= {"krang.realtime_factor", "ddp_full_ms"}
