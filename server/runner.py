@@ -26,7 +26,7 @@ from server.scenarios import Scenario, ScenarioError, load_scenario
 FALL_THETA_RAD = 1.0
 GOAL_TOL_M = 0.05
 GOAL_SPEED_TOL_MPS = 0.05
-RECORD_EVERY = 10  # ticks: 100 Hz recording
+RECORD_EVERY = 10  # ticks: 100 Hz recording and metrics sampling
 
 
 def add_arguments(parser) -> None:
@@ -136,8 +136,8 @@ def run_scenario(
             except SimDivergedError:
                 monitor.fell = True
                 break
-            monitor.observe(ctrl, output, i % RECORD_EVERY == 0)
-            if i % RECORD_EVERY == 0:
+            if i % RECORD_EVERY == 0:  # metrics at 100 Hz: per-tick checks cost as much as
+                monitor.observe(ctrl, output)  # the controller itself
                 rec.record_state(backend.t_s, backend.data.qpos, backend.data.qvel)
                 rec.record_diagnostics(backend.t_s, _jsonable(output.diagnostics))
             if progress is not None and i % 100 == 0:
@@ -256,7 +256,7 @@ class RunMonitor:
         return False
 
     # --- per tick ------------------------------------------------------------------------
-    def observe(self, ctrl, output, sample: bool) -> None:
+    def observe(self, ctrl, output) -> None:
         diag = output.diagnostics
         t_mpc = getattr(ctrl, "t_last_mpc", None)
         if diag.get("mpc_solve_ms") is not None and t_mpc != self._last_mpc_t:
@@ -283,8 +283,7 @@ class RunMonitor:
         self.err_series.append(
             (self.backend.t_s, math.hypot(x - goal.x_m, y - goal.y_m), abs(ctrl.data.qd_min[0]))
         )
-        if sample:
-            self._sample(ctrl, output)
+        self._sample(ctrl, output)
 
     def _observe_cup(self) -> None:
         rel = cup_in_tray_m(self.d, self.tray_site, self.cup_site)

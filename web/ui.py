@@ -21,6 +21,16 @@ Robot / scenario switch: the Run folder's dropdowns send `LoadScenario`; when th
 `scene_version` moves on, the render thread rebuilds the robot's scene and gizmos, and every
 client's panel (also rebuilt when the controller's task or MPC parameter names change).
 
+Remote robot (`wheelie serve --remote`: the loop has `teleop_status()`, server.remote.RemoteLoop):
+a "Remote robot" folder with Arm / Release (operator only) and E-stop (every client, observers
+too: safety) calling `loop.arm()`, `loop.release()`, `loop.estop()` — the calls the
+/api/teleop router makes, so UI and API share one path. The render thread shows the bridge's
+mode, leaseholder, stop reason, command age and rejects at 10 Hz (read live from
+`teleop_status()`, not from the last snapshot: a dead bridge sends no snapshots), a banner while
+the link is down or after a bridge restart ("re-arm"), and notifies every client once per such
+event. Sim-only controls (play/pause/reset/step, speed, controller, compare, robot / scenario,
+push) are built disabled and without a callback: the bridge owns its clock and its body.
+
 Teleop: while this client's operator holds a non-zero speed, the render thread re-sends it every
 `TELEOP_REFRESH_S` (12.5 Hz): the loop brakes to a stop when a drive is not refreshed within
 its timeout (0.5 s), so a closed tab or a lost connection stops the robot.
@@ -69,6 +79,7 @@ EDIT_HOLD_S = 2.0  # after a client edits a control, the snapshot does not overw
 TELEOP_DV_MPS, TELEOP_DOMEGA_RADPS = 0.1, 0.2
 TELEOP_REFRESH_S = 0.08  # re-send a held drive at 12.5 Hz (the loop's drive timeout is 0.5 s)
 TELEOP_TAKEOVER_S = 0.5  # the loop's drive differs this long (API, timeout): stop refreshing
+REMOTE_ACTIONS = ("arm", "release", "estop")  # RemoteLoop methods, as /api/teleop calls them
 NO_SCENARIO = "(none)"
 DEFAULT_SCENARIO = "cup-tray"
 CONTROLLER_KINDS = ("hierarchical", "decoupled")
@@ -173,6 +184,72 @@ def diagnostics_markdown(snap: Any) -> str:
     return text
 
 
+def remote_markdown(view: dict[str, Any]) -> str:
+    """The Remote robot folder's live text, from `RemoteLoop.teleop_status()`."""
+    rejected = view.get("rejected") or {}
+    by_reason = ", ".join(f"{k} {v}" for k, v in sorted(rejected.items()) if v)
+    leaseholder = view.get("operator")
+    lines = [
+        f"**{view.get('robot_id', '?')}** · mode **{_fmt(view.get('mode'))}** · "
+        f"{'connected' if view.get('connected') else '**not connected**'}",
+        f"**leaseholder** {_fmt(leaseholder)}"
+        + (" (this app)" if view.get("we_hold_lease") else "")
+        + f" · app operator {_fmt(view.get('app_operator'))}",
+        f"**stop reason** {_fmt(view.get('stop_reason'))}",
+        f"**last command** {_fmt(view.get('last_cmd_age_ms'), '.0f')} ms ago · "
+        f"**status age** {_fmt(view.get('status_age_ms'), '.0f')} ms",
+        f"**rejected** bridge {_fmt(view.get('rejected_total', 0))}"
+        + (f" ({by_reason})" if by_reason else "")
+        + f" · app {_fmt(view.get('local_rejected', 0))}",
+        f"**bridge restarts** {_fmt(view.get('bridge_restarts', 0))} · boot "
+        f"{_fmt(view.get('boot_id'))}",
+    ]
+    return "  \n".join(lines)
+
+
+@dataclass
+class RemoteWatch:
+    """What the render thread remembers of the bridge between frames: the link (up / down)
+    and its restarts, to notify each event once and to keep the "re-arm" banner until the
+    app holds the lease again."""
+
+    connected: bool | None = None
+    restarts: int = 0
+    rearm_needed: bool = False
+
+    def update(self, view: dict[str, Any]) -> list[tuple[str, str, str]]:
+        """The notifications (title, body, color) this view's changes call for."""
+        events = []
+        connected, restarts = bool(view.get("connected")), int(view.get("bridge_restarts", 0))
+        if restarts > self.restarts:
+            self.rearm_needed = True
+            events.append(("Bridge restarted: re-arm",
+                           f"bridge {view.get('robot_id')!r} restarted (boot "
+                           f"{view.get('boot_id')}); it is idle until you arm it again",
+                           "yellow"))
+        if connected is False and self.connected is not False:
+            events.append(("Bridge not connected",
+                           _link_problem(view), "red"))
+        if view.get("mode") == "armed" and view.get("we_hold_lease"):
+            self.rearm_needed = False
+        self.connected, self.restarts = connected, restarts
+        return events
+
+    def banner(self, view: dict[str, Any]) -> str:
+        if not view.get("connected"):
+            return f"⚠️ **Bridge not connected** — {_link_problem(view)}"
+        if self.rearm_needed:
+            return "⚠️ **Bridge restarted: re-arm** — it came back idle; press Arm to drive."
+        return ""
+
+
+def _link_problem(view: dict[str, Any]) -> str:
+    if not view.get("bridge_alive"):
+        return f"no liveliness token from bridge {view.get('robot_id')!r}"
+    age = view.get("status_age_ms")
+    return "no status yet" if age is None else f"last status {age:.0f} ms ago"
+
+
 class WheelieUi:
     """Owns the viser server, the shared scene, the gizmos, the roles and the client panels."""
 
@@ -180,6 +257,8 @@ class WheelieUi:
         self.loop = loop
         self.robot = loop.robot
         self.presets_dir = Path(presets_dir)
+        self.remote = hasattr(loop, "teleop_status")  # a server.remote.RemoteLoop
+        self.remote_watch = RemoteWatch()
         self.scene_period_s = 1.0 / scene_hz
         self.server = viser.ViserServer(host=host, port=port, label="Wheelie", verbose=False)
         self.server.gui.configure_theme(
@@ -317,11 +396,38 @@ class WheelieUi:
         self.loop.submit(cmd)
         return True
 
+    def remote_action(self, client_id: int | None, action: str) -> bool:
+        """Arm / Release (operator only) or E-stop (anyone: safety) on the remote bridge, by
+        the RemoteLoop calls server.api_teleop makes. Every panel drops its held drive: an
+        e-stop must not be undone by a refresh, and an arm starts from a hold."""
+        if action not in REMOTE_ACTIONS or not self.remote:
+            raise WebError(f"no remote action {action!r} (remote loop: {self.remote})")
+        panel = self.panels.get(client_id) if client_id is not None else None
+        if action != "estop" and not self.roles.is_operator(client_id):
+            if panel is not None:
+                panel.notify("Read-only", f"Request the operator role to {action}.")
+            return False
+        view = self.loop.teleop_status()
+        if action == "arm" and not view["bridge_alive"]:  # as POST /api/teleop/arm's 503
+            if panel is not None:
+                panel.notify("Not armed", f"bridge {view['robot_id']!r} is not reachable (no "
+                             "liveliness token); nothing to arm", "red")
+            return False
+        for other in self._panel_list():
+            other.hold_drive()
+        getattr(self.loop, action)()  # estop is sent even when the bridge looks gone
+        log.info("remote %s from UI client %s", action, client_id)
+        if action == "estop":
+            for other in self._panel_list():
+                if other.client_id != client_id:
+                    other.notify("E-stop", f"client {client_id} pressed E-stop", "red")
+        return True
+
     # --- rendering ------------------------------------------------------------------------
     def _render_loop(self) -> None:
         last_seq, last_gui, last_plot, last_teleop = None, 0.0, 0.0, 0.0
         while not self._stop.is_set():
-            self._wake.wait(0.25)
+            self._wake.wait(GUI_PERIOD_S)  # a dead bridge sends no snapshots: still 10 Hz
             self._wake.clear()
             t0 = time.perf_counter()
             self.render_cpu_s = time.thread_time()  # CPU this thread used (for benchmarks)
@@ -393,16 +499,27 @@ class WheelieUi:
         text = diagnostics_markdown(snap)
         rejected_now = snap.rejected_commands > self._last_rejected
         self._last_rejected = snap.rejected_commands
+        remote = self._remote_view()
         for panel in self._panel_list():
             if panel.layout_key != layout_key(snap):
                 self._rebuild_panel(panel, snap)
                 continue
             try:
                 panel.update(snap, text)
+                if remote is not None:
+                    panel.update_remote(*remote)
                 if rejected_now and self.roles.is_operator(panel.client_id):
                     panel.notify("Command rejected by the loop", str(snap.last_rejection), "red")
             except Exception:  # noqa: BLE001 — a client that just left: its panel goes next
                 log.debug("panel %s update failed", panel.client_id, exc_info=True)
+
+    def _remote_view(self) -> tuple[str, str, list[tuple[str, str, str]]] | None:
+        """(status text, banner, new notifications) of the remote bridge; None for a sim."""
+        if not self.remote:
+            return None
+        view = self.loop.teleop_status()
+        events = self.remote_watch.update(view)
+        return remote_markdown(view), self.remote_watch.banner(view), events
 
     def _reaim_initial_camera(self) -> None:
         base_xy = self.kin.base_ground_xy_m()
@@ -603,6 +720,7 @@ class ClientPanel:
         self._edited_s: dict[int, float] = {}
         self._notified_s: dict[str, float] = {}
         self._markdown = ""
+        self._remote_text: tuple[str, str] = ("", "")
         self._is_operator: bool | None = None
         self.layout_key = layout_key(snap)
         self.drive_v, self.drive_omega = 0.0, 0.0
@@ -611,6 +729,8 @@ class ClientPanel:
         self.camera_anchor_xy: np.ndarray | None = ui.camera_aim_xy_m.copy()
         with client.atomic():
             self._build_role()
+            if ui.remote:
+                self._build_remote()
             self.follow = self.gui.add_checkbox(
                 "Camera follows robot", True, hint="view only: shifts your camera with the robot"
             )
@@ -646,6 +766,14 @@ class ClientPanel:
                 handle.on_click(callback)
             else:
                 handle.on_update(callback)
+        return handle
+
+    def _sim_control(self, handle, on_update: Callable[[Any], None] | None = None):
+        """A control of the local sim only. Remote: disabled for everyone and not wired (viser
+        does not enforce `disabled`: without a callback a sent value does nothing)."""
+        if not self.ui.remote:
+            return self._control(handle, on_update)
+        handle.disabled = True
         return handle
 
     def _submit(self, event, build: Callable[[], Any]) -> bool:
@@ -691,6 +819,37 @@ class ClientPanel:
                 else "**Observer** — read-only. Request control to operate."
             )
 
+    # --- Remote robot ---------------------------------------------------------------------
+    def _build_remote(self) -> None:
+        with self.gui.add_folder("Remote robot"):
+            self.remote_banner = self.gui.add_markdown("")
+            self.remote_md = self.gui.add_markdown("waiting for the bridge…")
+            self.arm_button = self._control(
+                self.gui.add_button("Arm", color="green", icon=viser.Icon.PLAYER_PLAY,
+                                    hint="take the lease / re-arm after a stop"),
+                lambda e: self.ui.remote_action(e.client_id, "arm"),
+            )
+            self.release_button = self._control(
+                self.gui.add_button("Release", icon=viser.Icon.HAND_STOP,
+                                    hint="give the lease back (balanced stop)"),
+                lambda e: self.ui.remote_action(e.client_id, "release"),
+            )
+            # not a _control: every client, observers too, can stop the robot
+            self.estop_button = self.gui.add_button(
+                "E-stop", color="red", icon=viser.Icon.ALERT_OCTAGON,
+                hint="balanced stop, latched until Arm (any client)")
+            self.estop_button.on_click(lambda e: self.ui.remote_action(e.client_id, "estop"))
+
+    def update_remote(self, text: str, banner: str, events: list[tuple[str, str, str]]) -> None:
+        """Render thread, 10 Hz: the bridge's live status, the banner, event notifications."""
+        with self.client.atomic():
+            if (text, banner) != self._remote_text:
+                self._remote_text = (text, banner)
+                self.remote_md.content = text
+                self.remote_banner.content = banner
+            for title, body, color in events:
+                self.notify(title, body, color)
+
     # --- Run ------------------------------------------------------------------------------
     def _build_run(self, snap: Any) -> None:
         robot = self.ui.robot
@@ -704,7 +863,7 @@ class ClientPanel:
                 if robot.name in list_robots() else [NO_SCENARIO]
             if scenario not in scenarios:
                 scenarios.append(scenario)
-            if replay:  # a recording cannot switch its robot
+            if replay or self.ui.remote:  # a recording / a real robot cannot switch robot
                 self.gui.add_dropdown("Robot", robots, initial_value=robot.name, disabled=True)
                 self.gui.add_dropdown("Scenario", scenarios, initial_value=scenario,
                                       disabled=True)
@@ -725,24 +884,24 @@ class ClientPanel:
                 ("Pause", cmds.Pause, viser.Icon.PLAYER_PAUSE),
                 ("Reset", cmds.Reset, viser.Icon.REFRESH),
             ):
-                self._control(self.gui.add_button(label, icon=icon),
-                              lambda e, b=build: self._submit(e, b))
-            self.step_ticks = self._control(
+                self._sim_control(self.gui.add_button(label, icon=icon),
+                                  lambda e, b=build: self._submit(e, b))
+            self.step_ticks = self._sim_control(
                 self.gui.add_number("Step ticks", 10, min=1, max=cmds.MAX_STEP_TICKS, step=1)
             )
-            self._control(self.gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT),
-                          self._on_step)
-            self.speed = self._control(
+            self._sim_control(self.gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT),
+                              self._on_step)
+            self.speed = self._sim_control(
                 self.gui.add_slider("Speed ×", 0.05, 4.0, 0.05, float(snap.speed)),
                 lambda e: self._submit(e, lambda: cmds.SetSpeed(factor=float(e.target.value))),
             )
-            self.controller = self._control(
+            self.controller = self._sim_control(
                 self.gui.add_dropdown("Controller", CONTROLLER_KINDS,
                                       initial_value=getattr(snap, "controller_kind",
                                                             "hierarchical")),
                 lambda e: self._submit(e, lambda: cmds.SetController(kind=e.target.value)),
             )
-            self.compare = self._control(
+            self.compare = self._sim_control(
                 self.gui.add_checkbox("Compare (decoupled ghost)", snap.ghost_qpos is not None,
                                       hint="Runs the decoupled controller in a second sim from "
                                            "the same state, drawn translucent."),
@@ -931,6 +1090,12 @@ class ClientPanel:
             self._drive_mismatch_s = None
             self._edited_s[id(self.v_slider)] = self._edited_s[id(self.omega_slider)] = 0.0
 
+    def hold_drive(self) -> None:
+        """Stop re-sending this client's drive (before an arm, a release or an e-stop)."""
+        self.teleop_active = False
+        self.drive_v, self.drive_omega = 0.0, 0.0
+        self._drive_mismatch_s = None
+
     def refresh_drive(self) -> None:
         """Render thread, every TELEOP_REFRESH_S: re-send the held drive while this client is
         the operator (the loop brakes a drive that is not refreshed)."""
@@ -967,16 +1132,19 @@ class ClientPanel:
                   for i in range(1, model.nbody)]
         default = self.ui.robot.frames.get("push_body") or bodies[0]
         with self.gui.add_folder("Perturb", expand_by_default=False):
-            self.push_body = self._control(
+            if self.ui.remote:
+                self.gui.add_markdown("Pushes act on the local sim only.")
+            self.push_body = self._sim_control(
                 self.gui.add_dropdown("body", bodies, initial_value=default))
-            self.push_dir = self._control(
+            self.push_dir = self._sim_control(
                 self.gui.add_vector3("direction (world)", (1.0, 0.0, 0.0), step=0.1))
-            self.push_force = self._control(
+            self.push_force = self._sim_control(
                 self.gui.add_slider("force [N]", 0.0, cmds.MAX_PUSH_FORCE_N, 5.0, 120.0))
-            self.push_duration = self._control(
+            self.push_duration = self._sim_control(
                 self.gui.add_slider("duration [s]", 0.01, cmds.MAX_PUSH_DURATION_S, 0.01, 0.2))
-            self._control(self.gui.add_button("Push", color="red", icon=viser.Icon.HAND_FINGER),
-                          self._on_push)
+            self._sim_control(
+                self.gui.add_button("Push", color="red", icon=viser.Icon.HAND_FINGER),
+                self._on_push)
 
     def _on_push(self, event) -> None:
         direction = np.asarray(self.push_dir.value, dtype=float)
@@ -1078,8 +1246,8 @@ def presets_commands_or_notify(panel: ClientPanel, preset: presets.Preset) -> li
         return []
 
 
-__all__ = ["UiHandle", "UiPortBusyError", "WheelieUi", "diagnostics_markdown", "layout_key",
-           "start_ui"]
+__all__ = ["RemoteWatch", "UiHandle", "UiPortBusyError", "WheelieUi", "diagnostics_markdown",
+           "layout_key", "remote_markdown", "start_ui"]
 
 
 def _scenario_name(scenario) -> str:
