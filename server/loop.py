@@ -741,6 +741,8 @@ class SimLoop:
         if mpc is None:
             raise CommandRejectedError(f"the {self._main.kind} controller has no MPC parameters")
         updates: dict[str, Any] = dict(cmd.weights)
+        if "dt" in updates:  # the MPC's step is its 10 ms period and the plan's Δt
+            raise CommandRejectedError("dt is fixed by the MPC period; not tunable")
         if cmd.horizon_steps is not None:
             updates["horizon_steps"] = cmd.horizon_steps
         converted = {name: _mpc_value(mpc, name, value) for name, value in updates.items()}

@@ -1025,6 +1025,26 @@ class ClientPanel:
                     self.gui.add_number(name, float(value), min=0.0, step=0.01),
                     self._mpc_setter(name),
                 )
+            for name, values in mpc_diagonals(mpc).items():
+                labels = mpc_state_labels(name, len(values))
+                for i, (label, value) in enumerate(zip(labels, values, strict=True)):
+                    self.mpc_handles[f"{name}[{i}]"] = self._control(
+                        self.gui.add_number(f"{name} {label}", float(value), min=0.0),
+                        self._mpc_diagonal_setter(name, i),
+                    )
+
+    def _mpc_diagonal_setter(self, name: str, index: int) -> Callable[[Any], None]:
+        """One diagonal entry of Q / R / Qf: sends the whole diagonal with that entry changed."""
+
+        def on_update(event) -> bool:
+            def command():
+                values = list(mpc_diagonals(self.ui.loop.snapshot().mpc_params)[name])
+                values[index] = float(event.target.value)
+                return cmds.SetMpc(weights={name: values})
+
+            return self._submit(event, command)
+
+        return on_update
 
     def _mpc_setter(self, name: str) -> Callable[[Any], None]:
         def on_update(event) -> bool:
@@ -1220,15 +1240,32 @@ class ClientPanel:
                 handle.data = data[key]
 
 
+MPC_FIXED = ("horizon_steps", "dt")  # the horizon has its own slider; dt is the MPC period
+STATE_LABELS = {8: ("x", "ψ", "θ", "ẋ", "ψ̇", "θ̇", "X0", "Y0"), 4: ("θ", "θ̇", "x", "ẋ")}
+CONTROL_LABELS = {2: ("θ̈_ref", "τ0"), 1: ("θ̈_ref",)}
+
+
 def mpc_weights(mpc: dict) -> dict[str, float]:
-    """Tunable MPC weights: a nested `weights` table, or top-level numbers (not the horizon)."""
+    """Tunable scalar MPC settings: a nested `weights` table, or top-level numbers."""
     nested = mpc.get("weights")
     if isinstance(nested, dict):
         return {k: float(v) for k, v in nested.items() if isinstance(v, int | float)}
     return {
         k: float(v) for k, v in mpc.items()
-        if k != "horizon_steps" and isinstance(v, int | float) and not isinstance(v, bool)
+        if k not in MPC_FIXED and isinstance(v, int | float) and not isinstance(v, bool)
     }
+
+
+def mpc_diagonals(mpc: dict) -> dict[str, list[float]]:
+    """The cost diagonals (Q, R, Qf of `MpcParams`) as lists of numbers."""
+    return {k: [float(x) for x in v] for k, v in (mpc or {}).items()
+            if isinstance(v, list) and v and all(isinstance(x, int | float) for x in v)}
+
+
+def mpc_state_labels(name: str, n: int) -> tuple[str, ...]:
+    """Names of a diagonal's entries: WIPM states for Q/Qf, controls for R."""
+    table = CONTROL_LABELS if name == "R" else STATE_LABELS
+    return table.get(n, tuple(str(i) for i in range(n)))
 
 
 def layout_key(snap: Any) -> tuple:

@@ -25,7 +25,7 @@ from web.scene import (
     wxyz_from_yaw,
     yaw_from_wxyz,
 )
-from web.ui import diagnostics_markdown, mpc_weights
+from web.ui import diagnostics_markdown, mpc_diagonals, mpc_state_labels, mpc_weights
 
 
 # --- presets --------------------------------------------------------------------------------
@@ -168,3 +168,12 @@ def test_diagnostics_markdown_survives_missing_fields(sim_loop):
 def test_mpc_weights_nested_or_flat():
     assert mpc_weights({"horizon_steps": 10, "weights": {"a": 1}}) == {"a": 1.0}
     assert mpc_weights({"horizon_steps": 10, "w_x": 2.0, "flag": True}) == {"w_x": 2.0}
+
+
+def test_mpc_diagonals_are_tunable_per_state_and_dt_is_not():
+    mpc = {"horizon_steps": 100, "dt": 0.01, "Q": [0, 10, 10, 0.1, 0.1, 0.1, 10, 10],
+           "R": [0.01, 0.01], "Qf": [1, 2, 3, 4], "max_iter": 3}
+    assert set(mpc_diagonals(mpc)) == {"Q", "R", "Qf"}
+    assert "dt" not in mpc_weights(mpc) and mpc_weights(mpc) == {"max_iter": 3.0}
+    assert mpc_state_labels("Q", 8)[2] == "θ" and mpc_state_labels("R", 2) == ("θ̈_ref", "τ0")
+    assert mpc_state_labels("Qf", 4) == ("θ", "θ̇", "x", "ẋ")
