@@ -77,6 +77,9 @@ class DecoupledController:
     # The WIPM state, λ(q) and plan views are the hierarchical controller's, so both controllers
     # plan from the same state with the same parameters (a fair comparison).
     wipm_state = HierarchicalController.wipm_state
+    wheel_odometry_m = HierarchicalController.wheel_odometry_m
+    zero_odometry = HierarchicalController.zero_odometry
+    x_path_offset_m = 0.0
     wipm_params = HierarchicalController.wipm_params
     world_to_heading = HierarchicalController.world_to_heading
     plan_xy = HierarchicalController.plan_xy
@@ -112,6 +115,7 @@ class DecoupledController:
         """Hold the current body posture and plan to the goal from this state."""
         self.wip.compute(self.data, state.q, state.v)
         self.psi_unwrapped = self.data.psi
+        self.zero_odometry()
         self.q_body_ref = self.data.q_body[1:].copy()
         self.plan, self.plan_goal, self._drive_anchor = None, None, None
         self._gain_key, self._t_last_gain = None, -math.inf

@@ -61,6 +61,7 @@ class HierarchicalController:
     """Controller protocol of controllers/interface.py for one robot."""
 
     kind = "hierarchical"
+    x_path_offset_m = 0.0  # wheel odometry at reset (zero_odometry)
 
     def __init__(self, robot: Robot):
         self.robot = robot
@@ -110,6 +111,7 @@ class HierarchicalController:
         """Hold the current pose (EE targets, posture) and plan to the goal from this state."""
         self.wip.compute(self.data, state.q, state.v)
         self.psi_unwrapped = self.data.psi
+        self.zero_odometry()
         for task in self.tasks.values():
             if isinstance(task, EePositionTask | EeOrientationTask):
                 position, rotation = task.pose_in_heading(self.wip, self.data)
@@ -186,7 +188,7 @@ class HierarchicalController:
         d = self.data
         if not self.spatial:
             return np.array([d.theta, d.theta_dot, d.X0_m, d.qd_min[0]])
-        x_path = self.wip.wheel_radius_m * (np.mean(d.q_h[list(self.wip.iq_wheels)]) + d.q1)
+        x_path = self.wheel_odometry_m() - self.x_path_offset_m
         return np.array(
             [
                 x_path,
@@ -199,6 +201,15 @@ class HierarchicalController:
                 d.Y0_m,
             ]
         )
+
+    def wheel_odometry_m(self) -> float:
+        """Distance rolled along the heading: R × the mean absolute wheel angle (no slip)."""
+        d = self.data
+        return self.wip.wheel_radius_m * (float(np.mean(d.q_h[list(self.wip.iq_wheels)])) + d.q1)
+
+    def zero_odometry(self) -> None:
+        """Path length x of the 8-state WIPM counts from here (reset)."""
+        self.x_path_offset_m = self.wheel_odometry_m()
 
     def wipm_params(self) -> wipm.WipmParams:
         """λ(q) of the current state on the WIPM (III-B-2)."""
