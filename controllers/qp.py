@@ -130,7 +130,9 @@ class WeightedTaskQp:
     # --- solve ---------------------------------------------------------------------------
     def solve(self, problem: QpProblem) -> QpSolution:
         t0 = time.perf_counter()
-        status, iterations, qdd = self._piqp(problem)
+        status, iterations, qdd = self._unconstrained(problem)
+        if status != "solved":
+            status, iterations, qdd = self._piqp(problem)
         fallback = status != "solved" or not _all_finite(qdd)
         if fallback:
             qdd = 0.5 * self.prev_qdd  # the previous solution, damped
@@ -140,6 +142,19 @@ class WeightedTaskQp:
         return QpSolution(
             qdd, gamma, tau, status, iterations, 1e6 * (time.perf_counter() - t0), fallback
         )
+
+    def _unconstrained(self, pb: QpProblem) -> tuple[str, int, np.ndarray]:
+        """Fast path: the minimizer of the (strictly convex) cost alone. When it satisfies every
+        torque and acceleration bound it IS the QP's optimum (no constraint is active), so the
+        interior-point solver is only called when a limit binds."""
+        try:
+            qdd = np.linalg.solve(pb.H, -pb.c)
+        except np.linalg.LinAlgError:
+            return "singular", 0, self.prev_qdd
+        g = pb.G @ qdd
+        inside = (np.all(g >= pb.g_lo) and np.all(g <= pb.g_hi) and np.all(qdd >= pb.x_lo)
+                  and np.all(qdd <= pb.x_hi))
+        return ("solved", 0, qdd) if inside and _all_finite(qdd) else ("constrained", 0, qdd)
 
     def _piqp(self, pb: QpProblem) -> tuple[str, int, np.ndarray]:
         H, G = np.asfortranarray(pb.H), np.asfortranarray(pb.G)

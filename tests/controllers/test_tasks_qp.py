@@ -146,3 +146,21 @@ def test_step_never_raises_and_reports_bad_state(robot):
     out = ctrl.step(bad, Targets())
     assert np.all(np.isfinite(out.tau))
     assert out.diagnostics["qp_failures"] >= 1
+
+
+def test_unconstrained_fast_path_equals_the_interior_point_optimum(robot):
+    """With no limit active the cost's minimizer is the QP's optimum: PIQP agrees to its
+    tolerance; with a binding limit the solve goes to PIQP."""
+    ctrl, state = _controller_at_rest(robot)
+    ctrl.wip.compute(ctrl.data, state.q, state.v)
+    tasks = [(t, ctrl.task_params[n]) for n, t in ctrl.tasks.items()]
+    ctrl.tasks["com_angle"].set_reference(ctrl.data.theta, 0.0, 0.5)
+    problem = ctrl.qp.build(ctrl.data, tasks, 0.0)
+    status, iterations, qdd_fast = ctrl.qp._unconstrained(problem)
+    assert status == "solved" and iterations == 0
+    _, _, qdd_piqp = ctrl.qp._piqp(problem)
+    np.testing.assert_allclose(qdd_fast, qdd_piqp, atol=1e-6)
+    ctrl.tasks["com_angle"].set_reference(ctrl.data.theta, 0.0, 500.0)
+    problem = ctrl.qp.build(ctrl.data, tasks, 0.0)
+    assert ctrl.qp._unconstrained(problem)[0] == "constrained"
+    assert ctrl.qp.solve(problem).iterations > 0
