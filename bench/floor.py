@@ -18,11 +18,7 @@ import pinocchio as pin
 
 from controllers import ddp
 from controllers.dynamics import WORLD_ALIGNED
-from controllers.hierarchical import HierarchicalController
-from controllers.interface import Targets
-from robots import load_robot
-from server.backends import SimBackend
-from server.scenarios import load_scenario
+from server.runner import prepare_scenario
 
 
 def _median_us(fn, n: int) -> float:
@@ -36,11 +32,8 @@ def _median_us(fn, n: int) -> float:
 
 
 def krang_floor(settle_s: float = 1.0, n: int = 2000) -> dict:
-    scenario = load_scenario("krang", "cup-tray")
-    robot = load_robot("krang", tray=scenario.tray, cup=scenario.cup)
-    backend = SimBackend(robot)
-    ctrl = HierarchicalController(robot)
-    targets = Targets(goal=scenario.goal)
+    rig = prepare_scenario("krang", "cup-tray")
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     ctrl.reset(backend.read(), targets)
     kernel_s: list[float] = []
     kernel = ddp._solve_kernel

@@ -33,9 +33,7 @@ import numpy as np
 from bench import floor, loop_bench, ocp_bench, qp_bench
 from controllers.hierarchical import HierarchicalController
 from controllers.interface import Targets
-from robots import load_robot
-from server.backends import SimBackend
-from server.scenarios import load_scenario
+from server.runner import prepare_scenario
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -105,11 +103,9 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
 
 def _krang_controller() -> tuple[HierarchicalController, object]:
     """A Krang cup-tray controller at the initial state (no plan yet) and the scenario goal."""
-    scenario = load_scenario("krang", "cup-tray")
-    robot = load_robot("krang", tray=scenario.tray, cup=scenario.cup)
-    ctrl = HierarchicalController(robot)
-    ctrl.reset(SimBackend(robot).read(), Targets())
-    return ctrl, scenario.goal
+    rig = prepare_scenario("krang", "cup-tray")
+    rig.controller.reset(rig.backend.read(), Targets())
+    return rig.controller, rig.scenario.goal
 
 
 def startup(runs: int, cold: bool) -> dict:

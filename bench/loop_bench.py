@@ -15,11 +15,7 @@ import mujoco
 import numpy as np
 
 from controllers.hierarchical import HierarchicalController
-from controllers.interface import Targets
-from robots import load_robot
-from server.backends import SimBackend
-from server.runner import _apply_pushes
-from server.scenarios import load_scenario
+from server.runner import _apply_pushes, prepare_scenario
 
 SNAPSHOT_EVERY = 10  # ticks between the states the bare mj_step is timed from
 
@@ -57,11 +53,8 @@ class LoopRun:
 def run_loop(robot_name: str, scenario_name: str, duration_s: float,
              record_qp_every: int = 0) -> LoopRun:
     """Run the scenario for duration_s of sim time; optionally keep copies of the QPs."""
-    scenario = load_scenario(robot_name, scenario_name)
-    robot = load_robot(robot_name, tray=scenario.tray, cup=scenario.cup)
-    backend = SimBackend(robot)
-    ctrl = HierarchicalController(robot)
-    targets = Targets(goal=scenario.goal)
+    rig = prepare_scenario(robot_name, scenario_name)
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     problems: list = []
     if record_qp_every:
         _record_qps(ctrl, problems, record_qp_every)
@@ -77,7 +70,7 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
     i = 0
     for i in range(n):
         t0 = time.perf_counter()
-        _apply_pushes(backend, scenario, backend.t_s)
+        _apply_pushes(backend, rig.scenario, backend.t_s)
         state = backend.read()
         t1 = time.perf_counter()
         out = ctrl.step(state, targets)

@@ -12,17 +12,10 @@ import time
 
 
 def main() -> None:
-    from controllers.hierarchical import HierarchicalController
-    from controllers.interface import Targets
-    from robots import load_robot
-    from server.backends import SimBackend
-    from server.scenarios import load_scenario
+    from server.runner import prepare_scenario
 
-    scenario = load_scenario("krang", "cup-tray")
-    robot = load_robot("krang", tray=scenario.tray, cup=scenario.cup)
-    backend = SimBackend(robot)
-    ctrl = HierarchicalController(robot)
-    targets = Targets(goal=scenario.goal)
+    rig = prepare_scenario("krang", "cup-tray")
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     ctrl.reset(backend.read(), targets)
     out = ctrl.step(backend.read(), targets)
     backend.write(out.tau)

@@ -12,6 +12,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
@@ -50,6 +51,26 @@ def make_controller(robot, kind: str):
 
         return DecoupledController(robot)
     raise ValueError(f"unknown controller {kind!r}; known: hierarchical, decoupled")
+
+
+@dataclass
+class ScenarioRig:
+    """What a scenario run is made of: the scenario, its robot scene, the MuJoCo backend, the
+    controller (not reset yet: callers reset it where their timing or hooks need it), targets."""
+
+    scenario: Scenario
+    robot: object
+    backend: SimBackend
+    controller: object
+    targets: Targets
+
+
+def prepare_scenario(robot_name: str, scenario_name: str,
+                     controller: str = "hierarchical") -> ScenarioRig:
+    scenario = load_scenario(robot_name, scenario_name)
+    robot = load_robot(robot_name, tray=scenario.tray, cup=scenario.cup)
+    return ScenarioRig(scenario, robot, SimBackend(robot), make_controller(robot, controller),
+                       Targets(goal=scenario.goal))
 
 
 def main(args) -> int:
@@ -91,8 +112,9 @@ def run_scenario(
     progress: Callable[[float], None] | None = None,
 ) -> dict:
     """Run one scenario; returns the metrics (also written to out_dir/metrics.json)."""
-    scenario = load_scenario(robot_name, scenario_name)
-    robot = load_robot(robot_name, tray=scenario.tray, cup=scenario.cup)
+    rig = prepare_scenario(robot_name, scenario_name, controller)
+    scenario, robot, backend, ctrl, targets = (rig.scenario, rig.robot, rig.backend,
+                                               rig.controller, rig.targets)
     out = (
         Path(out_dir)
         if out_dir
@@ -100,9 +122,6 @@ def run_scenario(
         / (f"{time.strftime('%Y%m%d-%H%M%S')}-{robot_name}-{scenario_name}-{controller}")
     )
     out.mkdir(parents=True, exist_ok=True)
-    backend = SimBackend(robot)
-    ctrl = make_controller(robot, controller)
-    targets = Targets(goal=scenario.goal)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
     monitor = RunMonitor(robot, scenario, backend)
     from server.recording import Recorder
