@@ -25,28 +25,13 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         sub_parser = sub.add_parser(name, help=help_text)
         sub_parser.set_defaults(_module=module_name)
-        module = _import(module_name)
-        if module is not None:
-            module.add_arguments(sub_parser)
+        importlib.import_module(module_name).add_arguments(sub_parser)
     return parser
-
-
-def _import(module_name: str):
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name == module_name:
-            return None  # not built yet: the subcommand reports it when called
-        raise
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    module = _import(args._module)
-    if module is None:
-        print(f"wheelie {args.command}: not available in this build", file=sys.stderr)
-        return 2
-    return int(module.main(args) or 0)
+    return int(importlib.import_module(args._module).main(args) or 0)
 
 
 if __name__ == "__main__":
