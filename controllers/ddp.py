@@ -17,14 +17,19 @@ With zero initial controls on a linear-quadratic problem the first iteration is 
 finite-horizon LQR (Riccati) solution, which `tests/controllers/test_ddp.py` checks.
 
 The whole loop runs in one numba kernel on preallocated arrays (`DdpWorkspace`); the 2000-step
-plan starts from an LQR rollout (field notes: zero controls diverged on a cart-pole).
+plan starts from an LQR rollout (field notes: zero controls diverged on a cart-pole). Kernels
+use numba's `error_model="numpy"`: a division by zero gives ±inf/NaN (which the finite checks
+reject) instead of a Python-style check before every division — that check made the backward
+pass ×1.5 slower and never fired, as every divisor is a Cholesky pivot or a mass term > 0.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 from numba import njit
@@ -90,7 +95,7 @@ class Dynamics:
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _linear_step(x, u, p, out):
     nx = x.shape[0]
     nu = u.shape[0]
@@ -103,7 +108,7 @@ def _linear_step(x, u, p, out):
         out[i] = acc
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _dyn_step(kind, x, u, p, dt, out):
     if kind == MODEL_PLANAR:
         wipm.planar_step(x, u, p, dt, out)
@@ -113,7 +118,7 @@ def _dyn_step(kind, x, u, p, dt, out):
         _linear_step(x, u, p, out)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _dyn_jac(kind, x, u, p, dt, fx, fu):
     if kind == MODEL_PLANAR:
         wipm.planar_jacobians(x, u, p, dt, fx, fu)
@@ -129,7 +134,7 @@ def _dyn_jac(kind, x, u, p, dt, fx, fu):
                 fu[i, j] = p[nx * nx + i * nu + j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _state_code(x, bounds):
     """0: fine, 1: non-finite, 2: out of bounds."""
     for j in range(x.shape[0]):
@@ -141,7 +146,7 @@ def _state_code(x, bounds):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _controls_code(u):
     for j in range(u.shape[0]):
         if not math.isfinite(u[j]):
@@ -149,7 +154,7 @@ def _controls_code(u):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rollout(kind, p, dt, x0, U, X, bounds):
     """Open-loop rollout; returns (code, step index of the first bad state)."""
     X[0, :] = x0
@@ -164,28 +169,7 @@ def _rollout(kind, p, dt, x0, U, X, bounds):
     return 0, -1
 
 
-@njit(cache=True)
-def _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds):
-    """Closed-loop forward pass u = U + αk + K (x̂ - X) (Tassa eq 12)."""
-    nx = X.shape[1]
-    nu = U.shape[1]
-    Xn[0, :] = X[0]
-    for i in range(U.shape[0]):
-        for a in range(nu):
-            acc = U[i, a] + alpha * kff[i, a]
-            for b in range(nx):
-                acc += K[i, a, b] * (Xn[i, b] - X[i, b])
-            Un[i, a] = acc
-        if _controls_code(Un[i]) != 0:
-            return 1, i
-        _dyn_step(kind, Xn[i], Un[i], p, dt, Xn[i + 1])
-        code = _state_code(Xn[i + 1], bounds)
-        if code != 0:
-            return code, i + 1
-    return 0, -1
-
-
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _lqr_rollout(kind, p, dt, x0, Xref, K, U, X, bounds):
     """Closed-loop rollout u = -K_i (x - Xref_i) on the nonlinear model; (code, bad step)."""
     nx = X.shape[1]
@@ -204,267 +188,301 @@ def _lqr_rollout(kind, p, dt, x0, Xref, K, U, X, bounds):
     return 0, -1
 
 
-@njit(cache=True)
-def _quad(v, W):
-    n = v.shape[0]
-    acc = 0.0
-    for a in range(n):
-        row = 0.0
-        for b in range(n):
-            row += W[a, b] * v[b]
-        acc += v[a] * row
-    return acc
-
-
-@njit(cache=True)
-def _cost(X, U, Xref, Uref, Q, R, Qf, dx, du):
-    N = U.shape[0]
-    total = 0.0
-    for i in range(N):
-        dx[:] = X[i] - Xref[i]
-        du[:] = U[i] - Uref[i]
-        total += _quad(dx, Q) + _quad(du, R)
-    dx[:] = X[N] - Xref[N]
-    return total + _quad(dx, Qf)
-
-
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _linearize(kind, p, dt, X, U, fx, fu):
     for i in range(U.shape[0]):
         _dyn_jac(kind, X[i], U[i], p, dt, fx[i], fu[i])
 
 
-@njit(cache=True)
-def _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff):
-    """Riccati-like backward pass (Tassa eq 5-11). Returns (ok, dV1, dV2)."""
-    N = U.shape[0]
-    nx = X.shape[1]
-    nu = U.shape[1]
-    Vx = np.empty(nx)
-    Vxx = np.empty((nx, nx))
-    Qx = np.empty(nx)
-    Qu = np.empty(nu)
-    Qxx = np.empty((nx, nx))
-    Quu = np.empty((nu, nu))
-    Quu_reg = np.empty((nu, nu))
-    Qux = np.empty((nu, nx))
-    VF = np.empty((nx, nx))
-    VFu = np.empty((nx, nu))
-    Lc = np.empty((nu, nu))
-    dx = np.empty(nx)
-    du = np.empty(nu)
-    col = np.empty(nu)
-    sol = np.empty(nu)
-    # terminal: V = (x - r)ᵀ Qf (x - r)
-    for a in range(nx):
-        dx[a] = X[N, a] - Xref[N, a]
-    for a in range(nx):
+@functools.cache
+def kernels(nx: int, nu: int) -> SimpleNamespace:
+    """The DDP kernels compiled for nx states and nu controls.
+
+    The sizes are closure constants, so numba unrolls the small loops of the backward pass
+    (×2-3 faster than with run-time sizes); the arithmetic and its order are those of the
+    run-time-size loops, so results are bit-identical. numba caches each (nx, nu) on disk.
+    """
+
+    @njit(cache=True, error_model="numpy")
+    def _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds):
+        """Closed-loop forward pass u = U + αk + K (x̂ - X) (Tassa eq 12)."""
+        Xn[0, :] = X[0]
+        for i in range(U.shape[0]):
+            for a in range(nu):
+                acc = U[i, a] + alpha * kff[i, a]
+                for b in range(nx):
+                    acc += K[i, a, b] * (Xn[i, b] - X[i, b])
+                Un[i, a] = acc
+            if _controls_code(Un[i]) != 0:
+                return 1, i
+            _dyn_step(kind, Xn[i], Un[i], p, dt, Xn[i + 1])
+            code = _state_code(Xn[i + 1], bounds)
+            if code != 0:
+                return code, i + 1
+        return 0, -1
+
+
+    @njit(cache=True, error_model="numpy")
+    def _quad(v, W, n):
         acc = 0.0
-        for b in range(nx):
-            acc += Qf[a, b] * dx[b]
-            Vxx[a, b] = 2.0 * Qf[a, b]
-        Vx[a] = 2.0 * acc
-    dV1 = 0.0
-    dV2 = 0.0
-    for i in range(N - 1, -1, -1):
-        A = fx[i]
-        B = fu[i]
-        for a in range(nx):
-            dx[a] = X[i, a] - Xref[i, a]
-        for a in range(nu):
-            du[a] = U[i, a] - Uref[i, a]
-        # VF = Vxx A, VFu = Vxx B
-        for a in range(nx):
-            for b in range(nx):
-                acc = 0.0
-                for c in range(nx):
-                    acc += Vxx[a, c] * A[c, b]
-                VF[a, b] = acc
-            for b in range(nu):
-                acc = 0.0
-                for c in range(nx):
-                    acc += Vxx[a, c] * B[c, b]
-                VFu[a, b] = acc
-        for a in range(nx):
-            acc = 0.0
-            for c in range(nx):
-                acc += 2.0 * Q[a, c] * dx[c] + A[c, a] * Vx[c]
-            Qx[a] = acc
-            for b in range(a, nx):
-                acc = 2.0 * Q[a, b]
-                for c in range(nx):
-                    acc += A[c, a] * VF[c, b]
-                Qxx[a, b] = acc
-                Qxx[b, a] = acc
-        for a in range(nu):
-            acc = 0.0
-            for c in range(nu):
-                acc += 2.0 * R[a, c] * du[c]
-            for c in range(nx):
-                acc += B[c, a] * Vx[c]
-            Qu[a] = acc
-            for b in range(nu):
-                acc = 2.0 * R[a, b]
-                for c in range(nx):
-                    acc += B[c, a] * VFu[c, b]
-                Quu[a, b] = acc
-            for b in range(nx):
-                acc = 0.0
-                for c in range(nx):
-                    acc += B[c, a] * VF[c, b]
-                Qux[a, b] = acc
-        for a in range(nu):
-            for b in range(nu):
-                Quu_reg[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
-            Quu_reg[a, a] += mu
-        if not lqr.cholesky(Quu_reg, Lc):
-            return False, 0.0, 0.0
-        lqr.chol_solve(Lc, Qu, sol)
-        for a in range(nu):
-            kff[i, a] = -sol[a]
-        for b in range(nx):
-            for a in range(nu):
-                col[a] = Qux[a, b]
-            lqr.chol_solve(Lc, col, sol)
-            for a in range(nu):
-                K[i, a, b] = -sol[a]
-        # expected reduction terms
-        kQuu_k = 0.0
-        for a in range(nu):
-            dV1 += kff[i, a] * Qu[a]
+        for a in range(n):
             row = 0.0
-            for b in range(nu):
-                row += Quu[a, b] * kff[i, b]
-            kQuu_k += kff[i, a] * row
-        dV2 += 0.5 * kQuu_k
-        # Vx = Qx + Kᵀ Quu k + Kᵀ Qu + Quxᵀ k
+            for b in range(n):
+                row += W[a, b] * v[b]
+            acc += v[a] * row
+        return acc
+
+    @njit(cache=True, error_model="numpy")
+    def _cost(X, U, Xref, Uref, Q, R, Qf, dx, du):
+        N = U.shape[0]
+        total = 0.0
+        for i in range(N):
+            dx[:] = X[i] - Xref[i]
+            du[:] = U[i] - Uref[i]
+            total += _quad(dx, Q, nx) + _quad(du, R, nu)
+        dx[:] = X[N] - Xref[N]
+        return total + _quad(dx, Qf, nx)
+
+    @njit(cache=True, error_model="numpy")
+    def _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff):
+        """Riccati-like backward pass (Tassa eq 5-11). Returns (ok, dV1, dV2)."""
+        N = U.shape[0]
+        Vx = np.empty(nx)
+        Vxx = np.empty((nx, nx))
+        Qx = np.empty(nx)
+        Qu = np.empty(nu)
+        Qxx = np.empty((nx, nx))
+        Quu = np.empty((nu, nu))
+        Quu_reg = np.empty((nu, nu))
+        Qux = np.empty((nu, nx))
+        QuuK = np.empty((nu, nx))
+        Quuk = np.empty(nu)
+        VF = np.empty((nx, nx))
+        VFu = np.empty((nx, nu))
+        Lc = np.empty((nu, nu))
+        dx = np.empty(nx)
+        du = np.empty(nu)
+        col = np.empty(nu)
+        sol = np.empty(nu)
+        # terminal: V = (x - r)ᵀ Qf (x - r)
         for a in range(nx):
-            acc = Qx[a]
-            for c in range(nu):
-                QuuK_k = 0.0
-                for d in range(nu):
-                    QuuK_k += Quu[c, d] * kff[i, d]
-                acc += K[i, c, a] * (QuuK_k + Qu[c]) + Qux[c, a] * kff[i, c]
-            Vx[a] = acc
-        # Vxx = Qxx + Kᵀ Quu K + Kᵀ Qux + Quxᵀ K (upper triangle, mirrored: symmetric)
+            dx[a] = X[N, a] - Xref[N, a]
         for a in range(nx):
-            for b in range(a, nx):
-                acc = Qxx[a, b]
-                for c in range(nu):
-                    QuuK = 0.0
-                    for d in range(nu):
-                        QuuK += Quu[c, d] * K[i, d, b]
-                    acc += K[i, c, a] * (QuuK + Qux[c, b]) + Qux[c, a] * K[i, c, b]
-                Vxx[a, b] = acc
-                Vxx[b, a] = acc
-    return True, dV1, dV2
-
-
-@njit(cache=True)
-def _gradient_norm(kff, U):
-    """Tassa's stopping measure: mean over steps of max |k| / (|u| + 1)."""
-    total = 0.0
-    for i in range(U.shape[0]):
-        worst = 0.0
-        for a in range(U.shape[1]):
-            v = abs(kff[i, a]) / (abs(U[i, a]) + 1.0)
-            worst = max(worst, v)
-        total += worst
-    return total / max(U.shape[0], 1)
-
-
-@njit(cache=True)
-def _solve_kernel(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
-                  mu_init, mu_min, mu_max, n_line_search, accept_ratio,
-                  X, K, kff, Xn, Un, fx, fu, cost_log, info):
-    """Whole DDP loop. U (in: initial controls, out: plan) and X are updated in place."""
-    nx = X.shape[1]
-    nu = U.shape[1]
-    dx = np.empty(nx)
-    du = np.empty(nu)
-    info[INFO_ITER] = 0.0
-    info[INFO_REJECTED] = 0.0
-    info[INFO_FAIL_STEP] = -1.0
-    for i in range(U.shape[0]):
-        if _controls_code(U[i]) != 0:
-            info[INFO_STATUS] = STATUS_NONFINITE
-            info[INFO_FAIL_STEP] = i
-            return
-    code, bad = _rollout(kind, p, dt, x0, U, X, bounds)
-    if code != 0:
-        info[INFO_STATUS] = STATUS_NONFINITE if code == 1 else STATUS_DIVERGED
-        info[INFO_FAIL_STEP] = bad
-        return
-    J = _cost(X, U, Xref, Uref, Q, R, Qf, dx, du)
-    if not math.isfinite(J):
-        info[INFO_STATUS] = STATUS_NONFINITE
-        return
-    cost_log[0] = J
-    mu = mu_init
-    dmu = 1.0
-    it = 0
-    status = STATUS_MAX_ITER
-    while it < max_iter:
-        _linearize(kind, p, dt, X, U, fx, fu)
-        ok = False
+            acc = 0.0
+            for b in range(nx):
+                acc += Qf[a, b] * dx[b]
+                Vxx[a, b] = 2.0 * Qf[a, b]
+            Vx[a] = 2.0 * acc
         dV1 = 0.0
         dV2 = 0.0
-        while True:
-            ok, dV1, dV2 = _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff)
-            if ok:
-                break
-            dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
-            mu = max(mu_min, mu * dmu)
-            if mu > mu_max:
-                break
-        if not ok:
-            status = STATUS_STALLED
-            break
-        if _gradient_norm(kff, U) < tol_grad and mu < 1e-5:
-            status = STATUS_CONVERGED
-            break
-        accepted = False
-        alpha = 1.0
-        J_new = J
-        for _ in range(n_line_search):
-            code, bad = _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds)
-            if code == 0:
-                J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, dx, du)
-                expected = -alpha * (dV1 + alpha * dV2)
-                if math.isfinite(J_new):
-                    # a non-positive expected reduction (numerically flat) accepts any decrease
-                    ratio = (J - J_new) / expected if expected > 0.0 else (
-                        1.0 if J_new < J else -1.0)
-                    if ratio > accept_ratio:
-                        accepted = True
-                        break
-                else:
-                    info[INFO_REJECTED] += 1.0
-            else:
-                info[INFO_REJECTED] += 1.0
-            alpha *= 0.5
-        if accepted:
-            X[:, :] = Xn
-            U[:, :] = Un
-            improvement = J - J_new
-            J = J_new
-            it += 1
-            cost_log[it] = J
-            dmu = min(dmu / _MU_FACTOR, 1.0 / _MU_FACTOR)
-            mu = mu * dmu if mu * dmu > mu_min else 0.0
-            if improvement < tol_rel * max(J, 1e-300):
-                status = STATUS_CONVERGED
-                break
-        else:
-            dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
-            mu = max(mu_min, mu * dmu)
-            if mu > mu_max:
+        for i in range(N - 1, -1, -1):
+            A = fx[i]
+            B = fu[i]
+            for a in range(nx):
+                dx[a] = X[i, a] - Xref[i, a]
+            for a in range(nu):
+                du[a] = U[i, a] - Uref[i, a]
+            # VF = Vxx A, VFu = Vxx B
+            for a in range(nx):
+                for b in range(nx):
+                    acc = 0.0
+                    for c in range(nx):
+                        acc += Vxx[a, c] * A[c, b]
+                    VF[a, b] = acc
+                for b in range(nu):
+                    acc = 0.0
+                    for c in range(nx):
+                        acc += Vxx[a, c] * B[c, b]
+                    VFu[a, b] = acc
+            for a in range(nx):
+                acc = 0.0
+                for c in range(nx):
+                    acc += 2.0 * Q[a, c] * dx[c] + A[c, a] * Vx[c]
+                Qx[a] = acc
+                for b in range(a, nx):
+                    acc = 2.0 * Q[a, b]
+                    for c in range(nx):
+                        acc += A[c, a] * VF[c, b]
+                    Qxx[a, b] = acc
+                    Qxx[b, a] = acc
+            for a in range(nu):
+                acc = 0.0
+                for c in range(nu):
+                    acc += 2.0 * R[a, c] * du[c]
+                for c in range(nx):
+                    acc += B[c, a] * Vx[c]
+                Qu[a] = acc
+                for b in range(nu):
+                    acc = 2.0 * R[a, b]
+                    for c in range(nx):
+                        acc += B[c, a] * VFu[c, b]
+                    Quu[a, b] = acc
+                for b in range(nx):
+                    acc = 0.0
+                    for c in range(nx):
+                        acc += B[c, a] * VF[c, b]
+                    Qux[a, b] = acc
+            for a in range(nu):
+                for b in range(nu):
+                    Quu_reg[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
+                Quu_reg[a, a] += mu
+            if not lqr.cholesky_sized(Quu_reg, Lc, nu):
+                return False, 0.0, 0.0
+            lqr.chol_solve_sized(Lc, Qu, sol, nu)
+            for a in range(nu):
+                kff[i, a] = -sol[a]
+            for b in range(nx):
+                for a in range(nu):
+                    col[a] = Qux[a, b]
+                lqr.chol_solve_sized(Lc, col, sol, nu)
+                for a in range(nu):
+                    K[i, a, b] = -sol[a]
+            # Quu k and Quu K, once per step
+            for c in range(nu):
+                acc = 0.0
+                for d in range(nu):
+                    acc += Quu[c, d] * kff[i, d]
+                Quuk[c] = acc
+                for b in range(nx):
+                    acc = 0.0
+                    for d in range(nu):
+                        acc += Quu[c, d] * K[i, d, b]
+                    QuuK[c, b] = acc
+            # expected reduction terms
+            kQuu_k = 0.0
+            for a in range(nu):
+                dV1 += kff[i, a] * Qu[a]
+                kQuu_k += kff[i, a] * Quuk[a]
+            dV2 += 0.5 * kQuu_k
+            # Vx = Qx + Kᵀ Quu k + Kᵀ Qu + Quxᵀ k
+            for a in range(nx):
+                acc = Qx[a]
+                for c in range(nu):
+                    acc += K[i, c, a] * (Quuk[c] + Qu[c]) + Qux[c, a] * kff[i, c]
+                Vx[a] = acc
+            # Vxx = Qxx + Kᵀ Quu K + Kᵀ Qux + Quxᵀ K (upper triangle, mirrored: symmetric)
+            for a in range(nx):
+                for b in range(a, nx):
+                    acc = Qxx[a, b]
+                    for c in range(nu):
+                        acc += K[i, c, a] * (QuuK[c, b] + Qux[c, b]) + Qux[c, a] * K[i, c, b]
+                    Vxx[a, b] = acc
+                    Vxx[b, a] = acc
+        return True, dV1, dV2
+
+
+    @njit(cache=True, error_model="numpy")
+    def _gradient_norm(kff, U):
+        """Tassa's stopping measure: mean over steps of max |k| / (|u| + 1)."""
+        total = 0.0
+        for i in range(U.shape[0]):
+            worst = 0.0
+            for a in range(U.shape[1]):
+                v = abs(kff[i, a]) / (abs(U[i, a]) + 1.0)
+                worst = max(worst, v)
+            total += worst
+        return total / max(U.shape[0], 1)
+
+
+    @njit(cache=True, error_model="numpy")
+    def _solve_kernel(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
+                      mu_init, mu_min, mu_max, n_line_search, accept_ratio,
+                      X, K, kff, Xn, Un, fx, fu, cost_log, info):
+        """Whole DDP loop. U (in: initial controls, out: plan) and X are updated in place."""
+        dx = np.empty(nx)
+        du = np.empty(nu)
+        info[INFO_ITER] = 0.0
+        info[INFO_REJECTED] = 0.0
+        info[INFO_FAIL_STEP] = -1.0
+        for i in range(U.shape[0]):
+            if _controls_code(U[i]) != 0:
+                info[INFO_STATUS] = STATUS_NONFINITE
+                info[INFO_FAIL_STEP] = i
+                return
+        code, bad = _rollout(kind, p, dt, x0, U, X, bounds)
+        if code != 0:
+            info[INFO_STATUS] = STATUS_NONFINITE if code == 1 else STATUS_DIVERGED
+            info[INFO_FAIL_STEP] = bad
+            return
+        J = _cost(X, U, Xref, Uref, Q, R, Qf, dx, du)
+        if not math.isfinite(J):
+            info[INFO_STATUS] = STATUS_NONFINITE
+            return
+        cost_log[0] = J
+        mu = mu_init
+        dmu = 1.0
+        it = 0
+        status = STATUS_MAX_ITER
+        while it < max_iter:
+            _linearize(kind, p, dt, X, U, fx, fu)
+            ok = False
+            dV1 = 0.0
+            dV2 = 0.0
+            while True:
+                ok, dV1, dV2 = _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff)
+                if ok:
+                    break
+                dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
+                mu = max(mu_min, mu * dmu)
+                if mu > mu_max:
+                    break
+            if not ok:
                 status = STATUS_STALLED
                 break
-    info[INFO_STATUS] = status
-    info[INFO_ITER] = it
-    info[INFO_MU] = mu
-    info[INFO_COST] = J
+            if _gradient_norm(kff, U) < tol_grad and mu < 1e-5:
+                status = STATUS_CONVERGED
+                break
+            accepted = False
+            alpha = 1.0
+            J_new = J
+            for _ in range(n_line_search):
+                code, bad = _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds)
+                if code == 0:
+                    J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, dx, du)
+                    expected = -alpha * (dV1 + alpha * dV2)
+                    if math.isfinite(J_new):
+                        # a non-positive expected reduction (numerically flat) accepts any decrease
+                        ratio = (J - J_new) / expected if expected > 0.0 else (
+                            1.0 if J_new < J else -1.0)
+                        if ratio > accept_ratio:
+                            accepted = True
+                            break
+                    else:
+                        info[INFO_REJECTED] += 1.0
+                else:
+                    info[INFO_REJECTED] += 1.0
+                alpha *= 0.5
+            if accepted:
+                X[:, :] = Xn
+                U[:, :] = Un
+                improvement = J - J_new
+                J = J_new
+                it += 1
+                cost_log[it] = J
+                dmu = min(dmu / _MU_FACTOR, 1.0 / _MU_FACTOR)
+                mu = mu * dmu if mu * dmu > mu_min else 0.0
+                if improvement < tol_rel * max(J, 1e-300):
+                    status = STATUS_CONVERGED
+                    break
+            else:
+                dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
+                mu = max(mu_min, mu * dmu)
+                if mu > mu_max:
+                    status = STATUS_STALLED
+                    break
+        info[INFO_STATUS] = status
+        info[INFO_ITER] = it
+        info[INFO_MU] = mu
+        info[INFO_COST] = J
+
+
+    return SimpleNamespace(forward=_forward, cost=_cost, backward=_backward,
+                           gradient_norm=_gradient_norm, solve=_solve_kernel)
+
+
+def _solve_kernel(kind, p, dt, x0, U, *args) -> None:
+    """The whole DDP loop (`kernels(nx, nu).solve`), a module attribute benchmarks can wrap."""
+    kernels(x0.shape[0], U.shape[1]).solve(kind, p, dt, x0, U, *args)
 
 
 # ---------------------------------------------------------------------------------------------

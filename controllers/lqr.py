@@ -8,7 +8,9 @@ linearized upright (`wipm.linearize_upright`, discretized with Euler as in §III
 
 from __future__ import annotations
 
+import functools
 import math
+from types import SimpleNamespace
 
 import numpy as np
 from numba import njit
@@ -16,7 +18,7 @@ from numba import njit
 from controllers.errors import DivergenceError, InvalidParameterError, NonFiniteError
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def matmul(A, B, out):
     """out = A B with loops: numba's np.dot needs SciPy's BLAS, which is a dev-only dependency."""
     for i in range(A.shape[0]):
@@ -27,10 +29,21 @@ def matmul(A, B, out):
             out[i, j] = acc
 
 
-@njit(cache=True)
-def cholesky(A, Lc):
-    """Lower Cholesky factor of a small SPD matrix into Lc; False when not positive definite."""
-    n = A.shape[0]
+@njit(cache=True, inline="always", error_model="numpy")
+def matmul_sized(A, B, out, n, m, inner):
+    """out (n, m) = A (n, inner) B (inner, m); inlined, so constant sizes unroll the loops."""
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for k in range(inner):
+                acc += A[i, k] * B[k, j]
+            out[i, j] = acc
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def cholesky_sized(A, Lc, n):
+    """Lower Cholesky factor of a small SPD matrix (n, n) into Lc; False when not positive
+    definite. Inlined, so a constant n unrolls the loops."""
     for i in range(n):
         for j in range(i + 1):
             acc = A[i, j]
@@ -47,10 +60,9 @@ def cholesky(A, Lc):
     return True
 
 
-@njit(cache=True)
-def chol_solve(Lc, b, out):
-    """out = A⁻¹ b for A = Lc Lcᵀ (b a vector; out may not alias b)."""
-    n = Lc.shape[0]
+@njit(cache=True, inline="always", error_model="numpy")
+def chol_solve_sized(Lc, b, out, n):
+    """out = A⁻¹ b for A = Lc Lcᵀ (n, n), b a vector (out may not alias b); inlined."""
     for i in range(n):
         acc = b[i]
         for k in range(i):
@@ -63,74 +75,97 @@ def chol_solve(Lc, b, out):
         out[i] = acc / Lc[i, i]
 
 
-@njit(cache=True)
-def _riccati_step(A, B, Q, R, P, K_out, P_out):
-    """One backward step: K = (R + BᵀPB)⁻¹ BᵀPA, P' = Q + AᵀPA - AᵀPB K. False: S not SPD."""
-    nx, nu = B.shape
-    PA = np.empty((nx, nx))
-    PB = np.empty((nx, nu))
-    matmul(P, A, PA)
-    matmul(P, B, PB)
-    S = np.empty((nu, nu))
-    matmul(B.T, PB, S)
-    for i in range(nu):
-        for j in range(nu):
-            S[i, j] = 0.5 * (S[i, j] + S[j, i]) + R[i, j]
-    Lc = np.empty((nu, nu))
-    if not cholesky(S, Lc):
-        return False
-    BtPA = np.empty((nu, nx))
-    matmul(B.T, PA, BtPA)
-    col = np.empty(nu)
-    sol = np.empty(nu)
-    for j in range(nx):
+@njit(cache=True, error_model="numpy")
+def cholesky(A, Lc):
+    """`cholesky_sized` for the size of A."""
+    return cholesky_sized(A, Lc, A.shape[0])
+
+
+@njit(cache=True, error_model="numpy")
+def chol_solve(Lc, b, out):
+    """`chol_solve_sized` for the size of Lc."""
+    chol_solve_sized(Lc, b, out, Lc.shape[0])
+
+
+@functools.cache
+def kernels(nx: int, nu: int) -> SimpleNamespace:
+    """Riccati kernels compiled for nx states and nu inputs: the sizes are closure constants, so
+    numba unrolls the small loops, and the work arrays are allocated once per recursion (the
+    arithmetic and its order are unchanged). numba caches each (nx, nu) on disk."""
+
+    @njit(cache=True, error_model="numpy")
+    def _riccati_step(A, B, At, Bt, Q, R, P, K_out, P_out, PA, PB, S, Lc, BtPA, AtPA, col, sol):
+        """K = (R + BᵀPB)⁻¹ BᵀPA, P' = Q + AᵀPA - AᵀPB K. False: S not SPD."""
+        matmul_sized(P, A, PA, nx, nx, nx)
+        matmul_sized(P, B, PB, nx, nu, nx)
+        matmul_sized(Bt, PB, S, nu, nu, nx)
         for i in range(nu):
-            col[i] = BtPA[i, j]
-        chol_solve(Lc, col, sol)
-        for i in range(nu):
-            K_out[i, j] = sol[i]
-    AtPA = np.empty((nx, nx))
-    matmul(A.T, PA, AtPA)
-    # AᵀPB K = (BᵀPA)ᵀ K
-    for i in range(nx):
+            for j in range(nu):
+                S[i, j] = 0.5 * (S[i, j] + S[j, i]) + R[i, j]
+        if not cholesky_sized(S, Lc, nu):
+            return False
+        matmul_sized(Bt, PA, BtPA, nu, nx, nx)
         for j in range(nx):
-            acc = Q[i, j] + AtPA[i, j]
-            for k in range(nu):
-                acc -= BtPA[k, i] * K_out[k, j]
-            P_out[i, j] = acc
-    for i in range(nx):
-        for j in range(i + 1, nx):
-            s = 0.5 * (P_out[i, j] + P_out[j, i])
-            P_out[i, j] = s
-            P_out[j, i] = s
-    return True
+            for i in range(nu):
+                col[i] = BtPA[i, j]
+            chol_solve_sized(Lc, col, sol, nu)
+            for i in range(nu):
+                K_out[i, j] = sol[i]
+        matmul_sized(At, PA, AtPA, nx, nx, nx)
+        # AᵀPB K = (BᵀPA)ᵀ K
+        for i in range(nx):
+            for j in range(nx):
+                acc = Q[i, j] + AtPA[i, j]
+                for k in range(nu):
+                    acc -= BtPA[k, i] * K_out[k, j]
+                P_out[i, j] = acc
+        for i in range(nx):
+            for j in range(i + 1, nx):
+                s = 0.5 * (P_out[i, j] + P_out[j, i])
+                P_out[i, j] = s
+                P_out[j, i] = s
+        return True
 
+    @njit(cache=True, error_model="numpy")
+    def _step(A, B, Q, R, P, K_out, P_out, work):
+        At, Bt, PA, PB, S, Lc, BtPA, AtPA, col, sol = work
+        return _riccati_step(A, B, At, Bt, Q, R, P, K_out, P_out, PA, PB, S, Lc, BtPA, AtPA,
+                             col, sol)
 
-@njit(cache=True)
-def _finite_horizon(A, B, Q, R, Qf, K, P):
-    N = K.shape[0]
-    P[N, :, :] = Qf
-    for i in range(N - 1, -1, -1):
-        if not _riccati_step(A, B, Q, R, P[i + 1], K[i], P[i]):
-            return i
-    return -1
+    @njit(cache=True, error_model="numpy")
+    def _work(A, B):
+        return (np.ascontiguousarray(A.T), np.ascontiguousarray(B.T), np.empty((nx, nx)),
+                np.empty((nx, nu)), np.empty((nu, nu)), np.empty((nu, nu)),
+                np.empty((nu, nx)), np.empty((nx, nx)), np.empty(nu), np.empty(nu))
 
+    @njit(cache=True, error_model="numpy")
+    def _finite_horizon(A, B, Q, R, Qf, K, P):
+        N = K.shape[0]
+        work = _work(A, B)
+        P[N, :, :] = Qf
+        for i in range(N - 1, -1, -1):
+            if not _step(A, B, Q, R, P[i + 1], K[i], P[i], work):
+                return i
+        return -1
 
-@njit(cache=True)
-def _infinite_horizon(A, B, Q, R, max_steps, tol, K, P):
-    """Iterate the Riccati map to its fixed point; returns the steps taken (-1: no convergence)."""
-    P_next = np.empty_like(P)
-    P[:, :] = Q
-    for step in range(max_steps):
-        if not _riccati_step(A, B, Q, R, P, K, P_next):
-            return -3
-        change = np.max(np.abs(P_next - P))
-        P[:, :] = P_next
-        if not np.isfinite(change):
-            return -2
-        if change <= tol * max(np.max(np.abs(P)), 1.0):
-            return step + 1
-    return -1
+    @njit(cache=True, error_model="numpy")
+    def _infinite_horizon(A, B, Q, R, max_steps, tol, K, P):
+        """Iterate the Riccati map to its fixed point; the steps taken (< 0: no convergence)."""
+        work = _work(A, B)
+        P_next = np.empty_like(P)
+        P[:, :] = Q
+        for step in range(max_steps):
+            if not _step(A, B, Q, R, P, K, P_next, work):
+                return -3
+            change = np.max(np.abs(P_next - P))
+            P[:, :] = P_next
+            if not np.isfinite(change):
+                return -2
+            if change <= tol * max(np.max(np.abs(P)), 1.0):
+                return step + 1
+        return -1
+
+    return SimpleNamespace(finite_horizon=_finite_horizon, infinite_horizon=_infinite_horizon)
 
 
 def _checked(A, B, Q, R) -> tuple[np.ndarray, ...]:
@@ -153,7 +188,7 @@ def finite_horizon_lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     nx, nu = B.shape
     K = np.empty((N, nu, nx))
     P = np.empty((N + 1, nx, nx))
-    bad_step = _finite_horizon(A, B, Q, R, Q_f, K, P)
+    bad_step = kernels(nx, nu).finite_horizon(A, B, Q, R, Q_f, K, P)
     if bad_step >= 0:
         raise InvalidParameterError("R + BᵀPB is not positive definite", step=bad_step)
     if not np.all(np.isfinite(K)):
@@ -168,7 +203,7 @@ def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_steps: 
     nx, nu = B.shape
     K = np.empty((nu, nx))
     P = np.empty((nx, nx))
-    steps = _infinite_horizon(A, B, Q, R, max_steps, tol, K, P)
+    steps = kernels(nx, nu).infinite_horizon(A, B, Q, R, max_steps, tol, K, P)
     if steps < 0:
         raise DivergenceError("Riccati iteration did not converge (not stabilizable?)",
                               steps=max_steps, code=steps)

@@ -186,7 +186,7 @@ class WipmParams:
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _x_ddot(p, theta, theta_dot, psi_dot, theta_ddot):
     """ẍ of the zero dynamics (eq 14, corrected; ψ̇² terms for the 3D model)."""
     s = math.sin(theta)
@@ -197,7 +197,7 @@ def _x_ddot(p, theta, theta_dot, psi_dot, theta_ddot):
     return num / (p[P_ALPHA] + c)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _x_ddot_partials(p, theta, theta_dot, psi_dot, theta_ddot):
     """(ẍ, ∂ẍ/∂θ, ∂ẍ/∂θ̇, ∂ẍ/∂ψ̇, ∂ẍ/∂θ̈)."""
     s = math.sin(theta)
@@ -217,7 +217,7 @@ def _x_ddot_partials(p, theta, theta_dot, psi_dot, theta_ddot):
     return xdd, d_theta, d_theta_dot, d_psi_dot, d_u
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _psi_ddot_partials(p, theta, theta_dot, psi_dot, tau0):
     """(ψ̈, ∂ψ̈/∂θ, ∂ψ̈/∂θ̇, ∂ψ̈/∂ψ̇, ∂ψ̈/∂τ0) of I_ψ(θ)ψ̈ + I_ψ'θ̇ψ̇ + dψ̇ = τ0."""
     ml2 = p[P_ML2]
@@ -233,7 +233,7 @@ def _psi_ddot_partials(p, theta, theta_dot, psi_dot, tau0):
     return pdd, d_theta, d_theta_dot, d_psi_dot, 1.0 / inertia
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def planar_step(x, u, p, dt, out):
     """out = x + Δt f_c(x, u) for X = [θ, θ̇, x, ẋ], u = [θ̈] (eq 15)."""
     xdd = _x_ddot(p, x[0], x[1], 0.0, u[0])
@@ -243,7 +243,7 @@ def planar_step(x, u, p, dt, out):
     out[3] = x[3] + dt * xdd
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def planar_jacobians(x, u, p, dt, fx, fu):
     """fx = ∂f/∂X (4x4), fu = ∂f/∂u (4x1) of `planar_step`."""
     _, d_th, d_thd, _, d_u = _x_ddot_partials(p, x[0], x[1], 0.0, u[0])
@@ -259,7 +259,7 @@ def planar_jacobians(x, u, p, dt, fx, fu):
     fu[3, 0] = dt * d_u
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def spatial_step(x, u, p, dt, out):
     """out = x + Δt f_c(x, u) for X = [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0], u = [θ̈_ref, τ0]."""
     theta = x[2]
@@ -276,7 +276,7 @@ def spatial_step(x, u, p, dt, out):
     out[7] = x[7] + dt * x[3] * math.sin(psi)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def spatial_jacobians(x, u, p, dt, fx, fu):
     """fx (8x8), fu (8x2) of `spatial_step`."""
     theta = x[2]
