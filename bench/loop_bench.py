@@ -51,9 +51,10 @@ class LoopRun:
 
 
 def run_loop(robot_name: str, scenario_name: str, duration_s: float,
-             record_qp_every: int = 0) -> LoopRun:
-    """Run the scenario for duration_s of sim time; optionally keep copies of the QPs."""
-    rig = prepare_scenario(robot_name, scenario_name)
+             record_qp_every: int = 0, mpc: str = "thread") -> LoopRun:
+    """Run the scenario for duration_s of sim time; optionally keep copies of the QPs.
+    `mpc`: where the MPC re-solves run (`server.mpc_worker.MODES`)."""
+    rig = prepare_scenario(robot_name, scenario_name, mpc=mpc)
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     problems: list = []
     if record_qp_every:

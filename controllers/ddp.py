@@ -384,7 +384,7 @@ def kernels(nx: int, nu: int) -> SimpleNamespace:
         return total / max(U.shape[0], 1)
 
 
-    @njit(cache=True, error_model="numpy")
+    @njit(cache=True, error_model="numpy", nogil=True)  # MPC solves run on a server thread
     def _solve_kernel(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
                       mu_init, mu_min, mu_max, n_line_search, accept_ratio,
                       X, K, kff, Xn, Un, fx, fu, cost_log, info):

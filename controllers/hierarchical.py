@@ -12,6 +12,7 @@ the MPC) and are counted in the diagnostics.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -78,7 +79,10 @@ class HierarchicalController:
         self.plan_goal: Goal | None = None
         self.plan_t0 = 0.0
         self.hl = HighLevelTargets()
-        self.t_last_mpc = -math.inf
+        self.t_last_mpc = -math.inf  # when the last MPC solve was started
+        self.t_hl = -math.inf  # the time base of `hl` (the state time of its solve)
+        self.mpc_executor = None  # attach_mpc_executor
+        self._mpc_job: tuple[float, object] | None = None  # (t_s, future) of a pipelined solve
         self.psi_unwrapped = 0.0
         self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
         self.last_mpc: mpc.MpcResult | None = None
@@ -120,8 +124,9 @@ class HierarchicalController:
                 task.target_rotation = rotation
         self.tasks["posture"].q_ref = self.data.q_body[1:].copy()
         self.qp.prev_qdd[:] = 0.0
+        self._drop_mpc_job()
         self.mpc.reset()
-        self.t_last_mpc = -math.inf
+        self.t_last_mpc = self.t_hl = -math.inf
         self.plan, self.plan_goal = None, None
         if targets.goal is not None and targets.drive is None:
             self._plan(state.t_s, targets.goal)
@@ -259,17 +264,62 @@ class HierarchicalController:
         start = int(round((t_s - self.plan_t0) / PLAN_DT_S))
         return mpc.plan_window(self.plan.X, start, N)
 
+    def attach_mpc_executor(self, executor) -> None:
+        """Run the MPC re-solves on `executor` (anything with `submit(fn, *args)` returning a
+        future, e.g. a one-thread `concurrent.futures.ThreadPoolExecutor` owned by a server
+        loop) instead of inline. The solve started at tick k from the state of tick k is applied
+        at tick k+1, which waits for it: one tick of latency, and results that do not depend on
+        the thread's timing. Tick k keeps tracking the previous solve's prediction for t_k (the
+        first solve after a reset runs inline: there is no previous one).
+        The numba kernel releases the GIL, so on two cores the solve overlaps the low-level
+        QP instead of lengthening every 10th tick. None: inline (the paper's timing)."""
+        self._drop_mpc_job()
+        self.mpc_executor = executor
+
     def _run_mpc(self, t_s: float, targets: Targets) -> None:
+        self._finish_mpc_job()
         self.t_last_mpc = t_s
         x0 = self.wipm_state()
         ref = self._reference(t_s, targets, x0)
-        try:
-            result = self.mpc.solve(x0, self.wipm_params(), ref)
-        except ControllerError:
-            self.counters["mpc_failures"] += 1
-            self.mpc.reset()
+        params = self.wipm_params()
+        if self.mpc_executor is not None and self.t_hl > -math.inf:  # the first solve: inline
+            self._mpc_job = (t_s, self.mpc_executor.submit(self.mpc.solve, x0, params, ref))
             return
+        try:
+            result = self.mpc.solve(x0, params, ref)
+        except ControllerError:
+            self._mpc_failed()
+            return
+        self._apply_mpc(t_s, result)
+
+    def _finish_mpc_job(self) -> None:
+        """Wait for a pipelined solve and apply it (no-op without one)."""
+        if self._mpc_job is None:
+            return
+        t_s, future = self._mpc_job
+        self._mpc_job = None
+        try:
+            result = future.result()
+        except ControllerError:
+            self._mpc_failed()
+            return
+        self._apply_mpc(t_s, result)
+
+    def _drop_mpc_job(self) -> None:
+        """Wait for a pipelined solve and discard it (reset: the Mpc must be idle)."""
+        if self._mpc_job is not None:
+            _, future = self._mpc_job
+            self._mpc_job = None
+            with contextlib.suppress(ControllerError):
+                future.result()
+
+    def _mpc_failed(self) -> None:
+        self.counters["mpc_failures"] += 1
+        self.mpc.reset()
+
+    def _apply_mpc(self, t_s: float, result: mpc.MpcResult) -> None:
         self.last_mpc = result
+        self.t_hl = t_s
         th = wipm.SP_THETA if self.spatial else wipm.PL_THETA
         thd = wipm.SP_THETA_DOT if self.spatial else wipm.PL_THETA_DOT
         self.hl = HighLevelTargets(
@@ -282,9 +332,12 @@ class HierarchicalController:
         )
 
     def _set_theta_reference(self, t_s: float) -> None:
-        """θ^d, θ̇^d along the MPC prediction within the period; θ̈^d = its first control."""
+        """θ^d, θ̇^d along the MPC prediction within the period; θ̈^d = its first control.
+        A pipelined solve started at an earlier tick is applied first."""
+        if self._mpc_job is not None and self._mpc_job[0] < t_s:
+            self._finish_mpc_job()
         hl = self.hl
-        s = min(max((t_s - self.t_last_mpc) / MPC_PERIOD_S, 0.0), 1.0)
+        s = min(max((t_s - self.t_hl) / MPC_PERIOD_S, 0.0), 1.0)
         self.tasks["com_angle"].set_reference(
             hl.theta + s * (hl.theta_next - hl.theta),
             hl.theta_dot + s * (hl.theta_dot_next - hl.theta_dot),

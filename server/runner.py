@@ -21,6 +21,7 @@ import numpy as np
 from controllers.interface import Targets
 from robots import RobotError, list_robots, load_robot
 from server.backends import SimBackend, SimDivergedError
+from server.loop import ControllerUnavailableError, make_controller
 from server.monitors import CupWatch, cup_in_tray_m
 from server.scenarios import Scenario, ScenarioError, load_scenario
 
@@ -41,18 +42,6 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-progress", action="store_true")
 
 
-def make_controller(robot, kind: str):
-    if kind == "hierarchical":
-        from controllers.hierarchical import HierarchicalController
-
-        return HierarchicalController(robot)
-    if kind == "decoupled":
-        from controllers.decoupled import DecoupledController
-
-        return DecoupledController(robot)
-    raise ValueError(f"unknown controller {kind!r}; known: hierarchical, decoupled")
-
-
 @dataclass
 class ScenarioRig:
     """What a scenario run is made of: the scenario, its robot scene, the MuJoCo backend, the
@@ -65,12 +54,14 @@ class ScenarioRig:
     targets: Targets
 
 
-def prepare_scenario(robot_name: str, scenario_name: str,
-                     controller: str = "hierarchical") -> ScenarioRig:
+def prepare_scenario(robot_name: str, scenario_name: str, controller: str = "hierarchical",
+                     mpc: str = "thread") -> ScenarioRig:
+    """`mpc`: "thread" runs the MPC re-solves on the server's worker thread (applied one tick
+    later, server/mpc_worker.py), "inline" inside the tick as the paper times it."""
     scenario = load_scenario(robot_name, scenario_name)
     robot = load_robot(robot_name, tray=scenario.tray, cup=scenario.cup)
-    return ScenarioRig(scenario, robot, SimBackend(robot), make_controller(robot, controller),
-                       Targets(goal=scenario.goal))
+    ctrl = make_controller(robot, controller, mpc)
+    return ScenarioRig(scenario, robot, SimBackend(robot), ctrl, Targets(goal=scenario.goal))
 
 
 def main(args) -> int:
@@ -83,7 +74,7 @@ def main(args) -> int:
             args.out,
             progress=None if args.no_progress else _bar(),
         )
-    except (RobotError, ScenarioError, ValueError) as exc:
+    except (RobotError, ScenarioError, ControllerUnavailableError, ValueError) as exc:
         print(f"wheelie run: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(metrics, indent=2))
