@@ -3,7 +3,8 @@
 PIQP runs through the controller's own code path (`WeightedTaskQp._piqp`: one solver kept
 between problems, `update` then `solve`, eps_abs 1e-8). SLSQP is the algorithm the paper's
 authors used (through NLopt), warm-started from its previous optimum as they did; its tolerance
-is tightened (ftol 1e-12) so that both optima can be compared at 1e-6.
+is tightened (ftol 1e-12) so that both optima can be compared at 1e-6. A third solve of each
+problem at 1e-12 says which optimum the difference comes from (SLSQP's: PIQP is within ~1e-9).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import time
 import warnings
 
 import numpy as np
+import piqp
 from scipy.optimize import minimize
 
 from controllers.qp import QpProblem, WeightedTaskQp
@@ -66,9 +68,26 @@ def slsqp_solutions(records: list[dict],
     return np.array(xs), np.array(us)
 
 
+def reference_solutions(records: list[dict]) -> np.ndarray:
+    """Each optimum to ~1e-12 (a fresh PIQP at eps_abs 1e-12): which side of the PIQP-SLSQP
+    difference is the inaccurate one."""
+    xs = []
+    for rec in records:
+        solver = piqp.DenseSolver()
+        solver.settings.eps_abs, solver.settings.eps_rel = 1e-12, 1e-13
+        solver.settings.max_iter = 500
+        solver.setup(np.asfortranarray(rec["H"]), rec["c"], None, None,
+                     np.asfortranarray(rec["G"]), rec["g_lo"], rec["g_hi"], rec["x_lo"],
+                     rec["x_hi"])
+        solver.solve()
+        xs.append(np.array(solver.result.x))
+    return np.array(xs)
+
+
 def compare(qp: WeightedTaskQp, records: list[dict]) -> dict:
     x_piqp, us_piqp = piqp_solutions(qp, records)
     x_slsqp, us_slsqp = slsqp_solutions(records)
+    x_ref = reference_solutions(records)
     x_loose, us_loose = slsqp_solutions(records, SLSQP_FTOL_LOOSE)
     p50_piqp = float(np.percentile(us_piqp, 50))
     p50_slsqp = float(np.percentile(us_slsqp, 50))
@@ -78,6 +97,8 @@ def compare(qp: WeightedTaskQp, records: list[dict]) -> dict:
         "qp_slsqp_us_p50": p50_slsqp,
         "qp_speedup_vs_slsqp": p50_slsqp / p50_piqp,
         "qp_max_abs_diff": float(np.nanmax(np.abs(x_piqp - x_slsqp))),
+        "qp_piqp_vs_reference_max_abs": float(np.nanmax(np.abs(x_piqp - x_ref))),
+        "qp_slsqp_vs_reference_max_abs": float(np.nanmax(np.abs(x_slsqp - x_ref))),
         "qp_slsqp_loose_us_p50": float(np.percentile(us_loose, 50)),
         "qp_speedup_vs_slsqp_loose": float(np.percentile(us_loose, 50)) / p50_piqp,
         "qp_slsqp_loose_max_abs_diff": float(np.nanmax(np.abs(x_piqp - x_loose))),
