@@ -577,15 +577,32 @@ def _check_finite(name: str, value: np.ndarray) -> None:
                              value=np.atleast_1d(value)[tuple(bad[0])])
 
 
-def solve_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
-              Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, U_ref: np.ndarray | None = None,
-              options: DdpOptions | None = None,
-              workspace: DdpWorkspace | None = None) -> DdpResult:
-    """Minimize the tracking cost from x0, warm-started from U_init (N, nu).
+@dataclass
+class DdpJob:
+    """A DDP problem ready for the kernel (`prepare_ddp`). `run` is one call of the nogil numba
+    kernel on the job's arrays, so it may run on another thread while the caller goes on;
+    `finish_ddp` turns the workspace into a result. Building, solving and reading back are
+    separate so that a server thread only ever runs the compiled part."""
 
-    Raises NonFiniteError / DivergenceError when the inputs or the initial rollout are not a
-    valid trajectory; otherwise returns the best plan found (see `DdpResult.status`).
-    """
+    dynamics: Dynamics
+    x0: np.ndarray
+    workspace: DdpWorkspace
+    cost_log: np.ndarray
+    args: tuple
+    busy_s: float  # time spent preparing + running + finishing (not waiting in between)
+
+    def run(self) -> DdpJob:
+        t0 = time.perf_counter()
+        _solve_kernel(*self.args)
+        self.busy_s += time.perf_counter() - t0
+        return self
+
+
+def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
+                Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, U_ref: np.ndarray | None = None,
+                options: DdpOptions | None = None,
+                workspace: DdpWorkspace | None = None) -> DdpJob:
+    """Validate the problem and load the workspace (see `solve_ddp`; raises on bad inputs)."""
     t_start = time.perf_counter()
     options = options or DdpOptions()
     nx, nu = dynamics.nx, dynamics.nu
@@ -613,26 +630,50 @@ def solve_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.
     Qfm = _as_weight(Q_f, nx, "Q_f")
     ws.U[:, :] = U_init
     cost_log = np.full(options.max_iter + 1, np.nan)
-    _solve_kernel(dynamics.kind, dynamics.packed, dynamics.dt, x0, ws.U, X_ref, U_ref, Qm, Rm,
-                  Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,
-                  options.tol_grad, options.mu_init, options.mu_min, options.mu_max,
-                  int(options.line_search_steps), options.accept_ratio, ws.X, ws.K, ws.k, ws.Xn,
-                  ws.Un, ws.fx, ws.fu, cost_log, ws.info)
+    args = (dynamics.kind, dynamics.packed, dynamics.dt, x0, ws.U, np.ascontiguousarray(X_ref),
+            U_ref, Qm, Rm, Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,
+            options.tol_grad, options.mu_init, options.mu_min, options.mu_max,
+            int(options.line_search_steps), options.accept_ratio, ws.X, ws.K, ws.k, ws.Xn,
+            ws.Un, ws.fx, ws.fu, cost_log, ws.info)
+    return DdpJob(dynamics, x0, ws, cost_log, args, time.perf_counter() - t_start)
+
+
+def finish_ddp(job: DdpJob) -> DdpResult:
+    """The result of a job that has run (raises NonFiniteError / DivergenceError when its
+    initial rollout was not a valid trajectory)."""
+    t0 = time.perf_counter()
+    ws, dynamics = job.workspace, job.dynamics
     status = int(ws.info[INFO_STATUS])
     if status == STATUS_NONFINITE:
         raise NonFiniteError("initial rollout is not finite", step=int(ws.info[INFO_FAIL_STEP]),
-                             x0=x0.tolist())
+                             x0=job.x0.tolist())
     if status == STATUS_DIVERGED:
         step_i = int(ws.info[INFO_FAIL_STEP])
         raise DivergenceError("initial rollout left the state bounds", step=step_i,
                               state=ws.X[step_i].tolist(),
                               bounds=dynamics.state_abs_max.tolist())
     iterations = int(ws.info[INFO_ITER])
-    return DdpResult(X=ws.X.copy(), U=ws.U.copy(), K=ws.K.copy(), k=ws.k.copy(),
-                     cost=float(ws.info[INFO_COST]), iterations=iterations,
-                     status=STATUS_NAMES[status], cost_log=cost_log[: iterations + 1].copy(),
-                     solve_ms=1e3 * (time.perf_counter() - t_start), mu=float(ws.info[INFO_MU]),
-                     rejected_candidates=int(ws.info[INFO_REJECTED]), dt=dynamics.dt)
+    result = DdpResult(X=ws.X.copy(), U=ws.U.copy(), K=ws.K.copy(), k=ws.k.copy(),
+                       cost=float(ws.info[INFO_COST]), iterations=iterations,
+                       status=STATUS_NAMES[status],
+                       cost_log=job.cost_log[: iterations + 1].copy(), solve_ms=0.0,
+                       mu=float(ws.info[INFO_MU]),
+                       rejected_candidates=int(ws.info[INFO_REJECTED]), dt=dynamics.dt)
+    result.solve_ms = 1e3 * (job.busy_s + time.perf_counter() - t0)
+    return result
+
+
+def solve_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
+              Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, U_ref: np.ndarray | None = None,
+              options: DdpOptions | None = None,
+              workspace: DdpWorkspace | None = None) -> DdpResult:
+    """Minimize the tracking cost from x0, warm-started from U_init (N, nu).
+
+    Raises NonFiniteError / DivergenceError when the inputs or the initial rollout are not a
+    valid trajectory; otherwise returns the best plan found (see `DdpResult.status`).
+    """
+    job = prepare_ddp(dynamics, x0, U_init, X_ref, Q, R, Q_f, U_ref, options, workspace)
+    return finish_ddp(job.run())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -12,7 +12,6 @@ the MPC) and are counted in the diagnostics.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass
 
@@ -82,7 +81,7 @@ class HierarchicalController:
         self.t_last_mpc = -math.inf  # when the last MPC solve was started
         self.t_hl = -math.inf  # the time base of `hl` (the state time of its solve)
         self.mpc_executor = None  # attach_mpc_executor
-        self._mpc_job: tuple[float, object] | None = None  # (t_s, future) of a pipelined solve
+        self._mpc_job: tuple | None = None  # (t_s, DdpJob, future) of a pipelined solve
         self.psi_unwrapped = 0.0
         self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
         self.last_mpc: mpc.MpcResult | None = None
@@ -281,25 +280,29 @@ class HierarchicalController:
         self.t_last_mpc = t_s
         x0 = self.wipm_state()
         ref = self._reference(t_s, targets, x0)
-        params = self.wipm_params()
-        if self.mpc_executor is not None and self.t_hl > -math.inf:  # the first solve: inline
-            self._mpc_job = (t_s, self.mpc_executor.submit(self.mpc.solve, x0, params, ref))
-            return
         try:
-            result = self.mpc.solve(x0, params, ref)
+            job = self.mpc.start(x0, self.wipm_params(), ref)
         except ControllerError:
             self._mpc_failed()
             return
-        self._apply_mpc(t_s, result)
+        if self.mpc_executor is not None and self.t_hl > -math.inf:  # the first solve: inline
+            # only the compiled solve runs on the executor's thread (the GIL is free during it)
+            self._mpc_job = (t_s, job, self.mpc_executor.submit(job.run))
+            return
+        self._apply_finished(t_s, job.run())
 
     def _finish_mpc_job(self) -> None:
         """Wait for a pipelined solve and apply it (no-op without one)."""
         if self._mpc_job is None:
             return
-        t_s, future = self._mpc_job
+        t_s, job, future = self._mpc_job
         self._mpc_job = None
+        future.result()
+        self._apply_finished(t_s, job)
+
+    def _apply_finished(self, t_s: float, job) -> None:
         try:
-            result = future.result()
+            result = self.mpc.finish(job)
         except ControllerError:
             self._mpc_failed()
             return
@@ -308,10 +311,9 @@ class HierarchicalController:
     def _drop_mpc_job(self) -> None:
         """Wait for a pipelined solve and discard it (reset: the Mpc must be idle)."""
         if self._mpc_job is not None:
-            _, future = self._mpc_job
+            future = self._mpc_job[2]
             self._mpc_job = None
-            with contextlib.suppress(ControllerError):
-                future.result()
+            future.result()
 
     def _mpc_failed(self) -> None:
         self.counters["mpc_failures"] += 1

@@ -129,6 +129,14 @@ class Mpc:
               warm_start: np.ndarray | None = None) -> MpcResult:
         """Track ref_X (N+1, nx) from x0 on the WIPM `params`. Raises ControllerError subclasses
         on non-finite or diverging inputs; a returned result is a finite plan."""
+        return self.finish(self.start(x0, params, ref_X, ref_U, warm_start).run())
+
+    def start(self, x0: np.ndarray, params: wipm.WipmParams, ref_X: np.ndarray,
+              ref_U: np.ndarray | None = None,
+              warm_start: np.ndarray | None = None) -> ddp.DdpJob:
+        """`solve` in three steps: start (validate, load the workspace; raises on bad inputs),
+        `job.run()` (the compiled solve: nogil, may run on another thread), `finish(job)`.
+        One job at a time: the workspace is the Mpc's."""
         t_start = time.perf_counter()
         ws = self._ensure_workspace()
         if warm_start is None:
@@ -139,13 +147,18 @@ class Mpc:
         options = self._options
         options.max_iter = int(self.params.max_iter)
         options.tol_rel = float(self.params.tol_rel)
-        result = ddp.solve_ddp(dynamics, x0, warm_start, ref_X, self.params.Q, self.params.R,
-                               self.params.Qf, U_ref=ref_U, options=options, workspace=ws)
+        job = ddp.prepare_ddp(dynamics, x0, warm_start, ref_X, self.params.Q, self.params.R,
+                              self.params.Qf, U_ref=ref_U, options=options, workspace=ws)
+        job.busy_s = time.perf_counter() - t_start  # the solve time counts this wrapper too
+        return job
+
+    def finish(self, job: ddp.DdpJob) -> MpcResult:
+        """The result of a job that has run; it becomes the next warm start."""
+        result = ddp.finish_ddp(job)
         self._U_prev = result.U
         return MpcResult(u0=result.U[0].copy(), X_pred=result.X, U=result.U, cost=result.cost,
-                         iterations=result.iterations,
-                         solve_ms=1e3 * (time.perf_counter() - t_start), status=result.status,
-                         spatial=self.spatial)
+                         iterations=result.iterations, solve_ms=result.solve_ms,
+                         status=result.status, spatial=self.spatial)
 
 
 def plan_window(X_traj: np.ndarray, start: int, N: int) -> np.ndarray:
