@@ -100,10 +100,10 @@ class WipmParams:
     I_yaw: float = 0.0
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
+        for name in _WIPM_FIELDS:
+            value = getattr(self, name)
             if not math.isfinite(value):
-                raise NonFiniteError("WipmParams field is not finite", field=f.name, value=value)
+                raise NonFiniteError("WipmParams field is not finite", field=name, value=value)
         for name in ("R", "M", "I"):
             if getattr(self, name) <= 0.0:
                 raise InvalidParameterError("must be > 0", field=name, value=getattr(self, name))
@@ -179,6 +179,9 @@ class WipmParams:
             raise InvalidParameterError("3D WIPM needs a yaw inertia", I_yaw=self.I_yaw,
                                         L_track=self.L_track, I_w=self.I_w)
         return p
+
+
+_WIPM_FIELDS = tuple(f.name for f in fields(WipmParams))  # dataclasses.fields per call is slow
 
 
 # ---------------------------------------------------------------------------------------------
