@@ -282,18 +282,8 @@ def kernels(nx: int, nu: int) -> SimpleNamespace:
                 dx[a] = X[i, a] - Xref[i, a]
             for a in range(nu):
                 du[a] = U[i, a] - Uref[i, a]
-            # VF = Vxx A, VFu = Vxx B
-            for a in range(nx):
-                for b in range(nx):
-                    acc = 0.0
-                    for c in range(nx):
-                        acc += Vxx[a, c] * A[c, b]
-                    VF[a, b] = acc
-                for b in range(nu):
-                    acc = 0.0
-                    for c in range(nx):
-                        acc += Vxx[a, c] * B[c, b]
-                    VFu[a, b] = acc
+            lqr.matmul_sized(Vxx, A, VF, nx, nx, nx)
+            lqr.matmul_sized(Vxx, B, VFu, nx, nu, nx)
             for a in range(nx):
                 acc = 0.0
                 for c in range(nx):
