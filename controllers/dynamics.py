@@ -19,12 +19,14 @@ task kinematics (CoM, end-effectors) then come out directly in the heading frame
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
 
+from controllers import qp_kernel
 from controllers.errors import ModelError
 from robots import Robot
 
@@ -56,6 +58,11 @@ class WipModel:
     def n_body(self) -> int:
         """n: base pitch q1 plus the body joints q2..qn."""
         return 1 + len(self.iv_body)
+
+    @functools.cached_property
+    def wheel_damping_nm_s(self) -> float:
+        """Mean viscous friction coefficient of the wheel joints (the WIPM's c_wheel)."""
+        return float(self.damping_v[list(self.iv_wheels)].mean())
 
     @property
     def n_wheel_coords(self) -> int:
@@ -338,7 +345,8 @@ def fill_kinematics(wip: WipModel, data: WipData) -> None:
     """Body CoM in the heading frame, its Jacobian and drift J̇q̇ w.r.t. the body rates.
 
     The wheels' CoM sits on the axle (the heading frame's origin), so the body CoM is the
-    total CoM scaled by M_total / M_body (paper III-B-2 sums the body links only).
+    total CoM scaled by M_total / M_body (paper III-B-2 sums the body links only). The CoM and
+    θ arrays of `data` are filled in place (preallocated).
     """
     pm, pd = wip.pin_model, data.pin_kin
     v_b = data.v_body_pin
@@ -350,10 +358,22 @@ def fill_kinematics(wip: WipModel, data: WipData) -> None:
     Jc = pin.jacobianCenterOfMass(pm, pd, data.q_h, False)
     data.frame_cache.clear()  # tasks' per-frame terms belong to this kinematics pass
     data.axle_in_world_m = _axle_midpoint(pd, wip.jid_wheels)
+    # body CoM, its rates, Jacobian and drift, and θ, θ̇, J_θ, J̇_θq̇ in one compiled call,
+    # in place (the operations of `body_com_theta_reference`)
+    data.theta, data.theta_dot, data.theta_drift = qp_kernel.body_com_theta(
+        Jc, data.J_tf_body, pd.com[0], pd.vcom[0], pd.acom[0], data.axle_in_world_m, scale,
+        data.J_com_body, data.com_body_in_heading_m, data.com_body_vel_in_heading,
+        data.com_body_drift, data.J_theta,
+    )
+
+
+def body_com_theta_reference(data: WipData, Jc: np.ndarray, com: np.ndarray,
+                              vcom: np.ndarray, acom: np.ndarray, scale: float) -> None:
+    """The CoM/θ part of `fill_kinematics` in numpy (the oracle of its compiled kernel)."""
     data.J_com_body = scale * (Jc @ data.J_tf_body)
-    data.com_body_in_heading_m = scale * (pd.com[0] - data.axle_in_world_m)
-    data.com_body_vel_in_heading = scale * pd.vcom[0].copy()
-    data.com_body_drift = scale * pd.acom[0].copy()
+    data.com_body_in_heading_m = scale * (com - data.axle_in_world_m)
+    data.com_body_vel_in_heading = scale * vcom.copy()
+    data.com_body_drift = scale * acom.copy()
     X, Z = data.com_body_in_heading_m[0], data.com_body_in_heading_m[2]
     Xd, Zd = data.com_body_vel_in_heading[0], data.com_body_vel_in_heading[2]
     L2 = X * X + Z * Z

@@ -86,7 +86,6 @@ class HierarchicalController:
         self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
         self.last_mpc: mpc.MpcResult | None = None
         self.last_tau = np.zeros(self.wip.n_act)  # held when a tick fails
-        self._c_wheel = float(self.wip.damping_v[list(self.wip.iv_wheels)].mean())
 
     # --- setup ---------------------------------------------------------------------------
     def _make_tasks(self) -> dict:
@@ -237,7 +236,7 @@ class HierarchicalController:
             X_com=lam["X_com"],
             Z_com=lam["Z_com"],
             I=lam["I"],
-            c_wheel=self._c_wheel,
+            c_wheel=self.wip.wheel_damping_nm_s,
             L_track=lam["L"],
             I_yaw=i_yaw,
         )

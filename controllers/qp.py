@@ -6,6 +6,11 @@ scaled by their weights (eq 8), plus a tiny Tikhonov term so the Hessian is alwa
 Torques are linear in q̈ through eq 7, Γ = 𝒜 q̈ + p (Γ = [τ1, τ2..τn]); wheel torques follow
 from (τ0, τ1) by eq 5. So torque limits are linear inequalities on q̈ and joint position limits
 become acceleration bounds. Building the problem (`build`) is separate from solving it.
+
+Two code paths with the same answers: the compiled one (default; `controllers.qp_kernel` on
+preallocated buffers, tasks writing their rows in place) and the readable numpy one
+(`WeightedTaskQp(..., reference=True)`), kept as the oracle of the tests: the torques agree to
+~1e-12 relative (only the summation order inside matrix products differs).
 """
 
 from __future__ import annotations
@@ -17,17 +22,57 @@ from dataclasses import dataclass
 import numpy as np
 import piqp
 
+from controllers import qp_kernel
 from controllers.dynamics import WipData, WipModel, isolated_manipulator
 from controllers.interface import TaskParams
-from controllers.tasks import Task
+from controllers.tasks import Task, TaskRows
 
 TIKHONOV = 1e-6
 LIMIT_LOOKAHEAD_S = 0.1  # joint limits: stop within this horizon (acceleration bounds)
 ACTIVE_TOL = 1e-3  # a torque within 0.1 % of its limit counts as active
+ACC_BOUND_BIG = 1e4  # |q̈| box of unlimited joints (and of q1)
+_INACTIVE = (0.0, 0.0, 0.0, 0.0)  # a disabled task's gains row
+
+
+class TaskStack:
+    """The stacked task rows of one task list (compiled path): J (m × n) and the kernel's
+    `terms` (drift, error, velocity, feedforward, b), one view per task (`TaskRows`).
+    Its layout is fixed by the tasks and their dims; rows of a task are written only by it."""
+
+    def __init__(self, tasks: list[tuple[Task, TaskParams]], n: int):
+        self.key = [(task, task.dim) for task, _ in tasks]
+        self.names = [task.name for task, _ in tasks]
+        dims = [int(task.dim) for task, _ in tasks]
+        offsets = np.concatenate([[0], np.cumsum(dims)]).astype(np.intp)
+        self.J, self.terms = qp_kernel.empty_rows(int(offsets[-1]), n)
+        self.meta = np.zeros((len(tasks), 2), dtype=np.intp)  # row offset, dim
+        self.meta[:, 0], self.meta[:, 1] = offsets[:-1], dims
+        self.active = [False] * len(tasks)
+        self.gains = np.zeros(4 * len(tasks))  # (active, w², kp, kv) per task, set by build
+        self.error_norms = np.zeros(len(tasks))
+        self.residual_norms = np.zeros(len(tasks))
+        t = self.terms
+        self.rows = [
+            TaskRows(self.J[o : o + d], t[qp_kernel.DRIFT, o : o + d],
+                     t[qp_kernel.ERROR, o : o + d], t[qp_kernel.VELOCITY, o : o + d],
+                     t[qp_kernel.FEEDFORWARD, o : o + d])
+            for o, d in zip(offsets[:-1].tolist(), dims, strict=True)
+        ]
+
+    def set_gains(self, gains: list[float]) -> np.ndarray:
+        """This tick's (active, w², kp, kv) per task, flat (kept for the residuals)."""
+        self.gains = np.array(gains)
+        return self.gains
+
+    def matches(self, tasks: list[tuple[Task, TaskParams]]) -> bool:
+        return self.key == [(task, task.dim) for task, _ in tasks]
 
 
 @dataclass
 class QpProblem:
+    """One tick's QP. Built by the compiled path, its arrays are the QP's buffers: valid until
+    the next `build` (copy them to keep them)."""
+
     H: np.ndarray
     c: np.ndarray
     G: np.ndarray  # rows: Γ = 𝒜 q̈ + p
@@ -37,7 +82,8 @@ class QpProblem:
     x_hi: np.ndarray
     p: np.ndarray
     tau0: float
-    task_rows: list  # (name, weight, P, b, terms) for residuals
+    task_rows: list  # (name, weight, P, b, terms) for residuals (reference path)
+    stack: TaskStack | None = None  # the task rows of the compiled path
 
 
 @dataclass
@@ -54,9 +100,13 @@ class QpSolution:
 class WeightedTaskQp:
     """Builds and solves the QP; keeps the PIQP solver between ticks (update, warm start)."""
 
-    def __init__(self, wip: WipModel, joint_lo: np.ndarray, joint_hi: np.ndarray):
+    def __init__(self, wip: WipModel, joint_lo: np.ndarray, joint_hi: np.ndarray,
+                 reference: bool = False):
         self.wip = wip
-        self.joint_lo, self.joint_hi = joint_lo, joint_hi  # body joints q2..qn (±inf if none)
+        self.reference = reference  # the numpy code path (the tests' oracle)
+        # body joints q2..qn (±inf if none)
+        self.joint_lo = np.asarray(joint_lo, dtype=float)
+        self.joint_hi = np.asarray(joint_hi, dtype=float)
         self.solver: piqp.DenseSolver | None = None
         self.prev_qdd = np.zeros(wip.n_body)
         limits = wip.torque_limits_nm
@@ -72,9 +122,55 @@ class WeightedTaskQp:
         self._active_lim = limits * (1 - ACTIVE_TOL)
         self._status_names: dict = {}
         self._H0 = TIKHONOV * np.eye(wip.n_body)
+        self._init_buffers()
+
+    def _init_buffers(self) -> None:
+        """Preallocated workspaces of the compiled path (the problem's arrays are views)."""
+        n = self.wip.n_body
+        self._H, self._calA, self._L = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
+        self._vec = np.zeros((6, n))  # c, p, g_lo, g_hi, x_lo, x_hi
+        self._c, self._p, self._g_lo, self._g_hi, self._x_lo, self._x_hi = self._vec
+        self._bounds = self._vec[2:]
+        self._Gw = np.zeros((n, 2))
+        self._stack: TaskStack | None = None
+        self._T2 = LIMIT_LOOKAHEAD_S**2
+        self._tau_lim = np.ascontiguousarray(self.wip.torque_limits_nm, dtype=float)
 
     # --- build ---------------------------------------------------------------------------
     def build(self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float) -> QpProblem:
+        """Eq 7 + the weighted task cost (eq 8, 16) + bounds for this tick."""
+        if self.reference:
+            return self.build_reference(data, tasks, tau0)
+        wip = self.wip
+        tau0 = self.clamp_tau0(tau0)
+        stack = self._stack
+        if stack is None or not stack.matches(tasks):
+            stack = self._stack = TaskStack(tasks, wip.n_body)
+        active, rows = stack.active, stack.rows
+        gains: list[float] = []  # per task: active, w², kp, kv (one array conversion below)
+        for i, (task, params) in enumerate(tasks):
+            on = params.enabled and params.weight > 0.0
+            active[i] = on
+            if on:
+                gains += (1.0, params.weight**2, params.kp, params.kv)
+                task.write_terms(wip, data, rows[i])
+            else:
+                gains += _INACTIVE
+        lim = self._gamma_lim
+        lim[0] = self.tau1_limit(tau0)
+        k = wip.n_wheel_coords
+        qp_kernel.build_qp(
+            data.A, data.h, k, wip.wheel_radius_m, tau0, lim, data.q_body, data.qd_min[k:],
+            self.joint_lo, self.joint_hi, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG,
+            stack.J, stack.terms, stack.meta, stack.set_gains(gains), TIKHONOV,
+            self._H, self._c, self._calA, self._p, self._bounds, self._Gw, stack.error_norms,
+        )
+        return QpProblem(self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo,
+                         self._x_hi, self._p, tau0, [], stack)
+
+    def build_reference(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
+                        tau0: float) -> QpProblem:
+        """`build` in readable numpy (new arrays per tick): the oracle of the compiled path."""
         wip = self.wip
         tau0 = self.clamp_tau0(tau0)
         calA, p = isolated_manipulator(wip, data.A, data.h, tau0)
@@ -118,7 +214,7 @@ class WeightedTaskQp:
         qd_T = qd * T
         lo_b = 2.0 * (self.joint_lo - q - qd_T) / T**2
         hi_b = 2.0 * (self.joint_hi - q - qd_T) / T**2
-        big = 1e4
+        big = ACC_BOUND_BIG
         lo, hi = np.empty(n), np.empty(n)
         lo[0], hi[0] = -big, big  # q1 is not limited (np.clip of ∓inf)
         # Already past a limit (or nearly): allow at least braking, never an empty box.
@@ -130,7 +226,15 @@ class WeightedTaskQp:
     # --- solve ---------------------------------------------------------------------------
     def solve(self, problem: QpProblem) -> QpSolution:
         t0 = time.perf_counter()
-        status, iterations, qdd = self._unconstrained(problem)
+        if self.reference:
+            status, iterations, qdd = self._unconstrained(problem)
+        else:
+            sol = self._solve_compiled(problem)
+            if sol is not None:
+                sol.solve_us = 1e6 * (time.perf_counter() - t0)
+                self.prev_qdd = sol.qdd
+                return sol
+            status, iterations, qdd = "constrained", 0, self.prev_qdd
         if status != "solved":
             status, iterations, qdd = self._piqp(problem)
         fallback = status != "solved" or not _all_finite(qdd)
@@ -142,6 +246,27 @@ class WeightedTaskQp:
         return QpSolution(
             qdd, gamma, tau, status, iterations, 1e6 * (time.perf_counter() - t0), fallback
         )
+
+    def _solve_compiled(self, pb: QpProblem) -> QpSolution | None:
+        """The fast path compiled (Cholesky, bound check, Γ, torques in one kernel): the
+        solution when no limit binds, else None (PIQP's turn). A Hessian the Cholesky rejects
+        goes to the numpy path's own verdict (LU) first."""
+        n, wip = self.wip.n_body, self.wip
+        qdd, gamma, tau = np.empty(n), np.empty(n), np.zeros(wip.n_act)
+        code = qp_kernel.solve_unconstrained(
+            pb.H, pb.c, pb.G, pb.p, pb.g_lo, pb.g_hi, pb.x_lo, pb.x_hi, pb.tau0,
+            self._r_over_l, wip.planar, self.act_body, self.act_wheels, self._tau_lim,
+            self._L, qdd, gamma, tau,
+        )
+        if code == qp_kernel.SOLVED:
+            return QpSolution(qdd, gamma, tau, "solved", 0, 0.0, False)
+        if code == qp_kernel.NOT_POSITIVE_DEFINITE:
+            status, iterations, qdd = self._unconstrained(pb)
+            if status == "solved":
+                gamma = pb.G @ qdd + pb.p
+                tau = self.actuator_torques(gamma, pb.tau0)
+                return QpSolution(qdd, gamma, tau, status, iterations, 0.0, False)
+        return None
 
     def _unconstrained(self, pb: QpProblem) -> tuple[str, int, np.ndarray]:
         """Fast path: the minimizer of the (strictly convex) cost alone. When it satisfies every
@@ -190,8 +315,11 @@ class WeightedTaskQp:
     def active_limits(self, tau: np.ndarray, names: list[str]) -> list[str]:
         if len(names) != len(tau):
             raise ValueError(f"{len(names)} actuator names for {len(tau)} torques")
-        hits = np.flatnonzero(np.abs(tau) >= self._active_lim)
-        return [names[i] for i in hits]
+        if not self.reference and isinstance(tau, np.ndarray) and tau.dtype == np.float64:
+            hits = qp_kernel.active_limits(tau, self._active_lim)
+        else:
+            hits = np.flatnonzero(np.abs(tau) >= self._active_lim)
+        return [names[i] for i in hits.tolist()]
 
 
 def _all_finite(x: np.ndarray) -> bool:
@@ -206,11 +334,25 @@ def _norm(x: np.ndarray) -> float:
 
 def task_residuals(problem: QpProblem, qdd: np.ndarray) -> dict[str, float]:
     """‖J q̈ - b‖ per task: how far each task is from its reference acceleration."""
-    return {name: _norm(P @ qdd - b) for name, _, P, b, _ in problem.task_rows}
+    st = problem.stack
+    if st is None:
+        return {name: _norm(P @ qdd - b) for name, _, P, b, _ in problem.task_rows}
+    qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
+                             np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
+    return _active_dict(st, st.residual_norms)
 
 
 def task_errors(problem: QpProblem) -> dict[str, float]:
-    return {name: _norm(terms.error) for name, _, _, _, terms in problem.task_rows}
+    """‖x_t - x^d‖ per task (computed by the compiled build when there is a stack)."""
+    st = problem.stack
+    if st is None:
+        return {name: _norm(terms.error) for name, _, _, _, terms in problem.task_rows}
+    return _active_dict(st, st.error_norms)
+
+
+def _active_dict(stack: TaskStack, values: np.ndarray) -> dict[str, float]:
+    return {name: v for name, v, on in zip(stack.names, values.tolist(), stack.active,
+                                            strict=True) if on}
 
 
 def finite_or(value: float, default: float = 0.0) -> float:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from controllers import qp_kernel
 from controllers.dynamics import WORLD_ALIGNED, WipData, WipModel
 from controllers.interface import TaskParams
 
@@ -28,14 +29,37 @@ class TaskTerms:
     velocity: np.ndarray  # ẋ_t - ẋ^d
 
 
+@dataclass
+class TaskRows:
+    """Views of one task's rows in the QP's preallocated stack (controllers.qp_kernel), the
+    targets of `Task.write_terms`. They start zeroed and only their task writes them."""
+
+    J: np.ndarray  # dim × n
+    drift: np.ndarray
+    error: np.ndarray
+    velocity: np.ndarray
+    feedforward: np.ndarray
+
+
 class Task:
-    """Base: subclasses implement `terms`; `rows` builds (P_t, b_t) of eq 16."""
+    """Base: subclasses implement `terms`; `rows` builds (P_t, b_t) of eq 16; `write_terms`
+    writes the same terms into preallocated rows (the compiled QP build, no new arrays)."""
 
     name: str = "task"
     dim: int = 1
 
     def terms(self, wip: WipModel, data: WipData) -> TaskTerms:
         raise NotImplementedError
+
+    def write_terms(self, wip: WipModel, data: WipData, out: TaskRows) -> None:
+        """`terms` and `feedforward` copied into `out` (subclasses write in place, same
+        values: tests/controllers/test_qp_kernel.py checks them equal)."""
+        t = self.terms(wip, data)
+        out.J[:] = t.J
+        out.drift[:] = t.drift
+        out.error[:] = t.error
+        out.velocity[:] = t.velocity
+        out.feedforward[:] = self.feedforward()
 
     def feedforward(self) -> np.ndarray:
         """ẍ^d, the desired task acceleration (zero unless a planner provides one)."""
@@ -79,6 +103,13 @@ class ComAngleTask(Task):
         a_ref = self.theta_ddot_ref - params.kp * error - params.kv * velocity
         return t.J, np.array([a_ref - data.theta_drift]), t
 
+    def write_terms(self, wip, data, out):
+        out.J[0] = data.J_theta
+        out.drift[0] = data.theta_drift
+        out.error[0] = data.theta - self.theta_ref
+        out.velocity[0] = data.theta_dot - self.theta_dot_ref
+        out.feedforward[0] = self.theta_ddot_ref
+
 
 class _FrameTask(Task):
     """Shared kinematics of a MuJoCo site seen by Pinocchio as a frame (heading frame)."""
@@ -105,6 +136,22 @@ class _FrameTask(Task):
         data.frame_cache[self.frame_id] = cached
         return cached
 
+    def _frame_raw(self, wip: WipModel, data: WipData):
+        """(J_frame (6 × nv), v (6), a (6), oMf (4 × 4)) in the world-aligned frame, for the
+        compiled task rows; cached per kinematics pass under the key ~frame_id."""
+        cached = data.frame_cache.get(~self.frame_id)
+        if cached is not None:
+            return cached
+        pm, pd, f = wip.pin_model, data.pin_kin, self.frame_id
+        cached = (
+            pin.getFrameJacobian(pm, pd, f, WORLD_ALIGNED),
+            pin.getFrameVelocity(pm, pd, f, WORLD_ALIGNED).vector,
+            pin.getFrameClassicalAcceleration(pm, pd, f, WORLD_ALIGNED).vector,
+            pd.oMf[f].homogeneous,
+        )
+        data.frame_cache[~f] = cached
+        return cached
+
     def pose_in_heading(self, wip: WipModel, data: WipData) -> tuple[np.ndarray, np.ndarray]:
         oMf = data.pin_kin.oMf[self.frame_id]
         return oMf.translation - data.axle_in_world_m, oMf.rotation.copy()
@@ -125,6 +172,14 @@ class EePositionTask(_FrameTask):
         position = oMf.translation - data.axle_in_world_m
         return TaskTerms(J6[:3], acc.linear, position - self.target_in_heading_m, vel.linear)
 
+    def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
+        J_frame, v6, a6, oMf = self._frame_raw(wip, data)
+        qp_kernel.position_task_rows(
+            J_frame, data.J_tf_body, v6, a6, oMf, data.axle_in_world_m,
+            np.asarray(self.target_in_heading_m, dtype=float),
+            out.J, out.drift, out.error, out.velocity,
+        )
+
 
 class EeOrientationTask(_FrameTask):
     """End-effector orientation (eq 16's φ_ee): error log3(R_dᵀ R) expressed in the world."""
@@ -140,6 +195,13 @@ class EeOrientationTask(_FrameTask):
         oMf, J6, vel, acc = self._frame(wip, data)
         error = self.target_rotation @ pin.log3(self.target_rotation.T @ oMf.rotation)
         return TaskTerms(J6[3:], acc.angular, error, vel.angular)
+
+    def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
+        J_frame, v6, a6, oMf = self._frame_raw(wip, data)
+        qp_kernel.orientation_task_rows(J_frame, data.J_tf_body, v6, a6, out.J, out.drift,
+                                        out.velocity)
+        R_d = self.target_rotation
+        np.matmul(R_d, pin.log3(R_d.T @ oMf[:3, :3]), out=out.error)
 
 
 class GazeTask(_FrameTask):
@@ -183,6 +245,13 @@ class PostureTask(Task):
         velocity = self.joint_weights * data.qd_min[k + 1 :]
         return TaskTerms(self.joint_weights[:, None] * self._J, self._zero, error, velocity)
 
+    def write_terms(self, wip, data, out):  # drift, feedforward: zero (rows start zeroed)
+        k, w = wip.n_wheel_coords, self.joint_weights
+        np.multiply(w[:, None], self._J, out=out.J)
+        np.subtract(data.q_body[1:], self.q_ref, out=out.error)
+        out.error *= w  # == w * (q - q_ref): the product commutes exactly
+        np.multiply(w, data.qd_min[k + 1 :], out=out.velocity)
+
 
 class RegularizationTask(Task):
     """Damps all body rates: q̈ = -Kv q̇ (the authors' speed regulation, eq 16's w_reg rows)."""
@@ -197,3 +266,7 @@ class RegularizationTask(Task):
     def terms(self, wip, data):
         k = wip.n_wheel_coords
         return TaskTerms(self._J, self._zero, self._zero, data.qd_min[k:].copy())
+
+    def write_terms(self, wip, data, out):  # drift, error, feedforward: zero
+        out.J[:] = self._J
+        out.velocity[:] = data.qd_min[wip.n_wheel_coords :]

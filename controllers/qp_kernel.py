@@ -1,0 +1,332 @@
+"""Compiled arithmetic of the low-level QP tick (paper III-A-2: eq 7, 8, 16), on preallocated
+buffers.
+
+`controllers.qp.WeightedTaskQp` keeps its readable numpy code as the reference path
+(`reference=True`); these kernels do the same floating-point operations per entry, so they
+differ from it only by the summation order inside matrix products (relative ~1e-15):
+
+- `build_qp`: eq 7's (𝒜, p) by the block formulas, the task targets b_t of eq 16, the
+  weighted cost H = Σ w_t² P_tᵀ P_t + εI, c = -Σ w_t² P_tᵀ b_t (eq 8), the torque and
+  acceleration bounds, and ‖x_t - x^d‖ per task.
+- `solve_unconstrained`: the cost's minimizer by Cholesky, checked against every bound; when it
+  is inside them it IS the QP's optimum (status SOLVED), and Γ = 𝒜 q̈ + p and the actuator
+  torques (eq 5, clamped) follow. Otherwise (CONSTRAINED) the caller runs PIQP.
+- `task_residuals`: ‖P_t q̈ - b_t‖ per task.
+- `position_task_rows`, `orientation_task_rows`: an end-effector task's J, J̇q̇, velocity
+  (and the position error) from the frame's raw Pinocchio terms (eq 16's r_ee, φ_ee).
+- `body_com_theta`: the body CoM and θ = atan2(X, Z) with its rate, Jacobian and drift
+  (III-B-2), the tail of `controllers.dynamics.fill_kinematics` (bit-identical to its numpy
+  reference there).
+- `active_limits`: the actuators at their torque limits (diagnostics).
+
+Task rows are stacked: J (m × n, row offset per task), and `terms` (5 × m) whose rows are the
+drift J̇q̇, the error x - x^d, the velocity ẋ - ẋ^d, the feedforward ẍ^d and (output) b.
+`meta[t] = (row offset, dim)`, `gains[4t : 4t + 4] = (active, w², kp, kv)`.
+
+numba's `error_model="numpy"`: a zero divisor gives inf/NaN, which the finiteness checks turn
+into a fallback, instead of a ZeroDivisionError escaping `HierarchicalController.step`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+SOLVED, CONSTRAINED, NOT_POSITIVE_DEFINITE = 0, 1, 2
+DRIFT, ERROR, VELOCITY, FEEDFORWARD, TARGET = 0, 1, 2, 3, 4  # rows of `terms`
+
+
+@njit(cache=True, error_model="numpy")
+def _nan_min(a, b):
+    """np.minimum of two scalars (a NaN propagates)."""
+    if a != a or b != b:
+        return a + b
+    return a if a < b else b
+
+
+@njit(cache=True, error_model="numpy")
+def _nan_max(a, b):
+    """np.maximum of two scalars (a NaN propagates)."""
+    if a != a or b != b:
+        return a + b
+    return a if a > b else b
+
+
+@njit(cache=True, error_model="numpy")
+def isolated_manipulator(A, h, k, R, tau0, calA, p, Gw):
+    """Eq 7 into calA (n × n) and p (n): Γ = 𝒜 q̈ + p, the wheel coordinates (k = 1: x;
+    k = 2: x, ψ with τ0 given) eliminated through their k × k block. Gw (n × 2) is scratch
+    for A_qw A_ww⁻¹. The operations of `controllers.dynamics.isolated_manipulator`."""
+    n = calA.shape[0]
+    if k == 1:
+        a = A[0, 0]
+        for i in range(n):
+            Gw[i, 0] = A[1 + i, 0] / a
+    else:
+        m00, m01, m10, m11 = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+        det = m00 * m11 - m01 * m10
+        i00, i01, i10, i11 = m11 / det, -m01 / det, -m10 / det, m00 / det
+        for i in range(n):
+            a0, a1 = A[k + i, 0], A[k + i, 1]
+            Gw[i, 0] = a0 * i00 + a1 * i10
+            Gw[i, 1] = a0 * i01 + a1 * i11
+    # A* = A_qq - G A_qwᵀ into calA, rhs = h_q - G h_w (+ G[:, 1] τ0) into p
+    for i in range(n):
+        for j in range(n):
+            s = Gw[i, 0] * A[k + j, 0]
+            if k == 2:
+                s += Gw[i, 1] * A[k + j, 1]
+            calA[i, j] = A[k + i, k + j] - s
+        s = Gw[i, 0] * h[0]
+        if k == 2:
+            s += Gw[i, 1] * h[1]
+        p[i] = h[k + i] - s
+        if k == 2:
+            p[i] = p[i] + Gw[i, 1] * tau0
+    beta = 1.0 / (1.0 + Gw[0, 0] / R)
+    rhs0 = p[0]
+    # row 0 of A* is needed by every row: update rows 1.. first, row 0 last
+    for i in range(n - 1, -1, -1):
+        b_i = Gw[i, 0] / R
+        for j in range(n):
+            calA[i, j] = calA[i, j] - beta * (b_i * calA[0, j])
+        p[i] = p[i] - beta * b_i * rhs0
+
+
+@njit(cache=True, error_model="numpy")
+def acceleration_bounds(q_body, qd_body, joint_lo, joint_hi, T, T2, big, x_lo, x_hi):
+    """q̈ that stops each limited joint (q2..qn) within T; never an empty box; q1 free.
+    The operations of `WeightedTaskQp.acceleration_bounds` (joint limits may be ±inf)."""
+    x_lo[0], x_hi[0] = -big, big
+    for j in range(1, x_lo.shape[0]):
+        qd_T = qd_body[j] * T
+        lo_b = 2.0 * (joint_lo[j - 1] - q_body[j] - qd_T) / T2
+        hi_b = 2.0 * (joint_hi[j - 1] - q_body[j] - qd_T) / T2
+        x_lo[j] = _nan_min(_nan_max(_nan_min(lo_b, _nan_max(hi_b, 0.0)), -big), big)
+        x_hi[j] = _nan_min(_nan_max(_nan_max(hi_b, lo_b), -big), big)
+
+
+@njit(cache=True, error_model="numpy")
+def task_cost(J, terms, meta, gains, tikhonov, H, c, error_norms, row):
+    """b_t = ẍ^d - Kp e - Kv ė - J̇q̇ (eq 16) into terms[TARGET]; H = εI + Σ w² P_tᵀ P_t and
+    c = -Σ w² P_tᵀ b_t (eq 8) over the active tasks; ‖e_t‖ per task (0 when inactive).
+    `row` (n) is scratch."""
+    n = H.shape[0]
+    for i in range(n):
+        c[i] = 0.0
+        for j in range(n):
+            H[i, j] = 0.0
+        H[i, i] = tikhonov
+    for t in range(meta.shape[0]):
+        off, dim = meta[t, 0], meta[t, 1]
+        error_norms[t] = 0.0
+        if gains[4 * t] == 0.0:
+            continue
+        w2, kp, kv = gains[4 * t + 1], gains[4 * t + 2], gains[4 * t + 3]
+        e2 = 0.0
+        for r in range(off, off + dim):
+            a_ref = terms[FEEDFORWARD, r] - kp * terms[ERROR, r] - kv * terms[VELOCITY, r]
+            terms[TARGET, r] = a_ref - terms[DRIFT, r]
+            e2 += terms[ERROR, r] * terms[ERROR, r]
+        error_norms[t] = math.sqrt(e2)
+        for i in range(n):
+            s_c = 0.0
+            for r in range(off, off + dim):
+                s_c += (w2 * J[r, i]) * terms[TARGET, r]
+            c[i] -= s_c
+            # row i of w² P_tᵀ P_t, summed over the task's rows in order (as a dot product
+            # does), with the inner loop along contiguous memory; a zero J[r, i] adds only
+            # zeros (posture and regularization rows are mostly zero), so it is skipped
+            for j in range(n):
+                row[j] = 0.0
+            for r in range(off, off + dim):
+                w_ri = w2 * J[r, i]
+                if w_ri == 0.0:
+                    continue
+                for j in range(n):
+                    row[j] += w_ri * J[r, j]
+            for j in range(n):
+                H[i, j] += row[j]
+
+
+@njit(cache=True, error_model="numpy")
+def build_qp(A, h, k, R, tau0, gamma_lim, q_body, qd_body, joint_lo, joint_hi, T, T2, big,
+             J, terms, meta, gains, tikhonov, H, c, calA, p, bounds, Gw, error_norms):
+    """The whole QP of one tick: eq 7, eq 8/16 cost, bounds. `bounds` rows: g_lo, g_hi (on Γ),
+    x_lo, x_hi (on q̈); gamma_lim = [|τ1|max, body torque limits]. Gw (n × 2): scratch."""
+    isolated_manipulator(A, h, k, R, tau0, calA, p, Gw)
+    for i in range(p.shape[0]):
+        bounds[1, i] = gamma_lim[i] - p[i]
+        bounds[0, i] = -gamma_lim[i] - p[i]
+    acceleration_bounds(q_body, qd_body, joint_lo, joint_hi, T, T2, big, bounds[2], bounds[3])
+    task_cost(J, terms, meta, gains, tikhonov, H, c, error_norms, np.empty(H.shape[0]))
+
+
+@njit(cache=True, error_model="numpy")
+def cholesky_solve(H, rhs, L, x):
+    """x = H⁻¹ rhs by H = L Lᵀ (lower triangle of H read); False if H is not positive
+    definite (a pivot <= 0 or NaN)."""
+    n = H.shape[0]
+    for j in range(n):
+        s = H[j, j]
+        for m in range(j):
+            s -= L[j, m] * L[j, m]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for m in range(j):
+                s -= L[i, m] * L[j, m]
+            L[i, j] = s / d
+    for i in range(n):  # L y = rhs
+        s = rhs[i]
+        for m in range(i):
+            s -= L[i, m] * x[m]
+        x[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):  # Lᵀ x = y
+        s = x[i]
+        for m in range(i + 1, n):
+            s -= L[m, i] * x[m]
+        x[i] = s / L[i, i]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def solve_unconstrained(H, c, calA, p, g_lo, g_hi, x_lo, x_hi, tau0, r_over_l, planar,
+                        act_body, act_wheels, tau_lim, L, qdd, gamma, tau):
+    """The cost's minimizer q̈ = -H⁻¹c; SOLVED when it is finite and inside every bound, then
+    Γ = 𝒜 q̈ + p and the actuator torques (body from Γ[1:], wheels by eq 5 from τ0, τ1,
+    clamped to their limits) are filled. CONSTRAINED / NOT_POSITIVE_DEFINITE otherwise."""
+    n = H.shape[0]
+    for i in range(n):
+        gamma[i] = -c[i]  # the right-hand side, overwritten below
+    if not cholesky_solve(H, gamma, L, qdd):
+        return NOT_POSITIVE_DEFINITE
+    inside = True
+    for i in range(n):
+        x = qdd[i]
+        if not (x - x == 0.0 and x >= x_lo[i] and x <= x_hi[i]):
+            inside = False
+    for i in range(n):
+        g = 0.0
+        for j in range(n):
+            g += calA[i, j] * qdd[j]
+        if not (g >= g_lo[i] and g <= g_hi[i]):
+            inside = False
+        gamma[i] = g + p[i]
+    if not inside:
+        return CONSTRAINED
+    for j in range(act_body.shape[0]):
+        tau[act_body[j]] = gamma[1 + j]
+    tau1 = gamma[0]
+    if planar:
+        tau[act_wheels[0]] = -tau1
+    else:
+        tau[act_wheels[0]] = -tau1 / 2 - r_over_l * tau0
+        tau[act_wheels[1]] = -tau1 / 2 + r_over_l * tau0
+    for a in range(tau.shape[0]):
+        tau[a] = _nan_min(_nan_max(tau[a], -tau_lim[a]), tau_lim[a])
+    return SOLVED
+
+
+@njit(cache=True, error_model="numpy")
+def task_residuals(J, terms, meta, gains, qdd, out):
+    """‖P_t q̈ - b_t‖ per task (0 when inactive: gains[4t] == 0)."""
+    n = qdd.shape[0]
+    for t in range(meta.shape[0]):
+        off, dim = meta[t, 0], meta[t, 1]
+        out[t] = 0.0
+        if gains[4 * t] == 0.0:
+            continue
+        r2 = 0.0
+        for r in range(off, off + dim):
+            s = 0.0
+            for j in range(n):
+                s += J[r, j] * qdd[j]
+            s -= terms[TARGET, r]
+            r2 += s * s
+        out[t] = math.sqrt(r2)
+
+
+@njit(cache=True, error_model="numpy")
+def active_limits(tau, active_lim):
+    """Indices of the torques at (or within ACTIVE_TOL of) their limits: |τ| >= lim."""
+    count = 0
+    for a in range(tau.shape[0]):
+        if abs(tau[a]) >= active_lim[a]:
+            count += 1
+    hits = np.empty(count, dtype=np.intp)
+    count = 0
+    for a in range(tau.shape[0]):
+        if abs(tau[a]) >= active_lim[a]:
+            hits[count] = a
+            count += 1
+    return hits
+
+
+@njit(cache=True, error_model="numpy")
+def _frame_rows(J_frame, J_tf_body, first, v6, a6, J, drift, velocity):
+    """Rows first..first+2 (0: linear, 3: angular) of J_frame J_tf_body (the frame Jacobian
+    w.r.t. the body rates), of the classical acceleration (J̇q̇) and of the velocity."""
+    nv, n = J_tf_body.shape
+    for r in range(3):
+        for j in range(n):
+            s = 0.0
+            for m in range(nv):
+                s += J_frame[first + r, m] * J_tf_body[m, j]
+            J[r, j] = s
+        drift[r] = a6[first + r]
+        velocity[r] = v6[first + r]
+
+
+@njit(cache=True, error_model="numpy")
+def position_task_rows(J_frame, J_tf_body, v6, a6, oMf, axle, target, J, drift, error,
+                       velocity):
+    """EePositionTask.terms in place: error = (p_frame - axle) - target (heading frame)."""
+    _frame_rows(J_frame, J_tf_body, 0, v6, a6, J, drift, velocity)
+    for i in range(3):
+        error[i] = (oMf[i, 3] - axle[i]) - target[i]
+
+
+@njit(cache=True, error_model="numpy")
+def orientation_task_rows(J_frame, J_tf_body, v6, a6, J, drift, velocity):
+    """EeOrientationTask.terms' J, J̇q̇ and velocity in place (its error, log3, stays with
+    Pinocchio: pin.log3 renormalizes its argument first, which a target rotation needs)."""
+    _frame_rows(J_frame, J_tf_body, 3, v6, a6, J, drift, velocity)
+
+
+@njit(cache=True, error_model="numpy")
+def body_com_theta(Jc, J_tf_body, com, vcom, acom, axle, scale, J_com_body, com_body,
+                   com_vel, com_drift, J_theta):
+    """The body CoM in the heading frame (scale = M_total / M_body), its velocity, drift and
+    Jacobian w.r.t. the body rates, and θ = atan2(X, Z) with θ̇ = (Z Ẋ - X Ż) / L², J_θ and
+    J̇_θq̇ (III-B-2), in place; returns (θ, θ̇, J̇_θq̇). `fill_kinematics`' tail."""
+    nv, n = J_tf_body.shape
+    for r in range(3):
+        for j in range(n):
+            s = 0.0
+            for m in range(nv):
+                s += Jc[r, m] * J_tf_body[m, j]
+            J_com_body[r, j] = scale * s
+        com_body[r] = scale * (com[r] - axle[r])
+        com_vel[r] = scale * vcom[r]
+        com_drift[r] = scale * acom[r]
+    X, Z = com_body[0], com_body[2]
+    Xd, Zd = com_vel[0], com_vel[2]
+    L2 = X * X + Z * Z
+    theta = math.atan2(X, Z)
+    for j in range(n):
+        J_theta[j] = (Z * J_com_body[0, j] - X * J_com_body[2, j]) / L2
+    theta_dot = (Z * Xd - X * Zd) / L2
+    ax, az = com_drift[0], com_drift[2]
+    theta_drift = (Z * ax - X * az) / L2 - 2 * theta_dot * (X * Xd + Z * Zd) / L2
+    return theta, theta_dot, theta_drift
+
+
+def empty_rows(m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Zeroed (J, terms) buffers for m stacked task rows over n accelerations."""
+    return np.zeros((m, n)), np.zeros((5, m))

@@ -1,0 +1,220 @@
+"""The compiled QP tick (controllers.qp_kernel) against the readable numpy path
+(`WeightedTaskQp(..., reference=True)`): closed-loop replays of real scenarios, in-place task
+terms, and the kernels alone (eq 7, Cholesky, bounds) against numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from controllers import qp_kernel
+from controllers.dynamics import WipModel, body_com_theta_reference, isolated_manipulator
+from controllers.qp import WeightedTaskQp, task_errors, task_residuals
+from controllers.tasks import TaskRows
+from robots import load_robot
+from server.runner import _apply_pushes, prepare_scenario
+
+TAU_ATOL_NM = 1e-9  # "speed never buys a wrong answer"
+REPLAY_TICKS = 200
+
+
+def _reference_qp(ctrl) -> WeightedTaskQp:
+    return WeightedTaskQp(ctrl.wip, ctrl.qp.joint_lo, ctrl.qp.joint_hi, reference=True)
+
+
+def _assert_problems_match(fast, ref):
+    for name in ("H", "c", "G", "p", "g_lo", "g_hi", "x_lo", "x_hi"):
+        a, b = getattr(fast, name), getattr(ref, name)
+        scale = max(float(np.abs(b[np.isfinite(b)]).max(initial=0.0)), 1.0)
+        np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-12 * scale, err_msg=name)
+    assert fast.tau0 == ref.tau0
+
+
+# wip7 goal: ticks 599-946 bind a limit (PIQP runs), so its window starts at tick 500
+@pytest.mark.parametrize("robot_name, scenario, first_tick",
+                         [("krang", "cup-tray", 0), ("wip7", "goal", 500)])
+def test_closed_loop_replay_matches_the_reference_path(robot_name, scenario, first_tick):
+    """Each tick of a real closed loop (MPC, targets, pushes as in bench/loop_bench.py), the
+    compiled build + solve + diagnostics against the numpy path on the same state."""
+    rig = prepare_scenario(robot_name, scenario)
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+    ref = _reference_qp(ctrl)
+    ctrl.reset(backend.read(), targets)
+    for _ in range(first_tick):
+        _apply_pushes(backend, rig.scenario, backend.t_s)
+        backend.write(ctrl.step(backend.read(), targets).tau)
+        backend.step()
+    max_dtau, piqp_ticks = 0.0, 0
+    for _ in range(REPLAY_TICKS):
+        ref.prev_qdd = ctrl.qp.prev_qdd.copy()  # the fallback's memory, as the fast path had it
+        _apply_pushes(backend, rig.scenario, backend.t_s)
+        out = ctrl.step(backend.read(), targets)
+        assert "error" not in out.diagnostics
+        tasks = [(t, ctrl.task_params[n]) for n, t in ctrl.tasks.items()]
+        problem_ref = ref.build(ctrl.data, tasks, ctrl.hl.tau0)
+        sol_ref = ref.solve(problem_ref)
+        max_dtau = max(max_dtau, float(np.abs(out.tau - sol_ref.tau).max()))
+        piqp_ticks += sol_ref.iterations > 0
+        d = out.diagnostics
+        # the same path (fast path or PIQP) and outcome; PIQP's iteration count may differ
+        # by one across BLAS builds on problems that differ at 1e-15, so it is not compared
+        assert (d["qp_status"], d["qp_iter"] > 0, d["qp_fallback"]) == (
+            sol_ref.status, sol_ref.iterations > 0, sol_ref.fallback)
+        for key, want in (("task_residuals", task_residuals(problem_ref, sol_ref.qdd)),
+                          ("task_errors", task_errors(problem_ref))):
+            assert list(d[key]) == list(want), key
+            np.testing.assert_allclose(list(d[key].values()), list(want.values()),
+                                       rtol=1e-9, atol=1e-12, err_msg=key)
+        # the fast problem of this tick, rebuilt (the QP's buffers) against the reference one
+        _assert_problems_match(ctrl.qp.build(ctrl.data, tasks, ctrl.hl.tau0), problem_ref)
+        backend.write(out.tau)
+        backend.step()
+    assert max_dtau <= TAU_ATOL_NM, max_dtau
+    assert robot_name != "wip7" or piqp_ticks > 50  # the window covers the PIQP path too
+
+
+@pytest.fixture(scope="module")
+def krang_rig():
+    rig = prepare_scenario("krang", "cup-tray")
+    rig.controller.reset(rig.backend.read(), rig.targets)
+    for _ in range(50):
+        out = rig.controller.step(rig.backend.read(), rig.targets)
+        rig.backend.write(out.tau)
+        rig.backend.step()
+    return rig
+
+
+def test_in_place_task_terms_equal_the_task_terms(krang_rig):
+    """write_terms (into a stack's views) gives exactly terms() and feedforward(), gaze too."""
+    ctrl = krang_rig.controller
+    wip, data = ctrl.wip, ctrl.data
+    ctrl.tasks["gaze"].target_in_heading_m = np.array([2.0, 0.5, 1.2])
+    for task in ctrl.tasks.values():
+        t = task.terms(wip, data)
+        rows = TaskRows(np.full((task.dim, wip.n_body), np.nan), *np.zeros((4, task.dim)))
+        task.write_terms(wip, data, rows)
+        np.testing.assert_array_equal(rows.J, t.J, err_msg=task.name)
+        for field in ("drift", "error", "velocity"):
+            np.testing.assert_array_equal(getattr(rows, field), getattr(t, field),
+                                          err_msg=f"{task.name}.{field}")
+        np.testing.assert_array_equal(rows.feedforward, task.feedforward(), err_msg=task.name)
+
+
+def test_binding_limit_goes_to_piqp_on_both_paths(krang_rig):
+    """An impossible θ̈ demand: the fast path hands over to PIQP; same optimum as the
+    reference path (the problems agree to 1e-12, PIQP to its tolerance)."""
+    ctrl = krang_rig.controller
+    ref = _reference_qp(ctrl)
+    ctrl.tasks["com_angle"].set_reference(ctrl.data.theta, 0.0, 500.0)
+    tasks = [(t, ctrl.task_params[n]) for n, t in ctrl.tasks.items()]
+    sol_ref = ref.solve(ref.build(ctrl.data, tasks, 3.0))
+    problem = ctrl.qp.build(ctrl.data, tasks, 3.0)
+    sol = ctrl.qp.solve(problem)
+    assert sol.status == sol_ref.status == "solved"
+    assert sol.iterations > 0 and sol_ref.iterations > 0
+    np.testing.assert_allclose(sol.tau, sol_ref.tau, atol=1e-6)
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_isolated_manipulator_kernel_equals_eq7_in_numpy(k):
+    rng = np.random.default_rng(k)
+    n = 9
+    X = rng.normal(size=(n + k, n + k))
+    A = X @ X.T + (n + k) * np.eye(n + k)
+    h = rng.normal(size=n + k)
+    wip = type("Wip", (), {"n_wheel_coords": k, "wheel_radius_m": 0.25})()
+    calA_ref, p_ref = isolated_manipulator(wip, A, h, 1.7)
+    calA, p, Gw = np.empty((n, n)), np.empty(n), np.empty((n, 2))
+    qp_kernel.isolated_manipulator(A, h, k, 0.25, 1.7, calA, p, Gw)
+    np.testing.assert_allclose(calA, calA_ref, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(p, p_ref, rtol=1e-13, atol=1e-13)
+
+
+def _box_problem(n, rng):
+    X = rng.normal(size=(n, n))
+    H = X @ X.T + 1e-3 * np.eye(n)
+    c = rng.normal(size=n)
+    calA, p = rng.normal(size=(n, n)), rng.normal(size=n)
+    x = np.linalg.solve(H, -c)
+    g = calA @ x
+    return H, c, calA, p, g - 1.0, g + 1.0, x - 1.0, x + 1.0
+
+
+def _solve(H, c, calA, p, g_lo, g_hi, x_lo, x_hi):
+    n = len(c)
+    qdd, gamma, tau = np.empty(n), np.empty(n), np.zeros(n + 1)
+    code = qp_kernel.solve_unconstrained(
+        H, c, calA, p, g_lo, g_hi, x_lo, x_hi, 0.5, 0.4, False,
+        np.arange(2, n + 1, dtype=np.intp), np.array([0, 1], dtype=np.intp),
+        np.full(n + 1, 1e3), np.zeros((n, n)), qdd, gamma, tau)
+    return code, qdd, gamma, tau
+
+
+def test_cholesky_fast_path_equals_numpy_and_checks_every_bound():
+    rng = np.random.default_rng(3)
+    H, c, calA, p, g_lo, g_hi, x_lo, x_hi = _box_problem(12, rng)
+    code, qdd, gamma, tau = _solve(H, c, calA, p, g_lo, g_hi, x_lo, x_hi)
+    assert code == qp_kernel.SOLVED
+    np.testing.assert_allclose(qdd, np.linalg.solve(H, -c), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(gamma, calA @ qdd + p, rtol=1e-12, atol=1e-12)
+    tau1, tau0, k = gamma[0], 0.5, 0.4
+    np.testing.assert_allclose(tau, np.r_[-tau1 / 2 - k * tau0, -tau1 / 2 + k * tau0, gamma[1:]])
+    g = calA @ qdd
+    excluding = {"g_lo": (g_lo, g[3] + 0.5), "g_hi": (g_hi, g[3] - 0.5),
+                 "x_lo": (x_lo, qdd[3] + 0.5), "x_hi": (x_hi, qdd[3] - 0.5)}
+    for name, (bound, value) in excluding.items():  # each bound alone makes it CONSTRAINED
+        saved, bound[3] = bound[3], value
+        assert _solve(H, c, calA, p, g_lo, g_hi, x_lo, x_hi)[0] == qp_kernel.CONSTRAINED, name
+        bound[3] = saved
+    H_bad = H.copy()
+    H_bad[5, 5] = -1.0
+    assert _solve(H_bad, c, calA, p, g_lo, g_hi, x_lo, x_hi)[0] == (
+        qp_kernel.NOT_POSITIVE_DEFINITE)
+
+
+def test_acceleration_bounds_kernel_equals_numpy_with_infinite_and_crossed_limits(krang_rig):
+    ctrl = krang_rig.controller
+    wip, data = ctrl.wip, ctrl.data
+    k, n = wip.n_wheel_coords, wip.n_body
+    joint_lo, joint_hi = ctrl.qp.joint_lo.copy(), ctrl.qp.joint_hi.copy()
+    joint_lo[2], joint_hi[3] = -np.inf, np.inf  # unlimited directions, as on other robots
+    qp = WeightedTaskQp(wip, joint_lo, joint_hi, reference=True)
+    saved = data.q_body.copy(), data.qd_min.copy()
+    data.q_body[1 + 5] = joint_hi[5] + 0.1  # past its upper limit
+    data.qd_min[k + 1 + 7] = 50.0  # racing toward one
+    try:
+        lo_ref, hi_ref = qp.acceleration_bounds(data)
+        lo, hi = np.empty(n), np.empty(n)
+        qp_kernel.acceleration_bounds(data.q_body, data.qd_min[k:], joint_lo, joint_hi,
+                                      0.1, 0.1**2, 1e4, lo, hi)
+    finally:
+        data.q_body[:], data.qd_min[:] = saved
+    np.testing.assert_array_equal(lo, lo_ref)
+    np.testing.assert_array_equal(hi, hi_ref)
+    assert np.all(lo <= hi)
+
+
+@pytest.mark.parametrize("robot_name", ["krang", "wip7"])
+def test_body_com_theta_kernel_is_bit_identical_to_numpy(robot_name):
+    """fill_kinematics' compiled CoM/θ tail against its numpy reference, moving states."""
+    robot = load_robot(robot_name, cup=False)
+    wip = WipModel.from_robot(robot)
+    rng = np.random.default_rng(7)
+    fields = ("J_com_body", "com_body_in_heading_m", "com_body_vel_in_heading",
+              "com_body_drift", "J_theta", "theta", "theta_dot", "theta_drift")
+    for _ in range(5):
+        mj = robot.make_mj_data()
+        q, _ = robot.mj_to_pin(mj.qpos, mj.qvel)
+        q[list(wip.iq_body)] += rng.uniform(-0.3, 0.3, len(wip.iq_body))
+        psi, q1 = wip.heading_pitch_from_q(q)
+        v = wip.transform_jacobian(q1) @ rng.normal(size=wip.n_min)
+        data, ref = wip.create_data(), wip.create_data()
+        wip.compute(data, q, v)
+        wip.compute(ref, q, v)
+        pd = ref.pin_kin
+        Jc = pin.jacobianCenterOfMass(wip.pin_model, pd, ref.q_h, False)
+        scale = (wip.mass_body_kg + wip.mass_wheels_kg) / wip.mass_body_kg
+        body_com_theta_reference(ref, Jc, pd.com[0], pd.vcom[0], pd.acom[0], scale)
+        for name in fields:
+            np.testing.assert_array_equal(getattr(data, name), getattr(ref, name), err_msg=name)
