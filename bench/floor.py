@@ -53,7 +53,7 @@ def krang_floor(settle_s: float = 1.0, n: int = 2000) -> dict:
             backend.step()
         wip, data = ctrl.wip, ctrl.data
         tasks = [(t, ctrl.task_params[name]) for name, t in ctrl.tasks.items()]
-        problem = ctrl.qp.build(data, tasks, ctrl.hl.tau0)
+        problem = ctrl.qp.build(data, tasks, ctrl.tau0_ref)
     finally:
         ddp._solve_kernel = kernel
     m, d = backend.model, backend.data

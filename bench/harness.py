@@ -1,14 +1,15 @@
 """`wheelie bench [--json] [--quick]`: the control loop and its parts, with peers side by side.
 
 Figures (docs/performance.md explains each and records dated runs):
-- krang.* / wip7.*: closed loop (MuJoCo 1 kHz + hierarchical controller, MPC on the server's
-  worker thread as `wheelie run/serve` run it) on the cup-tray / goal scenarios: realtime_factor
-  = sim time / wall time, tick_us_p50/p99 (read → controller → write → mj_step), mjstep_us_p50
-  (bare mj_step of the same model, same run), tick_over_mjstep. krang_mpc_inline.*: the same
-  Krang loop with the MPC inside the tick (the paper's timing), measured in the same run.
+- krang.* / wip7.*: closed loop (MuJoCo 1 kHz + hierarchical controller, each MPC re-solve
+  spread over ticks as the robots' default `stages_per_tick = 1` does) on the cup-tray / goal
+  scenarios: realtime_factor = sim time / wall time, tick_us_p50/p99 (read → controller → write
+  → mj_step), mjstep_us_p50 (bare mj_step of the same model, same run), tick_over_mjstep.
+  krang_mpc_one_tick.*: the same Krang loop with each re-solve inside one tick (the paper's
+  timing, `stages_per_tick = 0`), measured in the same run.
 - qp_*: PIQP (the controller's path) vs scipy SLSQP on QPs recorded from a Krang cup-tray run.
-- mpc_resolve_ms_p50/p99: the MPC's warm re-solves (8-state WIPM, 1 s horizon) in the inline
-  Krang run.
+- mpc_resolve_ms_p50/p99: the MPC's warm re-solves (8-state WIPM, 1 s horizon) in the
+  one-tick Krang run.
 - ddp_full_ms: the controller's 20 s / 2000-step plan; ddp_speedup_vs_ipopt, ddp_cost_rel_diff:
   the same OCP with CasADi + IPOPT.
 - krang.floor_*_us: the compiled calls of one tick timed alone (bench/floor.py); their sum
@@ -78,15 +79,15 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
                  "machine": machine()}
     log("startup ...")
     out.update(startup(cfg["startup_runs"], cfg["cold"]))
-    log("krang cup-tray loop (MPC inline, then on the worker thread) ...")
-    inline = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], mpc="inline")
-    krang = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], mpc="thread")
+    log("krang cup-tray loop (MPC spread over ticks, then each solve in one tick) ...")
+    krang = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"])
+    inline = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], mpc_stages_per_tick=0)
     out["krang"] = krang.figures()
-    out["krang_mpc_inline"] = {k: v for k, v in inline.figures().items()
-                               if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")}
+    out["krang_mpc_one_tick"] = {k: v for k, v in inline.figures().items()
+                                 if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")}
     out["krang"].update(floor.krang_floor(settle_s=0.2 if quick else 1.0,
                                           n=200 if quick else 2000))
-    out["mpc_resolve_ms_p50"] = _pct(inline.mpc_ms, 50)  # inline: no GIL hand-overs in it
+    out["mpc_resolve_ms_p50"] = _pct(inline.mpc_ms, 50)  # each solve in one piece
     out["mpc_resolve_ms_p99"] = _pct(inline.mpc_ms, 99)
     out["mpc_solves"] = int(len(inline.mpc_ms))
     log("wip7 goal loop ...")

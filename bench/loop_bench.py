@@ -51,10 +51,12 @@ class LoopRun:
 
 
 def run_loop(robot_name: str, scenario_name: str, duration_s: float,
-             record_qp_every: int = 0, mpc: str = "thread") -> LoopRun:
+             record_qp_every: int = 0, mpc_stages_per_tick: int | None = None) -> LoopRun:
     """Run the scenario for duration_s of sim time; optionally keep copies of the QPs.
-    `mpc`: where the MPC re-solves run (`server.mpc_worker.MODES`)."""
-    rig = prepare_scenario(robot_name, scenario_name, mpc=mpc)
+    `mpc_stages_per_tick`: overrides the robot's `[controller.mpc] stages_per_tick`."""
+    rig = prepare_scenario(robot_name, scenario_name)
+    if mpc_stages_per_tick is not None:
+        rig.controller.mpc_params.stages_per_tick = int(mpc_stages_per_tick)
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     problems: list = []
     if record_qp_every:

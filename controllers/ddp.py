@@ -49,9 +49,13 @@ STATUS_NONFINITE = 3
 STATUS_DIVERGED = 4
 STATUS_NAMES = ("converged", "max_iter", "stalled", "nonfinite", "diverged")
 
-# info vector written by the kernel
-INFO_STATUS, INFO_ITER, INFO_MU, INFO_REJECTED, INFO_FAIL_STEP, INFO_COST = range(6)
-N_INFO = 6
+# info vector: the kernel's results and, between stages, its loop state
+(INFO_STATUS, INFO_ITER, INFO_MU, INFO_REJECTED, INFO_FAIL_STEP, INFO_COST, INFO_STAGE, INFO_DMU,
+ INFO_DV1, INFO_DV2) = range(10)
+N_INFO = 10
+# stages of a solve (`_solve_kernel`)
+STAGE_INIT, STAGE_BACKWARD, STAGE_FORWARD, STAGE_DONE = 0.0, 1.0, 2.0, 3.0
+ALL_STAGES = 1 << 30  # max_stages of an uninterrupted solve
 
 _MU_FACTOR = 1.6  # Tassa's regularization schedule factor
 
@@ -186,6 +190,12 @@ def _lqr_rollout(kind, p, dt, x0, Xref, K, U, X, bounds):
         if code != 0:
             return code, i + 1
     return 0, -1
+
+
+@njit(cache=True, error_model="numpy")
+def _done(info, status):
+    info[INFO_STATUS] = status
+    info[INFO_STAGE] = STAGE_DONE
 
 
 @njit(cache=True, error_model="numpy")
@@ -374,97 +384,136 @@ def kernels(nx: int, nu: int) -> SimpleNamespace:
         return total / max(U.shape[0], 1)
 
 
-    @njit(cache=True, error_model="numpy", nogil=True)  # MPC solves run on a server thread
-    def _solve_kernel(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
-                      mu_init, mu_min, mu_max, n_line_search, accept_ratio,
-                      X, K, kff, Xn, Un, fx, fu, cost_log, info):
-        """Whole DDP loop. U (in: initial controls, out: plan) and X are updated in place."""
-        dx = np.empty(nx)
-        du = np.empty(nu)
+    @njit(cache=True, error_model="numpy")
+    def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, cost_log,
+                    info, dx, du):
+        """Check the controls, roll out, cost; the next stage is a backward pass."""
         info[INFO_ITER] = 0.0
         info[INFO_REJECTED] = 0.0
         info[INFO_FAIL_STEP] = -1.0
         for i in range(U.shape[0]):
             if _controls_code(U[i]) != 0:
-                info[INFO_STATUS] = STATUS_NONFINITE
                 info[INFO_FAIL_STEP] = i
-                return
+                return _done(info, STATUS_NONFINITE)
         code, bad = _rollout(kind, p, dt, x0, U, X, bounds)
         if code != 0:
-            info[INFO_STATUS] = STATUS_NONFINITE if code == 1 else STATUS_DIVERGED
             info[INFO_FAIL_STEP] = bad
-            return
+            return _done(info, STATUS_NONFINITE if code == 1 else STATUS_DIVERGED)
         J = _cost(X, U, Xref, Uref, Q, R, Qf, dx, du)
         if not math.isfinite(J):
-            info[INFO_STATUS] = STATUS_NONFINITE
-            return
+            return _done(info, STATUS_NONFINITE)
         cost_log[0] = J
-        mu = mu_init
-        dmu = 1.0
-        it = 0
-        status = STATUS_MAX_ITER
-        while it < max_iter:
-            _linearize(kind, p, dt, X, U, fx, fu)
-            ok = False
-            dV1 = 0.0
-            dV2 = 0.0
-            while True:
-                ok, dV1, dV2 = _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff)
-                if ok:
-                    break
-                dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
-                mu = max(mu_min, mu * dmu)
-                if mu > mu_max:
-                    break
-            if not ok:
-                status = STATUS_STALLED
+        info[INFO_COST] = J
+        info[INFO_MU] = mu_init
+        info[INFO_DMU] = 1.0
+        info[INFO_STAGE] = STAGE_BACKWARD
+
+    @njit(cache=True, error_model="numpy")
+    def _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad, mu_min,
+                        mu_max, K, kff, fx, fu, info):
+        """Linearize and run the backward pass (raising μ until Quu is PD)."""
+        if info[INFO_ITER] >= max_iter:
+            return _done(info, STATUS_MAX_ITER)
+        _linearize(kind, p, dt, X, U, fx, fu)
+        mu = info[INFO_MU]
+        dmu = info[INFO_DMU]
+        while True:
+            ok, dV1, dV2 = _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff)
+            if ok:
                 break
-            if _gradient_norm(kff, U) < tol_grad and mu < 1e-5:
-                status = STATUS_CONVERGED
+            dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
+            mu = max(mu_min, mu * dmu)
+            if mu > mu_max:
                 break
-            accepted = False
-            alpha = 1.0
-            J_new = J
-            for _ in range(n_line_search):
-                code, bad = _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds)
-                if code == 0:
-                    J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, dx, du)
-                    expected = -alpha * (dV1 + alpha * dV2)
-                    if math.isfinite(J_new):
-                        # a non-positive expected reduction (numerically flat) accepts any decrease
-                        ratio = (J - J_new) / expected if expected > 0.0 else (
-                            1.0 if J_new < J else -1.0)
-                        if ratio > accept_ratio:
-                            accepted = True
-                            break
-                    else:
-                        info[INFO_REJECTED] += 1.0
+        info[INFO_MU] = mu
+        info[INFO_DMU] = dmu
+        if not ok:
+            return _done(info, STATUS_STALLED)
+        if _gradient_norm(kff, U) < tol_grad and mu < 1e-5:
+            return _done(info, STATUS_CONVERGED)
+        info[INFO_DV1] = dV1
+        info[INFO_DV2] = dV2
+        info[INFO_STAGE] = STAGE_FORWARD
+
+    @njit(cache=True, error_model="numpy")
+    def _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel, mu_min,
+                       mu_max, n_line_search, accept_ratio, K, kff, Xn, Un, cost_log, info, dx,
+                       du):
+        """Backtracking line search; accept (and test convergence) or raise μ."""
+        J = info[INFO_COST]
+        dV1 = info[INFO_DV1]
+        dV2 = info[INFO_DV2]
+        mu = info[INFO_MU]
+        dmu = info[INFO_DMU]
+        accepted = False
+        alpha = 1.0
+        J_new = J
+        for _ in range(n_line_search):
+            code, bad = _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds)
+            if code == 0:
+                J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, dx, du)
+                expected = -alpha * (dV1 + alpha * dV2)
+                if math.isfinite(J_new):
+                    # a non-positive expected reduction (numerically flat) accepts any decrease
+                    ratio = (J - J_new) / expected if expected > 0.0 else (
+                        1.0 if J_new < J else -1.0)
+                    if ratio > accept_ratio:
+                        accepted = True
+                        break
                 else:
                     info[INFO_REJECTED] += 1.0
-                alpha *= 0.5
-            if accepted:
-                X[:, :] = Xn
-                U[:, :] = Un
-                improvement = J - J_new
-                J = J_new
-                it += 1
-                cost_log[it] = J
-                dmu = min(dmu / _MU_FACTOR, 1.0 / _MU_FACTOR)
-                mu = mu * dmu if mu * dmu > mu_min else 0.0
-                if improvement < tol_rel * max(J, 1e-300):
-                    status = STATUS_CONVERGED
-                    break
             else:
-                dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
-                mu = max(mu_min, mu * dmu)
-                if mu > mu_max:
-                    status = STATUS_STALLED
-                    break
-        info[INFO_STATUS] = status
-        info[INFO_ITER] = it
-        info[INFO_MU] = mu
-        info[INFO_COST] = J
+                info[INFO_REJECTED] += 1.0
+            alpha *= 0.5
+        info[INFO_STAGE] = STAGE_BACKWARD
+        if accepted:
+            X[:, :] = Xn
+            U[:, :] = Un
+            improvement = J - J_new
+            J = J_new
+            it = int(info[INFO_ITER]) + 1
+            info[INFO_ITER] = it
+            info[INFO_COST] = J
+            cost_log[it] = J
+            dmu = min(dmu / _MU_FACTOR, 1.0 / _MU_FACTOR)
+            info[INFO_DMU] = dmu
+            info[INFO_MU] = mu * dmu if mu * dmu > mu_min else 0.0
+            if improvement < tol_rel * max(J, 1e-300):
+                _done(info, STATUS_CONVERGED)
+        else:
+            dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
+            mu = max(mu_min, mu * dmu)
+            info[INFO_DMU] = dmu
+            info[INFO_MU] = mu
+            if mu > mu_max:
+                _done(info, STATUS_STALLED)
 
+    @njit(cache=True, error_model="numpy")
+    def _solve_kernel(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel,
+                      tol_grad, mu_init, mu_min, mu_max, n_line_search, accept_ratio,
+                      X, K, kff, Xn, Un, fx, fu, cost_log, info, max_stages):
+        """The DDP loop as stages (rollout | backward pass | line search), resumable: runs at
+        most max_stages of them from `info[INFO_STAGE]` (STAGE_INIT starts a solve) and
+        returns; `info[INFO_STAGE] == STAGE_DONE` when the solve has ended. The stages do the
+        operations of one uninterrupted loop in the same order, so a solve cut into pieces
+        gives the same plan to the last bit. U (in: initial controls, out: plan) and X are
+        updated in place."""
+        dx = np.empty(nx)
+        du = np.empty(nu)
+        for _ in range(max_stages):
+            stage = info[INFO_STAGE]
+            if stage == STAGE_INIT:
+                _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X,
+                            cost_log, info, dx, du)
+            elif stage == STAGE_BACKWARD:
+                _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad,
+                                mu_min, mu_max, K, kff, fx, fu, info)
+            elif stage == STAGE_FORWARD:
+                _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel,
+                               mu_min, mu_max, n_line_search, accept_ratio, K, kff, Xn, Un,
+                               cost_log, info, dx, du)
+            else:
+                return
 
     return SimpleNamespace(forward=_forward, cost=_cost, backward=_backward,
                            gradient_norm=_gradient_norm, solve=_solve_kernel)
@@ -555,13 +604,19 @@ def _as_weight(W: np.ndarray, n: int, name: str) -> np.ndarray:
     if W.shape != (n, n):
         raise InvalidParameterError("weight has the wrong shape", name=name, shape=W.shape,
                                     expected=(n, n))
-    if not np.all(np.isfinite(W)):
+    if not _all_finite(W):
         raise NonFiniteError("weight is not finite", name=name)
     return np.ascontiguousarray(W)
 
 
+def _all_finite(x: np.ndarray) -> bool:
+    """np.isfinite(x).all() with a one-call fast path (a finite sum has finite terms; the full
+    test runs when the sum is not finite, which also catches overflow of finite terms)."""
+    return math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())
+
+
 def _check_finite(name: str, value: np.ndarray) -> None:
-    if not np.all(np.isfinite(value)):
+    if not _all_finite(value):
         bad = np.argwhere(~np.isfinite(np.atleast_1d(value)))
         raise NonFiniteError("input is not finite", name=name, first_bad_index=bad[0].tolist(),
                              value=np.atleast_1d(value)[tuple(bad[0])])
@@ -569,10 +624,9 @@ def _check_finite(name: str, value: np.ndarray) -> None:
 
 @dataclass
 class DdpJob:
-    """A DDP problem ready for the kernel (`prepare_ddp`). `run` is one call of the nogil numba
-    kernel on the job's arrays, so it may run on another thread while the caller goes on;
-    `finish_ddp` turns the workspace into a result. Building, solving and reading back are
-    separate so that a server thread only ever runs the compiled part."""
+    """A DDP problem ready for the kernel (`prepare_ddp`): `run` solves it, `advance` solves it
+    a few stages at a time (an MPC spreads a solve over control ticks), `finish_ddp` turns the
+    workspace into a result. Building, solving and reading back are separate steps."""
 
     dynamics: Dynamics
     x0: np.ndarray
@@ -581,10 +635,21 @@ class DdpJob:
     args: tuple
     busy_s: float  # time spent preparing + running + finishing (not waiting in between)
 
-    def run(self) -> DdpJob:
+    @property
+    def done(self) -> bool:
+        return self.workspace.info[INFO_STAGE] == STAGE_DONE
+
+    def advance(self, max_stages: int) -> bool:
+        """Run up to max_stages stages (rollout | backward pass | line search); True when the
+        solve has ended. Pieces give the same plan as one `run`, bit for bit."""
         t0 = time.perf_counter()
-        _solve_kernel(*self.args)
+        _solve_kernel(*self.args, int(max_stages))
         self.busy_s += time.perf_counter() - t0
+        return self.done
+
+    def run(self) -> DdpJob:
+        """Run the solve to its end."""
+        self.advance(ALL_STAGES)
         return self
 
 
@@ -619,6 +684,7 @@ def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: n
     Rm = _as_weight(R, nu, "R")
     Qfm = _as_weight(Q_f, nx, "Q_f")
     ws.U[:, :] = U_init
+    ws.info[INFO_STAGE] = STAGE_INIT
     cost_log = np.full(options.max_iter + 1, np.nan)
     args = (dynamics.kind, dynamics.packed, dynamics.dt, x0, ws.U, np.ascontiguousarray(X_ref),
             U_ref, Qm, Rm, Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,
@@ -633,6 +699,8 @@ def finish_ddp(job: DdpJob) -> DdpResult:
     initial rollout was not a valid trajectory)."""
     t0 = time.perf_counter()
     ws, dynamics = job.workspace, job.dynamics
+    if not job.done:
+        raise InvalidParameterError("the DDP job has not finished", stage=ws.info[INFO_STAGE])
     status = int(ws.info[INFO_STATUS])
     if status == STATUS_NONFINITE:
         raise NonFiniteError("initial rollout is not finite", step=int(ws.info[INFO_FAIL_STEP]),

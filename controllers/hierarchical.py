@@ -13,7 +13,7 @@ the MPC) and are counted in the diagnostics.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -47,14 +47,31 @@ DEFAULT_TASKS = {
 
 @dataclass
 class HighLevelTargets:
-    """What the MPC hands the low level for the next T_s (§IV)."""
+    """What the MPC hands the low level (§IV): its prediction of θ, θ̇ (N+1) and its controls
+    θ̈_ref, τ0 (N) from t_s on, steps of dt_s. `at(t)` samples them: θ, θ̇ linear between the
+    predicted states, θ̈_ref and τ0 those of the step. Until the next solve is applied (every
+    T_s = one step, or a few ticks later when a solve is spread over ticks) the low level keeps
+    following this prediction."""
 
-    theta: float = 0.0
-    theta_dot: float = 0.0
-    theta_ddot: float = 0.0
-    tau0: float = 0.0
-    theta_next: float = 0.0
-    theta_dot_next: float = 0.0
+    t_s: float = -math.inf
+    dt_s: float = 0.01
+    theta: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    theta_dot: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    theta_ddot: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    tau0: np.ndarray = field(default_factory=lambda: np.zeros(1))
+
+    def at(self, t_s: float) -> tuple[float, float, float, float]:
+        """(θ, θ̇, θ̈_ref, τ0) at t_s (clamped to the prediction; zeros before any solve)."""
+        if self.t_s == -math.inf:
+            return 0.0, 0.0, 0.0, 0.0
+        s = max((t_s - self.t_s) / self.dt_s, 0.0)
+        last = len(self.theta_ddot) - 1
+        j = min(int(s), last)
+        frac = min(s - j, 1.0)
+        th, thd = self.theta, self.theta_dot
+        return (float(th[j] + frac * (th[j + 1] - th[j])),
+                float(thd[j] + frac * (thd[j + 1] - thd[j])),
+                float(self.theta_ddot[j]), float(self.tau0[j]))
 
 
 class HierarchicalController:
@@ -79,9 +96,8 @@ class HierarchicalController:
         self.plan_t0 = 0.0
         self.hl = HighLevelTargets()
         self.t_last_mpc = -math.inf  # when the last MPC solve was started
-        self.t_hl = -math.inf  # the time base of `hl` (the state time of its solve)
-        self.mpc_executor = None  # attach_mpc_executor
-        self._mpc_job: tuple | None = None  # (t_s, DdpJob, future) of a pipelined solve
+        self.tau0_ref = 0.0  # the MPC's τ0 for this tick (eq 5)
+        self._mpc_job: tuple | None = None  # (t_s, DdpJob) of a solve spread over ticks
         self.psi_unwrapped = 0.0
         self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
         self.last_mpc: mpc.MpcResult | None = None
@@ -123,9 +139,10 @@ class HierarchicalController:
                 task.target_rotation = rotation
         self.tasks["posture"].q_ref = self.data.q_body[1:].copy()
         self.qp.prev_qdd[:] = 0.0
-        self._drop_mpc_job()
+        self._mpc_job = None
         self.mpc.reset()
-        self.t_last_mpc = self.t_hl = -math.inf
+        self.t_last_mpc = -math.inf
+        self.hl = HighLevelTargets()
         self.plan, self.plan_goal = None, None
         if targets.goal is not None and targets.drive is None:
             self._plan(state.t_s, targets.goal)
@@ -155,7 +172,7 @@ class HierarchicalController:
             self._run_mpc(state.t_s, targets)
         self._set_theta_reference(state.t_s)
         tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
-        problem = self.qp.build(data, tasks, self.hl.tau0)
+        problem = self.qp.build(data, tasks, self.tau0_ref)
         sol = self.qp.solve(problem)
         if sol.fallback:
             self.counters["qp_failures"] += 1
@@ -262,20 +279,14 @@ class HierarchicalController:
         start = int(round((t_s - self.plan_t0) / PLAN_DT_S))
         return mpc.plan_window(self.plan.X, start, N)
 
-    def attach_mpc_executor(self, executor) -> None:
-        """Run the MPC re-solves on `executor` (anything with `submit(fn, *args)` returning a
-        future, e.g. a one-thread `concurrent.futures.ThreadPoolExecutor` owned by a server
-        loop) instead of inline. The solve started at tick k from the state of tick k is applied
-        at tick k+1, which waits for it: one tick of latency, and results that do not depend on
-        the thread's timing. Tick k keeps tracking the previous solve's prediction for t_k (the
-        first solve after a reset runs inline: there is no previous one).
-        The numba kernel releases the GIL, so on two cores the solve overlaps the low-level
-        QP instead of lengthening every 10th tick. None: inline (the paper's timing)."""
-        self._drop_mpc_job()
-        self.mpc_executor = executor
-
     def _run_mpc(self, t_s: float, targets: Targets) -> None:
-        self._finish_mpc_job()
+        """Start a re-solve from this tick's state (§IV). `mpc_params.stages_per_tick` = 0
+        solves it now (the paper's timing); n > 0 runs n stages of it per tick (this one and
+        the next: `_advance_mpc`) and applies it when it ends, so that no tick carries a whole
+        solve. The result is the same plan either way; it is applied later."""
+        if self._mpc_job is not None:  # not finished within a period: finish it first
+            self._mpc_job[1].run()
+            self._advance_mpc()
         self.t_last_mpc = t_s
         x0 = self.wipm_state()
         ref = self._reference(t_s, targets, x0)
@@ -284,20 +295,19 @@ class HierarchicalController:
         except ControllerError:
             self._mpc_failed()
             return
-        if self.mpc_executor is not None and self.t_hl > -math.inf:  # the first solve: inline
-            # only the compiled solve runs on the executor's thread (the GIL is free during it)
-            self._mpc_job = (t_s, job, self.mpc_executor.submit(job.run))
+        stages = int(self.mpc_params.stages_per_tick)
+        if stages <= 0 or self.hl.t_s == -math.inf:  # nothing to follow yet: solve now
+            self._apply_finished(t_s, job.run())
             return
-        self._apply_finished(t_s, job.run())
+        self._mpc_job = (t_s, job)
+        job.advance(stages)
 
-    def _finish_mpc_job(self) -> None:
-        """Wait for a pipelined solve and apply it (no-op without one)."""
-        if self._mpc_job is None:
-            return
-        t_s, job, future = self._mpc_job
-        self._mpc_job = None
-        future.result()
-        self._apply_finished(t_s, job)
+    def _advance_mpc(self) -> None:
+        """Run this tick's stages of a spread solve; apply it when it has ended."""
+        t_s, job = self._mpc_job
+        if job.done or job.advance(int(self.mpc_params.stages_per_tick)):
+            self._mpc_job = None
+            self._apply_finished(t_s, job)
 
     def _apply_finished(self, t_s: float, job) -> None:
         try:
@@ -305,45 +315,26 @@ class HierarchicalController:
         except ControllerError:
             self._mpc_failed()
             return
-        self._apply_mpc(t_s, result)
-
-    def _drop_mpc_job(self) -> None:
-        """Wait for a pipelined solve and discard it (reset: the Mpc must be idle)."""
-        if self._mpc_job is not None:
-            future = self._mpc_job[2]
-            self._mpc_job = None
-            future.result()
+        self.last_mpc = result
+        th = wipm.SP_THETA if self.spatial else wipm.PL_THETA
+        thd = wipm.SP_THETA_DOT if self.spatial else wipm.PL_THETA_DOT
+        U = result.U
+        self.hl = HighLevelTargets(
+            t_s=t_s, dt_s=float(self.mpc_params.dt), theta=result.X_pred[:, th],
+            theta_dot=result.X_pred[:, thd], theta_ddot=U[:, 0],
+            tau0=U[:, 1] if self.spatial else np.zeros(len(U)))
 
     def _mpc_failed(self) -> None:
         self.counters["mpc_failures"] += 1
         self.mpc.reset()
 
-    def _apply_mpc(self, t_s: float, result: mpc.MpcResult) -> None:
-        self.last_mpc = result
-        self.t_hl = t_s
-        th = wipm.SP_THETA if self.spatial else wipm.PL_THETA
-        thd = wipm.SP_THETA_DOT if self.spatial else wipm.PL_THETA_DOT
-        self.hl = HighLevelTargets(
-            theta=float(result.X_pred[0, th]),
-            theta_dot=float(result.X_pred[0, thd]),
-            theta_ddot=float(result.u0[0]),
-            tau0=float(result.u0[1]) if self.spatial else 0.0,
-            theta_next=float(result.X_pred[1, th]),
-            theta_dot_next=float(result.X_pred[1, thd]),
-        )
-
     def _set_theta_reference(self, t_s: float) -> None:
-        """θ^d, θ̇^d along the MPC prediction within the period; θ̈^d = its first control.
-        A pipelined solve started at an earlier tick is applied first."""
+        """θ^d, θ̇^d along the MPC prediction, θ̈^d and τ0 its control of the step (a solve
+        spread over ticks is advanced, and applied when it ends, first)."""
         if self._mpc_job is not None and self._mpc_job[0] < t_s:
-            self._finish_mpc_job()
-        hl = self.hl
-        s = min(max((t_s - self.t_hl) / MPC_PERIOD_S, 0.0), 1.0)
-        self.tasks["com_angle"].set_reference(
-            hl.theta + s * (hl.theta_next - hl.theta),
-            hl.theta_dot + s * (hl.theta_dot_next - hl.theta_dot),
-            hl.theta_ddot,
-        )
+            self._advance_mpc()
+        theta, theta_dot, theta_ddot, self.tau0_ref = self.hl.at(t_s)
+        self.tasks["com_angle"].set_reference(theta, theta_dot, theta_ddot)
 
     def _diagnostics(self, problem, sol) -> dict:
         res = self.last_mpc
@@ -396,8 +387,9 @@ def _mpc_params(robot: Robot, spatial: bool) -> mpc.MpcParams:
             w8 = [float(v) for v in cfg[key]]
             setattr(params, attr, np.array(w8 if spatial else
                                            [w8[i] for i in ddp.PLANAR_FROM_SPATIAL]))
-    if "horizon_steps" in cfg:
-        params.horizon_steps = int(cfg["horizon_steps"])
+    for key in ("horizon_steps", "stages_per_tick"):
+        if key in cfg:
+            setattr(params, key, int(cfg[key]))
     return params
 
 

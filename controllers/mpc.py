@@ -48,6 +48,10 @@ class MpcParams:
     Qf: np.ndarray = field(default_factory=lambda: _pick(MPC_TERMINAL_8, True))
     max_iter: int = 3
     tol_rel: float = 1e-4
+    # Stages (rollout | backward pass | line search) of a re-solve run per control tick: 1
+    # spreads a solve over ~2-4 ticks so that no tick carries a whole one (p99 tick ×2 instead of
+    # ×3.7 the median); 0: the whole solve in the tick that starts it (the paper's timing).
+    stages_per_tick: int = 1
 
     @classmethod
     def default(cls, spatial: bool, **overrides) -> MpcParams:

@@ -72,7 +72,6 @@ from controllers.interface import (
 )
 from robots import Robot, RobotError, list_robots, list_scenarios, load_robot
 from server import commands as cmds
-from server import mpc_worker
 from server.backends import BackendError, SimBackend, make_backend
 from server.monitors import CupWatch
 from server.scenarios import Scenario, ScenarioError, load_scenario
@@ -106,10 +105,9 @@ class ControllerUnavailableError(LoopError):
         self.kind, self.reason = kind, reason
 
 
-def make_controller(robot: Robot, kind: str, mpc: str = "thread") -> Controller:
+def make_controller(robot: Robot, kind: str) -> Controller:
     """The product's controller factory: imported lazily so the server starts (and reports a clear
-    error) even where a controller module is missing. `mpc`: where the MPC re-solves run
-    (server/mpc_worker.py: "thread", the default, or "inline")."""
+    error) even where a controller module is missing."""
     if kind == "hierarchical":
         module_name, class_name = "controllers.hierarchical", "HierarchicalController"
     elif kind == "decoupled":
@@ -121,7 +119,7 @@ def make_controller(robot: Robot, kind: str, mpc: str = "thread") -> Controller:
         cls = getattr(module, class_name)
     except (ImportError, AttributeError) as exc:
         raise ControllerUnavailableError(kind, f"{module_name}.{class_name}: {exc}") from exc
-    return mpc_worker.configure(cls(robot), mpc)
+    return cls(robot)
 
 
 @dataclass(frozen=True)

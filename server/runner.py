@@ -54,13 +54,11 @@ class ScenarioRig:
     targets: Targets
 
 
-def prepare_scenario(robot_name: str, scenario_name: str, controller: str = "hierarchical",
-                     mpc: str = "thread") -> ScenarioRig:
-    """`mpc`: "thread" runs the MPC re-solves on the server's worker thread (applied one tick
-    later, server/mpc_worker.py), "inline" inside the tick as the paper times it."""
+def prepare_scenario(robot_name: str, scenario_name: str,
+                     controller: str = "hierarchical") -> ScenarioRig:
     scenario = load_scenario(robot_name, scenario_name)
     robot = load_robot(robot_name, tray=scenario.tray, cup=scenario.cup)
-    ctrl = make_controller(robot, controller, mpc)
+    ctrl = make_controller(robot, controller)
     return ScenarioRig(scenario, robot, SimBackend(robot), ctrl, Targets(goal=scenario.goal))
 
 

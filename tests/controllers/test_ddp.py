@@ -150,3 +150,38 @@ def test_line_search_rejects_falling_candidates_and_keeps_a_finite_plan():
     assert result.rejected_candidates > 0
     assert np.all(np.isfinite(result.X)) and np.all(np.abs(result.X[:, 0]) < math.pi / 2)
     assert np.all(np.diff(result.cost_log) < 0.0)
+
+
+def _staged_problem():
+    x0 = np.array([0.0, 0.2, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    N = 200
+    ref = np.zeros(8)
+    ref[wipm.SP_X0], ref[wipm.SP_Y0] = 1.0, 0.3
+    weights = ddp.PlanWeights.default(spatial=True)
+    Q, R, Qf = (np.diag(w) for w in (weights.state, weights.control, weights.terminal))
+    return (ddp.Dynamics.wipm(PARAMS, True, 0.01), x0, np.zeros((N, 2)),
+            np.tile(ref, (N + 1, 1)), Q, R, Qf)
+
+
+@pytest.mark.parametrize("stages", [1, 2, 3])
+def test_solve_spread_over_calls_equals_one_solve_bit_for_bit(stages):
+    """An MPC spreads a solve over control ticks (DdpJob.advance): same plan, same bits."""
+    whole = ddp.solve_ddp(*_staged_problem())
+    job = ddp.prepare_ddp(*_staged_problem())
+    calls = 0
+    while not job.advance(stages):
+        calls += 1
+        assert calls < 100
+    assert calls >= 2  # it really was cut into pieces: init, backward and forward stages
+    staged = ddp.finish_ddp(job)
+    assert staged.status == whole.status and staged.iterations == whole.iterations >= 2
+    for name in ("X", "U", "K", "k", "cost_log"):
+        np.testing.assert_array_equal(getattr(staged, name), getattr(whole, name))
+    assert staged.cost == whole.cost
+
+
+def test_unfinished_job_cannot_be_read():
+    job = ddp.prepare_ddp(*_staged_problem())
+    job.advance(1)
+    with pytest.raises(ControllerError, match="not finished"):
+        ddp.finish_ddp(job)

@@ -52,7 +52,7 @@ def test_closed_loop_replay_matches_the_reference_path(robot_name, scenario, fir
         out = ctrl.step(backend.read(), targets)
         assert "error" not in out.diagnostics
         tasks = [(t, ctrl.task_params[n]) for n, t in ctrl.tasks.items()]
-        problem_ref = ref.build(ctrl.data, tasks, ctrl.hl.tau0)
+        problem_ref = ref.build(ctrl.data, tasks, ctrl.tau0_ref)
         sol_ref = ref.solve(problem_ref)
         max_dtau = max(max_dtau, float(np.abs(out.tau - sol_ref.tau).max()))
         piqp_ticks += sol_ref.iterations > 0
@@ -67,7 +67,7 @@ def test_closed_loop_replay_matches_the_reference_path(robot_name, scenario, fir
             np.testing.assert_allclose(list(d[key].values()), list(want.values()),
                                        rtol=1e-9, atol=1e-12, err_msg=key)
         # the fast problem of this tick, rebuilt (the QP's buffers) against the reference one
-        _assert_problems_match(ctrl.qp.build(ctrl.data, tasks, ctrl.hl.tau0), problem_ref)
+        _assert_problems_match(ctrl.qp.build(ctrl.data, tasks, ctrl.tau0_ref), problem_ref)
         backend.write(out.tau)
         backend.step()
     assert max_dtau <= TAU_ATOL_NM, max_dtau

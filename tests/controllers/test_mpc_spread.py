@@ -1,0 +1,59 @@
+"""MPC re-solves spread over control ticks (`MpcParams.stages_per_tick`) vs the paper's timing.
+
+A spread solve is the same plan (tests/controllers/test_ddp.py checks it bit for bit), applied
+a few ticks later; the low level follows the previous prediction meanwhile. Closed loop on the
+real MuJoCo Krang: the torques stay close to the one-tick solve, and the first solve after a
+reset is not delayed (there is nothing to follow yet).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from server.runner import prepare_scenario
+
+TICKS = 300
+
+
+def _run(stages: int):
+    rig = prepare_scenario("krang", "cup-tray")
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+    ctrl.mpc_params.stages_per_tick = stages
+    ctrl.reset(backend.read(), targets)
+    taus, applied_at = [], []
+    last = None
+    for i in range(TICKS):
+        tau = ctrl.step(backend.read(), targets).tau
+        if ctrl.last_mpc is not last:
+            applied_at.append(i)
+            last = ctrl.last_mpc
+        taus.append(tau)
+        backend.write(tau)
+        mujoco.mj_step(backend.model, backend.data)
+    return np.array(taus), applied_at, ctrl
+
+
+@pytest.fixture(scope="module")
+def at_once():
+    return _run(0)
+
+
+def test_one_tick_solves_apply_every_period(at_once):
+    _, applied_at, _ = at_once
+    assert applied_at == list(range(0, TICKS, 10))
+
+
+def test_spread_solves_apply_later_and_stay_close(at_once):
+    tau_once, _, _ = at_once
+    tau_spread, applied_at, ctrl = _run(1)
+    assert applied_at[0] == 0  # the first solve is not spread
+    delays = [i % 10 for i in applied_at[1:]]
+    assert min(delays) >= 1 and max(delays) <= 9, applied_at  # later, within the period
+    assert ctrl.counters["mpc_failures"] == 0
+    diff = np.abs(tau_once - tau_spread).max(axis=1)
+    np.testing.assert_array_equal(diff[:10], 0.0)  # same until the second solve
+    peak = np.abs(tau_once).max()
+    assert diff.max() < 0.05 * peak, diff.max()
+    assert np.median(diff) < 0.02 * peak, np.median(diff)  # ~1 %: the start of the plan
