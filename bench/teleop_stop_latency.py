@@ -2,6 +2,7 @@
 
     .venv/bin/python -m bench.teleop_stop_latency [--trials 20] [--fault kill|freeze]
         [--robot wip7] [--controller module:Class] [--hz 50] [--drive-s 0.25] [--soak-s 0]
+        [--bridge-args "--control-cpus 1 --io-cpus 0"]
 
 One bridge process (the MuJoCo twin) on a free loopback port. Each trial starts an operator
 process that arms and drives at --hz, then injects the fault: `kill` = SIGKILL (its TCP link
@@ -11,9 +12,10 @@ on the host: `fault→stop` = bridge's stop time − fault time; `cmd→stop` = 
 − its receive time of the operator's last accepted command (both on the bridge's clock).
 
 It also reports the bridge's 1 kHz loop over the whole run (from its last status): deadline
-misses (ticks that ended after their slot), overruns (ticks whose compute exceeded 1 ms),
-resyncs, and where a tick's time goes (`tick_profile_us`: read, safety, control, step, tick
-p50/p99/max over the last 1000 ticks; publish_state/publish_status of the publisher thread),
+misses (ticks that ended after their slot; `_mpc`: those in a late streak begun by a tick that
+ran the MPC), overruns (ticks whose compute exceeded 1 ms), resyncs, and where a tick's time
+goes (`tick_profile_us`: read, io, safety, control, step, tick p50/p99/max over the last 1000
+ticks, control split into MPC / other ticks; publish_state/publish_status of the I/O process),
 plus the final mode of every trial (a balancing controller must never reach `fallen`).
 Trials spawn operator processes, which load the CPU; `--soak-s S` first measures the loop alone
 with one operator driving for S seconds (`soak`: the deltas over that window) — the figure
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import signal
 import socket
 import subprocess
@@ -102,6 +105,7 @@ def run(args: argparse.Namespace) -> dict:
            robot_id, "--controller", controller, "--listen", endpoint]
     if controller == STAND_IN:
         cmd += ["--fall-pitch-rad", "100"]  # the stand-in does not balance
+    cmd += shlex.split(args.bridge_args)
     bridge = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
     figures = {"fault_to_stop_ms": [], "cmd_to_stop_ms": [], "reasons": []}
     try:
@@ -128,7 +132,11 @@ def _soak(args, endpoint, robot_id, status: _Status) -> dict:
     try:
         _wait_line(op, "armed")
         status.wait(lambda s: s["mode"] == "armed")
-        time.sleep(1.0)  # past the first ticks (JIT, caches)
+        # a balancing controller moving: past its first MPC solves with a drive target (JIT
+        # compiles, caches), which can stall the loop for seconds and must not land in the window
+        if args.controller:  # the stand-in never drives
+            status.wait(lambda s: (s["v"] or 0.0) > 0.1, timeout_s=120.0)
+        time.sleep(1.0)
         before = dict(status.latest)
         time.sleep(args.soak_s)
         after = dict(status.latest)
@@ -136,13 +144,20 @@ def _soak(args, endpoint, robot_id, status: _Status) -> dict:
         op.kill()
         op.wait()
     status.wait(lambda s: s["mode"] != "armed")
-    delta = {k: after[k] - before[k] for k in ("ticks", "deadline_misses", "overruns", "resyncs",
-                                                "accepted", "rejected_total")}
+    delta = {k: after.get(k, 0) - before.get(k, 0) for k in (
+        "ticks", "deadline_misses", "deadline_misses_mpc", "mpc_ticks", "overruns", "resyncs",
+        "accepted", "rejected_total")}
     wall_s = after["t"] - before["t"]
+    ticks = max(delta["ticks"], 1)
     return {"seconds": wall_s, **delta, "tick_rate_hz": delta["ticks"] / wall_s,
             "mode": after["mode"], "v": after["v"],
-            "miss_fraction": delta["deadline_misses"] / max(delta["ticks"], 1),
-            "overrun_fraction": delta["overruns"] / max(delta["ticks"], 1),
+            "miss_fraction": delta["deadline_misses"] / ticks,
+            # late ticks in a late streak begun by an MPC tick vs the others
+            "miss_fraction_mpc": delta["deadline_misses_mpc"] / ticks,
+            "miss_fraction_other": (delta["deadline_misses"] - delta["deadline_misses_mpc"])
+            / ticks,
+            "overrun_fraction": delta["overruns"] / ticks,
+            "tick_us_max": after["tick_us_max"],
             "tick_profile_us": after["tick_profile_us"]}
 
 
@@ -176,7 +191,8 @@ def _summary(args, figures: dict, misses) -> dict:
            "final_modes": {m: figures.get("final_modes", []).count(m)
                            for m in set(figures.get("final_modes", []))},
            "rejected": misses.get("rejected"),
-           **{k: misses.get(k) for k in ("ticks", "deadline_misses", "overruns", "resyncs",
+           **{k: misses.get(k) for k in ("ticks", "deadline_misses", "deadline_misses_mpc",
+                                         "mpc_ticks", "overruns", "resyncs", "io_losses",
                                          "overrun_streak_max", "max_late_us", "tick_us_max",
                                          "controller_errors", "tick_profile_us")}}
     for name in ("fault_to_stop_ms", "cmd_to_stop_ms"):
@@ -198,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--drive-s", type=float, default=0.25, help="driving before the fault")
     parser.add_argument("--soak-s", type=float, default=0.0,
                         help="first drive this long and report the loop's deadline figures")
+    parser.add_argument("--bridge-args", default="",
+                        help="extra `wheelie bridge` arguments, e.g. \"--control-cpus 1\"")
     parser.add_argument("--operator", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--robot-id", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)

@@ -1,13 +1,22 @@
 """`wheelie bridge`: the robot side of remote teleop (docs/protocol.md).
 
-Runs on the robot's computer: the controller at 1 kHz against a Backend (`sim`: the MuJoCo twin;
-`hardware`: real drivers, same interface), the safety layer (server.safety) between the network
-and the controller, and a Zenoh adapter that validates commands, publishes `status` (20 Hz) and
-`state` (100 Hz), answers `config` queries and declares `wheelie/<id>/alive/bridge`.
+Runs on the robot's computer as two processes:
+
+- this one, the *control process*: the controller at 1 kHz against a Backend (`sim`: the MuJoCo
+  twin; `hardware`: real drivers, same interface) and the safety layer (server.safety) between
+  the network and the controller. Its only I/O per tick: one non-blocking read of the record
+  pipe and one memcpy of the telemetry frame into shared memory;
+- the *I/O process* (server/bridge_io.py), spawned and re-spawned by this one: the Zenoh
+  session, command decoding/validation, liveliness, the `config` queryable, and `status`
+  (20 Hz) / `state` (100 Hz) built from the shared frame. It shares no GIL with the loop.
+
+The watchdog and the lease stay here, on CLOCK_MONOTONIC (commands carry the child's receive
+time on the same clock). The I/O process dying is an operator loss: balanced stop
+(`io_lost`), then a fresh child; the robot stays latched until the leaseholder re-arms.
 
 The 1 kHz loop is the bridge's own (`ControlLoop`), not server.loop.SimLoop: the bridge needs a
 per-tick safety hook (watchdog, fall → zero torque) and deadline accounting that a viewer loop
-with pause/speed does not have. Commands reuse `server.commands` validation.
+with pause/speed does not have. Commands reuse `server.commands` validation (in the I/O child).
 
 `wheelie bridge --router --zenoh-config config/zenoh/secure-router.json5` runs a bare Zenoh router
 (the Python session in router mode) for multi-machine and secure setups.
@@ -17,51 +26,55 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import math
+import os
 import signal
+import struct
 import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
-import zenoh
 
 from controllers.interface import PoseTarget, RobotState, Targets
 from robots import Robot, load_robot, quat_wxyz_to_matrix
 from server import commands as sc
 from server import protocol as proto
 from server.backends import SimDivergedError, make_backend
+from server.bridge_io import (
+    CONTROL_REJECTS,
+    DEFAULT_ENDPOINT,
+    DEFAULT_ZENOH_CONFIG,
+    PHASES,
+    REPO,
+    SCALARS,
+    AliveRecord,
+    CommandRecord,
+    IoProcess,
+    RecordReader,
+    TelemetryFrame,
+    TelemetryLayout,
+    TelemetrySegment,
+    TickProfile,
+    zenoh_config,
+)
 from server.safety import SafetyParams, SafetySupervisor, apply_drive, apply_goal
 
-REPO = Path(__file__).resolve().parent.parent
-DEFAULT_ZENOH_CONFIG = REPO / "config" / "zenoh" / "default.json5"
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+__all__ = ["DEFAULT_ENDPOINT", "DEFAULT_ZENOH_CONFIG", "PHASES", "REPO", "BodyMetrics",
+           "BridgeError", "ControlLoop", "IoSupervisor", "TickProfile", "zenoh_config"]
 DEFAULT_CONTROLLER = "controllers.hierarchical:HierarchicalController"
+SCALARS_PACK = struct.Struct(f"<{len(SCALARS)}d")  # the frame's scalars, packed in place
+FRAME_EVERY_TICKS = 100  # a telemetry frame at least this often, requested or not
 RESYNC_SLOTS = 50  # this many ticks behind the schedule: resync (and the overrun policy acts)
 
 
 class BridgeError(Exception):
     """Base of the bridge's errors (server package)."""
-
-
-# --- zenoh configuration ----------------------------------------------------------------------
-def zenoh_config(path: str | Path | None, *, mode: str | None = None,
-                 listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
-    """Load a JSON5 profile and override mode/endpoints (tests use free ports)."""
-    config = zenoh.Config.from_file(str(path or DEFAULT_ZENOH_CONFIG))
-    if mode is not None:
-        config.insert_json5("mode", json.dumps(mode))
-    if listen is not None:
-        config.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect is not None:
-        config.insert_json5("connect/endpoints", json.dumps(connect))
-    return config
 
 
 # --- body figures for status and fall detection ------------------------------------------------
@@ -120,51 +133,23 @@ def _rot_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
 class LoopStats:
     ticks: int = 0
     deadline_misses: int = 0  # ticks that ended after their slot on the 1 kHz schedule
+    deadline_misses_mpc: int = 0  # ... of which in a late streak begun by a tick running the MPC
+    mpc_ticks: int = 0  # ticks in which the controller ran its MPC (if it says: t_last_mpc)
     max_late_us: float = 0.0
     resyncs: int = 0
     overruns: int = 0  # ticks whose own compute took longer than dt
     overrun_streak_max: int = 0
     overrun_stops: int = 0  # balanced stops the overrun policy asked for
     controller_errors: int = 0
+    io_losses: int = 0  # times the I/O process went away (each one: balanced stop)
     tick_us: float = 0.0
     tick_us_max: float = 0.0
-
-
-PHASES = ("read", "safety", "control", "step", "tick")  # tick = the whole of one tick
-
-
-class TickProfile:
-    """Where one tick's time goes: per-phase µs of the last `n` ticks in preallocated rings
-    (written by the 1 kHz thread without allocating, summarised by the publisher at 20 Hz)."""
-
-    def __init__(self, n: int = 1000):
-        self._us = np.zeros((len(PHASES), n))
-        self._n, self._i, self._filled = n, 0, 0
-
-    def record(self, t0: float, t1: float, t2: float, t3: float, t4: float) -> None:
-        """perf_counter stamps: start, after read, after safety, after control, after step."""
-        i, us = self._i, self._us
-        us[0, i] = (t1 - t0) * 1e6
-        us[1, i] = (t2 - t1) * 1e6
-        us[2, i] = (t3 - t2) * 1e6
-        us[3, i] = (t4 - t3) * 1e6
-        us[4, i] = (t4 - t0) * 1e6
-        self._i = (i + 1) % self._n
-        self._filled = min(self._filled + 1, self._n)
-
-    def summary(self) -> dict[str, dict[str, float]]:
-        window = self._us[:, : self._filled].copy()  # the loop keeps writing meanwhile
-        if window.shape[1] == 0:
-            return {}
-        p50, p99 = np.percentile(window, [50, 99], axis=1)
-        peak = window.max(axis=1)
-        return {name: {"p50": round(float(p50[k]), 1), "p99": round(float(p99[k]), 1),
-                       "max": round(float(peak[k]), 1)} for k, name in enumerate(PHASES)}
+    max_applied_delay_s: float = 0.0  # largest one-way delay excess of an applied command
 
 
 @dataclass
 class Latest:
-    """What the publishers read: the last tick's state, torques, metrics and diagnostics."""
+    """The last tick's state, torques, metrics and diagnostics (in-process tests read it)."""
 
     state: RobotState | None = None
     tau_nm: np.ndarray | None = None
@@ -175,28 +160,41 @@ class Latest:
 class ControlLoop:
     """Controller against a Backend at 1/dt Hz; the safety supervisor picks its targets.
 
-    `lock` guards the supervisor and `latest`; zenoh callbacks take it for microseconds.
+    Single-threaded by design: the loop thread alone touches the supervisor, the controller and
+    the backend. Commands and token events come from `inbox` (the I/O child's record pipe,
+    drained once per tick); a tick's figures go to `telemetry` (shared memory) when the I/O
+    child asks for a frame (at its publish rates) and at least every 100 ticks.
     """
 
     def __init__(self, robot: Robot, backend, controller, safety: SafetySupervisor,
                  fall_pitch_rad: float = 1.0, overrun_stop: bool = False,
-                 max_controller_errors: int = 50):
+                 max_controller_errors: int = 50, telemetry: TelemetrySegment | None = None,
+                 cpus: list[int] | None = None):
         self.robot, self.backend, self.controller, self.safety = robot, backend, controller, safety
         self.metrics = BodyMetrics(robot)
         self.fall_pitch_rad = fall_pitch_rad
         self.overrun_stop = overrun_stop  # docs/protocol.md "Deadline": on for real hardware
         self.max_controller_errors = max_controller_errors
-        self.lock = threading.Lock()
+        self.cpus = cpus  # the loop thread's CPU affinity (None: the process's)
         self.latest = Latest()
         self.stats = LoopStats()
-        self.profile = TickProfile()
+        self.telemetry = telemetry
+        self.profile = telemetry.profile if telemetry is not None else TickProfile()
+        nu = robot.mj_model.nu
+        self._frame = TelemetryFrame(TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, nu))
+        self._texts: tuple[str, str] | None = None
+        self._rejects_seen = -1
+        self._frame_countdown = 0  # the first tick writes a frame
+        self.inbox: RecordReader | None = None  # set by the main thread (IoSupervisor)
         self._overrun_streak = 0
         self._error_streak = 0
-        self._last_tau = np.zeros(robot.mj_model.nu)
+        self._late_streak_mpc: bool | None = None  # None: on schedule
+        self._tick_mpc = math.nan
+        self._last_tau = np.zeros(nu)
         self._reset_requested = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="bridge-1khz", daemon=True)
-        self._zero_tau = np.zeros(robot.mj_model.nu)
+        self._zero_tau = np.zeros(nu)
 
     def start(self) -> None:
         self._reset()
@@ -211,11 +209,11 @@ class ControlLoop:
 
     def _reset(self) -> None:
         self.backend.reset()
-        with self.lock:
-            targets = self.safety.effective_targets()
-        self.controller.reset(self.backend.read(), targets)
+        self.controller.reset(self.backend.read(), self.safety.effective_targets())
 
     def _run(self) -> None:
+        if self.cpus:
+            os.sched_setaffinity(0, self.cpus)  # 0: this thread only (Linux)
         dt = self.backend.dt_s
         next_s = time.monotonic()
         while not self._stop.is_set():
@@ -228,24 +226,35 @@ class ControlLoop:
             next_s += dt
             late = time.monotonic() - next_s
             if late > 0:
-                self.stats.deadline_misses += 1
-                self.stats.max_late_us = max(self.stats.max_late_us, late * 1e6)
+                self._count_miss(late)
                 if late > RESYNC_SLOTS * dt:  # hopelessly behind: start a fresh schedule
                     self._resync()
                     next_s = time.monotonic()
             else:
+                self._late_streak_mpc = None  # on time: no late streak
                 time.sleep(-late)
+
+    def _count_miss(self, late_s: float) -> None:
+        """A late tick. Once behind, the following ticks stay late until the schedule is
+        caught up: the whole late streak is attributed to the MPC when its first late tick ran
+        the MPC (the MPC put the loop behind), to something else otherwise."""
+        stats = self.stats
+        stats.deadline_misses += 1
+        stats.max_late_us = max(stats.max_late_us, late_s * 1e6)
+        if self._late_streak_mpc is None:  # the streak starts here
+            self._late_streak_mpc = self._tick_mpc == 1.0
+        if self._late_streak_mpc:
+            stats.deadline_misses_mpc += 1
 
     def _resync(self) -> None:
         """Sustained overrun: 50 ticks behind. A real robot's drivers held the previous torque
         meanwhile; with `overrun_stop` the supervisor brings the robot to a balanced stop."""
         self.stats.resyncs += 1
         if self.overrun_stop:
-            with self.lock:
-                before = self.safety.mode
-                self.safety.on_overrun(time.monotonic())
-                if self.safety.mode != before:
-                    self.stats.overrun_stops += 1
+            before = self.safety.mode
+            self.safety.on_overrun(time.monotonic())
+            if self.safety.mode != before:
+                self.stats.overrun_stops += 1
 
     def _account(self, start: float, dt: float) -> None:
         tick_s = time.perf_counter() - start
@@ -266,40 +275,62 @@ class ControlLoop:
         t0 = time.perf_counter()
         state = self.backend.read()
         t1 = time.perf_counter()
-        metrics = self.metrics(state)
         now_s = time.monotonic()
-        with self.lock:
-            if abs(metrics["pitch"]) > self.fall_pitch_rad or not np.isfinite(state.q).all():
-                self.safety.on_fall(now_s)
-            self.safety.tick(now_s, metrics["v"], metrics["omega"])
-            targets = self.safety.effective_targets()
-            zero = self.safety.zero_torque
+        self.drain_inbox(now_s)
         t2 = time.perf_counter()
-        tau, diagnostics = self._control(state, targets, zero)
+        metrics = self.metrics(state)
+        safety = self.safety
+        if abs(metrics["pitch"]) > self.fall_pitch_rad or not np.isfinite(state.q).all():
+            safety.on_fall(now_s)
+        safety.tick(now_s, metrics["v"], metrics["omega"])
+        targets = safety.effective_targets()
         t3 = time.perf_counter()
+        tau, diagnostics = self._control(state, targets, safety.zero_torque)
+        t4 = time.perf_counter()
         self.backend.write(tau)
         try:
             self.backend.step()
         except SimDivergedError:
-            with self.lock:
-                self.safety.on_fall(now_s)
-        t4 = time.perf_counter()
-        self.profile.record(t0, t1, t2, t3, t4)
-        latest = Latest(state, tau, metrics, diagnostics)
-        with self.lock:
-            self.latest = latest
+            safety.on_fall(now_s)
+        t5 = time.perf_counter()
+        telemetry = self.telemetry
+        if telemetry is not None:
+            self._frame_countdown -= 1
+            if telemetry.request[0] or self._frame_countdown <= 0:  # asked for, or 10 Hz
+                telemetry.request[0] = 0
+                self._frame_countdown = FRAME_EVERY_TICKS
+                self._write_telemetry(now_s, state, tau, metrics, diagnostics)
+        t6 = time.perf_counter()
+        self.profile.record(t0, t1, t2, t3, t4, t5, t6, self._tick_mpc)
+        # outside the phases, as before the split: releasing the previous tick's diagnostics
+        # (the controller's garbage) costs ~10 µs on Krang
+        self.latest = Latest(state, tau, metrics, diagnostics)
 
     def _control(self, state: RobotState, targets: Targets, zero: bool):
         if zero:
+            self._tick_mpc = 0.0
             return self._zero_tau, {}
         try:
             out = self.controller.step(state, targets)
             tau = np.asarray(out.tau, dtype=float)
         except Exception as exc:  # a controller must not raise; if it does, count and hold
+            self._tick_mpc = math.nan
             return self._controller_failed(exc, state.t_s)
+        self._tick_mpc = self._ran_mpc(state.t_s)
         self._error_streak = 0
         self._last_tau = tau
         return tau, out.diagnostics
+
+    def _ran_mpc(self, t_s: float) -> float:
+        """1.0 if the controller ran its MPC this tick (it stamps `t_last_mpc`), NaN if it does
+        not say. For deadline attribution only (docs/protocol.md `deadline_misses_mpc`)."""
+        t_last = getattr(self.controller, "t_last_mpc", None)
+        if t_last is None:
+            return math.nan
+        if t_last == t_s:
+            self.stats.mpc_ticks += 1
+            return 1.0
+        return 0.0
 
     def _controller_failed(self, exc: Exception, t_s: float):
         """Hold the previous torque (what motor drivers do between commands) for a few ticks;
@@ -307,206 +338,161 @@ class ControlLoop:
         self.stats.controller_errors += 1
         self._error_streak += 1
         if self._error_streak >= self.max_controller_errors:
-            with self.lock:
-                self.safety.on_fall(time.monotonic(), reason="controller_failed")
+            self.safety.on_fall(time.monotonic(), reason="controller_failed")
             return self._zero_tau, {"error": repr(exc)[:200]}
         return self._last_tau, {"error": repr(exc)[:200], "held_previous_tau": True}
 
+    # --- inputs: the I/O child's records ------------------------------------------------------
+    def drain_inbox(self, now_s: float) -> None:
+        """Apply every record waiting in the pipe (none most ticks). EOF: the I/O process is
+        gone, so is every operator's link: balanced stop (`io_lost`)."""
+        inbox = self.inbox
+        if inbox is None:
+            return
+        for rec in inbox.drain():
+            if isinstance(rec, CommandRecord):
+                self.on_command(rec)
+            elif isinstance(rec, AliveRecord):
+                self.safety.on_liveliness(rec.operator, rec.alive, rec.rx_s)
+        if inbox.eof:
+            self.stats.io_losses += 1
+            self.safety.on_io_lost(now_s)
+            self.inbox = None  # the main thread sees it and spawns a fresh child
 
-# --- the Zenoh adapter ------------------------------------------------------------------------
-class ZenohBridge:
-    """Subscribers that validate and judge commands, publishers of status/state, the config
-    queryable and the bridge's liveliness token."""
+    def on_command(self, rec: CommandRecord) -> None:
+        """Judge one validated command on the bridge's clock (its receive time in the child)."""
+        safety = self.safety
+        decision = safety.on_command(rec.kind, rec.operator, rec.seq, rec.t_sender_s, rec.rx_s,
+                                     apply=_applier(rec))
+        if not decision.accepted:
+            return
+        lease = safety.lease_min_delay_s()
+        if lease is not None:
+            excess = rec.rx_s - rec.t_sender_s - lease
+            self.stats.max_applied_delay_s = max(self.stats.max_applied_delay_s, excess)
+        if rec.kind == "reset":
+            self.request_reset()
+        elif rec.kind == "tasks":
+            self._apply_tasks(rec)
 
-    def __init__(self, loop: ControlLoop, robot_id: str, session: zenoh.Session,
-                 info: dict[str, Any], status_hz: float = 20.0, state_hz: float = 100.0):
-        self.loop, self.session, self.keys = loop, session, proto.Keys(robot_id)
-        self.info = info
-        self.boot_id = uuid.uuid4().hex[:12]
-        self.status_period_s, self.state_period_s = 1.0 / status_hz, 1.0 / state_hz
-        self._pin_data = loop.robot.pin_model.createData()
-        model = loop.robot.pin_model
-        self._encoder = proto.StateEncoder(model.nq, model.nv, loop.robot.mj_model.nu)
-        self._publish_us = {"publish_state": 0.0, "publish_status": 0.0}  # last, µs
-        self._publish_us_max = dict(self._publish_us)
-        self._seq = 0
-        self._max_applied_delay_s = 0.0
-        self._stop = threading.Event()
-        self._entities: list[Any] = []
-        self._thread = threading.Thread(target=self._publish_loop, name="bridge-pub", daemon=True)
+    def _apply_tasks(self, rec: CommandRecord) -> None:
+        params = getattr(self.controller, "task_params", {})
+        for i, name in enumerate(rec.names):
+            if name not in params:
+                self.safety.on_reject("unknown_task")
+                continue
+            values = rec.floats[4 * i: 4 * i + 4]
+            for attr, value in zip(("weight", "kp", "kv", "enabled"), values, strict=True):
+                if not math.isnan(value):
+                    setattr(params[name], attr, bool(value) if attr == "enabled" else value)
 
-    def start(self) -> None:
-        s, k = self.session, self.keys
-        drop = zenoh.CongestionControl.DROP
-        self._status_pub = s.declare_publisher(k.status, congestion_control=drop)
-        self._state_pub = s.declare_publisher(k.state, congestion_control=drop, express=True)
-        self._entities += [
-            s.liveliness().declare_subscriber(k.alive_operator_all, self._on_operator_token,
-                                              history=True),
-            s.declare_subscriber(k.cmd_all, self._on_command),
-            s.declare_queryable(k.config, self._on_query),
-            self._status_pub, self._state_pub,
-        ]
-        self._token = s.liveliness().declare_token(k.alive_bridge)
-        self._thread.start()
+    # --- outputs: the shared telemetry frame --------------------------------------------------
+    def _write_telemetry(self, now_s: float, state: RobotState, tau: np.ndarray,
+                         m: dict[str, float], d: dict[str, Any]) -> None:
+        """One struct pack + three array copies into the staging frame, one memcpy into the
+        seqlock (~5 µs on Krang); the I/O child does the rest at the publish rates."""
+        s, st, frame = self.safety, self.stats, self._frame
+        lay, f = frame.layout, frame.f
+        SCALARS_PACK.pack_into(
+            frame.raw.data, 0,
+            state.t_s, now_s, proto.MODE_CODES[s.mode], s.operator is not None,
+            _nan_if_none(s.last_rx_s), _nan_if_none(s.stop_since_s), s.accepted,
+            m["x"], m["y"], m["psi"], m["v"], m["omega"], m["pitch"],
+            _number(d.get("theta")), _number(d.get("theta_ref")), _number(d.get("qp_status")),
+            _number(d.get("qp_solve_us")), _number(d.get("mpc_solve_ms")),
+            st.ticks, st.deadline_misses, st.deadline_misses_mpc, st.mpc_ticks, st.max_late_us,
+            st.tick_us, st.tick_us_max, st.resyncs, st.overruns, st.overrun_streak_max,
+            st.overrun_stops, st.controller_errors, st.max_applied_delay_s, st.io_losses)
+        f[lay.q] = state.q
+        f[lay.v] = state.v
+        f[lay.tau] = tau
+        if s.reject_count != self._rejects_seen:  # counters change rarely: copy on change
+            self._rejects_seen = s.reject_count
+            f[lay.rejects] = _reject_vector(s.rejected)
+        texts = (s.operator or "", s.stop_reason)
+        if texts != self._texts:
+            self._texts = texts
+            frame.set_text(0, texts[0])
+            frame.set_text(1, texts[1])
+        self.telemetry.seqlock.write(frame.raw)
+
+
+def _reject_vector(rejected) -> list[float]:
+    out = dict.fromkeys(CONTROL_REJECTS, 0.0)
+    for reason, n in rejected.items():
+        key = reason if reason in out else "other"
+        out[key] += n
+    return list(out.values())
+
+
+def _nan_if_none(x: float | None) -> float:
+    return math.nan if x is None else x
+
+
+# --- the I/O process, from the control process's main thread ----------------------------------
+class IoSupervisor:
+    """Keeps one I/O child running. The loop thread owns the child's pipe; when it sees EOF it
+    stops the robot and drops the pipe, and this (the main thread) spawns a fresh child."""
+
+    def __init__(self, loop: ControlLoop, spec: dict[str, Any], attempts: int = 5):
+        self.loop, self.spec, self.attempts = loop, spec, attempts
+        self.io: IoProcess | None = None
+        self.restarts = 0
+
+    def start(self) -> bool:
+        return self._spawn()
+
+    def _spawn(self) -> bool:
+        for _ in range(self.attempts):  # a port still held by a dying child: try again
+            io = IoProcess({**self.spec, "io_restarts": self.restarts})
+            if io.spawn():
+                self.io = io
+                self.loop.inbox = io.reader
+                return True
+            time.sleep(0.5)
+        return False
+
+    def supervise(self) -> None:
+        """Called every ~0.1 s: respawn once the loop has handled the previous child's EOF."""
+        if self.loop.inbox is not None or self.io is None:
+            return
+        self.io.kill()  # reaps it (already gone: the pipe hit EOF)
+        rc = self.io.proc.returncode if self.io.proc else None
+        self.restarts += 1
+        print(f"wheelie bridge: I/O process exited (rc {rc}); balanced stop, respawning",
+              file=sys.stderr, flush=True)
+        if not self._spawn():
+            print("wheelie bridge: I/O process failed to restart; robot held", file=sys.stderr,
+                  flush=True)
 
     def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self._token.undeclare()
-
-    # --- inputs -------------------------------------------------------------------------------
-    def _on_operator_token(self, sample: zenoh.Sample) -> None:
-        try:
-            name = self.keys.operator_of(str(sample.key_expr))
-        except proto.ProtocolError:
-            return
-        alive = sample.kind == zenoh.SampleKind.PUT
-        with self.loop.lock:
-            self.loop.safety.on_liveliness(name, alive, time.monotonic())
-
-    def _on_command(self, sample: zenoh.Sample) -> None:
-        now_s = time.monotonic()  # the bridge's clock, taken first: command age is ours
-        safety = self.loop.safety
-        try:
-            kind = self.keys.cmd_kind_of(str(sample.key_expr))
-            cmd = proto.decode_command(kind, sample.payload.to_bytes())
-        except proto.ProtocolError as exc:
-            with self.loop.lock:
-                safety.on_reject(exc.reason)
-            return
-        env = cmd.envelope
-        with self.loop.lock:
-            delay_s = now_s - env.t
-            decision = safety.on_command(kind, env.operator, env.seq, env.t, now_s,
-                                         apply=_applier(cmd))
-            if decision.accepted and self.loop.safety._lease is not None:
-                excess = delay_s - self.loop.safety._lease.min_delay_s
-                self._max_applied_delay_s = max(self._max_applied_delay_s, excess)
-        if decision.accepted and kind == "reset":
-            self.loop.request_reset()
-        if decision.accepted and kind == "tasks":
-            self._apply_tasks(cmd.body.tasks)  # type: ignore[union-attr]
-
-    def _apply_tasks(self, tasks: list[sc.SetTask]) -> None:
-        params = getattr(self.loop.controller, "task_params", {})
-        with self.loop.lock:
-            for task in tasks:
-                if task.name not in params:
-                    self.loop.safety.on_reject("unknown_task")
-                    continue
-                for name in ("weight", "kp", "kv", "enabled"):
-                    value = getattr(task, name)
-                    if value is not None:
-                        setattr(params[task.name], name, value)
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        query.reply(self.keys.config, json.dumps({**self.info, "boot_id": self.boot_id}))
-
-    # --- outputs ------------------------------------------------------------------------------
-    def _publish_loop(self) -> None:
-        next_state = next_status = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if now >= next_state:
-                next_state += self.state_period_s
-                self._timed("publish_state", self._publish_state)
-            if now >= next_status:
-                next_status += self.status_period_s
-                self._timed("publish_status", self._publish_status)
-            time.sleep(max(0.0, min(next_state, next_status) - time.monotonic()))
-
-    def _timed(self, name: str, publish) -> None:
-        """The publisher runs in its own thread but shares the GIL with the 1 kHz loop."""
-        start = time.perf_counter()
-        publish()
-        us = (time.perf_counter() - start) * 1e6
-        self._publish_us[name] = us
-        self._publish_us_max[name] = max(self._publish_us_max[name], us)
-
-    def _publish_status(self) -> None:
-        self._status_pub.put(proto.encode_status(self.status()))
-
-    def status(self) -> dict[str, Any]:
-        now_s = time.monotonic()
-        loop, safety = self.loop, self.loop.safety
-        with loop.lock:
-            latest, age = loop.latest, safety.last_cmd_age_s(now_s)
-            rejected = dict(safety.rejected)
-            mode, operator, reason, since = (safety.mode, safety.operator, safety.stop_reason,
-                                             safety.stop_since_s)
-            accepted = safety.accepted
-        m = latest.metrics
-        stats = loop.stats
-        return {
-            "t": now_s, "t_sim": latest.state.t_s if latest.state else 0.0, "mode": mode,
-            **{k: proto.finite_or_none(m.get(k, math.nan)) for k in
-               ("x", "y", "psi", "v", "omega", "pitch")},
-            "operator": operator,
-            "last_cmd_age_ms": None if age is None else age * 1e3,
-            "last_cmd_rx": None if age is None else now_s - age,
-            "rejected": rejected, "rejected_total": sum(rejected.values()), "accepted": accepted,
-            "stop_reason": reason, "stop_since": since, "boot_id": self.boot_id,
-            "ticks": stats.ticks, "deadline_misses": stats.deadline_misses,
-            "max_late_us": stats.max_late_us, "tick_us_max": stats.tick_us_max,
-            "resyncs": stats.resyncs, "controller_errors": stats.controller_errors,
-            "overruns": stats.overruns, "overrun_streak_max": stats.overrun_streak_max,
-            "overrun_stops": stats.overrun_stops,
-            "max_applied_delay_ms": self._max_applied_delay_s * 1e3,
-            "tick_profile_us": {**loop.profile.summary(), **{
-                name: {"last": round(us, 1), "max": round(self._publish_us_max[name], 1)}
-                for name, us in self._publish_us.items()}},
-        }
-
-    def _publish_state(self) -> None:
-        loop = self.loop
-        with loop.lock:
-            latest, mode = loop.latest, loop.safety.mode
-            leased = loop.safety.operator is not None
-            rejected_total = sum(loop.safety.rejected.values())
-        if latest.state is None:
-            return
-        com = pin.centerOfMass(loop.robot.pin_model, self._pin_data, latest.state.q)
-        self._seq += 1
-        frame = self._frame(latest, mode, leased, rejected_total, com)
-        self._state_pub.put(self._encoder.encode(frame))
-
-    def _frame(self, latest: Latest, mode: str, leased: bool, rejected_total: int,
-               com: np.ndarray) -> proto.StateFrame:
-        m, d, stats = latest.metrics, latest.diagnostics, self.loop.stats
-        values = {"theta_rad": d.get("theta"), "theta_ref_rad": d.get("theta_ref"),
-                  "pitch_rad": m["pitch"], "psi_rad": m["psi"], "v_mps": m["v"],
-                  "omega_radps": m["omega"], "qp_status": _number(d.get("qp_status")),
-                  "qp_solve_us": d.get("qp_solve_us"), "mpc_solve_ms": d.get("mpc_solve_ms"),
-                  "tick_us": stats.tick_us, "deadline_misses": stats.deadline_misses,
-                  "rejected_total": rejected_total}
-        diag = np.array([_number(values[n]) for n in proto.DIAG_NAMES])
-        flags = (proto.FLAG_FALLEN if mode == "fallen" else 0) | (
-            proto.FLAG_LEASED if leased else 0)
-        return proto.StateFrame(self._seq, latest.state.t_s, time.monotonic(), mode, flags,
-                                latest.state.q, latest.state.v, latest.tau_nm, np.asarray(com),
-                                diag)
+        if self.io is not None:
+            self.io.terminate()
+            self.io = None
 
 
 def _number(value: Any) -> float:
+    if value is None:  # the common "not available": no exception on the 1 kHz path
+        return math.nan
     try:
         return float(value)
     except (TypeError, ValueError):
         return math.nan
 
 
-def _applier(cmd: proto.WireCommand):
+def _applier(rec: CommandRecord) -> Callable[[Targets], Targets] | None:
     """How an accepted command changes the operator's targets (None: nothing to change)."""
-    body = cmd.body
-    if isinstance(body, sc.SetDrive):
-        return apply_drive(body.v, body.omega)
-    if isinstance(body, sc.SetGoal):
-        return apply_goal(body.x, body.y, body.heading)
-    if isinstance(body, sc.SetEeTarget):
-        pose = PoseTarget(np.array(body.position), _rpy_matrix(body.rpy))
-        return lambda t: _with(t, ee={**t.ee, body.name: pose})
-    if isinstance(body, sc.SetGaze):
-        return lambda t: _with(t, gaze_point_world_m=np.array(body.point))
+    f = rec.floats
+    if rec.kind == "drive":
+        return apply_drive(f[0], f[1])
+    if rec.kind == "goal":
+        return apply_goal(f[0], f[1], None if math.isnan(f[2]) else f[2])
+    if rec.kind == "ee-target":
+        pose, name = PoseTarget(np.array(f[0:3]), _rpy_matrix(f[3:6])), rec.names[0]
+        return lambda t: _with(t, ee={**t.ee, name: pose})
+    if rec.kind == "gaze":
+        point = np.array(f[0:3])
+        return lambda t: _with(t, gaze_point_world_m=point)
     return None
 
 
@@ -514,7 +500,7 @@ def _with(targets: Targets, **changes) -> Targets:
     return replace(targets, **changes)
 
 
-def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
+def _rpy_matrix(rpy) -> np.ndarray:
     return pin.rpy.rpyToMatrix(*rpy)
 
 
@@ -563,39 +549,77 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(auto: on for hardware, off for the sim twin, whose time waits)")
     parser.add_argument("--status-hz", type=float, default=20.0)
     parser.add_argument("--state-hz", type=float, default=100.0)
+    parser.add_argument("--control-cpus", default=None, type=_cpus,
+                        help="pin the 1 kHz loop thread to these CPUs, e.g. '1' or '2,3'")
+    parser.add_argument("--io-cpus", default=None, type=_cpus,
+                        help="pin the I/O process (Zenoh, status/state) to these CPUs")
     parser.add_argument("--no-tray", action="store_true")
     parser.add_argument("--duration-s", type=float, default=None, help="exit after this long")
     parser.add_argument("--router", action="store_true",
                         help="run only a Zenoh router with --zenoh-config (no robot)")
 
 
+def _cpus(text: str) -> list[int]:
+    """`1`, `0,2`, `0-2,5` → sorted CPU numbers (the taskset/cpuset list syntax)."""
+    cpus: set[int] = set()
+    try:
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            first, _, last = part.partition("-")
+            cpus.update(range(int(first), int(last or first) + 1))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"CPU list {text!r}: {exc}") from exc
+    if not cpus:
+        raise argparse.ArgumentTypeError(f"CPU list {text!r} is empty")
+    return sorted(cpus)
+
+
 def main(args: argparse.Namespace) -> int:
     if args.router:
         return _run_router(args)
-    robot = load_robot(args.robot, tray=False if args.no_tray else None)
+    tray = False if args.no_tray else None
+    robot = load_robot(args.robot, tray=tray)
     backend = make_backend(args.backend, robot)
     controller = load_controller(args.controller, robot)
     params = SafetyParams(watchdog_s=args.watchdog_ms / 1e3, max_delay_s=args.max_delay_ms / 1e3)
     overrun_stop = args.overrun_stop == "on" or (args.overrun_stop == "auto"
                                                   and args.backend != "sim")
+    layout = TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, robot.mj_model.nu)
+    segment = TelemetrySegment.create(layout)
     loop = ControlLoop(robot, backend, controller, SafetySupervisor(params), args.fall_pitch_rad,
-                       overrun_stop=overrun_stop)
-    session = zenoh.open(zenoh_config(args.zenoh_config, listen=args.listen,
-                                      connect=args.connect))
-    bridge = ZenohBridge(loop, args.robot_id, session, build_info(args, robot, backend.dt_s),
-                         args.status_hz, args.state_hz)
+                       overrun_stop=overrun_stop, telemetry=segment, cpus=args.control_cpus)
+    boot_id = uuid.uuid4().hex[:12]
+    io = IoSupervisor(loop, io_spec(args, robot, backend.dt_s, tray, boot_id, segment, layout))
     loop.start()
-    bridge.start()
-    print(f"wheelie bridge: {robot.name} as {args.robot_id}, boot {bridge.boot_id}, "
-          f"zenoh {session.zid()}", flush=True)
-    _wait(args.duration_s)
-    bridge.stop()
-    loop.stop()
-    session.close()
+    try:
+        if not io.start():
+            raise BridgeError(f"the I/O process did not start (zenoh {args.listen or ''} "
+                              f"{args.connect or ''}); see its messages above")
+        print(f"wheelie bridge: {robot.name} as {args.robot_id}, boot {boot_id}, "
+              f"zenoh {io.io.zid}, io pid {io.io.pid}", flush=True)
+        _wait(args.duration_s, io.supervise)
+    finally:
+        io.stop()
+        loop.stop()
+        loop.telemetry = loop.profile = None
+        segment.close()
     return 0
 
 
+def io_spec(args, robot: Robot, dt_s: float, tray: bool | None, boot_id: str,
+            segment: TelemetrySegment, layout: TelemetryLayout) -> dict[str, Any]:
+    """What the I/O child needs (JSON on its stdin): keys, Zenoh profile, rates, the shared
+    segment and its sizes, the robot (for the state frame's CoM) and the config answer."""
+    return {"robot": robot.name, "tray": tray, "robot_id": args.robot_id,
+            "zenoh_config": args.zenoh_config, "listen": args.listen, "connect": args.connect,
+            "status_hz": args.status_hz, "state_hz": args.state_hz, "boot_id": boot_id,
+            "cpus": args.io_cpus,
+            "shm": segment.name, "sizes": [layout.nq, layout.nv, layout.nu],
+            "info": build_info(args, robot, dt_s)}
+
+
 def _run_router(args: argparse.Namespace) -> int:
+    import zenoh
+
     session = zenoh.open(zenoh_config(args.zenoh_config, mode="router", listen=args.listen))
     print(f"wheelie bridge --router: zenoh {session.zid()}", flush=True)
     _wait(args.duration_s)
@@ -603,11 +627,16 @@ def _run_router(args: argparse.Namespace) -> int:
     return 0
 
 
-def _wait(duration_s: float | None) -> None:
+def _wait(duration_s: float | None, every_100ms: Callable[[], None] | None = None) -> None:
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
-    done.wait(duration_s)
+    end_s = math.inf if duration_s is None else time.monotonic() + duration_s
+    while not done.wait(min(0.1, max(0.0, end_s - time.monotonic()))):
+        if time.monotonic() >= end_s:
+            return
+        if every_100ms is not None:
+            every_100ms()
 
 
 if __name__ == "__main__":

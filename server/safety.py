@@ -12,6 +12,9 @@ so the rules are testable without sleeping:
 - E-stop: the same balanced stop, latched in `estop` until `cmd/arm`.
 - Fall: the bridge reports it (`on_fall`); torques are zeroed, mode `fallen`, latched until
   `cmd/reset` (sim twin) or a bridge restart.
+- I/O lost: the bridge's I/O process (Zenoh) died (`on_io_lost`): every operator is out of
+  reach, as if all tokens went: balanced stop (`io_lost`), latched; token events from the next
+  I/O process re-announce the operators, the leaseholder must re-arm.
 - Stale commands: `seq` must increase per operator; a command whose one-way delay
   (bridge receive time − sender's `t`) exceeds the smallest delay seen in this lease by more
   than `max_delay_s` was stuck in a buffer and is rejected (`stale_time`). Clock offsets between
@@ -66,6 +69,7 @@ class SafetySupervisor:
     stop_reason: str = ""
     stop_since_s: float | None = None
     rejected: Counter = field(default_factory=Counter)
+    reject_count: int = 0  # sum of `rejected`: the bridge copies the counters when it changes
     accepted: int = 0
     last_rx_s: float | None = None  # bridge clock of the last accepted command
     targets: Targets = field(default_factory=Targets)
@@ -79,6 +83,10 @@ class SafetySupervisor:
     @property
     def operator(self) -> str | None:
         return None if self._lease is None else self._lease.operator
+
+    def lease_min_delay_s(self) -> float | None:
+        """The smallest one-way delay seen in this lease (None: no lease)."""
+        return None if self._lease is None else self._lease.min_delay_s
 
     def last_cmd_age_s(self, now_s: float) -> float | None:
         return None if self.last_rx_s is None else now_s - self.last_rx_s
@@ -113,6 +121,7 @@ class SafetySupervisor:
     def on_reject(self, reason: str) -> Decision:
         """Count a payload rejected before it reached the supervisor (malformed, invalid...)."""
         self.rejected[reason] += 1
+        self.reject_count += 1
         return Decision(False, reason)
 
     def on_command(self, kind: str, operator: str, seq: int, t_sender_s: float, now_s: float,
@@ -135,6 +144,12 @@ class SafetySupervisor:
         lease.min_delay_s = min(lease.min_delay_s, now_s - t_sender_s)
         self.accepted += 1
         return self._act(kind, now_s, apply)
+
+    def on_io_lost(self, now_s: float) -> None:
+        """The bridge's I/O process is gone: no operator can be heard or seen any more."""
+        self._alive.clear()
+        if self._lease is not None:
+            self._end_lease("io_lost", now_s)
 
     def on_fall(self, now_s: float, reason: str = "fall") -> None:
         if self.mode != FALLEN:
@@ -199,6 +214,7 @@ class SafetySupervisor:
         if self.mode != ARMED:
             # the command proves the operator alive (counted above) but moves nothing
             self.rejected["not_armed"] += 1
+            self.reject_count += 1
             return Decision(False, "not_armed")
         if apply is not None:
             self.targets = apply(self.targets)

@@ -113,5 +113,5 @@ def test_controller_errors_hold_the_previous_torque_then_zero_it():
     loop.tick()
     assert not loop.latest.tau_nm.any()
     summary = loop.profile.summary()
-    assert set(summary) == {"read", "safety", "control", "step", "tick"}
+    assert set(summary) >= {"read", "io", "safety", "control", "step", "tick"}
     assert summary["tick"]["max"] >= summary["control"]["p50"] >= 0.0
