@@ -169,8 +169,11 @@ class ControlLoop:
     def __init__(self, robot: Robot, backend, controller, safety: SafetySupervisor,
                  fall_pitch_rad: float = 1.0, overrun_stop: bool = False,
                  max_controller_errors: int = 50, telemetry: TelemetrySegment | None = None,
-                 cpus: list[int] | None = None):
+                 cpus: list[int] | None = None, wait: str = "spin"):
+        if wait not in WAITS:
+            raise BridgeError(f"unknown wait {wait!r}; known: {', '.join(WAITS)}")
         self.robot, self.backend, self.controller, self.safety = robot, backend, controller, safety
+        self.wait = wait
         self.metrics = BodyMetrics(robot)
         self.fall_pitch_rad = fall_pitch_rad
         self.overrun_stop = overrun_stop  # docs/protocol.md "Deadline": on for real hardware
@@ -232,7 +235,18 @@ class ControlLoop:
                     next_s = time.monotonic()
             else:
                 self._late_streak_mpc = None  # on time: no late streak
-                time.sleep(-late)
+                self._wait_until(next_s, -late)
+
+    def _wait_until(self, deadline_s: float, remaining_s: float) -> None:
+        """Until the next slot. "spin" keeps the core (and its caches) busy: on this 2-core VM a
+        tick after a sleep runs ~1.6x slower than back to back (cold caches after the host
+        parks the idle vCPU), spinning ~1.2x. "sleep" frees the core."""
+        if self.wait == "sleep":
+            time.sleep(remaining_s)
+            return
+        monotonic = time.monotonic
+        while monotonic() < deadline_s:
+            pass
 
     def _count_miss(self, late_s: float) -> None:
         """A late tick. Once behind, the following ticks stay late until the schedule is
@@ -531,6 +545,9 @@ def build_info(args, robot: Robot, dt_s: float) -> dict[str, Any]:
     }
 
 
+WAITS = ("spin", "sleep")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="krang")
     parser.add_argument("--robot-id", default="krang-01")
@@ -553,6 +570,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pin the 1 kHz loop thread to these CPUs, e.g. '1' or '2,3'")
     parser.add_argument("--io-cpus", default=None, type=_cpus,
                         help="pin the I/O process (Zenoh, status/state) to these CPUs")
+    parser.add_argument("--wait", choices=WAITS, default="spin",
+                        help="between ticks: spin (a core busy, steadier ticks) or sleep")
     parser.add_argument("--no-tray", action="store_true")
     parser.add_argument("--duration-s", type=float, default=None, help="exit after this long")
     parser.add_argument("--router", action="store_true",
@@ -586,7 +605,8 @@ def main(args: argparse.Namespace) -> int:
     layout = TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, robot.mj_model.nu)
     segment = TelemetrySegment.create(layout)
     loop = ControlLoop(robot, backend, controller, SafetySupervisor(params), args.fall_pitch_rad,
-                       overrun_stop=overrun_stop, telemetry=segment, cpus=args.control_cpus)
+                       overrun_stop=overrun_stop, telemetry=segment, cpus=args.control_cpus,
+                       wait=args.wait)
     boot_id = uuid.uuid4().hex[:12]
     io = IoSupervisor(loop, io_spec(args, robot, backend.dt_s, tray, boot_id, segment, layout))
     loop.start()
