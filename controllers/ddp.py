@@ -204,319 +204,332 @@ def _linearize(kind, p, dt, X, U, fx, fu):
         _dyn_jac(kind, X[i], U[i], p, dt, fx[i], fu[i])
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds, nx, nu):
+    """Closed-loop forward pass u = U + αk + K (x̂ - X) (Tassa eq 12)."""
+    Xn[0, :] = X[0]
+    for i in range(U.shape[0]):
+        for a in range(nu):
+            acc = U[i, a] + alpha * kff[i, a]
+            for b in range(nx):
+                acc += K[i, a, b] * (Xn[i, b] - X[i, b])
+            Un[i, a] = acc
+        if _controls_code(Un[i]) != 0:
+            return 1, i
+        _dyn_step(kind, Xn[i], Un[i], p, dt, Xn[i + 1])
+        code = _state_code(Xn[i + 1], bounds)
+        if code != 0:
+            return code, i + 1
+    return 0, -1
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _quad(v, W, n):
+    acc = 0.0
+    for a in range(n):
+        row = 0.0
+        for b in range(n):
+            row += W[a, b] * v[b]
+        acc += v[a] * row
+    return acc
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _cost(X, U, Xref, Uref, Q, R, Qf, dx, du, nx, nu):
+    N = U.shape[0]
+    total = 0.0
+    for i in range(N):
+        dx[:] = X[i] - Xref[i]
+        du[:] = U[i] - Uref[i]
+        total += _quad(dx, Q, nx) + _quad(du, R, nu)
+    dx[:] = X[N] - Xref[N]
+    return total + _quad(dx, Qf, nx)
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff, nx, nu):
+    """Riccati-like backward pass (Tassa eq 5-11). Returns (ok, dV1, dV2)."""
+    N = U.shape[0]
+    Vx = np.empty(nx)
+    Vxx = np.empty((nx, nx))
+    Qx = np.empty(nx)
+    Qu = np.empty(nu)
+    Qxx = np.empty((nx, nx))
+    Quu = np.empty((nu, nu))
+    Quu_reg = np.empty((nu, nu))
+    Qux = np.empty((nu, nx))
+    QuuK = np.empty((nu, nx))
+    Quuk = np.empty(nu)
+    VF = np.empty((nx, nx))
+    VFu = np.empty((nx, nu))
+    Lc = np.empty((nu, nu))
+    dx = np.empty(nx)
+    du = np.empty(nu)
+    col = np.empty(nu)
+    sol = np.empty(nu)
+    # terminal: V = (x - r)ᵀ Qf (x - r)
+    for a in range(nx):
+        dx[a] = X[N, a] - Xref[N, a]
+    for a in range(nx):
+        acc = 0.0
+        for b in range(nx):
+            acc += Qf[a, b] * dx[b]
+            Vxx[a, b] = 2.0 * Qf[a, b]
+        Vx[a] = 2.0 * acc
+    dV1 = 0.0
+    dV2 = 0.0
+    for i in range(N - 1, -1, -1):
+        A = fx[i]
+        B = fu[i]
+        for a in range(nx):
+            dx[a] = X[i, a] - Xref[i, a]
+        for a in range(nu):
+            du[a] = U[i, a] - Uref[i, a]
+        lqr.matmul_sized(Vxx, A, VF, nx, nx, nx)
+        lqr.matmul_sized(Vxx, B, VFu, nx, nu, nx)
+        for a in range(nx):
+            acc = 0.0
+            for c in range(nx):
+                acc += 2.0 * Q[a, c] * dx[c] + A[c, a] * Vx[c]
+            Qx[a] = acc
+            for b in range(a, nx):
+                acc = 2.0 * Q[a, b]
+                for c in range(nx):
+                    acc += A[c, a] * VF[c, b]
+                Qxx[a, b] = acc
+                Qxx[b, a] = acc
+        for a in range(nu):
+            acc = 0.0
+            for c in range(nu):
+                acc += 2.0 * R[a, c] * du[c]
+            for c in range(nx):
+                acc += B[c, a] * Vx[c]
+            Qu[a] = acc
+            for b in range(nu):
+                acc = 2.0 * R[a, b]
+                for c in range(nx):
+                    acc += B[c, a] * VFu[c, b]
+                Quu[a, b] = acc
+            for b in range(nx):
+                acc = 0.0
+                for c in range(nx):
+                    acc += B[c, a] * VF[c, b]
+                Qux[a, b] = acc
+        for a in range(nu):
+            for b in range(nu):
+                Quu_reg[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
+            Quu_reg[a, a] += mu
+        if not lqr.cholesky_sized(Quu_reg, Lc, nu):
+            return False, 0.0, 0.0
+        lqr.chol_solve_sized(Lc, Qu, sol, nu)
+        for a in range(nu):
+            kff[i, a] = -sol[a]
+        for b in range(nx):
+            for a in range(nu):
+                col[a] = Qux[a, b]
+            lqr.chol_solve_sized(Lc, col, sol, nu)
+            for a in range(nu):
+                K[i, a, b] = -sol[a]
+        # Quu k and Quu K, once per step
+        for c in range(nu):
+            acc = 0.0
+            for d in range(nu):
+                acc += Quu[c, d] * kff[i, d]
+            Quuk[c] = acc
+            for b in range(nx):
+                acc = 0.0
+                for d in range(nu):
+                    acc += Quu[c, d] * K[i, d, b]
+                QuuK[c, b] = acc
+        # expected reduction terms
+        kQuu_k = 0.0
+        for a in range(nu):
+            dV1 += kff[i, a] * Qu[a]
+            kQuu_k += kff[i, a] * Quuk[a]
+        dV2 += 0.5 * kQuu_k
+        # Vx = Qx + Kᵀ Quu k + Kᵀ Qu + Quxᵀ k
+        for a in range(nx):
+            acc = Qx[a]
+            for c in range(nu):
+                acc += K[i, c, a] * (Quuk[c] + Qu[c]) + Qux[c, a] * kff[i, c]
+            Vx[a] = acc
+        # Vxx = Qxx + Kᵀ Quu K + Kᵀ Qux + Quxᵀ K (upper triangle, mirrored: symmetric)
+        for a in range(nx):
+            for b in range(a, nx):
+                acc = Qxx[a, b]
+                for c in range(nu):
+                    acc += K[i, c, a] * (QuuK[c, b] + Qux[c, b]) + Qux[c, a] * K[i, c, b]
+                Vxx[a, b] = acc
+                Vxx[b, a] = acc
+    return True, dV1, dV2
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _gradient_norm(kff, U):
+    """Tassa's stopping measure: mean over steps of max |k| / (|u| + 1)."""
+    total = 0.0
+    for i in range(U.shape[0]):
+        worst = 0.0
+        for a in range(U.shape[1]):
+            v = abs(kff[i, a]) / (abs(U[i, a]) + 1.0)
+            worst = max(worst, v)
+        total += worst
+    return total / max(U.shape[0], 1)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, cost_log,
+                info, dx, du, nx, nu):
+    """Check the controls, roll out, cost; the next stage is a backward pass."""
+    info[INFO_ITER] = 0.0
+    info[INFO_REJECTED] = 0.0
+    info[INFO_FAIL_STEP] = -1.0
+    for i in range(U.shape[0]):
+        if _controls_code(U[i]) != 0:
+            info[INFO_FAIL_STEP] = i
+            return _done(info, STATUS_NONFINITE)
+    code, bad = _rollout(kind, p, dt, x0, U, X, bounds)
+    if code != 0:
+        info[INFO_FAIL_STEP] = bad
+        return _done(info, STATUS_NONFINITE if code == 1 else STATUS_DIVERGED)
+    J = _cost(X, U, Xref, Uref, Q, R, Qf, dx, du, nx, nu)
+    if not math.isfinite(J):
+        return _done(info, STATUS_NONFINITE)
+    cost_log[0] = J
+    info[INFO_COST] = J
+    info[INFO_MU] = mu_init
+    info[INFO_DMU] = 1.0
+    info[INFO_STAGE] = STAGE_BACKWARD
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad, mu_min,
+                    mu_max, K, kff, fx, fu, info, nx, nu):
+    """Linearize and run the backward pass (raising μ until Quu is PD)."""
+    if info[INFO_ITER] >= max_iter:
+        return _done(info, STATUS_MAX_ITER)
+    _linearize(kind, p, dt, X, U, fx, fu)
+    mu = info[INFO_MU]
+    dmu = info[INFO_DMU]
+    while True:
+        ok, dV1, dV2 = _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff, nx, nu)
+        if ok:
+            break
+        dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
+        mu = max(mu_min, mu * dmu)
+        if mu > mu_max:
+            break
+    info[INFO_MU] = mu
+    info[INFO_DMU] = dmu
+    if not ok:
+        return _done(info, STATUS_STALLED)
+    if _gradient_norm(kff, U) < tol_grad and mu < 1e-5:
+        return _done(info, STATUS_CONVERGED)
+    info[INFO_DV1] = dV1
+    info[INFO_DV2] = dV2
+    info[INFO_STAGE] = STAGE_FORWARD
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel, mu_min,
+                   mu_max, n_line_search, accept_ratio, K, kff, Xn, Un, cost_log, info, dx,
+                   du, nx, nu):
+    """Backtracking line search; accept (and test convergence) or raise μ."""
+    J = info[INFO_COST]
+    dV1 = info[INFO_DV1]
+    dV2 = info[INFO_DV2]
+    mu = info[INFO_MU]
+    dmu = info[INFO_DMU]
+    accepted = False
+    alpha = 1.0
+    J_new = J
+    for _ in range(n_line_search):
+        code, bad = _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds, nx, nu)
+        if code == 0:
+            J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, dx, du, nx, nu)
+            expected = -alpha * (dV1 + alpha * dV2)
+            if math.isfinite(J_new):
+                # a non-positive expected reduction (numerically flat) accepts any decrease
+                ratio = (J - J_new) / expected if expected > 0.0 else (
+                    1.0 if J_new < J else -1.0)
+                if ratio > accept_ratio:
+                    accepted = True
+                    break
+            else:
+                info[INFO_REJECTED] += 1.0
+        else:
+            info[INFO_REJECTED] += 1.0
+        alpha *= 0.5
+    info[INFO_STAGE] = STAGE_BACKWARD
+    if accepted:
+        X[:, :] = Xn
+        U[:, :] = Un
+        improvement = J - J_new
+        J = J_new
+        it = int(info[INFO_ITER]) + 1
+        info[INFO_ITER] = it
+        info[INFO_COST] = J
+        cost_log[it] = J
+        dmu = min(dmu / _MU_FACTOR, 1.0 / _MU_FACTOR)
+        info[INFO_DMU] = dmu
+        info[INFO_MU] = mu * dmu if mu * dmu > mu_min else 0.0
+        if improvement < tol_rel * max(J, 1e-300):
+            _done(info, STATUS_CONVERGED)
+    else:
+        dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
+        mu = max(mu_min, mu * dmu)
+        info[INFO_DMU] = dmu
+        info[INFO_MU] = mu
+        if mu > mu_max:
+            _done(info, STATUS_STALLED)
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
+                  max_stages, nx, nu):
+    """The DDP loop as stages (rollout | backward pass | line search), resumable: runs at
+    most max_stages of them from `info[INFO_STAGE]` (STAGE_INIT starts a solve) and
+    returns; `info[INFO_STAGE] == STAGE_DONE` when the solve has ended. The stages do the
+    operations of one uninterrupted loop in the same order, so a solve cut into pieces
+    gives the same plan to the last bit. U (in: initial controls, out: plan) and X are
+    updated in place. `settings` and `work` are tuples (CPython passes calls of more than ~30
+    arguments as *args, which numba cannot inline)."""
+    max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max, n_line_search, accept_ratio = settings
+    X, K, kff, Xn, Un, fx, fu, cost_log, info = work
+    dx = np.empty(nx)
+    du = np.empty(nu)
+    for _ in range(max_stages):
+        stage = info[INFO_STAGE]
+        if stage == STAGE_INIT:
+            _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X,
+                        cost_log, info, dx, du, nx, nu)
+        elif stage == STAGE_BACKWARD:
+            _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad,
+                            mu_min, mu_max, K, kff, fx, fu, info, nx, nu)
+        elif stage == STAGE_FORWARD:
+            _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel,
+                           mu_min, mu_max, n_line_search, accept_ratio, K, kff, Xn, Un,
+                           cost_log, info, dx, du, nx, nu)
+        else:
+            return
+
+
 @functools.cache
 def kernels(nx: int, nu: int) -> SimpleNamespace:
-    """The DDP kernels compiled for nx states and nu controls.
+    """The DDP solve compiled for nx states and nu controls.
 
-    The sizes are closure constants, so numba unrolls the small loops of the backward pass
-    (×2-3 faster than with run-time sizes); the arithmetic and its order are those of the
-    run-time-size loops, so results are bit-identical. numba caches each (nx, nu) on disk.
+    The sizes are closure constants of this one kernel; the stage functions below are inlined
+    into it (`inline="always"`), so numba unrolls their small loops (×2-3 faster than with
+    run-time sizes) with the arithmetic and its order unchanged: bit-identical results. The
+    closure holds only the two ints, so numba's on-disk cache finds it again in every process.
     """
 
     @njit(cache=True, error_model="numpy")
-    def _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds):
-        """Closed-loop forward pass u = U + αk + K (x̂ - X) (Tassa eq 12)."""
-        Xn[0, :] = X[0]
-        for i in range(U.shape[0]):
-            for a in range(nu):
-                acc = U[i, a] + alpha * kff[i, a]
-                for b in range(nx):
-                    acc += K[i, a, b] * (Xn[i, b] - X[i, b])
-                Un[i, a] = acc
-            if _controls_code(Un[i]) != 0:
-                return 1, i
-            _dyn_step(kind, Xn[i], Un[i], p, dt, Xn[i + 1])
-            code = _state_code(Xn[i + 1], bounds)
-            if code != 0:
-                return code, i + 1
-        return 0, -1
+    def solve(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
+              mu_init, mu_min, mu_max, n_line_search, accept_ratio, X, K, kff, Xn, Un, fx, fu,
+              cost_log, info, max_stages):
+        settings = (max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max, n_line_search,
+                    accept_ratio)
+        work = (X, K, kff, Xn, Un, fx, fu, cost_log, info)
+        _solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
+                      max_stages, nx, nu)
 
-
-    @njit(cache=True, error_model="numpy")
-    def _quad(v, W, n):
-        acc = 0.0
-        for a in range(n):
-            row = 0.0
-            for b in range(n):
-                row += W[a, b] * v[b]
-            acc += v[a] * row
-        return acc
-
-    @njit(cache=True, error_model="numpy")
-    def _cost(X, U, Xref, Uref, Q, R, Qf, dx, du):
-        N = U.shape[0]
-        total = 0.0
-        for i in range(N):
-            dx[:] = X[i] - Xref[i]
-            du[:] = U[i] - Uref[i]
-            total += _quad(dx, Q, nx) + _quad(du, R, nu)
-        dx[:] = X[N] - Xref[N]
-        return total + _quad(dx, Qf, nx)
-
-    @njit(cache=True, error_model="numpy")
-    def _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff):
-        """Riccati-like backward pass (Tassa eq 5-11). Returns (ok, dV1, dV2)."""
-        N = U.shape[0]
-        Vx = np.empty(nx)
-        Vxx = np.empty((nx, nx))
-        Qx = np.empty(nx)
-        Qu = np.empty(nu)
-        Qxx = np.empty((nx, nx))
-        Quu = np.empty((nu, nu))
-        Quu_reg = np.empty((nu, nu))
-        Qux = np.empty((nu, nx))
-        QuuK = np.empty((nu, nx))
-        Quuk = np.empty(nu)
-        VF = np.empty((nx, nx))
-        VFu = np.empty((nx, nu))
-        Lc = np.empty((nu, nu))
-        dx = np.empty(nx)
-        du = np.empty(nu)
-        col = np.empty(nu)
-        sol = np.empty(nu)
-        # terminal: V = (x - r)ᵀ Qf (x - r)
-        for a in range(nx):
-            dx[a] = X[N, a] - Xref[N, a]
-        for a in range(nx):
-            acc = 0.0
-            for b in range(nx):
-                acc += Qf[a, b] * dx[b]
-                Vxx[a, b] = 2.0 * Qf[a, b]
-            Vx[a] = 2.0 * acc
-        dV1 = 0.0
-        dV2 = 0.0
-        for i in range(N - 1, -1, -1):
-            A = fx[i]
-            B = fu[i]
-            for a in range(nx):
-                dx[a] = X[i, a] - Xref[i, a]
-            for a in range(nu):
-                du[a] = U[i, a] - Uref[i, a]
-            lqr.matmul_sized(Vxx, A, VF, nx, nx, nx)
-            lqr.matmul_sized(Vxx, B, VFu, nx, nu, nx)
-            for a in range(nx):
-                acc = 0.0
-                for c in range(nx):
-                    acc += 2.0 * Q[a, c] * dx[c] + A[c, a] * Vx[c]
-                Qx[a] = acc
-                for b in range(a, nx):
-                    acc = 2.0 * Q[a, b]
-                    for c in range(nx):
-                        acc += A[c, a] * VF[c, b]
-                    Qxx[a, b] = acc
-                    Qxx[b, a] = acc
-            for a in range(nu):
-                acc = 0.0
-                for c in range(nu):
-                    acc += 2.0 * R[a, c] * du[c]
-                for c in range(nx):
-                    acc += B[c, a] * Vx[c]
-                Qu[a] = acc
-                for b in range(nu):
-                    acc = 2.0 * R[a, b]
-                    for c in range(nx):
-                        acc += B[c, a] * VFu[c, b]
-                    Quu[a, b] = acc
-                for b in range(nx):
-                    acc = 0.0
-                    for c in range(nx):
-                        acc += B[c, a] * VF[c, b]
-                    Qux[a, b] = acc
-            for a in range(nu):
-                for b in range(nu):
-                    Quu_reg[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
-                Quu_reg[a, a] += mu
-            if not lqr.cholesky_sized(Quu_reg, Lc, nu):
-                return False, 0.0, 0.0
-            lqr.chol_solve_sized(Lc, Qu, sol, nu)
-            for a in range(nu):
-                kff[i, a] = -sol[a]
-            for b in range(nx):
-                for a in range(nu):
-                    col[a] = Qux[a, b]
-                lqr.chol_solve_sized(Lc, col, sol, nu)
-                for a in range(nu):
-                    K[i, a, b] = -sol[a]
-            # Quu k and Quu K, once per step
-            for c in range(nu):
-                acc = 0.0
-                for d in range(nu):
-                    acc += Quu[c, d] * kff[i, d]
-                Quuk[c] = acc
-                for b in range(nx):
-                    acc = 0.0
-                    for d in range(nu):
-                        acc += Quu[c, d] * K[i, d, b]
-                    QuuK[c, b] = acc
-            # expected reduction terms
-            kQuu_k = 0.0
-            for a in range(nu):
-                dV1 += kff[i, a] * Qu[a]
-                kQuu_k += kff[i, a] * Quuk[a]
-            dV2 += 0.5 * kQuu_k
-            # Vx = Qx + Kᵀ Quu k + Kᵀ Qu + Quxᵀ k
-            for a in range(nx):
-                acc = Qx[a]
-                for c in range(nu):
-                    acc += K[i, c, a] * (Quuk[c] + Qu[c]) + Qux[c, a] * kff[i, c]
-                Vx[a] = acc
-            # Vxx = Qxx + Kᵀ Quu K + Kᵀ Qux + Quxᵀ K (upper triangle, mirrored: symmetric)
-            for a in range(nx):
-                for b in range(a, nx):
-                    acc = Qxx[a, b]
-                    for c in range(nu):
-                        acc += K[i, c, a] * (QuuK[c, b] + Qux[c, b]) + Qux[c, a] * K[i, c, b]
-                    Vxx[a, b] = acc
-                    Vxx[b, a] = acc
-        return True, dV1, dV2
-
-
-    @njit(cache=True, error_model="numpy")
-    def _gradient_norm(kff, U):
-        """Tassa's stopping measure: mean over steps of max |k| / (|u| + 1)."""
-        total = 0.0
-        for i in range(U.shape[0]):
-            worst = 0.0
-            for a in range(U.shape[1]):
-                v = abs(kff[i, a]) / (abs(U[i, a]) + 1.0)
-                worst = max(worst, v)
-            total += worst
-        return total / max(U.shape[0], 1)
-
-
-    @njit(cache=True, error_model="numpy")
-    def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, cost_log,
-                    info, dx, du):
-        """Check the controls, roll out, cost; the next stage is a backward pass."""
-        info[INFO_ITER] = 0.0
-        info[INFO_REJECTED] = 0.0
-        info[INFO_FAIL_STEP] = -1.0
-        for i in range(U.shape[0]):
-            if _controls_code(U[i]) != 0:
-                info[INFO_FAIL_STEP] = i
-                return _done(info, STATUS_NONFINITE)
-        code, bad = _rollout(kind, p, dt, x0, U, X, bounds)
-        if code != 0:
-            info[INFO_FAIL_STEP] = bad
-            return _done(info, STATUS_NONFINITE if code == 1 else STATUS_DIVERGED)
-        J = _cost(X, U, Xref, Uref, Q, R, Qf, dx, du)
-        if not math.isfinite(J):
-            return _done(info, STATUS_NONFINITE)
-        cost_log[0] = J
-        info[INFO_COST] = J
-        info[INFO_MU] = mu_init
-        info[INFO_DMU] = 1.0
-        info[INFO_STAGE] = STAGE_BACKWARD
-
-    @njit(cache=True, error_model="numpy")
-    def _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad, mu_min,
-                        mu_max, K, kff, fx, fu, info):
-        """Linearize and run the backward pass (raising μ until Quu is PD)."""
-        if info[INFO_ITER] >= max_iter:
-            return _done(info, STATUS_MAX_ITER)
-        _linearize(kind, p, dt, X, U, fx, fu)
-        mu = info[INFO_MU]
-        dmu = info[INFO_DMU]
-        while True:
-            ok, dV1, dV2 = _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff)
-            if ok:
-                break
-            dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
-            mu = max(mu_min, mu * dmu)
-            if mu > mu_max:
-                break
-        info[INFO_MU] = mu
-        info[INFO_DMU] = dmu
-        if not ok:
-            return _done(info, STATUS_STALLED)
-        if _gradient_norm(kff, U) < tol_grad and mu < 1e-5:
-            return _done(info, STATUS_CONVERGED)
-        info[INFO_DV1] = dV1
-        info[INFO_DV2] = dV2
-        info[INFO_STAGE] = STAGE_FORWARD
-
-    @njit(cache=True, error_model="numpy")
-    def _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel, mu_min,
-                       mu_max, n_line_search, accept_ratio, K, kff, Xn, Un, cost_log, info, dx,
-                       du):
-        """Backtracking line search; accept (and test convergence) or raise μ."""
-        J = info[INFO_COST]
-        dV1 = info[INFO_DV1]
-        dV2 = info[INFO_DV2]
-        mu = info[INFO_MU]
-        dmu = info[INFO_DMU]
-        accepted = False
-        alpha = 1.0
-        J_new = J
-        for _ in range(n_line_search):
-            code, bad = _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds)
-            if code == 0:
-                J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, dx, du)
-                expected = -alpha * (dV1 + alpha * dV2)
-                if math.isfinite(J_new):
-                    # a non-positive expected reduction (numerically flat) accepts any decrease
-                    ratio = (J - J_new) / expected if expected > 0.0 else (
-                        1.0 if J_new < J else -1.0)
-                    if ratio > accept_ratio:
-                        accepted = True
-                        break
-                else:
-                    info[INFO_REJECTED] += 1.0
-            else:
-                info[INFO_REJECTED] += 1.0
-            alpha *= 0.5
-        info[INFO_STAGE] = STAGE_BACKWARD
-        if accepted:
-            X[:, :] = Xn
-            U[:, :] = Un
-            improvement = J - J_new
-            J = J_new
-            it = int(info[INFO_ITER]) + 1
-            info[INFO_ITER] = it
-            info[INFO_COST] = J
-            cost_log[it] = J
-            dmu = min(dmu / _MU_FACTOR, 1.0 / _MU_FACTOR)
-            info[INFO_DMU] = dmu
-            info[INFO_MU] = mu * dmu if mu * dmu > mu_min else 0.0
-            if improvement < tol_rel * max(J, 1e-300):
-                _done(info, STATUS_CONVERGED)
-        else:
-            dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
-            mu = max(mu_min, mu * dmu)
-            info[INFO_DMU] = dmu
-            info[INFO_MU] = mu
-            if mu > mu_max:
-                _done(info, STATUS_STALLED)
-
-    @njit(cache=True, error_model="numpy")
-    def _solve_kernel(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel,
-                      tol_grad, mu_init, mu_min, mu_max, n_line_search, accept_ratio,
-                      X, K, kff, Xn, Un, fx, fu, cost_log, info, max_stages):
-        """The DDP loop as stages (rollout | backward pass | line search), resumable: runs at
-        most max_stages of them from `info[INFO_STAGE]` (STAGE_INIT starts a solve) and
-        returns; `info[INFO_STAGE] == STAGE_DONE` when the solve has ended. The stages do the
-        operations of one uninterrupted loop in the same order, so a solve cut into pieces
-        gives the same plan to the last bit. U (in: initial controls, out: plan) and X are
-        updated in place."""
-        dx = np.empty(nx)
-        du = np.empty(nu)
-        for _ in range(max_stages):
-            stage = info[INFO_STAGE]
-            if stage == STAGE_INIT:
-                _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X,
-                            cost_log, info, dx, du)
-            elif stage == STAGE_BACKWARD:
-                _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad,
-                                mu_min, mu_max, K, kff, fx, fu, info)
-            elif stage == STAGE_FORWARD:
-                _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel,
-                               mu_min, mu_max, n_line_search, accept_ratio, K, kff, Xn, Un,
-                               cost_log, info, dx, du)
-            else:
-                return
-
-    return SimpleNamespace(forward=_forward, cost=_cost, backward=_backward,
-                           gradient_norm=_gradient_norm, solve=_solve_kernel)
+    return SimpleNamespace(solve=solve)
 
 
 def _solve_kernel(kind, p, dt, x0, U, *args) -> None:

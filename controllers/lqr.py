@@ -87,85 +87,94 @@ def chol_solve(Lc, b, out):
     chol_solve_sized(Lc, b, out, Lc.shape[0])
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _riccati_step(A, B, Q, R, P, K_out, P_out, work, nx, nu):
+    """K = (R + BᵀPB)⁻¹ BᵀPA, P' = Q + AᵀPA - AᵀPB K. False: S not SPD. `work` = `_work`."""
+    At, Bt, PA, PB, S, Lc, BtPA, AtPA, col, sol = work
+    matmul_sized(P, A, PA, nx, nx, nx)
+    matmul_sized(P, B, PB, nx, nu, nx)
+    matmul_sized(Bt, PB, S, nu, nu, nx)
+    for i in range(nu):
+        for j in range(nu):
+            S[i, j] = 0.5 * (S[i, j] + S[j, i]) + R[i, j]
+    if not cholesky_sized(S, Lc, nu):
+        return False
+    matmul_sized(Bt, PA, BtPA, nu, nx, nx)
+    for j in range(nx):
+        for i in range(nu):
+            col[i] = BtPA[i, j]
+        chol_solve_sized(Lc, col, sol, nu)
+        for i in range(nu):
+            K_out[i, j] = sol[i]
+    matmul_sized(At, PA, AtPA, nx, nx, nx)
+    # AᵀPB K = (BᵀPA)ᵀ K
+    for i in range(nx):
+        for j in range(nx):
+            acc = Q[i, j] + AtPA[i, j]
+            for k in range(nu):
+                acc -= BtPA[k, i] * K_out[k, j]
+            P_out[i, j] = acc
+    for i in range(nx):
+        for j in range(i + 1, nx):
+            s = 0.5 * (P_out[i, j] + P_out[j, i])
+            P_out[i, j] = s
+            P_out[j, i] = s
+    return True
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _work(A, B, nx, nu):
+    """Aᵀ, Bᵀ (contiguous) and the products' buffers, allocated once per recursion."""
+    return (np.ascontiguousarray(A.T), np.ascontiguousarray(B.T), np.empty((nx, nx)),
+            np.empty((nx, nu)), np.empty((nu, nu)), np.empty((nu, nu)),
+            np.empty((nu, nx)), np.empty((nx, nx)), np.empty(nu), np.empty(nu))
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _finite_horizon(A, B, Q, R, Qf, K, P, nx, nu):
+    N = K.shape[0]
+    work = _work(A, B, nx, nu)
+    P[N, :, :] = Qf
+    for i in range(N - 1, -1, -1):
+        if not _riccati_step(A, B, Q, R, P[i + 1], K[i], P[i], work, nx, nu):
+            return i
+    return -1
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _infinite_horizon(A, B, Q, R, max_steps, tol, K, P, nx, nu):
+    """Iterate the Riccati map to its fixed point; the steps taken (< 0: no convergence)."""
+    work = _work(A, B, nx, nu)
+    P_next = np.empty_like(P)
+    P[:, :] = Q
+    for step in range(max_steps):
+        if not _riccati_step(A, B, Q, R, P, K, P_next, work, nx, nu):
+            return -3
+        change = np.max(np.abs(P_next - P))
+        P[:, :] = P_next
+        if not np.isfinite(change):
+            return -2
+        if change <= tol * max(np.max(np.abs(P)), 1.0):
+            return step + 1
+    return -1
+
+
 @functools.cache
 def kernels(nx: int, nu: int) -> SimpleNamespace:
-    """Riccati kernels compiled for nx states and nu inputs: the sizes are closure constants, so
-    numba unrolls the small loops, and the work arrays are allocated once per recursion (the
-    arithmetic and its order are unchanged). numba caches each (nx, nu) on disk."""
+    """Riccati recursions compiled for nx states and nu inputs: the sizes are closure constants
+    of these two kernels and the functions above are inlined into them, so numba unrolls the
+    small loops (the arithmetic and its order unchanged). The closures hold only the two ints,
+    so numba's on-disk cache finds them again in every process."""
 
     @njit(cache=True, error_model="numpy")
-    def _riccati_step(A, B, At, Bt, Q, R, P, K_out, P_out, PA, PB, S, Lc, BtPA, AtPA, col, sol):
-        """K = (R + BᵀPB)⁻¹ BᵀPA, P' = Q + AᵀPA - AᵀPB K. False: S not SPD."""
-        matmul_sized(P, A, PA, nx, nx, nx)
-        matmul_sized(P, B, PB, nx, nu, nx)
-        matmul_sized(Bt, PB, S, nu, nu, nx)
-        for i in range(nu):
-            for j in range(nu):
-                S[i, j] = 0.5 * (S[i, j] + S[j, i]) + R[i, j]
-        if not cholesky_sized(S, Lc, nu):
-            return False
-        matmul_sized(Bt, PA, BtPA, nu, nx, nx)
-        for j in range(nx):
-            for i in range(nu):
-                col[i] = BtPA[i, j]
-            chol_solve_sized(Lc, col, sol, nu)
-            for i in range(nu):
-                K_out[i, j] = sol[i]
-        matmul_sized(At, PA, AtPA, nx, nx, nx)
-        # AᵀPB K = (BᵀPA)ᵀ K
-        for i in range(nx):
-            for j in range(nx):
-                acc = Q[i, j] + AtPA[i, j]
-                for k in range(nu):
-                    acc -= BtPA[k, i] * K_out[k, j]
-                P_out[i, j] = acc
-        for i in range(nx):
-            for j in range(i + 1, nx):
-                s = 0.5 * (P_out[i, j] + P_out[j, i])
-                P_out[i, j] = s
-                P_out[j, i] = s
-        return True
+    def finite_horizon(A, B, Q, R, Qf, K, P):
+        return _finite_horizon(A, B, Q, R, Qf, K, P, nx, nu)
 
     @njit(cache=True, error_model="numpy")
-    def _step(A, B, Q, R, P, K_out, P_out, work):
-        At, Bt, PA, PB, S, Lc, BtPA, AtPA, col, sol = work
-        return _riccati_step(A, B, At, Bt, Q, R, P, K_out, P_out, PA, PB, S, Lc, BtPA, AtPA,
-                             col, sol)
+    def infinite_horizon(A, B, Q, R, max_steps, tol, K, P):
+        return _infinite_horizon(A, B, Q, R, max_steps, tol, K, P, nx, nu)
 
-    @njit(cache=True, error_model="numpy")
-    def _work(A, B):
-        return (np.ascontiguousarray(A.T), np.ascontiguousarray(B.T), np.empty((nx, nx)),
-                np.empty((nx, nu)), np.empty((nu, nu)), np.empty((nu, nu)),
-                np.empty((nu, nx)), np.empty((nx, nx)), np.empty(nu), np.empty(nu))
-
-    @njit(cache=True, error_model="numpy")
-    def _finite_horizon(A, B, Q, R, Qf, K, P):
-        N = K.shape[0]
-        work = _work(A, B)
-        P[N, :, :] = Qf
-        for i in range(N - 1, -1, -1):
-            if not _step(A, B, Q, R, P[i + 1], K[i], P[i], work):
-                return i
-        return -1
-
-    @njit(cache=True, error_model="numpy")
-    def _infinite_horizon(A, B, Q, R, max_steps, tol, K, P):
-        """Iterate the Riccati map to its fixed point; the steps taken (< 0: no convergence)."""
-        work = _work(A, B)
-        P_next = np.empty_like(P)
-        P[:, :] = Q
-        for step in range(max_steps):
-            if not _step(A, B, Q, R, P, K, P_next, work):
-                return -3
-            change = np.max(np.abs(P_next - P))
-            P[:, :] = P_next
-            if not np.isfinite(change):
-                return -2
-            if change <= tol * max(np.max(np.abs(P)), 1.0):
-                return step + 1
-        return -1
-
-    return SimpleNamespace(finite_horizon=_finite_horizon, infinite_horizon=_infinite_horizon)
+    return SimpleNamespace(finite_horizon=finite_horizon, infinite_horizon=infinite_horizon)
 
 
 def _checked(A, B, Q, R) -> tuple[np.ndarray, ...]:
