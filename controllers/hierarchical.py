@@ -281,12 +281,12 @@ class HierarchicalController:
 
     def _run_mpc(self, t_s: float, targets: Targets) -> None:
         """Start a re-solve from this tick's state (§IV). `mpc_params.stages_per_tick` = 0
-        solves it now (the paper's timing); n > 0 runs n stages of it per tick (this one and
-        the next: `_advance_mpc`) and applies it when it ends, so that no tick carries a whole
-        solve. The result is the same plan either way; it is applied later."""
+        solves it now (the paper's timing). n > 0 spreads it: this tick builds the DDP problem
+        (WIPM state, λ(q), reference window), the next ones run n stages of it each
+        (`_advance_mpc`), and it is applied when it ends, ~3-4 ticks later, so that no tick
+        carries a whole solve. The plan is the same either way."""
         if self._mpc_job is not None:  # not finished within a period: finish it first
-            self._mpc_job[1].run()
-            self._advance_mpc()
+            self._advance_mpc(all_stages=True)
         self.t_last_mpc = t_s
         x0 = self.wipm_state()
         ref = self._reference(t_s, targets, x0)
@@ -295,17 +295,15 @@ class HierarchicalController:
         except ControllerError:
             self._mpc_failed()
             return
-        stages = int(self.mpc_params.stages_per_tick)
-        if stages <= 0 or self.hl.t_s == -math.inf:  # nothing to follow yet: solve now
-            self._apply_finished(t_s, job.run())
+        if int(self.mpc_params.stages_per_tick) > 0 and self.hl.t_s > -math.inf:
+            self._mpc_job = (t_s, job)
             return
-        self._mpc_job = (t_s, job)
-        job.advance(stages)
+        self._apply_finished(t_s, job.run())  # the paper's timing, or nothing to follow yet
 
-    def _advance_mpc(self) -> None:
-        """Run this tick's stages of a spread solve; apply it when it has ended."""
+    def _advance_mpc(self, all_stages: bool = False) -> None:
+        """This tick's stages of a spread solve; apply it when it has ended."""
         t_s, job = self._mpc_job
-        if job.done or job.advance(int(self.mpc_params.stages_per_tick)):
+        if job.advance(ddp.ALL_STAGES if all_stages else int(self.mpc_params.stages_per_tick)):
             self._mpc_job = None
             self._apply_finished(t_s, job)
 
