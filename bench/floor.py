@@ -3,9 +3,12 @@
 From a closed-loop state (after `settle_s` of the cup-tray scenario) this times, in tight loops
 (median of many calls, warm caches), the calls one tick makes into compiled code: mj_step,
 the Pinocchio passes of `controllers.dynamics` (crba, nle, forward kinematics, joint Jacobians,
-frame placements, CoM, CoM Jacobian), the frame queries of the end-effector tasks, PIQP update +
-solve of that tick's QP, and the MPC's numba kernel amortized over its 10 ms period. What a
-tick costs above the sum is Python and numpy glue.
+frame placements, CoM, CoM Jacobian), the frame queries of the end-effector tasks; and, timed
+inside the closed loop (median per call), the low-level QP kernels of `controllers.qp_kernel`
+(build, the cost's minimizer, residuals, CoM angle) and the MPC's numba solve amortized over its
+10 ms period. What a tick costs above their sum is Python and numpy glue. PIQP's update + solve
+of that tick's QP is reported too, outside the sum: it runs only on ticks where a limit binds
+(none in cup-tray).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 
-from controllers import ddp
+from controllers import ddp, qp_kernel
 from controllers.dynamics import WORLD_ALIGNED
 from server.runner import prepare_scenario
 
@@ -35,15 +38,13 @@ def krang_floor(settle_s: float = 1.0, n: int = 2000) -> dict:
     rig = prepare_scenario("krang", "cup-tray")
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     ctrl.reset(backend.read(), targets)
-    kernel_s: list[float] = []
-    kernel = ddp._solve_kernel
-
-    def timed_kernel(*args):
-        t0 = time.perf_counter()
-        kernel(*args)
-        kernel_s.append(time.perf_counter() - t0)
-
-    ddp._solve_kernel = timed_kernel  # the MPC resolves through it (module attribute)
+    ctrl.mpc_params.stages_per_tick = 0  # one kernel call per MPC solve
+    timed = {(ddp, "_solve_kernel"): [], (qp_kernel, "build_qp"): [],
+             (qp_kernel, "solve_unconstrained"): [], (qp_kernel, "task_residuals"): [],
+             (qp_kernel, "body_com_theta"): []}
+    originals = {key: getattr(*key) for key in timed}
+    for key, store in timed.items():  # the controller calls them as module attributes
+        setattr(*key, _timed(originals[key], store))
     problem = None
     try:
         for _ in range(int(round(settle_s / backend.dt_s))):
@@ -55,7 +56,9 @@ def krang_floor(settle_s: float = 1.0, n: int = 2000) -> dict:
         tasks = [(t, ctrl.task_params[name]) for name, t in ctrl.tasks.items()]
         problem = ctrl.qp.build(data, tasks, ctrl.tau0_ref)
     finally:
-        ddp._solve_kernel = kernel
+        for key, fn in originals.items():
+            setattr(*key, fn)
+    kernel_us = {key[1]: 1e6 * float(np.median(v)) if v else 0.0 for key, v in timed.items()}
     m, d = backend.model, backend.data
     snap = mujoco.MjData(m)
     mujoco.mj_copyData(snap, m, d)
@@ -89,11 +92,23 @@ def krang_floor(settle_s: float = 1.0, n: int = 2000) -> dict:
         "mj_step": _median_us(mj, n) - copy_mj,
         "pinocchio_passes": _median_us(pinocchio_passes, n),
         "pinocchio_frame_queries": _median_us(frame_queries, n),
-        "piqp_update_solve": _median_us(lambda: ctrl.qp._piqp(problem), n),
+        "qp_kernels": sum(kernel_us[k] for k in ("build_qp", "solve_unconstrained",
+                                                 "task_residuals", "body_com_theta")),
         # the MPC runs every 10th tick (T_s = 10 ms)
-        "mpc_kernel_amortized": 1e6 * float(np.median(kernel_s)) / 10.0 if kernel_s else 0.0,
+        "mpc_kernel_amortized": kernel_us["_solve_kernel"] / 10.0,
     }
     figures["sum"] = float(sum(figures.values()))
     out = {f"floor_{k}_us": v for k, v in figures.items()}
     out["floor_over_mjstep"] = figures["sum"] / figures["mj_step"]
+    out["floor_piqp_update_solve_us"] = _median_us(lambda: ctrl.qp._piqp(problem), n)
     return out
+
+
+def _timed(fn, store: list):
+    def wrapper(*args):
+        t0 = time.perf_counter()
+        result = fn(*args)
+        store.append(time.perf_counter() - t0)
+        return result
+
+    return wrapper
