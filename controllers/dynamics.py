@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from controllers import qp_kernel
+from controllers import dynamics_kernel, qp_kernel
 from controllers.errors import ModelError
 from robots import Robot
 
@@ -218,7 +218,11 @@ class WipModel:
         return np.array([-tau1 / 2 - k * tau0, -tau1 / 2 + k * tau0])
 
     def compute(self, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
-        """Fill `data` from a Pinocchio state (q, v): minimal state, A, h, B, kinematics, λ."""
+        """Fill `data` from a Pinocchio state (q, v): minimal state, A, h, B, kinematics, λ.
+
+        The arithmetic around the Pinocchio passes is compiled (`controllers.dynamics_kernel`);
+        `compute_reference` is the same computation in numpy.
+        """
         fill_minimal_state(self, data, q, v)
         fill_dynamics(self, data)
         fill_kinematics(self, data)
@@ -247,6 +251,12 @@ class WipData:
     iq_body: np.ndarray = field(init=False, repr=False)
     iv_body: np.ndarray = field(init=False, repr=False)
     frame_cache: dict = field(init=False, repr=False)
+    v_full: np.ndarray = field(init=False, repr=False)  # J_tf qd_min (eq 2)
+    v_body: np.ndarray = field(init=False, repr=False)  # == v_body_pin, preallocated
+    jtf_col_ptr: np.ndarray = field(init=False, repr=False)  # J_tf's nonzeros (CSC)
+    jtf_rows: np.ndarray = field(init=False, repr=False)
+    MJ: np.ndarray = field(init=False, repr=False)  # M J_tf scratch
+    force_nv: np.ndarray = field(init=False, repr=False)  # M J̇_tf qd + nle + D v scratch
     A: np.ndarray = field(init=False, repr=False)
     h: np.ndarray = field(init=False, repr=False)  # C qd + Q - Γ_fric (eq 3, 6)
     B: np.ndarray = field(init=False, repr=False)
@@ -278,6 +288,13 @@ class WipData:
         self.iq_body = np.array(m.iq_body, dtype=np.intp)
         self.iv_body = np.array(m.iv_body, dtype=np.intp)
         self.frame_cache = {}
+        nv = m.pin_model.nv
+        self.v_full, self.v_body, self.force_nv = np.zeros(nv), np.zeros(nv), np.zeros(nv)
+        # q1 = 0.3 makes every q1-dependent entry structurally nonzero
+        self.jtf_col_ptr, self.jtf_rows = dynamics_kernel.csc_pattern(
+            m.transform_jacobian(0.3) != 0.0
+        )
+        self.MJ = np.zeros((nv, m.n_min))
         self.A = np.zeros((m.n_min, m.n_min))
         self.h = np.zeros(m.n_min)
         self.B = m.actuation_matrix()
@@ -295,7 +312,17 @@ class WipData:
 
 
 def fill_minimal_state(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
-    """q_body, qd_min and the ground pose (X0, Y0, psi) from a Pinocchio state (eq 2 inverted)."""
+    """q_body, qd_min and the ground pose (X0, Y0, psi) from a Pinocchio state (eq 2 inverted),
+    with q_h, J_tf, v_full = J_tf qd_min and v_body in place (one compiled call)."""
+    data.psi, data.q1, data.X0_m, data.Y0_m = dynamics_kernel.minimal_state(
+        q, v, wip.planar, data.iq_body, data.iv_body, data.J_tf, data.J_tf_body, data.q_h,
+        data.q_body, data.qd_min, data.v_full, data.v_body,
+    )
+
+
+def fill_minimal_state_reference(wip: WipModel, data: WipData, q: np.ndarray,
+                                 v: np.ndarray) -> None:
+    """`fill_minimal_state` in numpy (the oracle of its compiled kernel)."""
     data.psi, data.q1 = wip.heading_pitch_from_q(q)
     data.X0_m, data.Y0_m = float(q[0]), (0.0 if wip.planar else float(q[1]))
     data.q_body[0] = data.q1
@@ -328,7 +355,19 @@ def fill_dynamics(wip: WipModel, data: WipData) -> None:
     """A, h of eq 3: A = J_tfᵀ A_full J_tf, h = J_tfᵀ (A_full J̇_tf qd + nle + D J_tf qd).
 
     h holds C qd + Q - Γ_fric of eq 6, with Γ_fric the viscous joint and wheel friction.
+    Needs `fill_minimal_state` (v_full); A and h are written in place.
     """
+    pm, pd = wip.pin_model, data.pin_dyn
+    M_upper = pin.crba(pm, pd, data.q_h)
+    nle = pin.nle(pm, pd, data.q_h, data.v_full)
+    dynamics_kernel.project_dynamics(
+        M_upper, nle, data.J_tf, data.jtf_col_ptr, data.jtf_rows, wip.damping_v, data.v_full,
+        data.qd_min, data.q1, wip.planar, data.M_sym, data.MJ, data.force_nv, data.A, data.h,
+    )
+
+
+def fill_dynamics_reference(wip: WipModel, data: WipData) -> None:
+    """`fill_dynamics` in numpy (the oracle of its compiled kernel)."""
     pm, pd = wip.pin_model, data.pin_dyn
     v_full = data.J_tf @ data.qd_min
     M = data.M_sym
@@ -346,10 +385,13 @@ def fill_kinematics(wip: WipModel, data: WipData) -> None:
 
     The wheels' CoM sits on the axle (the heading frame's origin), so the body CoM is the
     total CoM scaled by M_total / M_body (paper III-B-2 sums the body links only). The CoM and
-    θ arrays of `data` are filled in place (preallocated).
+    θ arrays of `data` are filled in place (preallocated). Needs `fill_minimal_state` (v_body).
     """
+    _kinematics(wip, data, data.v_body)
+
+
+def _kinematics(wip: WipModel, data: WipData, v_b: np.ndarray) -> None:
     pm, pd = wip.pin_model, data.pin_kin
-    v_b = data.v_body_pin
     pin.forwardKinematics(pm, pd, data.q_h, v_b, data.zeros_nv)
     pin.computeJointJacobians(pm, pd, data.q_h)
     pin.updateFramePlacements(pm, pd)
@@ -365,6 +407,14 @@ def fill_kinematics(wip: WipModel, data: WipData) -> None:
         data.J_com_body, data.com_body_in_heading_m, data.com_body_vel_in_heading,
         data.com_body_drift, data.J_theta,
     )
+
+
+def compute_reference(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
+    """`WipModel.compute` in numpy (the oracle of the compiled path; A, h are new arrays)."""
+    fill_minimal_state_reference(wip, data, q, v)
+    fill_dynamics_reference(wip, data)
+    _kinematics(wip, data, data.v_body_pin)
+    fill_wipm_lambda(wip, data)
 
 
 def body_com_theta_reference(data: WipData, Jc: np.ndarray, com: np.ndarray,

@@ -252,3 +252,59 @@ def on_flat_ground(wip, q):
     q = q.copy()
     q[3:6], q[6] = quat[1:], quat[0]
     return q
+
+
+def _recorded_states(robot, wip, rng, n):
+    """Pinocchio states of a MuJoCo rollout under random torques (v off the rolling constraint
+    by the contact's slip and bounce, unlike `random_state`)."""
+    from server.backends import SimBackend
+
+    backend = SimBackend(robot)
+    m, d = backend.model, backend.data
+    states = []
+    for i in range(n):
+        if i % 25 == 0:
+            backend.write(rng.uniform(-0.05, 0.05, m.nu) * robot.torque_limits_nm)
+        mujoco.mj_step(m, d)
+        state = backend.read()
+        states.append((state.q.copy(), state.v.copy()))
+    return states
+
+
+def _max_rel_diff(new, ref) -> float:
+    """Max |new - ref| over the array, relative to max |ref| (scalars: to |ref|)."""
+    new, ref = np.asarray(new, dtype=float), np.asarray(ref, dtype=float)
+    scale = max(float(np.abs(ref).max()), 1e-300)
+    return float(np.abs(new - ref).max()) / scale
+
+
+COMPUTE_OUTPUTS = (
+    "A", "h", "B", "q_h", "q_body", "qd_min", "J_tf", "psi", "q1", "X0_m", "Y0_m",
+    "axle_in_world_m", "com_body_in_heading_m", "com_body_vel_in_heading", "J_com_body",
+    "com_body_drift", "theta", "theta_dot", "J_theta", "theta_drift",
+)
+
+
+def test_compiled_compute_equals_numpy_reference(robot, wip):
+    """`WipModel.compute` (numba glue) == `compute_reference` (numpy) within 1e-12 relative on
+    150 random rolling states and 150 recorded MuJoCo states, every output and λ(q)."""
+    from controllers.dynamics import compute_reference
+
+    rng = np.random.default_rng(11)
+    states = [random_state(robot, wip, rng, speed=2.0)[:2] for _ in range(150)]
+    states += _recorded_states(robot, wip, rng, 150)
+    data, ref = wip.create_data(), wip.create_data()
+    worst = {}
+    for q, v in states:
+        wip.compute(data, q, v)
+        compute_reference(wip, ref, q, v)
+        for name in COMPUTE_OUTPUTS:
+            d = _max_rel_diff(getattr(data, name), getattr(ref, name))
+            worst[name] = max(worst.get(name, 0.0), d)
+        assert data.wipm.keys() == ref.wipm.keys()
+        for key, value in ref.wipm.items():
+            worst[f"wipm.{key}"] = max(worst.get(f"wipm.{key}", 0.0),
+                                       _max_rel_diff(data.wipm[key], value))
+        np.testing.assert_array_equal(data.v_body, ref.v_body_pin)
+    bad = {k: v for k, v in worst.items() if not v <= 1e-12}
+    assert not bad, f"compiled vs reference relative differences {bad}"

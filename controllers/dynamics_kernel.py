@@ -1,0 +1,132 @@
+"""Compiled glue of `controllers.dynamics.WipModel.compute` (eq 2-3), on preallocated buffers.
+
+Every Pinocchio pass stays in `controllers.dynamics`; these kernels do the small-array
+arithmetic around them, which in numpy costs a call (~1-3 µs) per operation:
+
+- `minimal_state`: (ψ, q1) from the base quaternion, q_body, qd_min (eq 2 inverted), the
+  q1-dependent entries of J_tf, the heading-frame configuration q_h, v = J_tf qd_min and the
+  body-rates-only v of the kinematics pass.
+- `project_dynamics`: the mirrored mass matrix, J̇_tf qd and eq 3's A = J_tfᵀ M J_tf,
+  h = J_tfᵀ (M J̇_tf qd + nle + D v), the products over J_tf's structural nonzeros (CSC).
+
+`controllers.dynamics.compute_reference` keeps the numpy code they replace; the kernels do
+the same floating-point operations per entry, differing only by the summation order inside
+matrix products (and the exact zeros they skip).
+
+numba's `error_model="numpy"`: a zero divisor gives inf/NaN instead of raising.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, error_model="numpy")
+def heading_pitch(q, planar):
+    """(ψ, q1) of the base, R_base = Rz(ψ) Ry(q1): `WipModel.heading_pitch_from_q`."""
+    if planar:
+        return 0.0, q[2]
+    x, y, z, w = q[3], q[4], q[5], q[6]
+    tx, ty, tz = 2.0 * x, 2.0 * y, 2.0 * z
+    txx, tzz = tx * x, tz * z
+    r01 = ty * x - tz * w
+    r11 = 1.0 - (txx + tzz)
+    r02 = tz * x + ty * w
+    r12 = tz * y - tx * w
+    r22 = 1.0 - (txx + ty * y)
+    psi = math.atan2(-r01, r11)
+    c, s = math.cos(psi), math.sin(psi)
+    return psi, math.atan2(r02 * c + r12 * s, r22)
+
+
+@njit(cache=True, error_model="numpy")
+def minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h, q_body, qd_min,
+                  v_full, v_body):
+    """`fill_minimal_state` in place, plus v_full = J_tf qd_min and v_body = J_tf_body
+    qd_min[k:] (eq 2); returns (ψ, q1, X0, Y0), the ground pose."""
+    psi, q1 = heading_pitch(q, planar)
+    k = 1 if planar else 2
+    q_body[0] = q1
+    for i in range(iq_body.shape[0]):
+        q_body[1 + i] = q[iq_body[i]]
+    c, s = math.cos(q1), math.sin(q1)
+    if planar:
+        qd_min[0] = v[0]
+        qd_min[1] = v[2]
+    else:
+        J_tf[0, 0], J_tf[2, 0] = c, s
+        J_tf[3, 1], J_tf[5, 1] = -s, c
+        qd_min[0] = c * v[0] + s * v[2]  # forward speed: v_local · (cos q1, 0, sin q1)
+        qd_min[1] = -s * v[3] + c * v[5]  # yaw rate: ω_local · (-sin q1, 0, cos q1)
+        qd_min[2] = v[4]
+    for i in range(iv_body.shape[0]):
+        qd_min[k + 1 + i] = v[iv_body[i]]
+    for i in range(q.shape[0]):
+        q_h[i] = q[i]
+    if planar:
+        q_h[0], q_h[1], q_h[2] = 0.0, 0.0, q1
+    else:
+        q_h[0] = q_h[1] = q_h[2] = 0.0
+        q_h[3], q_h[4], q_h[5], q_h[6] = 0.0, math.sin(q1 / 2), 0.0, math.cos(q1 / 2)
+    nv, n_min = J_tf.shape
+    for r in range(nv):
+        s_full = 0.0
+        for j in range(n_min):
+            s_full += J_tf[r, j] * qd_min[j]
+        v_full[r] = s_full
+        s_body = 0.0
+        for j in range(n_min - k):
+            s_body += J_tf_body[r, j] * qd_min[k + j]
+        v_body[r] = s_body
+    return psi, q1, q[0], (0.0 if planar else q[1])
+
+
+@njit(cache=True, error_model="numpy")
+def project_dynamics(M_upper, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar,
+                     M_sym, MJ, f, A, h):
+    """Eq 3 in place: M_sym = M_upper with its upper triangle mirrored (Pinocchio's crba
+    fills the upper one), f = M J̇_tf qd + nle + D v, MJ = M J_tf, A = J_tfᵀ MJ, h = J_tfᵀ f.
+    Column j of J_tf has its nonzeros at rows[col_ptr[j] : col_ptr[j + 1]]."""
+    nv, n_min = J_tf.shape
+    for i in range(nv):
+        for j in range(nv):
+            M_sym[i, j] = M_upper[i, j] if i <= j else M_upper[j, i]
+    # J̇_tf qd (`WipModel.transform_jacobian_dot_v`): nonzero at 0, 2, 3, 5 in 3D only
+    for i in range(nv):
+        f[i] = 0.0
+    if not planar:
+        c, s = math.cos(q1), math.sin(q1)
+        xd, psid, q1d = qd_min[0], qd_min[1], qd_min[2]
+        j0, j2, j3, j5 = -s * xd * q1d, c * xd * q1d, -c * psid * q1d, -s * psid * q1d
+        for i in range(nv):
+            f[i] = M_sym[i, 0] * j0 + M_sym[i, 2] * j2 + M_sym[i, 3] * j3 + M_sym[i, 5] * j5
+    for i in range(nv):
+        f[i] = f[i] + nle[i] + damping[i] * v_full[i]
+    for j in range(n_min):
+        for i in range(nv):
+            s_mj = 0.0
+            for p in range(col_ptr[j], col_ptr[j + 1]):
+                s_mj += M_sym[i, rows[p]] * J_tf[rows[p], j]
+            MJ[i, j] = s_mj
+    for i in range(n_min):
+        s_h = 0.0
+        for p in range(col_ptr[i], col_ptr[i + 1]):
+            s_h += J_tf[rows[p], i] * f[rows[p]]
+        h[i] = s_h
+        for j in range(n_min):
+            s_a = 0.0
+            for p in range(col_ptr[i], col_ptr[i + 1]):
+                s_a += J_tf[rows[p], i] * MJ[rows[p], j]
+            A[i, j] = s_a
+
+
+def csc_pattern(J_pattern: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(col_ptr, rows) of a matrix's nonzeros, column by column."""
+    nz = [np.flatnonzero(J_pattern[:, j]) for j in range(J_pattern.shape[1])]
+    col_ptr = np.zeros(len(nz) + 1, dtype=np.int64)
+    col_ptr[1:] = np.cumsum([len(r) for r in nz])
+    rows = np.concatenate(nz).astype(np.int64) if nz else np.zeros(0, dtype=np.int64)
+    return col_ptr, rows
