@@ -34,6 +34,7 @@ class LoopRun:
     mpc_ms: np.ndarray
     fell: bool
     qp_problems: list = field(default_factory=list)
+    mpc_work: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     def figures(self) -> dict:
         p50 = float(np.percentile(self.tick_us, 50))
@@ -45,6 +46,9 @@ class LoopRun:
             "controller_us_p50": float(np.percentile(self.ctrl_us, 50)),
             "mjstep_us_p50": mj50,
             "tick_over_mjstep": p50 / mj50,
+            # the machine's own jitter: ticks that did no MPC work at all
+            "tick_us_p50_no_mpc_work": _pct(self.tick_us[~self.mpc_work], 50),
+            "tick_us_p99_no_mpc_work": _pct(self.tick_us[~self.mpc_work], 99),
             "ticks": int(len(self.tick_us)),
             "fell": self.fell,
         }
@@ -64,6 +68,7 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
     ctrl.reset(backend.read(), targets)
     n = int(round(duration_s / backend.dt_s))
     tick, ctrl_us, mpc_ms = np.empty(n), np.empty(n), []
+    mpc_work = np.zeros(n, dtype=bool)  # the tick started, advanced or applied an MPC solve
     snapshots = []
     last_mpc = None
     fell = False
@@ -75,6 +80,7 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
         t0 = time.perf_counter()
         _apply_pushes(backend, rig.scenario, backend.t_s)
         state = backend.read()
+        pending = getattr(ctrl, "mpc_pending", False)
         t1 = time.perf_counter()
         out = ctrl.step(state, targets)
         t2 = time.perf_counter()
@@ -82,6 +88,7 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
         mujoco.mj_step(m, d)
         t3 = time.perf_counter()
         tick[i], ctrl_us[i] = 1e6 * (t3 - t0), 1e6 * (t2 - t1)
+        mpc_work[i] = pending or ctrl.t_last_mpc == state.t_s
         if ctrl.t_last_mpc != last_mpc and ctrl.last_mpc is not None:
             mpc_ms.append(ctrl.last_mpc.solve_ms)
             last_mpc = ctrl.t_last_mpc
@@ -95,7 +102,11 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
     wall = time.perf_counter() - wall0 - snapshot_s
     k = i + 1
     return LoopRun(robot_name, scenario_name, float(d.time), wall, tick[:k], ctrl_us[:k],
-                   bare_mjstep_us(m, snapshots), np.array(mpc_ms), fell, problems)
+                   bare_mjstep_us(m, snapshots), np.array(mpc_ms), fell, problems, mpc_work[:k])
+
+
+def _pct(values: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(values, q)) if len(values) else None
 
 
 _SNAPSHOT_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "xfrc_applied",

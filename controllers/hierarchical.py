@@ -300,6 +300,11 @@ class HierarchicalController:
             return
         self._apply_finished(t_s, job.run())  # the paper's timing, or nothing to follow yet
 
+    @property
+    def mpc_pending(self) -> bool:
+        """A spread MPC solve has been started and not applied yet."""
+        return self._mpc_job is not None
+
     def _advance_mpc(self, all_stages: bool = False) -> None:
         """This tick's stages of a spread solve; apply it when it has ended."""
         t_s, job = self._mpc_job
