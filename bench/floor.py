@@ -1,14 +1,14 @@
-"""The floor of one Krang tick: the compiled calls it cannot avoid, each timed alone.
+"""The floor of one control tick: the compiled calls it cannot avoid, each timed alone.
 
-From a closed-loop state (after `settle_s` of the cup-tray scenario) this times, in tight loops
-(median of many calls, warm caches), the calls one tick makes into compiled code: mj_step,
-the Pinocchio passes of `controllers.dynamics` (crba, nle, forward kinematics, joint Jacobians,
-frame placements, CoM, CoM Jacobian), the frame queries of the end-effector tasks; and, timed
-inside the closed loop (median per call), the low-level QP kernels of `controllers.qp_kernel`
-(build, the cost's minimizer, residuals, CoM angle) and the MPC's numba solve amortized over its
-10 ms period. What a tick costs above their sum is Python and numpy glue. PIQP's update + solve
-of that tick's QP is reported too, outside the sum: it runs only on ticks where a limit binds
-(none in cup-tray).
+From a closed-loop state (after `settle_s` of a scenario: Krang cup-tray, wip7 goal) this
+times, in tight loops (median of many calls, warm caches), the calls one tick makes into
+compiled code: mj_step, the Pinocchio passes of `controllers.dynamics` (crba, nle, forward
+kinematics, joint Jacobians, frame placements, CoM, CoM Jacobian) and the frame queries of the
+end-effector tasks; and, timed inside the closed loop (median per call), the low-level QP
+kernels of `controllers.qp_kernel` (build, the cost's minimizer, residuals, CoM angle) and the
+MPC's numba solve amortized over its 10 ms period. What a tick costs above their sum is Python
+and numpy glue. PIQP's update + solve of that tick's QP is reported too, outside the sum: it
+runs only on ticks where a limit binds (none in cup-tray).
 """
 
 from __future__ import annotations
@@ -35,7 +35,12 @@ def _median_us(fn, n: int) -> float:
 
 
 def krang_floor(settle_s: float = 1.0, n: int = 2000) -> dict:
-    rig = prepare_scenario("krang", "cup-tray")
+    return tick_floor("krang", "cup-tray", settle_s, n)
+
+
+def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
+               n: int = 2000) -> dict:
+    rig = prepare_scenario(robot_name, scenario_name)
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     ctrl.reset(backend.read(), targets)
     ctrl.mpc_params.stages_per_tick = 0  # one kernel call per MPC solve

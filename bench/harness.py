@@ -92,6 +92,8 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
     out["mpc_solves"] = int(len(inline.mpc_ms))
     log("wip7 goal loop ...")
     out["wip7"] = loop_bench.run_loop("wip7", "goal", cfg["wip7_s"]).figures()
+    out["wip7"].update(floor.tick_floor("wip7", "goal", settle_s=0.2 if quick else 1.0,
+                                        n=200 if quick else 2000))
     log("QPs: record, PIQP, SLSQP ...")
     rec = loop_bench.run_loop("krang", "cup-tray", cfg["qp_record_s"],
                               record_qp_every=cfg["qp_every"])
