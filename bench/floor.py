@@ -34,10 +34,6 @@ def _median_us(fn, n: int) -> float:
     return 1e6 * float(np.median(out))
 
 
-def krang_floor(settle_s: float = 1.0, n: int = 2000) -> dict:
-    return tick_floor("krang", "cup-tray", settle_s, n)
-
-
 def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
                n: int = 2000) -> dict:
     rig = prepare_scenario(robot_name, scenario_name)

@@ -85,8 +85,8 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
     out["krang"] = krang.figures()
     out["krang_mpc_one_tick"] = {k: v for k, v in inline.figures().items()
                                  if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")}
-    out["krang"].update(floor.krang_floor(settle_s=0.2 if quick else 1.0,
-                                          n=200 if quick else 2000))
+    out["krang"].update(floor.tick_floor("krang", "cup-tray", settle_s=0.2 if quick else 1.0,
+                                         n=200 if quick else 2000))
     out["mpc_resolve_ms_p50"] = _pct(inline.mpc_ms, 50)  # each solve in one piece
     out["mpc_resolve_ms_p99"] = _pct(inline.mpc_ms, 99)
     out["mpc_solves"] = int(len(inline.mpc_ms))

@@ -124,14 +124,25 @@ def run(args: argparse.Namespace) -> dict:
     return {**_summary(args, figures, misses), "soak": soak}
 
 
-def _soak(args, endpoint, robot_id, status: _Status) -> dict:
-    """One operator driving for soak_s: the loop's deadline figures over that window only."""
+def _armed_operator(args, endpoint: str, robot_id: str, status: _Status) -> subprocess.Popen:
+    """An operator process (this module with --operator) that has armed the bridge."""
     op = subprocess.Popen([sys.executable, "-m", "bench.teleop_stop_latency", "--operator",
                            endpoint, "--robot-id", robot_id, "--hz", str(args.hz)], cwd=REPO,
                           stdout=subprocess.PIPE, text=True)
     try:
         _wait_line(op, "armed")
         status.wait(lambda s: s["mode"] == "armed")
+    except BaseException:
+        op.kill()
+        op.wait()
+        raise
+    return op
+
+
+def _soak(args, endpoint, robot_id, status: _Status) -> dict:
+    """One operator driving for soak_s: the loop's deadline figures over that window only."""
+    op = _armed_operator(args, endpoint, robot_id, status)
+    try:
         # a balancing controller moving: past its first MPC solves with a drive target (JIT
         # compiles, caches), which can stall the loop for seconds and must not land in the window
         if args.controller:  # the stand-in never drives
@@ -162,12 +173,8 @@ def _soak(args, endpoint, robot_id, status: _Status) -> dict:
 
 
 def _trial(args, endpoint, robot_id, status: _Status, figures: dict) -> None:
-    op = subprocess.Popen([sys.executable, "-m", "bench.teleop_stop_latency", "--operator",
-                           endpoint, "--robot-id", robot_id, "--hz", str(args.hz)], cwd=REPO,
-                          stdout=subprocess.PIPE, text=True)
+    op = _armed_operator(args, endpoint, robot_id, status)
     try:
-        _wait_line(op, "armed")
-        status.wait(lambda s: s["mode"] == "armed")
         time.sleep(args.drive_s)
         t_fault = time.monotonic()
         op.send_signal(signal.SIGKILL if args.fault == "kill" else signal.SIGSTOP)

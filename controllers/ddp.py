@@ -35,7 +35,7 @@ import numpy as np
 from numba import njit
 
 from controllers import lqr, wipm
-from controllers.errors import DivergenceError, InvalidParameterError, NonFiniteError
+from controllers.errors import DivergenceError, InvalidParameterError, NonFiniteError, all_finite
 from controllers.interface import Goal
 
 MODEL_PLANAR = 0
@@ -617,19 +617,13 @@ def _as_weight(W: np.ndarray, n: int, name: str) -> np.ndarray:
     if W.shape != (n, n):
         raise InvalidParameterError("weight has the wrong shape", name=name, shape=W.shape,
                                     expected=(n, n))
-    if not _all_finite(W):
+    if not all_finite(W):
         raise NonFiniteError("weight is not finite", name=name)
     return np.ascontiguousarray(W)
 
 
-def _all_finite(x: np.ndarray) -> bool:
-    """np.isfinite(x).all() with a one-call fast path (a finite sum has finite terms; the full
-    test runs when the sum is not finite, which also catches overflow of finite terms)."""
-    return math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())
-
-
 def _check_finite(name: str, value: np.ndarray) -> None:
-    if not _all_finite(value):
+    if not all_finite(value):
         bad = np.argwhere(~np.isfinite(np.atleast_1d(value)))
         raise NonFiniteError("input is not finite", name=name, first_bad_index=bad[0].tolist(),
                              value=np.atleast_1d(value)[tuple(bad[0])])

@@ -119,22 +119,9 @@ class WipModel:
 
     # --- coordinates ------------------------------------------------------------------
     def heading_pitch_from_q(self, q: np.ndarray) -> tuple[float, float]:
-        """(psi, q1) of the base: R_base = Rz(psi) Ry(q1) on flat ground."""
-        if self.planar:
-            return 0.0, float(q[2])
-        # The five entries of the quaternion's rotation matrix we need, with Eigen's
-        # toRotationMatrix operations in the same order (bit-identical, no Python objects).
-        x, y, z, w = float(q[3]), float(q[4]), float(q[5]), float(q[6])
-        tx, ty, tz = 2.0 * x, 2.0 * y, 2.0 * z
-        txx, tzz = tx * x, tz * z
-        r01 = ty * x - tz * w
-        r11 = 1.0 - (txx + tzz)
-        r02 = tz * x + ty * w
-        r12 = tz * y - tx * w
-        r22 = 1.0 - (txx + ty * y)
-        psi = math.atan2(-r01, r11)
-        c, s = math.cos(psi), math.sin(psi)
-        return psi, math.atan2(r02 * c + r12 * s, r22)
+        """(psi, q1) of the base: R_base = Rz(psi) Ry(q1) on flat ground
+        (`dynamics_kernel.heading_pitch`)."""
+        return dynamics_kernel.heading_pitch(np.asarray(q, dtype=float), self.planar)
 
     def heading_config(self, q: np.ndarray, q1: float) -> np.ndarray:
         """Pinocchio q with the base on the origin, pitched by q1, heading 0 (module doc)."""

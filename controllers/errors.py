@@ -6,7 +6,10 @@ into a fallback plus a diagnostic; `evidence` is a plain dict so it can go into 
 
 from __future__ import annotations
 
+import math
 from typing import Any
+
+import numpy as np
 
 
 class ControllerError(Exception):
@@ -32,3 +35,10 @@ class DivergenceError(ControllerError):
 
 class ModelError(ControllerError):
     """A robot description does not fit the controllers' assumptions (missing actuator, ...)."""
+
+
+def all_finite(x: np.ndarray) -> bool:
+    """np.isfinite(x).all() with a one-call fast path: a finite sum has finite terms, and the
+    full test runs only when the sum is not finite (which also catches finite terms whose sum
+    overflows)."""
+    return math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())

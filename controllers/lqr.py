@@ -18,20 +18,10 @@ from numba import njit
 from controllers.errors import DivergenceError, InvalidParameterError, NonFiniteError
 
 
-@njit(cache=True, error_model="numpy")
-def matmul(A, B, out):
-    """out = A B with loops: numba's np.dot needs SciPy's BLAS, which is a dev-only dependency."""
-    for i in range(A.shape[0]):
-        for j in range(B.shape[1]):
-            acc = 0.0
-            for k in range(A.shape[1]):
-                acc += A[i, k] * B[k, j]
-            out[i, j] = acc
-
-
 @njit(cache=True, inline="always", error_model="numpy")
 def matmul_sized(A, B, out, n, m, inner):
-    """out (n, m) = A (n, inner) B (inner, m); inlined, so constant sizes unroll the loops."""
+    """out (n, m) = A (n, inner) B (inner, m); inlined, so constant sizes unroll the loops.
+    Loops, not np.dot: numba's np.dot needs SciPy's BLAS, a dev-only dependency here."""
     for i in range(n):
         for j in range(m):
             acc = 0.0
@@ -73,18 +63,6 @@ def chol_solve_sized(Lc, b, out, n):
         for k in range(i + 1, n):
             acc -= Lc[k, i] * out[k]
         out[i] = acc / Lc[i, i]
-
-
-@njit(cache=True, error_model="numpy")
-def cholesky(A, Lc):
-    """`cholesky_sized` for the size of A."""
-    return cholesky_sized(A, Lc, A.shape[0])
-
-
-@njit(cache=True, error_model="numpy")
-def chol_solve(Lc, b, out):
-    """`chol_solve_sized` for the size of Lc."""
-    chol_solve_sized(Lc, b, out, Lc.shape[0])
 
 
 @njit(cache=True, inline="always", error_model="numpy")

@@ -24,6 +24,7 @@ import piqp
 
 from controllers import qp_kernel
 from controllers.dynamics import WipData, WipModel, isolated_manipulator
+from controllers.errors import all_finite
 from controllers.interface import TaskParams
 from controllers.tasks import Task, TaskRows
 
@@ -237,7 +238,7 @@ class WeightedTaskQp:
             status, iterations, qdd = "constrained", 0, self.prev_qdd
         if status != "solved":
             status, iterations, qdd = self._piqp(problem)
-        fallback = status != "solved" or not _all_finite(qdd)
+        fallback = status != "solved" or not all_finite(qdd)
         if fallback:
             qdd = 0.5 * self.prev_qdd  # the previous solution, damped
         gamma = problem.G @ qdd + problem.p
@@ -279,7 +280,7 @@ class WeightedTaskQp:
         g = pb.G @ qdd
         inside = (np.all(g >= pb.g_lo) and np.all(g <= pb.g_hi) and np.all(qdd >= pb.x_lo)
                   and np.all(qdd <= pb.x_hi))
-        return ("solved", 0, qdd) if inside and _all_finite(qdd) else ("constrained", 0, qdd)
+        return ("solved", 0, qdd) if inside and all_finite(qdd) else ("constrained", 0, qdd)
 
     def _piqp(self, pb: QpProblem) -> tuple[str, int, np.ndarray]:
         H, G = np.asfortranarray(pb.H), np.asfortranarray(pb.G)
@@ -320,11 +321,6 @@ class WeightedTaskQp:
         else:
             hits = np.flatnonzero(np.abs(tau) >= self._active_lim)
         return [names[i] for i in hits.tolist()]
-
-
-def _all_finite(x: np.ndarray) -> bool:
-    """np.all(np.isfinite(x)), with a one-call fast path (a finite sum has finite terms)."""
-    return math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())
 
 
 def _norm(x: np.ndarray) -> float:

@@ -244,39 +244,14 @@ def test_bridge_restart_is_noticed_by_the_remote_loop():
 
 
 @pytest.mark.skipif(not h.hierarchical_available(),
-                    reason="needs controllers.hierarchical (balancing); lands later")
-def test_balanced_stop_with_the_hierarchical_controller():
-    port = h.free_port()
-    robot_id = "wip-balance"
-    proc = h.start_bridge(port, robot_id, controller="controllers.hierarchical:"
-                          "HierarchicalController")
-    h.wait_line(proc, "wheelie bridge:", timeout_s=60.0)
-    w = h.Watcher(robot_id, f"tcp/127.0.0.1:{port}")
-    try:
-        w.wait(lambda s: s["mode"] == "idle", timeout_s=30.0)
-        op = h.start_operator(f"tcp/127.0.0.1:{port}", robot_id, hz=50.0, v=0.3)
-        h.wait_line(op, "armed")
-        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1,
-                        timeout_s=30.0)
-        kill(op)
-        w.wait(lambda s: s["mode"] in ("stopping", "stopped"))
-        stopped = w.wait(lambda s: s["mode"] in ("stopped", "fallen"), timeout_s=15.0)
-        assert stopped["mode"] == "stopped", stopped
-        assert abs(stopped["v"]) < 0.03 and abs(stopped["pitch"]) < 0.5
-        assert stopped["x"] > moving["x"]  # it drove forward before stopping
-        assert np.isfinite(stopped["x"])
-    finally:
-        w.close()
-        h.stop(proc)
-
-
-@pytest.mark.skipif(not h.hierarchical_available(),
                     reason="needs controllers.hierarchical (balancing)")
-def test_krang_drives_and_stops_balanced_after_operator_sigkill():
-    """Krang (3D, 19 DoF) through the bridge: drive, SIGKILL the operator, stop without falling."""
+@pytest.mark.parametrize("robot", ["wip7", "krang"])
+def test_drives_and_stops_balanced_after_operator_sigkill(robot):
+    """The hierarchical controller through the bridge (wip7 planar; Krang 3D, 19 DoF): drive,
+    SIGKILL the operator, stop without falling."""
     port = h.free_port()
-    robot_id = "krang-e2e"
-    proc = h.start_bridge(port, robot_id, robot="krang", controller="controllers.hierarchical:"
+    robot_id = f"{robot}-e2e"
+    proc = h.start_bridge(port, robot_id, robot=robot, controller="controllers.hierarchical:"
                           "HierarchicalController")
     h.wait_line(proc, "wheelie bridge:", timeout_s=60.0)
     w = h.Watcher(robot_id, f"tcp/127.0.0.1:{port}")
@@ -294,6 +269,7 @@ def test_krang_drives_and_stops_balanced_after_operator_sigkill():
         assert stopped["mode"] == "stopped", stopped
         assert abs(stopped["v"]) < 0.03 and abs(stopped["pitch"]) < 0.5
         assert stopped["x"] > moving["x"] and stopped["controller_errors"] == 0
+        assert np.isfinite(stopped["x"])
         assert set(stopped["tick_profile_us"]) >= {"read", "safety", "control", "step", "tick"}
     finally:
         w.close()
