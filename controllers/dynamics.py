@@ -26,8 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from controllers import dynamics_kernel, qp_kernel
+from controllers import dynamics_kernel
 from controllers.errors import ModelError
+from controllers.rbd_kernel import RbdModel
 from robots import Robot
 
 WORLD_ALIGNED = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -53,6 +54,8 @@ class WipModel:
     mass_wheels_kg: float  # both wheels together
     wheel_axial_inertia: float  # I_w of both wheels together, about the axle
     torque_limits_nm: np.ndarray = field(repr=False)  # per actuator
+    frame_ids: tuple[int, ...] = ()  # Pinocchio ids of the task frames (end effectors, gaze)
+    rbd: RbdModel | None = field(default=None, repr=False)  # the compiled passes' model
 
     @property
     def n_body(self) -> int:
@@ -77,6 +80,14 @@ class WipModel:
     def n_act(self) -> int:
         return len(self.torque_limits_nm)
 
+    def frame_slot(self, frame_name: str) -> int:
+        """Index of a task frame in `WipData.frame_*` (the frames `compute` evaluates)."""
+        pm = self.pin_model
+        if not pm.existFrame(frame_name) or pm.getFrameId(frame_name) not in self.frame_ids:
+            raise ModelError(f"{frame_name!r} is not a task frame of this model",
+                             task_frames=[pm.frames[f].name for f in self.frame_ids])
+        return self.frame_ids.index(pm.getFrameId(frame_name))
+
     @classmethod
     def from_robot(cls, robot: Robot) -> WipModel:
         pm = robot.pin_model
@@ -93,6 +104,7 @@ class WipModel:
         if len(names) != len(wheels) + len(body):
             raise ModelError(f"{robot.name}: actuators {names} != wheels + body joints")
         damping_v = _damping_per_pin_dof(robot)
+        frame_ids = _task_frame_ids(robot)
         mass_wheels = sum(_subtree_mass(pm, pm.getJointId(j)) for j in wheels)
         axial = sum(_axial_inertia(pm, pm.getJointId(j)) for j in wheels)
         return cls(
@@ -112,6 +124,8 @@ class WipModel:
             mass_wheels_kg=mass_wheels,
             wheel_axial_inertia=axial,
             torque_limits_nm=robot.torque_limits_nm.copy(),
+            frame_ids=frame_ids,
+            rbd=RbdModel.from_pin(pm, frame_ids, [pm.getJointId(j) for j in wheels]),
         )
 
     def create_data(self) -> WipData:
@@ -207,12 +221,14 @@ class WipModel:
     def compute(self, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
         """Fill `data` from a Pinocchio state (q, v): minimal state, A, h, B, kinematics, λ.
 
-        The arithmetic around the Pinocchio passes is compiled (`controllers.dynamics_kernel`);
-        `compute_reference` is the same computation in numpy.
+        One compiled call (`dynamics_kernel.compute`, its rigid-body passes in
+        `controllers.rbd_kernel`); `compute_reference` is the same computation with
+        Pinocchio and numpy, the oracle of the tests.
         """
-        fill_minimal_state(self, data, q, v)
-        fill_dynamics(self, data)
-        fill_kinematics(self, data)
+        (data.psi, data.q1, data.X0_m, data.Y0_m, data.theta, data.theta_dot,
+         data.theta_drift) = dynamics_kernel.compute(
+            np.asarray(q, dtype=float), np.asarray(v, dtype=float), data.kernel_consts,
+            self.rbd.arrays, data.rbd_work, data.kernel_bufs)
         fill_wipm_lambda(self, data)
 
 
@@ -237,7 +253,11 @@ class WipData:
     zeros_nv: np.ndarray = field(init=False, repr=False)
     iq_body: np.ndarray = field(init=False, repr=False)
     iv_body: np.ndarray = field(init=False, repr=False)
-    frame_cache: dict = field(init=False, repr=False)
+    # the task frames (WipModel.frame_ids) of the kinematics pass, world-aligned at the frame:
+    frame_jac: np.ndarray = field(init=False, repr=False)  # (n_frames, 6, nv) Jacobians
+    frame_vel: np.ndarray = field(init=False, repr=False)  # (n_frames, 6) velocities
+    frame_acc: np.ndarray = field(init=False, repr=False)  # (n_frames, 6) classical J̇v
+    frame_pose: np.ndarray = field(init=False, repr=False)  # (n_frames, 4, 4) placements
     v_full: np.ndarray = field(init=False, repr=False)  # J_tf qd_min (eq 2)
     v_body: np.ndarray = field(init=False, repr=False)  # == v_body_pin, preallocated
     jtf_col_ptr: np.ndarray = field(init=False, repr=False)  # J_tf's nonzeros (CSC)
@@ -257,6 +277,16 @@ class WipData:
     J_theta: np.ndarray = field(init=False, repr=False)  # 1 × n
     theta_drift: float = 0.0
     wipm: dict[str, float] = field(default_factory=dict)
+    # the compiled compute's buffers: M, nle of the heading config, the kinematics pass' CoM
+    # (total), its Jacobian and the wheel joints' origins; all written in place
+    M_full: np.ndarray = field(init=False, repr=False)
+    nle: np.ndarray = field(init=False, repr=False)
+    com_total: np.ndarray = field(init=False, repr=False)  # c, ċ, J̇q̇ of the whole robot
+    Jc_total: np.ndarray = field(init=False, repr=False)
+    wheel_origins: np.ndarray = field(init=False, repr=False)
+    rbd_work: tuple = field(init=False, repr=False)
+    kernel_consts: tuple = field(init=False, repr=False)
+    kernel_bufs: tuple = field(init=False, repr=False)
 
     def __post_init__(self):
         m = self.model
@@ -274,8 +304,9 @@ class WipData:
         self.zeros_nv = np.zeros(m.pin_model.nv)
         self.iq_body = np.array(m.iq_body, dtype=np.intp)
         self.iv_body = np.array(m.iv_body, dtype=np.intp)
-        self.frame_cache = {}
-        nv = m.pin_model.nv
+        nv, nf = m.pin_model.nv, len(m.frame_ids)
+        self.frame_jac, self.frame_vel = np.zeros((nf, 6, nv)), np.zeros((nf, 6))
+        self.frame_acc, self.frame_pose = np.zeros((nf, 6)), np.zeros((nf, 4, 4))
         self.v_full, self.v_body, self.force_nv = np.zeros(nv), np.zeros(nv), np.zeros(nv)
         # q1 = 0.3 makes every q1-dependent entry structurally nonzero
         self.jtf_col_ptr, self.jtf_rows = dynamics_kernel.csc_pattern(
@@ -291,20 +322,27 @@ class WipData:
         self.J_com_body = np.zeros((3, m.n_body))
         self.com_body_drift = np.zeros(3)
         self.J_theta = np.zeros(m.n_body)
+        self.M_full, self.nle = np.zeros((nv, nv)), np.zeros(nv)
+        self.com_total, self.Jc_total = np.zeros((3, 3)), np.zeros((3, nv))
+        self.wheel_origins = np.zeros((len(m.jid_wheels), 3))
+        self.rbd_work = m.rbd.workspace()
+        com_scale = (m.mass_body_kg + m.mass_wheels_kg) / m.mass_body_kg
+        self.kernel_consts = (m.planar, self.iq_body.astype(np.int64),
+                              self.iv_body.astype(np.int64), self.jtf_col_ptr, self.jtf_rows,
+                              np.ascontiguousarray(m.damping_v, dtype=float), com_scale)
+        c = self.com_total
+        self.kernel_bufs = (
+            self.J_tf, self.J_tf_body, self.q_h, self.q_body, self.qd_min, self.v_full,
+            self.v_body, self.M_full, self.nle, self.M_sym, self.MJ, self.force_nv, self.A,
+            self.h, self.wheel_origins, c[0], c[1], c[2], self.Jc_total, self.frame_jac,
+            self.frame_vel, self.frame_acc, self.frame_pose, self.axle_in_world_m,
+            self.J_com_body, self.com_body_in_heading_m, self.com_body_vel_in_heading,
+            self.com_body_drift, self.J_theta)
 
     @property
     def v_body_pin(self) -> np.ndarray:
         """Pinocchio v of the heading-frame configuration moving with the body rates only."""
         return self.J_tf_body @ self.qd_min[self.model.n_wheel_coords :]
-
-
-def fill_minimal_state(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
-    """q_body, qd_min and the ground pose (X0, Y0, psi) from a Pinocchio state (eq 2 inverted),
-    with q_h, J_tf, v_full = J_tf qd_min and v_body in place (one compiled call)."""
-    data.psi, data.q1, data.X0_m, data.Y0_m = dynamics_kernel.minimal_state(
-        q, v, wip.planar, data.iq_body, data.iv_body, data.J_tf, data.J_tf_body, data.q_h,
-        data.q_body, data.qd_min, data.v_full, data.v_body,
-    )
 
 
 def fill_minimal_state_reference(wip: WipModel, data: WipData, q: np.ndarray,
@@ -338,23 +376,10 @@ def _fill_heading_config(wip: WipModel, q_h: np.ndarray, q: np.ndarray, q1: floa
         q_h[3], q_h[4], q_h[5], q_h[6] = 0.0, math.sin(q1 / 2), 0.0, math.cos(q1 / 2)
 
 
-def fill_dynamics(wip: WipModel, data: WipData) -> None:
-    """A, h of eq 3: A = J_tfᵀ A_full J_tf, h = J_tfᵀ (A_full J̇_tf qd + nle + D J_tf qd).
-
-    h holds C qd + Q - Γ_fric of eq 6, with Γ_fric the viscous joint and wheel friction.
-    Needs `fill_minimal_state` (v_full); A and h are written in place.
-    """
-    pm, pd = wip.pin_model, data.pin_dyn
-    M_upper = pin.crba(pm, pd, data.q_h)
-    nle = pin.nle(pm, pd, data.q_h, data.v_full)
-    dynamics_kernel.project_dynamics(
-        M_upper, nle, data.J_tf, data.jtf_col_ptr, data.jtf_rows, wip.damping_v, data.v_full,
-        data.qd_min, data.q1, wip.planar, data.M_sym, data.MJ, data.force_nv, data.A, data.h,
-    )
-
-
 def fill_dynamics_reference(wip: WipModel, data: WipData) -> None:
-    """`fill_dynamics` in numpy (the oracle of its compiled kernel)."""
+    """A, h of eq 3: A = J_tfᵀ A_full J_tf, h = J_tfᵀ (A_full J̇_tf qd + nle + D J_tf qd),
+    with Pinocchio's crba and nle in numpy (the oracle of the compiled `compute`). h holds
+    C qd + Q - Γ_fric of eq 6, with Γ_fric the viscous joint and wheel friction."""
     pm, pd = wip.pin_model, data.pin_dyn
     v_full = data.J_tf @ data.qd_min
     M = data.M_sym
@@ -363,21 +388,17 @@ def fill_dynamics_reference(wip: WipModel, data: WipData) -> None:
     M[data.lower_idx] = M.T[data.lower_idx]
     nle = pin.nle(pm, pd, data.q_h, v_full)
     Jdv = wip.transform_jacobian_dot_v(data.q1, data.qd_min)
-    data.A = data.J_tf.T @ M @ data.J_tf
-    data.h = data.J_tf.T @ (M @ Jdv + nle + wip.damping_v * v_full)
-
-
-def fill_kinematics(wip: WipModel, data: WipData) -> None:
-    """Body CoM in the heading frame, its Jacobian and drift J̇q̇ w.r.t. the body rates.
-
-    The wheels' CoM sits on the axle (the heading frame's origin), so the body CoM is the
-    total CoM scaled by M_total / M_body (paper III-B-2 sums the body links only). The CoM and
-    θ arrays of `data` are filled in place (preallocated). Needs `fill_minimal_state` (v_body).
-    """
-    _kinematics(wip, data, data.v_body)
+    data.A[:] = data.J_tf.T @ M @ data.J_tf
+    data.h[:] = data.J_tf.T @ (M @ Jdv + nle + wip.damping_v * v_full)
 
 
 def _kinematics(wip: WipModel, data: WipData, v_b: np.ndarray) -> None:
+    """Body CoM in the heading frame, its Jacobian and drift J̇q̇ w.r.t. the body rates, and
+    the task frames, with Pinocchio (the oracle of the compiled `compute`).
+
+    The wheels' CoM sits on the axle (the heading frame's origin), so the body CoM is the
+    total CoM scaled by M_total / M_body (paper III-B-2 sums the body links only).
+    """
     pm, pd = wip.pin_model, data.pin_kin
     pin.forwardKinematics(pm, pd, data.q_h, v_b, data.zeros_nv)
     pin.computeJointJacobians(pm, pd, data.q_h)
@@ -385,19 +406,17 @@ def _kinematics(wip: WipModel, data: WipData, v_b: np.ndarray) -> None:
     pin.centerOfMass(pm, pd, data.q_h, v_b, data.zeros_nv, False)
     scale = (wip.mass_body_kg + wip.mass_wheels_kg) / wip.mass_body_kg
     Jc = pin.jacobianCenterOfMass(pm, pd, data.q_h, False)
-    data.frame_cache.clear()  # tasks' per-frame terms belong to this kinematics pass
-    data.axle_in_world_m = _axle_midpoint(pd, wip.jid_wheels)
-    # body CoM, its rates, Jacobian and drift, and θ, θ̇, J_θ, J̇_θq̇ in one compiled call,
-    # in place (the operations of `body_com_theta_reference`)
-    data.theta, data.theta_dot, data.theta_drift = qp_kernel.body_com_theta(
-        Jc, data.J_tf_body, pd.com[0], pd.vcom[0], pd.acom[0], data.axle_in_world_m, scale,
-        data.J_com_body, data.com_body_in_heading_m, data.com_body_vel_in_heading,
-        data.com_body_drift, data.J_theta,
-    )
+    for k, f in enumerate(wip.frame_ids):
+        data.frame_jac[k] = pin.getFrameJacobian(pm, pd, f, WORLD_ALIGNED)
+        data.frame_vel[k] = pin.getFrameVelocity(pm, pd, f, WORLD_ALIGNED).vector
+        data.frame_acc[k] = pin.getFrameClassicalAcceleration(pm, pd, f, WORLD_ALIGNED).vector
+        data.frame_pose[k] = pd.oMf[f].homogeneous
+    data.axle_in_world_m[:] = _axle_midpoint(pd, wip.jid_wheels)
+    body_com_theta_reference(data, Jc, pd.com[0], pd.vcom[0], pd.acom[0], scale)
 
 
 def compute_reference(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray) -> None:
-    """`WipModel.compute` in numpy (the oracle of the compiled path; A, h are new arrays)."""
+    """`WipModel.compute` with Pinocchio and numpy (the oracle of the compiled path)."""
     fill_minimal_state_reference(wip, data, q, v)
     fill_dynamics_reference(wip, data)
     _kinematics(wip, data, data.v_body_pin)
@@ -406,17 +425,17 @@ def compute_reference(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray
 
 def body_com_theta_reference(data: WipData, Jc: np.ndarray, com: np.ndarray,
                               vcom: np.ndarray, acom: np.ndarray, scale: float) -> None:
-    """The CoM/θ part of `fill_kinematics` in numpy (the oracle of its compiled kernel)."""
-    data.J_com_body = scale * (Jc @ data.J_tf_body)
-    data.com_body_in_heading_m = scale * (com - data.axle_in_world_m)
-    data.com_body_vel_in_heading = scale * vcom.copy()
-    data.com_body_drift = scale * acom.copy()
+    """The CoM/θ part of the kinematics in numpy (the oracle of its compiled kernel)."""
+    data.J_com_body[:] = scale * (Jc @ data.J_tf_body)
+    data.com_body_in_heading_m[:] = scale * (com - data.axle_in_world_m)
+    data.com_body_vel_in_heading[:] = scale * vcom
+    data.com_body_drift[:] = scale * acom
     X, Z = data.com_body_in_heading_m[0], data.com_body_in_heading_m[2]
     Xd, Zd = data.com_body_vel_in_heading[0], data.com_body_vel_in_heading[2]
     L2 = X * X + Z * Z
     data.theta = math.atan2(X, Z)
     # θ̇ = (cos θ / Z)[cos θ, -sin θ] J_com q̇ (III-B-2) == (Z Ẋ - X Ż) / L².
-    data.J_theta = (Z * data.J_com_body[0] - X * data.J_com_body[2]) / L2
+    data.J_theta[:] = (Z * data.J_com_body[0] - X * data.J_com_body[2]) / L2
     data.theta_dot = (Z * Xd - X * Zd) / L2
     ax, az = data.com_body_drift[0], data.com_body_drift[2]
     data.theta_drift = (Z * ax - X * az) / L2 - 2 * data.theta_dot * (X * Xd + Z * Zd) / L2
@@ -504,6 +523,17 @@ def _damping_per_pin_dof(robot: Robot) -> np.ndarray:
             if robot.pin_model.existJointName(name):
                 damping[robot.pin_joint_idx_v(name)] = m.dof_damping[m.jnt_dofadr[j]]
     return damping
+
+
+def _task_frame_ids(robot: Robot) -> tuple[int, ...]:
+    """The frames tasks track: the end-effector sites, then the gaze site (robot.toml)."""
+    pm, frames = robot.pin_model, robot.frames
+    names = list(frames.get("end_effectors", {}).values())
+    names += [frames["gaze_site"]] if frames.get("gaze_site") else []
+    missing = [n for n in names if not pm.existFrame(n)]
+    if missing:
+        raise ModelError(f"{robot.name}: no frame {missing} in the Pinocchio model")
+    return tuple(int(pm.getFrameId(n)) for n in names)
 
 
 def _subtree_mass(pm: pin.Model, joint_id: int) -> float:

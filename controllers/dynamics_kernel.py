@@ -1,17 +1,19 @@
-"""Compiled glue of `controllers.dynamics.WipModel.compute` (eq 2-3), on preallocated buffers.
+"""`controllers.dynamics.WipModel.compute` compiled (eq 2-3, III-B-2), on preallocated buffers.
 
-Every Pinocchio pass stays in `controllers.dynamics`; these kernels do the small-array
-arithmetic around them, which in numpy costs a call (~1-3 µs) per operation:
+`compute` is the whole of it in one call; its parts:
 
 - `minimal_state`: (ψ, q1) from the base quaternion, q_body, qd_min (eq 2 inverted), the
   q1-dependent entries of J_tf, the heading-frame configuration q_h, v = J_tf qd_min and the
   body-rates-only v of the kinematics pass.
+- the rigid-body passes of `controllers.rbd_kernel` (M, nle; CoM, frames, wheel origins), which
+  the numpy reference gets from Pinocchio.
 - `project_dynamics`: the mirrored mass matrix, J̇_tf qd and eq 3's A = J_tfᵀ M J_tf,
   h = J_tfᵀ (M J̇_tf qd + nle + D v), the products over J_tf's structural nonzeros (CSC).
+- `qp_kernel.body_com_theta`: the body CoM and θ.
 
-`controllers.dynamics.compute_reference` keeps the numpy code they replace; the kernels do
-the same floating-point operations per entry, differing only by the summation order inside
-matrix products (and the exact zeros they skip).
+`controllers.dynamics.compute_reference` keeps the Pinocchio + numpy code they replace; the
+kernels do the same floating-point operations per entry except inside the rigid-body passes
+and the matrix products' summation order (tests/controllers/test_dynamics.py: 1e-12 relative).
 
 numba's `error_model="numpy"`: a zero divisor gives inf/NaN instead of raising.
 """
@@ -22,6 +24,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from controllers import qp_kernel, rbd_kernel
 
 
 @njit(cache=True, error_model="numpy")
@@ -45,7 +49,7 @@ def heading_pitch(q, planar):
 @njit(cache=True, error_model="numpy")
 def minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h, q_body, qd_min,
                   v_full, v_body):
-    """`fill_minimal_state` in place, plus v_full = J_tf qd_min and v_body = J_tf_body
+    """`fill_minimal_state_reference` in place, plus v_full = J_tf qd_min and v_body = J_tf_body
     qd_min[k:] (eq 2); returns (ψ, q1, X0, Y0), the ground pose."""
     psi, q1 = heading_pitch(q, planar)
     k = 1 if planar else 2
@@ -121,6 +125,39 @@ def project_dynamics(M_upper, nle, J_tf, col_ptr, rows, damping, v_full, qd_min,
             for p in range(col_ptr[i], col_ptr[i + 1]):
                 s_a += J_tf[rows[p], i] * MJ[rows[p], j]
             A[i, j] = s_a
+
+
+@njit(cache=True, error_model="numpy")
+def compute(q, v, consts, rbd_arrays, rbd_work, bufs):
+    """`WipModel.compute` in one call: the minimal state (eq 2), M and nle of the
+    heading-frame configuration (`rbd_kernel.dynamics`), eq 3's A, h, the kinematics pass at
+    the body rates (`rbd_kernel.kinematics`: CoM, task frames, wheel origins), the axle
+    midpoint and the body CoM's θ (III-B-2). `consts`, `bufs`: `WipData.kernel_consts`,
+    `WipData.kernel_bufs`. Returns (ψ, q1, X0, Y0, θ, θ̇, J̇_θ q̇)."""
+    planar, iq_body, iv_body, col_ptr, rows, damping, com_scale = consts
+    (J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body, M, nle, M_sym, MJ, force, A, h,
+     wheel_pos, com, vcom, acom, Jc, frame_jac, frame_vel, frame_acc, frame_pose, axle,
+     J_com_body, com_body, com_vel, com_drift, J_theta) = bufs
+    psi, q1, X0, Y0 = minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h,
+                                    q_body, qd_min, v_full, v_body)
+    rbd_kernel.dynamics(rbd_arrays, rbd_work, q_h, v_full, M, nle)
+    project_dynamics(M, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar, M_sym,
+                     MJ, force, A, h)
+    rbd_kernel.kinematics(rbd_arrays, rbd_work, q_h, v_body, wheel_pos, com, vcom, acom, Jc,
+                          frame_jac, frame_vel, frame_acc, frame_pose)
+    n_wheels = wheel_pos.shape[0]
+    for r in range(3):  # the axle midpoint: the mean of the wheel origins
+        if n_wheels == 2:
+            axle[r] = (wheel_pos[0, r] + wheel_pos[1, r]) / 2.0
+        else:
+            total = 0.0
+            for w in range(n_wheels):
+                total += wheel_pos[w, r]
+            axle[r] = total / n_wheels
+    theta, theta_dot, theta_drift = qp_kernel.body_com_theta(
+        Jc, J_tf_body, com, vcom, acom, axle, com_scale, J_com_body, com_body, com_vel,
+        com_drift, J_theta)
+    return psi, q1, X0, Y0, theta, theta_dot, theta_drift
 
 
 def csc_pattern(J_pattern: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

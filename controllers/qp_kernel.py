@@ -15,8 +15,8 @@ differ from it only by the summation order inside matrix products (relative ~1e-
 - `position_task_rows`, `orientation_task_rows`: an end-effector task's J, J̇q̇, velocity
   (and the position error) from the frame's raw Pinocchio terms (eq 16's r_ee, φ_ee).
 - `body_com_theta`: the body CoM and θ = atan2(X, Z) with its rate, Jacobian and drift
-  (III-B-2), the tail of `controllers.dynamics.fill_kinematics` (bit-identical to its numpy
-  reference there).
+  (III-B-2), the tail of `dynamics_kernel.compute` (its numpy reference:
+  `controllers.dynamics.body_com_theta_reference`).
 - `active_limits`: the actuators at their torque limits (diagnostics).
 
 Task rows are stacked: J (m × n, row offset per task), and `terms` (5 × m) whose rows are the
@@ -293,10 +293,76 @@ def position_task_rows(J_frame, J_tf_body, v6, a6, oMf, axle, target, J, drift, 
 
 
 @njit(cache=True, error_model="numpy")
-def orientation_task_rows(J_frame, J_tf_body, v6, a6, J, drift, velocity):
-    """EeOrientationTask.terms' J, J̇q̇ and velocity in place (its error, log3, stays with
-    Pinocchio: pin.log3 renormalizes its argument first, which a target rotation needs)."""
+def orientation_task_rows(J_frame, J_tf_body, v6, a6, oMf, R_d, J, drift, error, velocity,
+                          scratch):
+    """EeOrientationTask.terms in place: error = R_d log3(R_dᵀ R) (world), with `log3` (the
+    same map as pin.log3). `scratch` (3 × 3 + 3 = 12 floats) holds R_dᵀ R and the log."""
     _frame_rows(J_frame, J_tf_body, 3, v6, a6, J, drift, velocity)
+    rel = scratch[:9].reshape((3, 3))
+    for i in range(3):
+        for j in range(3):
+            rel[i, j] = R_d[0, i] * oMf[0, j] + R_d[1, i] * oMf[1, j] + R_d[2, i] * oMf[2, j]
+    w = scratch[9:12]
+    log3(rel, w)
+    for i in range(3):
+        error[i] = R_d[i, 0] * w[0] + R_d[i, 1] * w[1] + R_d[i, 2] * w[2]
+
+
+@njit(cache=True, error_model="numpy")
+def _renormalize_rotation(R):
+    """Pinocchio's renormalize_rotation_matrix, in place."""
+    n0 = math.sqrt(R[0, 0] ** 2 + R[1, 0] ** 2 + R[2, 0] ** 2)
+    n1 = math.sqrt(R[0, 1] ** 2 + R[1, 1] ** 2 + R[2, 1] ** 2)
+    for i in range(3):
+        R[i, 0] /= n0
+        R[i, 1] /= n1
+    for c, a, b in ((2, 0, 1), (0, 1, 2)):  # column c = column a × column b
+        R[0, c] = R[1, a] * R[2, b] - R[2, a] * R[1, b]
+        R[1, c] = R[2, a] * R[0, b] - R[0, a] * R[2, b]
+        R[2, c] = R[0, a] * R[1, b] - R[1, a] * R[0, b]
+
+
+@njit(cache=True, error_model="numpy")
+def log3(R, out):
+    """The rotation vector of R (angle in [0, π]) into out, the map of pin.log3: R is first
+    renormalized as Pinocchio does (columns 0, 1 unit, 2 = 0 × 1, then 0 = 1 × 2: a user's
+    slightly non-orthonormal target), then taken through its unit quaternion (Shepperd's
+    branch choice, as Eigen's Quaternion(R)), which stays exact near π. `R` is overwritten
+    by its renormalized self (scratch of the caller)."""
+    _renormalize_rotation(R)
+    t = R[0, 0] + R[1, 1] + R[2, 2]
+    q = np.empty(4)  # x, y, z, w
+    if t > 0.0:
+        s = math.sqrt(t + 1.0)
+        q[3] = 0.5 * s
+        s = 0.5 / s
+        q[0] = (R[2, 1] - R[1, 2]) * s
+        q[1] = (R[0, 2] - R[2, 0]) * s
+        q[2] = (R[1, 0] - R[0, 1]) * s
+    else:
+        i = 0
+        if R[1, 1] > R[0, 0]:
+            i = 1
+        if R[2, 2] > R[i, i]:
+            i = 2
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = math.sqrt(R[i, i] - R[j, j] - R[k, k] + 1.0)
+        q[i] = 0.5 * s
+        s = 0.5 / s
+        q[3] = (R[k, j] - R[j, k]) * s
+        q[j] = (R[j, i] + R[i, j]) * s
+        q[k] = (R[k, i] + R[i, k]) * s
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sign = 1.0 if q[3] >= 0.0 else -1.0  # the quaternion with w >= 0: angle in [0, π]
+    w = sign * q[3] / norm
+    v2 = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]) / (norm * norm)
+    v_norm = math.sqrt(v2)
+    if v2 < 1e-12:  # small angle: θ/‖v‖ = 2/w (1 - ‖v‖²/(3w²)) + O(‖v‖⁴)
+        factor = 2.0 / w * (1.0 - v2 / (3.0 * w * w))
+    else:
+        factor = 2.0 * math.atan2(v_norm, w) / v_norm
+    for i in range(3):
+        out[i] = factor * sign * q[i] / norm
 
 
 @njit(cache=True, error_model="numpy")
@@ -304,7 +370,7 @@ def body_com_theta(Jc, J_tf_body, com, vcom, acom, axle, scale, J_com_body, com_
                    com_vel, com_drift, J_theta):
     """The body CoM in the heading frame (scale = M_total / M_body), its velocity, drift and
     Jacobian w.r.t. the body rates, and θ = atan2(X, Z) with θ̇ = (Z Ẋ - X Ż) / L², J_θ and
-    J̇_θq̇ (III-B-2), in place; returns (θ, θ̇, J̇_θq̇). `fill_kinematics`' tail."""
+    J̇_θq̇ (III-B-2), in place; returns (θ, θ̇, J̇_θq̇). `dynamics_kernel.compute`'s tail."""
     nv, n = J_tf_body.shape
     for r in range(3):
         for j in range(n):

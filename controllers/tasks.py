@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from controllers import qp_kernel
-from controllers.dynamics import WORLD_ALIGNED, WipData, WipModel
+from controllers.dynamics import WipData, WipModel
 from controllers.interface import TaskParams
 
 
@@ -112,49 +112,28 @@ class ComAngleTask(Task):
 
 
 class _FrameTask(Task):
-    """Shared kinematics of a MuJoCo site seen by Pinocchio as a frame (heading frame)."""
+    """Shared kinematics of a MuJoCo site seen by Pinocchio as a frame (heading frame): its
+    terms are those `WipModel.compute` filled in `data.frame_*[slot]`."""
 
     def __init__(self, wip: WipModel, site: str):
-        if not wip.pin_model.existFrame(site):
-            from controllers.errors import ModelError
-
-            raise ModelError(f"no frame {site!r} in the Pinocchio model")
         self.site = site
-        self.frame_id = wip.pin_model.getFrameId(site)
+        self.slot = wip.frame_slot(site)
+        self.frame_id = wip.frame_ids[self.slot]
 
     def _frame(self, wip: WipModel, data: WipData):
-        """(oMf, J6, vel, acc) of the frame; computed once per kinematics pass and shared by
-        the tasks on the same site (`data.frame_cache` is cleared by fill_kinematics)."""
-        cached = data.frame_cache.get(self.frame_id)
-        if cached is not None:
-            return cached
-        pm, pd = wip.pin_model, data.pin_kin
-        J6 = pin.getFrameJacobian(pm, pd, self.frame_id, WORLD_ALIGNED) @ data.J_tf_body
-        acc = pin.getFrameClassicalAcceleration(pm, pd, self.frame_id, WORLD_ALIGNED)
-        vel = pin.getFrameVelocity(pm, pd, self.frame_id, WORLD_ALIGNED)
-        cached = (pd.oMf[self.frame_id], J6, vel, acc)
-        data.frame_cache[self.frame_id] = cached
-        return cached
+        """(J (6 × n, w.r.t. the body rates), v6, a6, oMf (4 × 4)), world-aligned."""
+        k = self.slot
+        return data.frame_jac[k] @ data.J_tf_body, data.frame_vel[k], data.frame_acc[k], \
+            data.frame_pose[k]
 
     def _frame_raw(self, wip: WipModel, data: WipData):
-        """(J_frame (6 × nv), v (6), a (6), oMf (4 × 4)) in the world-aligned frame, for the
-        compiled task rows; cached per kinematics pass under the key ~frame_id."""
-        cached = data.frame_cache.get(~self.frame_id)
-        if cached is not None:
-            return cached
-        pm, pd, f = wip.pin_model, data.pin_kin, self.frame_id
-        cached = (
-            pin.getFrameJacobian(pm, pd, f, WORLD_ALIGNED),
-            pin.getFrameVelocity(pm, pd, f, WORLD_ALIGNED).vector,
-            pin.getFrameClassicalAcceleration(pm, pd, f, WORLD_ALIGNED).vector,
-            pd.oMf[f].homogeneous,
-        )
-        data.frame_cache[~f] = cached
-        return cached
+        """(J_frame (6 × nv), v6, a6, oMf (4 × 4)): the compiled task rows' inputs."""
+        k = self.slot
+        return data.frame_jac[k], data.frame_vel[k], data.frame_acc[k], data.frame_pose[k]
 
     def pose_in_heading(self, wip: WipModel, data: WipData) -> tuple[np.ndarray, np.ndarray]:
-        oMf = data.pin_kin.oMf[self.frame_id]
-        return oMf.translation - data.axle_in_world_m, oMf.rotation.copy()
+        oMf = data.frame_pose[self.slot]
+        return oMf[:3, 3] - data.axle_in_world_m, oMf[:3, :3].copy()
 
 
 class EePositionTask(_FrameTask):
@@ -168,9 +147,9 @@ class EePositionTask(_FrameTask):
         self.target_in_heading_m = np.zeros(3)
 
     def terms(self, wip, data):
-        oMf, J6, vel, acc = self._frame(wip, data)
-        position = oMf.translation - data.axle_in_world_m
-        return TaskTerms(J6[:3], acc.linear, position - self.target_in_heading_m, vel.linear)
+        J6, vel, acc, oMf = self._frame(wip, data)
+        position = oMf[:3, 3] - data.axle_in_world_m
+        return TaskTerms(J6[:3], acc[:3], position - self.target_in_heading_m, vel[:3])
 
     def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
         J_frame, v6, a6, oMf = self._frame_raw(wip, data)
@@ -190,18 +169,18 @@ class EeOrientationTask(_FrameTask):
         super().__init__(wip, site)
         self.name = name
         self.target_rotation = np.eye(3)
+        self._scratch = np.zeros(12)  # the kernel's R_dᵀ R and log
 
     def terms(self, wip, data):
-        oMf, J6, vel, acc = self._frame(wip, data)
-        error = self.target_rotation @ pin.log3(self.target_rotation.T @ oMf.rotation)
-        return TaskTerms(J6[3:], acc.angular, error, vel.angular)
+        J6, vel, acc, oMf = self._frame(wip, data)
+        error = self.target_rotation @ pin.log3(self.target_rotation.T @ oMf[:3, :3])
+        return TaskTerms(J6[3:], acc[3:], error, vel[3:])
 
     def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
         J_frame, v6, a6, oMf = self._frame_raw(wip, data)
-        qp_kernel.orientation_task_rows(J_frame, data.J_tf_body, v6, a6, out.J, out.drift,
-                                        out.velocity)
-        R_d = self.target_rotation
-        np.matmul(R_d, pin.log3(R_d.T @ oMf[:3, :3]), out=out.error)
+        qp_kernel.orientation_task_rows(
+            J_frame, data.J_tf_body, v6, a6, oMf, np.asarray(self.target_rotation, dtype=float),
+            out.J, out.drift, out.error, out.velocity, self._scratch)
 
 
 class GazeTask(_FrameTask):
@@ -218,13 +197,13 @@ class GazeTask(_FrameTask):
         self.target_in_heading_m = np.array([3.0, 0.0, 1.0])
 
     def terms(self, wip, data):
-        oMf, J6, vel, acc = self._frame(wip, data)
-        axis = oMf.rotation[:, 0]
-        to_target = self.target_in_heading_m - (oMf.translation - data.axle_in_world_m)
+        J6, vel, acc, oMf = self._frame(wip, data)
+        axis = oMf[:3, 0]
+        to_target = self.target_in_heading_m - (oMf[:3, 3] - data.axle_in_world_m)
         u = to_target / max(np.linalg.norm(to_target), 1e-6)
         proj = np.eye(3) - np.outer(axis, axis)
         error = -np.cross(axis, u)  # rotating by +a×u brings a onto u: error = -(a×u)
-        return TaskTerms(proj @ J6[3:], proj @ acc.angular, error, proj @ vel.angular)
+        return TaskTerms(proj @ J6[3:], proj @ acc[3:], error, proj @ vel[3:])
 
 
 class PostureTask(Task):

@@ -271,13 +271,15 @@ def _recorded_states(robot, wip, rng, n):
     return states
 
 
-def _max_rel_diff(new, ref) -> float:
-    """Max |new - ref| over the array, relative to max |ref| (scalars: to |ref|)."""
+def _max_rel_diff(new, ref, floor: float = 1e-300) -> float:
+    """Max |new - ref| over the array, relative to max |ref| (scalars: to |ref|), or to
+    `floor` when that is larger."""
     new, ref = np.asarray(new, dtype=float), np.asarray(ref, dtype=float)
-    scale = max(float(np.abs(ref).max()), 1e-300)
+    scale = max(float(np.abs(ref).max()), floor)
     return float(np.abs(new - ref).max()) / scale
 
 
+SCALAR_FLOOR = 1e-3
 COMPUTE_OUTPUTS = (
     "A", "h", "B", "q_h", "q_body", "qd_min", "J_tf", "psi", "q1", "X0_m", "Y0_m",
     "axle_in_world_m", "com_body_in_heading_m", "com_body_vel_in_heading", "J_com_body",
@@ -286,8 +288,10 @@ COMPUTE_OUTPUTS = (
 
 
 def test_compiled_compute_equals_numpy_reference(robot, wip):
-    """`WipModel.compute` (numba glue) == `compute_reference` (numpy) within 1e-12 relative on
-    150 random rolling states and 150 recorded MuJoCo states, every output and λ(q)."""
+    """`WipModel.compute` (compiled, its own rigid-body passes) == `compute_reference`
+    (Pinocchio + numpy) within 1e-10 relative on 150 random rolling states and 150 recorded
+    MuJoCo states, every output and λ(q). Scalars that cross zero (θ, X_com, ...) are
+    compared relative to at least 1 mrad / 1 mm / 1 unit of theirs (1e-15 absolute)."""
     from controllers.dynamics import compute_reference
 
     rng = np.random.default_rng(11)
@@ -299,12 +303,14 @@ def test_compiled_compute_equals_numpy_reference(robot, wip):
         wip.compute(data, q, v)
         compute_reference(wip, ref, q, v)
         for name in COMPUTE_OUTPUTS:
-            d = _max_rel_diff(getattr(data, name), getattr(ref, name))
+            d = _max_rel_diff(getattr(data, name), getattr(ref, name), SCALAR_FLOOR)
             worst[name] = max(worst.get(name, 0.0), d)
         assert data.wipm.keys() == ref.wipm.keys()
         for key, value in ref.wipm.items():
             worst[f"wipm.{key}"] = max(worst.get(f"wipm.{key}", 0.0),
-                                       _max_rel_diff(data.wipm[key], value))
+                                       _max_rel_diff(data.wipm[key], value, SCALAR_FLOOR))
         np.testing.assert_array_equal(data.v_body, ref.v_body_pin)
-    bad = {k: v for k, v in worst.items() if not v <= 1e-12}
+    # two rigid-body implementations (world-frame passes vs Pinocchio's local ones) agree to
+    # rounding: worst 6e-12 (θ's drift, a difference of products) on these states
+    bad = {k: v for k, v in worst.items() if not v <= 1e-10}
     assert not bad, f"compiled vs reference relative differences {bad}"

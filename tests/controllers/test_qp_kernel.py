@@ -11,7 +11,7 @@ import pytest
 from controllers import qp_kernel
 from controllers.dynamics import WipModel, body_com_theta_reference, isolated_manipulator
 from controllers.qp import WeightedTaskQp, task_errors, task_residuals
-from controllers.tasks import TaskRows
+from controllers.tasks import EeOrientationTask, TaskRows
 from robots import load_robot
 from server.runner import _apply_pushes, prepare_scenario
 
@@ -96,6 +96,11 @@ def test_in_place_task_terms_equal_the_task_terms(krang_rig):
         task.write_terms(wip, data, rows)
         np.testing.assert_array_equal(rows.J, t.J, err_msg=task.name)
         for field in ("drift", "error", "velocity"):
+            if field == "error" and isinstance(task, EeOrientationTask):
+                # the compiled log3 against pin.log3: the same map, other roundings
+                np.testing.assert_allclose(rows.error, t.error, rtol=0, atol=1e-13,
+                                           err_msg=task.name)
+                continue
             np.testing.assert_array_equal(getattr(rows, field), getattr(t, field),
                                           err_msg=f"{task.name}.{field}")
         np.testing.assert_array_equal(rows.feedforward, task.feedforward(), err_msg=task.name)
@@ -197,7 +202,7 @@ def test_acceleration_bounds_kernel_equals_numpy_with_infinite_and_crossed_limit
 
 @pytest.mark.parametrize("robot_name", ["krang", "wip7"])
 def test_body_com_theta_kernel_is_bit_identical_to_numpy(robot_name):
-    """fill_kinematics' compiled CoM/θ tail against its numpy reference, moving states."""
+    """`dynamics_kernel.compute`'s CoM/θ tail against its numpy reference, moving states."""
     robot = load_robot(robot_name, cup=False)
     wip = WipModel.from_robot(robot)
     rng = np.random.default_rng(7)
@@ -212,9 +217,30 @@ def test_body_com_theta_kernel_is_bit_identical_to_numpy(robot_name):
         data, ref = wip.create_data(), wip.create_data()
         wip.compute(data, q, v)
         wip.compute(ref, q, v)
-        pd = ref.pin_kin
-        Jc = pin.jacobianCenterOfMass(wip.pin_model, pd, ref.q_h, False)
+        # the reference tail on the same inputs: the compiled pass' total CoM terms
+        com, vcom, acom = data.com_total
         scale = (wip.mass_body_kg + wip.mass_wheels_kg) / wip.mass_body_kg
-        body_com_theta_reference(ref, Jc, pd.com[0], pd.vcom[0], pd.acom[0], scale)
+        body_com_theta_reference(ref, data.Jc_total, com, vcom, acom, scale)
         for name in fields:
             np.testing.assert_array_equal(getattr(data, name), getattr(ref, name), err_msg=name)
+
+
+def test_log3_is_pinocchios_log3_and_exact_near_pi():
+    """The compiled log3 (used by the orientation rows): == pin.log3 to 1e-11 up to π - 1e-2
+    (pin switches to its less precise near-π formula there), exp3(log3(R)) == R to 1e-14 at
+    every angle up to π - 1e-12, and it renormalizes a scaled, perturbed R as pin.log3 does."""
+    rng = np.random.default_rng(3)
+    out = np.zeros(3)
+    for k in range(3000):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = (np.pi - 10 ** rng.uniform(-12, -1), 10 ** rng.uniform(-12, -2),
+                 rng.uniform(0, np.pi - 1e-2))[k % 3]
+        R = pin.exp3(angle * axis)
+        qp_kernel.log3(R.copy(), out)
+        np.testing.assert_allclose(pin.exp3(out), R, rtol=0, atol=1e-14)
+        if angle < np.pi - 1e-2:
+            np.testing.assert_allclose(out, pin.log3(R), rtol=0, atol=1e-11)
+        qp_kernel.log3(1.01 * R + 1e-9 * rng.normal(size=(3, 3)), out)
+        # near π ±axis are the same rotation: compare the rotations
+        np.testing.assert_allclose(pin.exp3(out), R, rtol=0, atol=1e-8)

@@ -50,7 +50,7 @@ def _value(task, wip, data):
     """A task's current value whose time derivative is J q̇ (error up to constant targets)."""
     t = task.terms(wip, data)
     if isinstance(task, EeOrientationTask | GazeTask):
-        return task._frame(wip, data)[0].rotation.copy()
+        return task._frame(wip, data)[3][:3, :3].copy()
     return t.error.copy()
 
 
@@ -79,7 +79,7 @@ def test_task_jacobians_and_drifts_match_finite_differences(robot):
         rate = _rate(task, _value(task, wip, minus), _value(task, wip, plus))
         J_qd = terms.J @ qd_body
         if isinstance(task, GazeTask):
-            axis = data.pin_kin.oMf[task.frame_id].rotation[:, 0]
+            axis = data.frame_pose[task.slot][:3, 0]
             rate = (np.eye(3) - np.outer(axis, axis)) @ rate
         np.testing.assert_allclose(J_qd, rate, rtol=1e-4, atol=1e-6, err_msg=task.name)
         J_dot_qd = (task.terms(wip, plus).J - task.terms(wip, minus).J) @ qd_body / (2 * EPS)
