@@ -3,9 +3,9 @@
 From a closed-loop state (after `settle_s` of a scenario: Krang cup-tray, wip7 goal) this
 times the calls one tick makes into compiled code: mj_step in a tight loop (median of many
 calls, warm caches), and, inside the closed loop (median per call), the compiled dynamics
-(`dynamics_kernel.compute`: minimal state, the rigid-body passes, eq 3, CoM and θ), the task
-rows of the end effectors, the low-level QP kernels of `controllers.qp_kernel` (build, the
-cost's minimizer, residuals) and the MPC's numba solve amortized over its 10 ms period. What a
+(`dynamics_kernel.compute`: minimal state, the rigid-body passes, eq 3, CoM and θ), the
+low-level QP (`qp_kernel.low_level_tick`: task rows, build, the cost's minimizer, residuals)
+and the MPC's numba solve amortized over its 10 ms period. What a
 tick costs above their sum is Python and numpy glue. Outside the sum: PIQP's update + solve of
 that tick's QP (it runs only on ticks where a limit binds; none in cup-tray), and the
 Pinocchio calls that `dynamics_kernel.compute` replaces (crba, nle, forward kinematics, joint
@@ -42,9 +42,7 @@ def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
     ctrl.reset(backend.read(), targets)
     ctrl.mpc_params.stages_per_tick = 0  # one kernel call per MPC solve
     timed = {(ddp, "_solve_kernel"): [], (dynamics_kernel, "compute"): [],
-             (qp_kernel, "position_task_rows"): [], (qp_kernel, "orientation_task_rows"): [],
-             (qp_kernel, "build_qp"): [], (qp_kernel, "solve_unconstrained"): [],
-             (qp_kernel, "task_residuals"): []}
+             (qp_kernel, "low_level_tick"): []}
     originals = {key: getattr(*key) for key in timed}
     for key, store in timed.items():  # the controller calls them as module attributes
         setattr(*key, _timed(originals[key], store))
@@ -62,7 +60,6 @@ def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
         for key, fn in originals.items():
             setattr(*key, fn)
     kernel_us = {key[1]: 1e6 * float(np.median(v)) if v else 0.0 for key, v in timed.items()}
-    per_tick = {key[1]: len(v) for key, v in timed.items()}  # calls of each in the settle run
     m, d = backend.model, backend.data
     snap = mujoco.MjData(m)
     mujoco.mj_copyData(snap, m, d)
@@ -92,15 +89,10 @@ def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
             pin.getFrameVelocity(pm, pd, f, WORLD_ALIGNED)
 
     copy_mj = _median_us(lambda: mujoco.mj_copyData(work, m, snap), n)
-    ticks = max(per_tick["compute"], 1)
     figures = {
         "mj_step": _median_us(mj, n) - copy_mj,
         "dynamics": kernel_us["compute"],
-        # per tick: every end-effector task calls its rows kernel
-        "task_rows": sum(kernel_us[k] * per_tick[k] / ticks
-                         for k in ("position_task_rows", "orientation_task_rows")),
-        "qp_kernels": sum(kernel_us[k] for k in ("build_qp", "solve_unconstrained",
-                                                 "task_residuals")),
+        "low_level_qp": kernel_us["low_level_tick"],
         # the MPC runs every 10th tick (T_s = 10 ms)
         "mpc_kernel_amortized": kernel_us["_solve_kernel"] / 10.0,
     }

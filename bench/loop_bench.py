@@ -138,15 +138,16 @@ def bare_mjstep_us(m: mujoco.MjModel, snapshots: list) -> np.ndarray:
 
 
 def _record_qps(ctrl: HierarchicalController, store: list, every: int) -> None:
-    """Wrap the controller's QP solve to keep a copy of every `every`-th problem."""
-    solve = ctrl.qp.solve
+    """Wrap the controller's QP tick to keep a copy of every `every`-th problem."""
+    build_solve = ctrl.qp.build_solve
     count = [0]
 
-    def recording_solve(problem):
+    def recording_build_solve(data, tasks, tau0):
+        problem, sol = build_solve(data, tasks, tau0)
         if count[0] % every == 0:
             store.append({k: np.array(getattr(problem, k), dtype=float)
                           for k in ("H", "c", "G", "g_lo", "g_hi", "x_lo", "x_hi")})
         count[0] += 1
-        return solve(problem)
+        return problem, sol
 
-    ctrl.qp.solve = recording_solve
+    ctrl.qp.build_solve = recording_build_solve

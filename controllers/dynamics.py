@@ -287,6 +287,8 @@ class WipData:
     rbd_work: tuple = field(init=False, repr=False)
     kernel_consts: tuple = field(init=False, repr=False)
     kernel_bufs: tuple = field(init=False, repr=False)
+    theta_terms: np.ndarray = field(init=False, repr=False)  # θ, θ̇, J̇_θq̇ (compiled compute)
+    task_inputs: tuple = field(init=False, repr=False)  # what `qp_kernel.task_rows` reads
 
     def __post_init__(self):
         m = self.model
@@ -331,13 +333,17 @@ class WipData:
                               self.iv_body.astype(np.int64), self.jtf_col_ptr, self.jtf_rows,
                               np.ascontiguousarray(m.damping_v, dtype=float), com_scale)
         c = self.com_total
+        self.theta_terms = np.zeros(3)
         self.kernel_bufs = (
             self.J_tf, self.J_tf_body, self.q_h, self.q_body, self.qd_min, self.v_full,
             self.v_body, self.M_full, self.nle, self.M_sym, self.MJ, self.force_nv, self.A,
             self.h, self.wheel_origins, c[0], c[1], c[2], self.Jc_total, self.frame_jac,
             self.frame_vel, self.frame_acc, self.frame_pose, self.axle_in_world_m,
             self.J_com_body, self.com_body_in_heading_m, self.com_body_vel_in_heading,
-            self.com_body_drift, self.J_theta)
+            self.com_body_drift, self.J_theta, self.theta_terms)
+        self.task_inputs = (self.frame_jac, self.frame_vel, self.frame_acc, self.frame_pose,
+                            self.J_tf_body, self.axle_in_world_m, self.J_theta,
+                            self.theta_terms, self.q_body, self.qd_min)
 
     @property
     def v_body_pin(self) -> np.ndarray:
@@ -439,6 +445,7 @@ def body_com_theta_reference(data: WipData, Jc: np.ndarray, com: np.ndarray,
     data.theta_dot = (Z * Xd - X * Zd) / L2
     ax, az = data.com_body_drift[0], data.com_body_drift[2]
     data.theta_drift = (Z * ax - X * az) / L2 - 2 * data.theta_dot * (X * Xd + Z * Zd) / L2
+    data.theta_terms[:] = (data.theta, data.theta_dot, data.theta_drift)
 
 
 def _axle_midpoint(pd: pin.Data, jid_wheels: tuple[int, ...]) -> np.ndarray:

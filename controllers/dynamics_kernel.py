@@ -133,11 +133,12 @@ def compute(q, v, consts, rbd_arrays, rbd_work, bufs):
     heading-frame configuration (`rbd_kernel.dynamics`), eq 3's A, h, the kinematics pass at
     the body rates (`rbd_kernel.kinematics`: CoM, task frames, wheel origins), the axle
     midpoint and the body CoM's θ (III-B-2). `consts`, `bufs`: `WipData.kernel_consts`,
-    `WipData.kernel_bufs`. Returns (ψ, q1, X0, Y0, θ, θ̇, J̇_θ q̇)."""
+    `WipData.kernel_bufs`. Returns (ψ, q1, X0, Y0, θ, θ̇, J̇_θ q̇); the last three are also
+    written into `theta_terms` (the fused QP tick reads them there)."""
     planar, iq_body, iv_body, col_ptr, rows, damping, com_scale = consts
     (J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body, M, nle, M_sym, MJ, force, A, h,
      wheel_pos, com, vcom, acom, Jc, frame_jac, frame_vel, frame_acc, frame_pose, axle,
-     J_com_body, com_body, com_vel, com_drift, J_theta) = bufs
+     J_com_body, com_body, com_vel, com_drift, J_theta, theta_terms) = bufs
     psi, q1, X0, Y0 = minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h,
                                     q_body, qd_min, v_full, v_body)
     rbd_kernel.dynamics(rbd_arrays, rbd_work, q_h, v_full, M, nle)
@@ -157,6 +158,7 @@ def compute(q, v, consts, rbd_arrays, rbd_work, bufs):
     theta, theta_dot, theta_drift = qp_kernel.body_com_theta(
         Jc, J_tf_body, com, vcom, acom, axle, com_scale, J_com_body, com_body, com_vel,
         com_drift, J_theta)
+    theta_terms[0], theta_terms[1], theta_terms[2] = theta, theta_dot, theta_drift
     return psi, q1, X0, Y0, theta, theta_dot, theta_drift
 
 

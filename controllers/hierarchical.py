@@ -172,8 +172,7 @@ class HierarchicalController:
             self._run_mpc(state.t_s, targets)
         self._set_theta_reference(state.t_s)
         tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
-        problem = self.qp.build(data, tasks, self.tau0_ref)
-        sol = self.qp.solve(problem)
+        problem, sol = self.qp.build_solve(data, tasks, self.tau0_ref)
         if sol.fallback:
             self.counters["qp_failures"] += 1
         return ControlOutput(sol.tau, self._diagnostics(problem, sol))
@@ -348,7 +347,7 @@ class HierarchicalController:
             "qp_solve_us": sol.solve_us,
             "qp_fallback": sol.fallback,
             "active_limits": self.qp.active_limits(sol.tau, self.robot.actuator_names),
-            "task_residuals": task_residuals(problem, sol.qdd),
+            "task_residuals": task_residuals(problem, sol),
             "task_errors": task_errors(problem),
             "mpc_cost": None if res is None else res.cost,
             "mpc_solve_ms": None if res is None else res.solve_ms,

@@ -52,6 +52,13 @@ class TaskStack:
         self.gains = np.zeros(4 * len(tasks))  # (active, w², kp, kv) per task, set by build
         self.error_norms = np.zeros(len(tasks))
         self.residual_norms = np.zeros(len(tasks))
+        # the fused tick's task table: each task's compiled kind and frame slot
+        self.kinds = np.array([int(task.kind) for task, _ in tasks], dtype=np.int64)
+        self.slots = np.array([int(getattr(task, "slot", -1)) for task, _ in tasks],
+                              dtype=np.int64)
+        self.python_rows = [task.kind == qp_kernel.TASK_PYTHON for task, _ in tasks]
+        self.table = (self.kinds, self.slots, self.meta, self.J, self.terms, self.error_norms,
+                      self.residual_norms)
         t = self.terms
         self.rows = [
             TaskRows(self.J[o : o + d], t[qp_kernel.DRIFT, o : o + d],
@@ -96,6 +103,7 @@ class QpSolution:
     iterations: int
     solve_us: float
     fallback: bool
+    residuals_computed: bool = False  # the fused tick filled the stack's residual norms
 
 
 class WeightedTaskQp:
@@ -136,6 +144,64 @@ class WeightedTaskQp:
         self._stack: TaskStack | None = None
         self._T2 = LIMIT_LOOKAHEAD_S**2
         self._tau_lim = np.ascontiguousarray(self.wip.torque_limits_nm, dtype=float)
+        wip = self.wip
+        # the fused tick's constant arguments (`qp_kernel.low_level_tick`)
+        self._limits = (wip.n_wheel_coords, wip.wheel_radius_m, self._gamma_lim, self.joint_lo,
+                        self.joint_hi, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG, TIKHONOV,
+                        self._r_over_l, wip.planar, self.act_body.astype(np.int64),
+                        self.act_wheels.astype(np.int64), self._tau_lim)
+        self._qp_bufs = (self._H, self._c, self._calA, self._p, self._bounds, self._Gw,
+                         self._L, np.zeros(12))
+
+    # --- the fused tick ------------------------------------------------------------------
+    def build_solve(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
+                    tau0: float) -> tuple[QpProblem, QpSolution]:
+        """`build` then `solve` in one compiled call (`qp_kernel.low_level_tick`): the rows of
+        the compiled task kinds, the QP, its fast-path solve and the residuals; PIQP (through
+        `solve`'s fallbacks) when a limit binds. The same problem and solution as `build` +
+        `solve`, to the last bit (tests/controllers/test_qp_kernel.py). Needs the compiled
+        `WipModel.compute` (or `compute_reference`) on `data`."""
+        if self.reference:
+            problem = self.build_reference(data, tasks, tau0)
+            return problem, self.solve(problem)
+        t0 = time.perf_counter()
+        tau0 = self.clamp_tau0(tau0)
+        stack, gains = self._stack_and_gains(data, tasks, python_rows_only=True)
+        lim = self._gamma_lim
+        lim[0] = self.tau1_limit(tau0)
+        n, wip = self.wip.n_body, self.wip
+        out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
+        code = qp_kernel.low_level_tick(
+            stack.table, tuple([task.target_vector for task, _ in tasks]), gains,
+            data.task_inputs, (data.A, data.h, data.q_body, data.qd_min), self._limits,
+            tau0, self._qp_bufs, out)
+        problem = QpProblem(self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo,
+                            self._x_hi, self._p, tau0, [], stack)
+        if code == qp_kernel.SOLVED:
+            sol = QpSolution(*out, "solved", 0, 1e6 * (time.perf_counter() - t0), False, True)
+            self.prev_qdd = sol.qdd
+            return problem, sol
+        return problem, self._solve_after(problem, code, t0)
+
+    def _stack_and_gains(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
+                         python_rows_only: bool) -> tuple[TaskStack, np.ndarray]:
+        """The task stack of this task list and this tick's gains; the tasks write their rows
+        (all of them, or with `python_rows_only` those `qp_kernel.task_rows` cannot)."""
+        stack = self._stack
+        if stack is None or not stack.matches(tasks):
+            stack = self._stack = TaskStack(tasks, self.wip.n_body)
+        active, rows, python_rows = stack.active, stack.rows, stack.python_rows
+        gains: list[float] = []  # per task: active, w², kp, kv (one array conversion below)
+        for i, (task, params) in enumerate(tasks):
+            on = params.enabled and params.weight > 0.0
+            active[i] = on
+            if on:
+                gains += (1.0, params.weight**2, params.kp, params.kv)
+                if python_rows[i] or not python_rows_only:
+                    task.write_terms(self.wip, data, rows[i])
+            else:
+                gains += _INACTIVE
+        return stack, stack.set_gains(gains)
 
     # --- build ---------------------------------------------------------------------------
     def build(self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float) -> QpProblem:
@@ -144,26 +210,14 @@ class WeightedTaskQp:
             return self.build_reference(data, tasks, tau0)
         wip = self.wip
         tau0 = self.clamp_tau0(tau0)
-        stack = self._stack
-        if stack is None or not stack.matches(tasks):
-            stack = self._stack = TaskStack(tasks, wip.n_body)
-        active, rows = stack.active, stack.rows
-        gains: list[float] = []  # per task: active, w², kp, kv (one array conversion below)
-        for i, (task, params) in enumerate(tasks):
-            on = params.enabled and params.weight > 0.0
-            active[i] = on
-            if on:
-                gains += (1.0, params.weight**2, params.kp, params.kv)
-                task.write_terms(wip, data, rows[i])
-            else:
-                gains += _INACTIVE
+        stack, gains = self._stack_and_gains(data, tasks, python_rows_only=False)
         lim = self._gamma_lim
         lim[0] = self.tau1_limit(tau0)
         k = wip.n_wheel_coords
         qp_kernel.build_qp(
             data.A, data.h, k, wip.wheel_radius_m, tau0, lim, data.q_body, data.qd_min[k:],
             self.joint_lo, self.joint_hi, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG,
-            stack.J, stack.terms, stack.meta, stack.set_gains(gains), TIKHONOV,
+            stack.J, stack.terms, stack.meta, gains, TIKHONOV,
             self._H, self._c, self._calA, self._p, self._bounds, self._Gw, stack.error_norms,
         )
         return QpProblem(self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo,
@@ -230,12 +284,26 @@ class WeightedTaskQp:
         if self.reference:
             status, iterations, qdd = self._unconstrained(problem)
         else:
-            sol = self._solve_compiled(problem)
-            if sol is not None:
-                sol.solve_us = 1e6 * (time.perf_counter() - t0)
-                self.prev_qdd = sol.qdd
-                return sol
-            status, iterations, qdd = "constrained", 0, self.prev_qdd
+            return self._solve_compiled(problem, t0)
+        return self._finish_solve(problem, status, iterations, qdd, t0)
+
+    def _solve_after(self, pb: QpProblem, code: int, t0: float) -> QpSolution:
+        """`solve` after the compiled fast path returned `code` (not SOLVED) on `pb`: a
+        Hessian the Cholesky rejects goes to the numpy path's own verdict (LU) first, then
+        PIQP."""
+        if code == qp_kernel.NOT_POSITIVE_DEFINITE:
+            status, iterations, qdd = self._unconstrained(pb)
+            if status == "solved":
+                gamma = pb.G @ qdd + pb.p
+                tau = self.actuator_torques(gamma, pb.tau0)
+                self.prev_qdd = qdd
+                return QpSolution(qdd, gamma, tau, status, iterations,
+                                  1e6 * (time.perf_counter() - t0), False)
+        return self._finish_solve(pb, "constrained", 0, self.prev_qdd, t0)
+
+    def _finish_solve(self, problem: QpProblem, status: str, iterations: int, qdd: np.ndarray,
+                      t0: float) -> QpSolution:
+        """PIQP unless the fast path solved it; the damped previous solution if all failed."""
         if status != "solved":
             status, iterations, qdd = self._piqp(problem)
         fallback = status != "solved" or not all_finite(qdd)
@@ -248,10 +316,9 @@ class WeightedTaskQp:
             qdd, gamma, tau, status, iterations, 1e6 * (time.perf_counter() - t0), fallback
         )
 
-    def _solve_compiled(self, pb: QpProblem) -> QpSolution | None:
-        """The fast path compiled (Cholesky, bound check, Γ, torques in one kernel): the
-        solution when no limit binds, else None (PIQP's turn). A Hessian the Cholesky rejects
-        goes to the numpy path's own verdict (LU) first."""
+    def _solve_compiled(self, pb: QpProblem, t0: float) -> QpSolution:
+        """The fast path compiled (Cholesky, bound check, Γ, torques in one kernel) when no
+        limit binds, else `_solve_after` (PIQP's turn)."""
         n, wip = self.wip.n_body, self.wip
         qdd, gamma, tau = np.empty(n), np.empty(n), np.zeros(wip.n_act)
         code = qp_kernel.solve_unconstrained(
@@ -259,15 +326,10 @@ class WeightedTaskQp:
             self._r_over_l, wip.planar, self.act_body, self.act_wheels, self._tau_lim,
             self._L, qdd, gamma, tau,
         )
-        if code == qp_kernel.SOLVED:
-            return QpSolution(qdd, gamma, tau, "solved", 0, 0.0, False)
-        if code == qp_kernel.NOT_POSITIVE_DEFINITE:
-            status, iterations, qdd = self._unconstrained(pb)
-            if status == "solved":
-                gamma = pb.G @ qdd + pb.p
-                tau = self.actuator_torques(gamma, pb.tau0)
-                return QpSolution(qdd, gamma, tau, status, iterations, 0.0, False)
-        return None
+        if code != qp_kernel.SOLVED:
+            return self._solve_after(pb, code, t0)
+        self.prev_qdd = qdd
+        return QpSolution(qdd, gamma, tau, "solved", 0, 1e6 * (time.perf_counter() - t0), False)
 
     def _unconstrained(self, pb: QpProblem) -> tuple[str, int, np.ndarray]:
         """Fast path: the minimizer of the (strictly convex) cost alone. When it satisfies every
@@ -328,13 +390,15 @@ def _norm(x: np.ndarray) -> float:
     return math.sqrt(float(x.dot(x)))
 
 
-def task_residuals(problem: QpProblem, qdd: np.ndarray) -> dict[str, float]:
-    """‖J q̈ - b‖ per task: how far each task is from its reference acceleration."""
-    st = problem.stack
+def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
+    """‖J q̈ - b‖ per task: how far each task is from its reference acceleration (the fused
+    tick has computed them already when it solved)."""
+    st, qdd = problem.stack, sol.qdd
     if st is None:
         return {name: _norm(P @ qdd - b) for name, _, P, b, _ in problem.task_rows}
-    qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
-                             np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
+    if not sol.residuals_computed:
+        qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
+                                 np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
     return _active_dict(st, st.residual_norms)
 
 

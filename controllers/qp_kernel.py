@@ -36,6 +36,9 @@ from numba import njit
 
 SOLVED, CONSTRAINED, NOT_POSITIVE_DEFINITE = 0, 1, 2
 DRIFT, ERROR, VELOCITY, FEEDFORWARD, TARGET = 0, 1, 2, 3, 4  # rows of `terms`
+# `Task.kind`: the tasks whose rows `task_rows` writes (TASK_PYTHON: the task writes its own)
+(TASK_PYTHON, TASK_COM_ANGLE, TASK_EE_POSITION, TASK_EE_ORIENTATION, TASK_POSTURE,
+ TASK_REGULARIZATION) = range(6)
 
 
 @njit(cache=True, error_model="numpy")
@@ -396,3 +399,73 @@ def body_com_theta(Jc, J_tf_body, com, vcom, acom, axle, scale, J_com_body, com_
 def empty_rows(m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Zeroed (J, terms) buffers for m stacked task rows over n accelerations."""
     return np.zeros((m, n)), np.zeros((5, m))
+
+
+@njit(cache=True, error_model="numpy")
+def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, k, scratch):
+    """The rows of every active task of a compiled kind, as its `Task.write_terms` writes them
+    (the same operations: tests/controllers/test_qp_kernel.py checks them bit-equal).
+    `targets[t]`: task t's `target_vector`; `slots[t]`: its frame in the `kin` arrays
+    (`WipData.task_inputs`); rows that are never written stay zero."""
+    (frame_jac, frame_vel, frame_acc, frame_pose, J_tf_body, axle, J_theta, theta_terms,
+     q_body, qd_min) = kin
+    for t in range(kinds.shape[0]):
+        if gains[4 * t] == 0.0:
+            continue
+        off, dim, kind = meta[t, 0], meta[t, 1], kinds[t]
+        tg = targets[t]
+        rows = J[off : off + dim]
+        drift = terms[DRIFT, off : off + dim]
+        error = terms[ERROR, off : off + dim]
+        velocity = terms[VELOCITY, off : off + dim]
+        if kind == TASK_COM_ANGLE:
+            rows[0, :] = J_theta
+            drift[0] = theta_terms[2]
+            error[0] = theta_terms[0] - tg[0]
+            velocity[0] = theta_terms[1] - tg[1]
+            terms[FEEDFORWARD, off] = tg[2]
+        elif kind == TASK_EE_POSITION:
+            f = slots[t]
+            position_task_rows(frame_jac[f], J_tf_body, frame_vel[f], frame_acc[f],
+                               frame_pose[f], axle, tg, rows, drift, error, velocity)
+        elif kind == TASK_EE_ORIENTATION:
+            f = slots[t]
+            orientation_task_rows(frame_jac[f], J_tf_body, frame_vel[f], frame_acc[f],
+                                  frame_pose[f], tg.reshape((3, 3)), rows, drift, error,
+                                  velocity, scratch)
+        elif kind == TASK_POSTURE:  # J = diag(w) [0 | I], e = w (q - q_ref), ė = w q̇
+            for r in range(dim):
+                w = tg[dim + r]
+                for j in range(rows.shape[1]):
+                    rows[r, j] = w * (1.0 if j == r + 1 else 0.0)
+                error[r] = (q_body[1 + r] - tg[r]) * w
+                velocity[r] = w * qd_min[k + 1 + r]
+        elif kind == TASK_REGULARIZATION:  # J = I, ė = q̇
+            for r in range(dim):
+                for j in range(rows.shape[1]):
+                    rows[r, j] = 1.0 if j == r else 0.0
+                velocity[r] = qd_min[k + r]
+
+
+@njit(cache=True, error_model="numpy")
+def low_level_tick(task_tab, targets, gains, kin, dyn, limits, tau0, qp_bufs, out):
+    """The low-level QP of one tick in one call (the fused tick): the compiled tasks' rows
+    (`task_rows`), eq 7 + the eq 8/16 cost + bounds (`build_qp`), the cost's minimizer checked
+    against the bounds (`solve_unconstrained`) and, when it is the optimum, the residuals.
+    Returns SOLVED / CONSTRAINED / NOT_POSITIVE_DEFINITE (then the caller solves the built
+    problem with PIQP). The tuples: `WeightedTaskQp._fused_args`."""
+    kinds, slots, meta, J, terms, error_norms, residual_norms = task_tab
+    A, h, q_body, qd_min = dyn
+    (k, R, gamma_lim, joint_lo, joint_hi, T, T2, big, tikhonov, r_over_l, planar, act_body,
+     act_wheels, tau_lim) = limits
+    H, c, calA, p, bounds, Gw, L, scratch = qp_bufs
+    qdd, gamma, tau = out
+    task_rows(kinds, slots, targets, gains, meta, J, terms, kin, k, scratch)
+    build_qp(A, h, k, R, tau0, gamma_lim, q_body, qd_min[k:], joint_lo, joint_hi, T, T2, big,
+             J, terms, meta, gains, tikhonov, H, c, calA, p, bounds, Gw, error_norms)
+    code = solve_unconstrained(H, c, calA, p, bounds[0], bounds[1], bounds[2], bounds[3], tau0,
+                               r_over_l, planar, act_body, act_wheels, tau_lim, L, qdd, gamma,
+                               tau)
+    if code == SOLVED:
+        task_residuals(J, terms, meta, gains, qdd, residual_norms)
+    return code

@@ -43,10 +43,16 @@ class TaskRows:
 
 class Task:
     """Base: subclasses implement `terms`; `rows` builds (P_t, b_t) of eq 16; `write_terms`
-    writes the same terms into preallocated rows (the compiled QP build, no new arrays)."""
+    writes the same terms into preallocated rows (the compiled QP build, no new arrays).
+
+    `kind` names the compiled version of `write_terms` in `qp_kernel.task_rows` (the fused
+    tick writes those rows itself, from `target_vector`: the task's targets, flat, updated in
+    place by its setters); `TASK_PYTHON` (custom tasks) keeps `write_terms` in Python."""
 
     name: str = "task"
     dim: int = 1
+    kind: int = qp_kernel.TASK_PYTHON
+    target_vector: np.ndarray = np.zeros(0)  # read-only default: no targets
 
     def terms(self, wip: WipModel, data: WipData) -> TaskTerms:
         raise NotImplementedError
@@ -77,13 +83,16 @@ class Task:
 class ComAngleTask(Task):
     """θ, the body-CoM angle from the vertical (III-B-2), tracking the MPC's θ, θ̇, θ̈_ref."""
 
-    name, dim = "com_angle", 1
+    name, dim, kind = "com_angle", 1, qp_kernel.TASK_COM_ANGLE
 
     def __init__(self):
         self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = 0.0, 0.0, 0.0
+        self.target_vector = np.zeros(3)  # θ^d, θ̇^d, θ̈^d
 
     def set_reference(self, theta: float, theta_dot: float, theta_ddot: float) -> None:
         self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = theta, theta_dot, theta_ddot
+        v = self.target_vector
+        v[0], v[1], v[2] = theta, theta_dot, theta_ddot
 
     def feedforward(self) -> np.ndarray:
         return np.array([self.theta_ddot_ref])
@@ -139,12 +148,20 @@ class _FrameTask(Task):
 class EePositionTask(_FrameTask):
     """End-effector position in the heading frame (eq 16's r_ee)."""
 
-    dim = 3
+    dim, kind = 3, qp_kernel.TASK_EE_POSITION
 
     def __init__(self, wip, site, name):
         super().__init__(wip, site)
         self.name = name
-        self.target_in_heading_m = np.zeros(3)
+        self.target_vector = np.zeros(3)
+
+    @property
+    def target_in_heading_m(self) -> np.ndarray:
+        return self.target_vector
+
+    @target_in_heading_m.setter
+    def target_in_heading_m(self, value) -> None:
+        self.target_vector[:] = value
 
     def terms(self, wip, data):
         J6, vel, acc, oMf = self._frame(wip, data)
@@ -163,13 +180,21 @@ class EePositionTask(_FrameTask):
 class EeOrientationTask(_FrameTask):
     """End-effector orientation (eq 16's φ_ee): error log3(R_dᵀ R) expressed in the world."""
 
-    dim = 3
+    dim, kind = 3, qp_kernel.TASK_EE_ORIENTATION
 
     def __init__(self, wip, site, name):
         super().__init__(wip, site)
         self.name = name
-        self.target_rotation = np.eye(3)
+        self.target_vector = np.eye(3).ravel()  # R_d, row-major
         self._scratch = np.zeros(12)  # the kernel's R_dᵀ R and log
+
+    @property
+    def target_rotation(self) -> np.ndarray:
+        return self.target_vector.reshape(3, 3)
+
+    @target_rotation.setter
+    def target_rotation(self, value) -> None:
+        self.target_vector[:] = np.asarray(value, dtype=float).ravel()
 
     def terms(self, wip, data):
         J6, vel, acc, oMf = self._frame(wip, data)
@@ -179,8 +204,8 @@ class EeOrientationTask(_FrameTask):
     def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
         J_frame, v6, a6, oMf = self._frame_raw(wip, data)
         qp_kernel.orientation_task_rows(
-            J_frame, data.J_tf_body, v6, a6, oMf, np.asarray(self.target_rotation, dtype=float),
-            out.J, out.drift, out.error, out.velocity, self._scratch)
+            J_frame, data.J_tf_body, v6, a6, oMf, self.target_rotation, out.J, out.drift,
+            out.error, out.velocity, self._scratch)
 
 
 class GazeTask(_FrameTask):
@@ -209,14 +234,30 @@ class GazeTask(_FrameTask):
 class PostureTask(Task):
     """Body joints q2..qn toward a reference posture (the initial one by default)."""
 
-    name = "posture"
+    name, kind = "posture", qp_kernel.TASK_POSTURE
 
     def __init__(self, wip: WipModel, joint_weights: np.ndarray | None = None):
         self.dim = wip.n_body - 1
-        self.q_ref = np.zeros(self.dim)
+        self.target_vector = np.zeros(2 * self.dim)  # q_ref, then the joint weights
         self.joint_weights = np.ones(self.dim) if joint_weights is None else joint_weights
         self._J = np.hstack([np.zeros((self.dim, 1)), np.eye(self.dim)])
         self._zero = np.zeros(self.dim)  # the drift (read-only)
+
+    @property
+    def q_ref(self) -> np.ndarray:
+        return self.target_vector[: self.dim]
+
+    @q_ref.setter
+    def q_ref(self, value) -> None:
+        self.target_vector[: self.dim] = value
+
+    @property
+    def joint_weights(self) -> np.ndarray:
+        return self.target_vector[self.dim :]
+
+    @joint_weights.setter
+    def joint_weights(self, value) -> None:
+        self.target_vector[self.dim :] = value
 
     def terms(self, wip, data):
         k = wip.n_wheel_coords
@@ -235,7 +276,7 @@ class PostureTask(Task):
 class RegularizationTask(Task):
     """Damps all body rates: q̈ = -Kv q̇ (the authors' speed regulation, eq 16's w_reg rows)."""
 
-    name = "regularization"
+    name, kind = "regularization", qp_kernel.TASK_REGULARIZATION
 
     def __init__(self, wip: WipModel):
         self.dim = wip.n_body

@@ -61,7 +61,7 @@ def test_closed_loop_replay_matches_the_reference_path(robot_name, scenario, fir
         # by one across BLAS builds on problems that differ at 1e-15, so it is not compared
         assert (d["qp_status"], d["qp_iter"] > 0, d["qp_fallback"]) == (
             sol_ref.status, sol_ref.iterations > 0, sol_ref.fallback)
-        for key, want in (("task_residuals", task_residuals(problem_ref, sol_ref.qdd)),
+        for key, want in (("task_residuals", task_residuals(problem_ref, sol_ref)),
                           ("task_errors", task_errors(problem_ref))):
             assert list(d[key]) == list(want), key
             np.testing.assert_allclose(list(d[key].values()), list(want.values()),
@@ -244,3 +244,40 @@ def test_log3_is_pinocchios_log3_and_exact_near_pi():
         qp_kernel.log3(1.01 * R + 1e-9 * rng.normal(size=(3, 3)), out)
         # near π ±axis are the same rotation: compare the rotations
         np.testing.assert_allclose(pin.exp3(out), R, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("robot_name, scenario, first_tick",
+                         [("krang", "cup-tray", 0), ("wip7", "goal", 550)])
+def test_fused_tick_equals_build_then_solve_to_the_last_bit(robot_name, scenario, first_tick):
+    """`build_solve` (the controller's tick: one compiled call) against `build` + `solve` on
+    the same state, tick by tick of a closed loop: the task rows (`qp_kernel.task_rows` vs
+    each task's `write_terms`), the problem, the torques and the residuals are equal bit for
+    bit, PIQP ticks included (wip7 binds a limit from tick 599)."""
+    rig = prepare_scenario(robot_name, scenario)
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+    twin = WeightedTaskQp(ctrl.wip, ctrl.qp.joint_lo, ctrl.qp.joint_hi)
+    ctrl.reset(backend.read(), targets)
+    piqp_ticks = 0
+    for tick in range(first_tick + 120):
+        twin.prev_qdd = ctrl.qp.prev_qdd.copy()
+        _apply_pushes(backend, rig.scenario, backend.t_s)
+        out = ctrl.step(backend.read(), targets)
+        if tick >= first_tick:
+            tasks = [(t, ctrl.task_params[n]) for n, t in ctrl.tasks.items()]
+            problem = twin.build(ctrl.data, tasks, ctrl.tau0_ref)
+            sol = twin.solve(problem)
+            piqp_ticks += sol.iterations > 0
+            fused = ctrl.qp._stack
+            np.testing.assert_array_equal(fused.J, problem.stack.J)
+            np.testing.assert_array_equal(fused.terms, problem.stack.terms)
+            q = ctrl.qp  # the fused tick's problem: the QP's buffers
+            for name, buf in (("H", q._H), ("c", q._c), ("G", q._calA), ("p", q._p),
+                              ("g_lo", q._g_lo), ("g_hi", q._g_hi), ("x_lo", q._x_lo),
+                              ("x_hi", q._x_hi)):
+                np.testing.assert_array_equal(buf, getattr(problem, name), err_msg=name)
+            np.testing.assert_array_equal(out.tau, sol.tau)
+            assert out.diagnostics["task_residuals"] == task_residuals(problem, sol)
+            assert out.diagnostics["qp_status"] == sol.status
+        backend.write(out.tau)
+        backend.step()
+    assert robot_name != "wip7" or piqp_ticks > 20
