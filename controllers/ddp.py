@@ -65,6 +65,16 @@ _MU_FACTOR = 1.6  # Tassa's regularization schedule factor
 # ---------------------------------------------------------------------------------------------
 
 
+@functools.cache
+def _wipm_state_bounds(spatial: bool) -> np.ndarray:
+    """|x| bounds of a WIPM rollout: θ below the fallen angle, the rest 1e6 (read-only)."""
+    nx = wipm.SPATIAL_NX if spatial else wipm.PLANAR_NX
+    bounds = np.full(nx, 1e6)
+    bounds[wipm.SP_THETA if spatial else wipm.PL_THETA] = wipm.THETA_FALLEN_RAD
+    bounds.flags.writeable = False
+    return bounds
+
+
 @dataclass(frozen=True)
 class Dynamics:
     """Discrete dynamics the kernel can evaluate: a WIPM or a linear x' = A x + B u."""
@@ -80,10 +90,8 @@ class Dynamics:
     def wipm(cls, params: wipm.WipmParams, spatial: bool, dt: float) -> Dynamics:
         nx, nu = ((wipm.SPATIAL_NX, wipm.SPATIAL_NU) if spatial
                   else (wipm.PLANAR_NX, wipm.PLANAR_NU))
-        bounds = np.full(nx, 1e6)
-        bounds[wipm.SP_THETA if spatial else wipm.PL_THETA] = wipm.THETA_FALLEN_RAD
         return cls(MODEL_SPATIAL if spatial else MODEL_PLANAR, nx, nu,
-                   params.packed_for(spatial), float(dt), bounds)
+                   params.packed_for(spatial), float(dt), _wipm_state_bounds(spatial))
 
     @classmethod
     def linear(cls, A_d: np.ndarray, B_d: np.ndarray) -> Dynamics:
@@ -198,12 +206,6 @@ def _done(info, status):
     info[INFO_STAGE] = STAGE_DONE
 
 
-@njit(cache=True, error_model="numpy")
-def _linearize(kind, p, dt, X, U, fx, fu):
-    for i in range(U.shape[0]):
-        _dyn_jac(kind, X[i], U[i], p, dt, fx[i], fu[i])
-
-
 @njit(cache=True, inline="always", error_model="numpy")
 def _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds, nx, nu):
     """Closed-loop forward pass u = U + αk + K (x̂ - X) (Tassa eq 12)."""
@@ -245,9 +247,16 @@ def _cost(X, U, Xref, Uref, Q, R, Qf, dx, du, nx, nu):
     return total + _quad(dx, Qf, nx)
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff, nx, nu):
-    """Riccati-like backward pass (Tassa eq 5-11). Returns (ok, dV1, dV2)."""
+def _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, mu, K, kff, nx, nu):
+    """Riccati-like backward pass (Tassa eq 5-11). Returns (ok, dV1, dV2).
+
+    Each step's Jacobians (fx, fu) are evaluated where the pass needs them, into 8 × 8 and
+    8 × 2 scratch: the same values as linearizing the whole trajectory first, without the
+    N × (nx² + nx nu) arrays the pass would read back (memory the MPC's ticks share with
+    the rest of the loop)."""
     N = U.shape[0]
+    A = np.empty((nx, nx))
+    B = np.empty((nx, nu))
     Vx = np.empty(nx)
     Vxx = np.empty((nx, nx))
     Qx = np.empty(nx)
@@ -277,8 +286,7 @@ def _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff, nx, nu):
     dV1 = 0.0
     dV2 = 0.0
     for i in range(N - 1, -1, -1):
-        A = fx[i]
-        B = fu[i]
+        _dyn_jac(kind, X[i], U[i], p, dt, A, B)
         for a in range(nx):
             dx[a] = X[i, a] - Xref[i, a]
         for a in range(nu):
@@ -401,15 +409,14 @@ def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, co
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad, mu_min,
-                    mu_max, K, kff, fx, fu, info, nx, nu):
-    """Linearize and run the backward pass (raising μ until Quu is PD)."""
+                    mu_max, K, kff, info, nx, nu):
+    """The backward pass, linearizing as it goes (raising μ until Quu is PD)."""
     if info[INFO_ITER] >= max_iter:
         return _done(info, STATUS_MAX_ITER)
-    _linearize(kind, p, dt, X, U, fx, fu)
     mu = info[INFO_MU]
     dmu = info[INFO_DMU]
     while True:
-        ok, dV1, dV2 = _backward(X, U, Xref, Uref, Q, R, Qf, fx, fu, mu, K, kff, nx, nu)
+        ok, dV1, dV2 = _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, mu, K, kff, nx, nu)
         if ok:
             break
         dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
@@ -490,7 +497,7 @@ def _solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, wo
     updated in place. `settings` and `work` are tuples (CPython passes calls of more than ~30
     arguments as *args, which numba cannot inline)."""
     max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max, n_line_search, accept_ratio = settings
-    X, K, kff, Xn, Un, fx, fu, cost_log, info = work
+    X, K, kff, Xn, Un, cost_log, info = work
     dx = np.empty(nx)
     du = np.empty(nu)
     for _ in range(max_stages):
@@ -500,7 +507,7 @@ def _solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, wo
                         cost_log, info, dx, du, nx, nu)
         elif stage == STAGE_BACKWARD:
             _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad,
-                            mu_min, mu_max, K, kff, fx, fu, info, nx, nu)
+                            mu_min, mu_max, K, kff, info, nx, nu)
         elif stage == STAGE_FORWARD:
             _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel,
                            mu_min, mu_max, n_line_search, accept_ratio, K, kff, Xn, Un,
@@ -521,11 +528,11 @@ def kernels(nx: int, nu: int) -> SimpleNamespace:
 
     @njit(cache=True, error_model="numpy")
     def solve(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
-              mu_init, mu_min, mu_max, n_line_search, accept_ratio, X, K, kff, Xn, Un, fx, fu,
+              mu_init, mu_min, mu_max, n_line_search, accept_ratio, X, K, kff, Xn, Un,
               cost_log, info, max_stages):
         settings = (max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max, n_line_search,
                     accept_ratio)
-        work = (X, K, kff, Xn, Un, fx, fu, cost_log, info)
+        work = (X, K, kff, Xn, Un, cost_log, info)
         _solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
                       max_stages, nx, nu)
 
@@ -591,8 +598,6 @@ class DdpWorkspace:
     k: np.ndarray = field(init=False)
     Xn: np.ndarray = field(init=False)
     Un: np.ndarray = field(init=False)
-    fx: np.ndarray = field(init=False)
-    fu: np.ndarray = field(init=False)
     Uref_zero: np.ndarray = field(init=False)
     info: np.ndarray = field(init=False)
 
@@ -604,13 +609,13 @@ class DdpWorkspace:
         self.k = np.zeros((N, nu))
         self.Xn = np.zeros((N + 1, nx))
         self.Un = np.zeros((N, nu))
-        self.fx = np.zeros((N, nx, nx))
-        self.fu = np.zeros((N, nx, nu))
         self.Uref_zero = np.zeros((N, nu))
         self.info = np.zeros(N_INFO)
 
 
-def _as_weight(W: np.ndarray, n: int, name: str) -> np.ndarray:
+def weight_matrix(W: np.ndarray, n: int, name: str) -> np.ndarray:
+    """A weight as the kernel takes it: a finite (n, n) C-contiguous matrix (a vector: its
+    diagonal); raises InvalidParameterError / NonFiniteError."""
     W = np.asarray(W, dtype=float)
     if W.ndim == 1:
         W = np.diag(W)
@@ -687,9 +692,9 @@ def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: n
     else:
         U_ref = np.ascontiguousarray(U_ref, dtype=float).reshape(N, nu)
         _check_finite("U_ref", U_ref)
-    Qm = _as_weight(Q, nx, "Q")
-    Rm = _as_weight(R, nu, "R")
-    Qfm = _as_weight(Q_f, nx, "Q_f")
+    Qm = weight_matrix(Q, nx, "Q")
+    Rm = weight_matrix(R, nu, "R")
+    Qfm = weight_matrix(Q_f, nx, "Q_f")
     ws.U[:, :] = U_init
     ws.info[INFO_STAGE] = STAGE_INIT
     cost_log = np.full(options.max_iter + 1, np.nan)
@@ -697,7 +702,7 @@ def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: n
             U_ref, Qm, Rm, Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,
             options.tol_grad, options.mu_init, options.mu_min, options.mu_max,
             int(options.line_search_steps), options.accept_ratio, ws.X, ws.K, ws.k, ws.Xn,
-            ws.Un, ws.fx, ws.fu, cost_log, ws.info)
+            ws.Un, cost_log, ws.info)
     return DdpJob(dynamics, x0, ws, cost_log, args, time.perf_counter() - t_start)
 
 

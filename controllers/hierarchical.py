@@ -224,8 +224,10 @@ class HierarchicalController:
 
     def wheel_odometry_m(self) -> float:
         """Distance rolled along the heading: R × the mean absolute wheel angle (no slip)."""
-        d = self.data
-        return self.wip.wheel_radius_m * (float(np.mean(d.q_h[list(self.wip.iq_wheels)])) + d.q1)
+        d, iq = self.data, self.wip.iq_wheels
+        # the mean in Python floats (== np.mean of these few angles, without its ~5 µs)
+        mean = sum([float(d.q_h[i]) for i in iq]) / len(iq)
+        return self.wip.wheel_radius_m * (mean + d.q1)
 
     def zero_odometry(self) -> None:
         """Path length x of the 8-state WIPM counts from here (reset)."""

@@ -104,6 +104,8 @@ class Mpc:
         self._options = options or ddp.DdpOptions()
         self._workspace: ddp.DdpWorkspace | None = None
         self._U_prev: np.ndarray | None = None
+        self._weights_key: tuple | None = None  # the weights `_weights` last converted
+        self._weights: tuple = ()
         self._ensure_workspace()
 
     def _ensure_workspace(self) -> ddp.DdpWorkspace:
@@ -151,10 +153,24 @@ class Mpc:
         options = self._options
         options.max_iter = int(self.params.max_iter)
         options.tol_rel = float(self.params.tol_rel)
-        job = ddp.prepare_ddp(dynamics, x0, warm_start, ref_X, self.params.Q, self.params.R,
-                              self.params.Qf, U_ref=ref_U, options=options, workspace=ws)
+        Q, R, Qf = self._weight_matrices()
+        job = ddp.prepare_ddp(dynamics, x0, warm_start, ref_X, Q, R, Qf, U_ref=ref_U,
+                              options=options, workspace=ws)
         job.busy_s = time.perf_counter() - t_start  # the solve time counts this wrapper too
         return job
+
+    def _weight_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Q, R, Qf as the kernel's matrices, converted again only when their values change
+        (they are live-tunable: compared by value, so in-place edits count too)."""
+        p = self.params
+        key = tuple((np.shape(w), np.asarray(w, dtype=float).tobytes())
+                    for w in (p.Q, p.R, p.Qf))
+        if key != self._weights_key:
+            self._weights = (ddp.weight_matrix(p.Q, self.nx, "Q"),
+                             ddp.weight_matrix(p.R, self.nu, "R"),
+                             ddp.weight_matrix(p.Qf, self.nx, "Q_f"))
+            self._weights_key = key
+        return self._weights
 
     def finish(self, job: ddp.DdpJob) -> MpcResult:
         """The result of a job that has run; it becomes the next warm start."""
@@ -166,7 +182,12 @@ class Mpc:
 
 
 def plan_window(X_traj: np.ndarray, start: int, N: int) -> np.ndarray:
-    """Rows start..start+N of a plan (N+1, nx), padded with its last state past the end."""
+    """Rows start..start+N of a plan (N+1, nx), padded with its last state past the end
+    (a read-only view of the plan while the window lies inside it)."""
+    if start >= 0 and start + N + 1 <= X_traj.shape[0]:
+        window = X_traj[start : start + N + 1]
+        window.flags.writeable = False
+        return window
     idx = np.minimum(np.arange(start, start + N + 1), X_traj.shape[0] - 1)
     return X_traj[idx]
 

@@ -55,7 +55,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 from numba import njit
 
-from controllers.errors import InvalidParameterError, NonFiniteError
+from controllers.errors import InvalidParameterError, NonFiniteError, all_finite
 
 PLANAR_NX = 4
 PLANAR_NU = 1
@@ -167,7 +167,7 @@ class WipmParams:
         p[P_IPSI0] = (self.I_yaw + self.m_w * (0.5 * self.L_track) ** 2 + 0.5 * self.I_w
                       + self.I_w * half_track_over_r**2)
         p[P_SPIN_DAMP] = 2.0 * self.c_wheel * half_track_over_r**2
-        if not np.all(np.isfinite(p)):
+        if not all_finite(p):
             raise NonFiniteError("derived WIPM constants overflow", packed=p.tolist(),
                                  params=self)
         return p
