@@ -229,7 +229,6 @@ class WipModel:
          data.theta_drift) = dynamics_kernel.compute(
             np.asarray(q, dtype=float), np.asarray(v, dtype=float), data.kernel_consts,
             self.rbd.arrays, data.rbd_work, data.kernel_bufs)
-        fill_wipm_lambda(self, data)
 
 
 @dataclass
@@ -276,7 +275,6 @@ class WipData:
     theta_dot: float = 0.0
     J_theta: np.ndarray = field(init=False, repr=False)  # 1 × n
     theta_drift: float = 0.0
-    wipm: dict[str, float] = field(default_factory=dict)
     # the compiled compute's buffers: M, nle of the heading config, the kinematics pass' CoM
     # (total), its Jacobian and the wheel joints' origins; all written in place
     M_full: np.ndarray = field(init=False, repr=False)
@@ -344,6 +342,12 @@ class WipData:
         self.task_inputs = (self.frame_jac, self.frame_vel, self.frame_acc, self.frame_pose,
                             self.J_tf_body, self.axle_in_world_m, self.J_theta,
                             self.theta_terms, self.q_body, self.qd_min)
+
+    @property
+    def wipm(self) -> dict[str, float]:
+        """`wipm_lambda` of the last compute (built when read: only the MPC needs it, every
+        10th tick)."""
+        return wipm_lambda(self.model, self)
 
     @property
     def v_body_pin(self) -> np.ndarray:
@@ -426,7 +430,6 @@ def compute_reference(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray
     fill_minimal_state_reference(wip, data, q, v)
     fill_dynamics_reference(wip, data)
     _kinematics(wip, data, data.v_body_pin)
-    fill_wipm_lambda(wip, data)
 
 
 def body_com_theta_reference(data: WipData, Jc: np.ndarray, com: np.ndarray,
@@ -455,10 +458,11 @@ def _axle_midpoint(pd: pin.Data, jid_wheels: tuple[int, ...]) -> np.ndarray:
     return np.mean([pd.oMi[j].translation for j in jid_wheels], axis=0)
 
 
-def fill_wipm_lambda(wip: WipModel, data: WipData) -> None:
-    """λ(q) = (X_com, Z_com, θ, θ̇, I) of III-B-2 plus the constants of the WIPM (eq 11-15)."""
+def wipm_lambda(wip: WipModel, data: WipData) -> dict[str, float]:
+    """λ(q) = (X_com, Z_com, θ, θ̇, I) of III-B-2 plus the constants of the WIPM (eq 11-15),
+    from the last `compute` on `data`."""
     k = wip.n_wheel_coords
-    data.wipm = {
+    return {
         "R": wip.wheel_radius_m,
         "L": wip.track_width_m,
         "M": wip.mass_body_kg,

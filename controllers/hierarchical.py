@@ -19,7 +19,7 @@ import numpy as np
 
 from controllers import ddp, mpc, wipm
 from controllers.dynamics import WipData, WipModel
-from controllers.errors import ControllerError, NonFiniteError
+from controllers.errors import ControllerError, NonFiniteError, all_finite
 from controllers.interface import ControlOutput, Goal, RobotState, Targets, TaskParams
 from controllers.planning import PLAN_DT_S, Planner
 from controllers.qp import WeightedTaskQp, task_errors, task_residuals
@@ -151,10 +151,10 @@ class HierarchicalController:
         """One tick. Never raises: a non-finite measurement or any failure holds the previous
         tick's torques (a WIP cannot just cut torque) and is counted in the diagnostics."""
         try:
-            if not (np.isfinite(state.q).all() and np.isfinite(state.v).all()):
+            if not (all_finite(state.q) and all_finite(state.v)):
                 raise NonFiniteError("non-finite measurement", t_s=state.t_s)
             out = self._step(state, targets)
-            if not np.isfinite(out.tau).all():
+            if not all_finite(out.tau):
                 raise NonFiniteError("non-finite torques", tau=out.tau.tolist())
         except (ControllerError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             self.counters["qp_failures"] += 1
