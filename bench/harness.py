@@ -14,6 +14,8 @@ Figures (docs/performance.md explains each and records dated runs):
   the same OCP with CasADi + IPOPT.
 - krang.floor_*_us: the compiled calls of one tick timed alone (bench/floor.py); their sum
   over mj_step is the best tick_over_mjstep Python glue could reach.
+- krang.profile_*_us / wip7.profile_*_us: the mean µs per tick of each stage of the loop
+  (bench/tick_profile.py): where the time above the floor goes.
 - startup_s: process start to the first control tick (numba cache warm); startup_cold_cache_s:
   the same with an empty numba cache (JIT compilation included).
 `--quick` shrinks every count (CI smoke test of the harness, < ~60 s); its figures are not the
@@ -33,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import floor, loop_bench, ocp_bench, qp_bench
+from bench import floor, loop_bench, ocp_bench, qp_bench, tick_profile
 from controllers.hierarchical import HierarchicalController
 from controllers.interface import Targets
 from server.runner import prepare_scenario
@@ -41,9 +43,9 @@ from server.runner import prepare_scenario
 REPO = Path(__file__).resolve().parent.parent
 
 FULL = {"krang_s": 15.0, "wip7_s": 12.0, "qp_record_s": 3.0, "qp_every": 10,
-        "ddp_repeats": 5, "ocp_t_f": 20.0, "startup_runs": 3, "cold": True}
+        "ddp_repeats": 5, "ocp_t_f": 20.0, "startup_runs": 3, "cold": True, "profile_s": 4.0}
 QUICK = {"krang_s": 0.5, "wip7_s": 0.5, "qp_record_s": 0.2, "qp_every": 10,
-         "ddp_repeats": 1, "ocp_t_f": 0.5, "startup_runs": 1, "cold": False}
+         "ddp_repeats": 1, "ocp_t_f": 0.5, "startup_runs": 1, "cold": False, "profile_s": 0.2}
 
 # (key, target, "min" | "max") of the table; ratios are checked against their figure.
 TARGETS = [
@@ -87,6 +89,7 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
                                  if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")}
     out["krang"].update(floor.tick_floor("krang", "cup-tray", settle_s=0.2 if quick else 1.0,
                                          n=200 if quick else 2000))
+    out["krang"].update(tick_profile.tick_profile("krang", "cup-tray", cfg["profile_s"]))
     out["mpc_resolve_ms_p50"] = _pct(inline.mpc_ms, 50)  # each solve in one piece
     out["mpc_resolve_ms_p99"] = _pct(inline.mpc_ms, 99)
     out["mpc_solves"] = int(len(inline.mpc_ms))
@@ -94,6 +97,7 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
     out["wip7"] = loop_bench.run_loop("wip7", "goal", cfg["wip7_s"]).figures()
     out["wip7"].update(floor.tick_floor("wip7", "goal", settle_s=0.2 if quick else 1.0,
                                         n=200 if quick else 2000))
+    out["wip7"].update(tick_profile.tick_profile("wip7", "goal", cfg["profile_s"]))
     log("QPs: record, PIQP, SLSQP ...")
     rec = loop_bench.run_loop("krang", "cup-tray", cfg["qp_record_s"],
                               record_qp_every=cfg["qp_every"])

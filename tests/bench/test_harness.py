@@ -22,7 +22,7 @@ def test_quick_bench_reports_every_figure(capsys):
     assert cli_main(["bench", "--quick", "--json"]) == 0
     results = json.loads(capsys.readouterr().out)
     for robot in ("krang", "wip7"):
-        assert set(results[robot]) >= PER_ROBOT
+        assert set(results[robot]) >= PER_ROBOT | {"profile_tick_us", "profile_qp_us"}
         assert not results[robot]["fell"]
         for key in PER_ROBOT:
             assert math.isfinite(results[robot][key]) and results[robot][key] > 0.0
