@@ -204,6 +204,8 @@ class RunMonitor:
         self.wheel_bodies = {
             _id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]
         }
+        self._falls_on_floor = np.zeros(m.nbody, dtype=bool)  # per body: robot, not a wheel
+        self._falls_on_floor[list(self.robot_bodies - self.wheel_bodies)] = True
         self.psi0 = self._heading()
         self.ee0 = {k: self._ee_in_heading(i) for k, i in self.site_ids.items()}
         self.cup = CupWatch(m)
@@ -256,12 +258,12 @@ class RunMonitor:
         return pos, Rh.T @ self.d.site_xmat[site].reshape(3, 3)
 
     def _touches_floor(self) -> bool:
-        for c in self.d.contact[: self.d.ncon]:
-            other = c.geom2 if c.geom1 == self.floor else c.geom1 if c.geom2 == self.floor else -1
-            body = self.m.geom_bodyid[other] if other >= 0 else -1
-            if body in self.robot_bodies and body not in self.wheel_bodies:
-                return True
-        return False
+        """A robot body other than a wheel in contact with the floor (the contact list's
+        geom arrays at once: a Python loop over contacts cost ~0.2 ms per call)."""
+        g1, g2 = self.d.contact.geom1, self.d.contact.geom2
+        other = np.where(g1 == self.floor, g2, np.where(g2 == self.floor, g1, -1))
+        other = other[other >= 0]
+        return bool(self._falls_on_floor[self.m.geom_bodyid[other]].any())
 
     # --- per tick ------------------------------------------------------------------------
     def observe(self, ctrl, output) -> None:

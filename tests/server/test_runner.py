@@ -73,3 +73,23 @@ def test_success_criteria_semantics():
 def test_bad_usage_exits_2(argv, capsys):
     assert cli_main(argv) == 2
     assert "known" in capsys.readouterr().err
+
+
+def test_fall_detector_sees_a_body_on_the_floor_but_not_the_wheels():
+    """RunMonitor's floor check: upright on its wheels, no; tipped over onto the floor (the
+    unactuated robot let fall for 2 s), yes."""
+    import mujoco
+
+    from server.runner import RunMonitor, prepare_scenario
+
+    rig = prepare_scenario("krang", "cup-tray")
+    monitor = RunMonitor(rig.robot, rig.scenario, rig.backend)
+    m, d = rig.backend.model, rig.backend.data
+    mujoco.mj_forward(m, d)
+    assert d.ncon > 0 and not monitor._touches_floor()  # the wheels touch it
+    d.ctrl[:] = 0.0
+    d.qvel[:] = 0.0
+    d.qvel[4] = 1.0  # a nudge about the axle: it falls over
+    for _ in range(2000):
+        mujoco.mj_step(m, d)
+    assert monitor._touches_floor()
