@@ -287,6 +287,7 @@ class WipData:
     kernel_bufs: tuple = field(init=False, repr=False)
     theta_terms: np.ndarray = field(init=False, repr=False)  # θ, θ̇, J̇_θq̇ (compiled compute)
     task_inputs: tuple = field(init=False, repr=False)  # what `qp_kernel.task_rows` reads
+    qp_inputs: tuple = field(init=False, repr=False)  # ... and `qp_kernel.build_qp`
 
     def __post_init__(self):
         m = self.model
@@ -342,6 +343,7 @@ class WipData:
         self.task_inputs = (self.frame_jac, self.frame_vel, self.frame_acc, self.frame_pose,
                             self.J_tf_body, self.axle_in_world_m, self.J_theta,
                             self.theta_terms, self.q_body, self.qd_min)
+        self.qp_inputs = (self.A, self.h, self.q_body, self.qd_min)
 
     @property
     def wipm(self) -> dict[str, float]:

@@ -59,6 +59,8 @@ class TaskStack:
         self.python_rows = [task.kind == qp_kernel.TASK_PYTHON for task, _ in tasks]
         self.table = (self.kinds, self.slots, self.meta, self.J, self.terms, self.error_norms,
                       self.residual_norms)
+        # each task's targets, flat: its setters write them in place, so the tuple holds
+        self.targets = tuple([task.target_vector for task, _ in tasks])
         t = self.terms
         self.rows = [
             TaskRows(self.J[o : o + d], t[qp_kernel.DRIFT, o : o + d],
@@ -171,10 +173,8 @@ class WeightedTaskQp:
         lim[0] = self.tau1_limit(tau0)
         n, wip = self.wip.n_body, self.wip
         out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
-        code = qp_kernel.low_level_tick(
-            stack.table, tuple([task.target_vector for task, _ in tasks]), gains,
-            data.task_inputs, (data.A, data.h, data.q_body, data.qd_min), self._limits,
-            tau0, self._qp_bufs, out)
+        code = qp_kernel.low_level_tick(stack.table, stack.targets, gains, data.task_inputs,
+                                        data.qp_inputs, self._limits, tau0, self._qp_bufs, out)
         problem = QpProblem(self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo,
                             self._x_hi, self._p, tau0, [], stack)
         if code == qp_kernel.SOLVED:

@@ -47,7 +47,8 @@ class Task:
 
     `kind` names the compiled version of `write_terms` in `qp_kernel.task_rows` (the fused
     tick writes those rows itself, from `target_vector`: the task's targets, flat, updated in
-    place by its setters); `TASK_PYTHON` (custom tasks) keeps `write_terms` in Python."""
+    place by its setters and never rebound, since the QP's task stack holds it);
+    `TASK_PYTHON` (custom tasks) keeps `write_terms` in Python."""
 
     name: str = "task"
     dim: int = 1
