@@ -252,9 +252,13 @@ def test_fused_tick_equals_build_then_solve_to_the_last_bit(robot_name, scenario
     """`build_solve` (the controller's tick: one compiled call) against `build` + `solve` on
     the same state, tick by tick of a closed loop: the task rows (`qp_kernel.task_rows` vs
     each task's `write_terms`), the problem, the torques and the residuals are equal bit for
-    bit, PIQP ticks included (wip7 binds a limit from tick 599)."""
+    bit, PIQP ticks included (wip7 binds a limit from tick 599). Krang's gaze task is on: a
+    task of no compiled kind (`TASK_PYTHON`) writes its rows in Python inside the fused tick."""
     rig = prepare_scenario(robot_name, scenario)
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+    if "gaze" in ctrl.task_params:
+        ctrl.task_params["gaze"].enabled = True
+        assert ctrl.tasks["gaze"].kind == qp_kernel.TASK_PYTHON
     twin = WeightedTaskQp(ctrl.wip, ctrl.qp.joint_lo, ctrl.qp.joint_hi)
     ctrl.reset(backend.read(), targets)
     piqp_ticks = 0
@@ -281,3 +285,5 @@ def test_fused_tick_equals_build_then_solve_to_the_last_bit(robot_name, scenario
         backend.write(out.tau)
         backend.step()
     assert robot_name != "wip7" or piqp_ticks > 20
+    stack = ctrl.qp._stack
+    assert "gaze" not in stack.names or stack.active[stack.names.index("gaze")]
