@@ -275,9 +275,8 @@ class WipData:
     theta_dot: float = 0.0
     J_theta: np.ndarray = field(init=False, repr=False)  # 1 × n
     theta_drift: float = 0.0
-    # the compiled compute's buffers: M, nle of the heading config, the kinematics pass' CoM
-    # (total), its Jacobian and the wheel joints' origins; all written in place
-    M_full: np.ndarray = field(init=False, repr=False)
+    # the compiled compute's buffers: nle of the heading config (M: M_sym), the kinematics
+    # pass' CoM (total), its Jacobian and the wheel joints' origins; all written in place
     nle: np.ndarray = field(init=False, repr=False)
     com_total: np.ndarray = field(init=False, repr=False)  # c, ċ, J̇q̇ of the whole robot
     Jc_total: np.ndarray = field(init=False, repr=False)
@@ -323,7 +322,7 @@ class WipData:
         self.J_com_body = np.zeros((3, m.n_body))
         self.com_body_drift = np.zeros(3)
         self.J_theta = np.zeros(m.n_body)
-        self.M_full, self.nle = np.zeros((nv, nv)), np.zeros(nv)
+        self.nle = np.zeros(nv)
         self.com_total, self.Jc_total = np.zeros((3, 3)), np.zeros((3, nv))
         self.wheel_origins = np.zeros((len(m.jid_wheels), 3))
         self.rbd_work = m.rbd.workspace()
@@ -335,7 +334,7 @@ class WipData:
         self.theta_terms = np.zeros(3)
         self.kernel_bufs = (
             self.J_tf, self.J_tf_body, self.q_h, self.q_body, self.qd_min, self.v_full,
-            self.v_body, self.M_full, self.nle, self.M_sym, self.MJ, self.force_nv, self.A,
+            self.v_body, self.M_sym, self.nle, self.MJ, self.force_nv, self.A,
             self.h, self.wheel_origins, c[0], c[1], c[2], self.Jc_total, self.frame_jac,
             self.frame_vel, self.frame_acc, self.frame_pose, self.axle_in_world_m,
             self.J_com_body, self.com_body_in_heading_m, self.com_body_vel_in_heading,

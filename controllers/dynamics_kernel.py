@@ -7,7 +7,7 @@
   body-rates-only v of the kinematics pass.
 - the rigid-body passes of `controllers.rbd_kernel` (M, nle; CoM, frames, wheel origins), which
   the numpy reference gets from Pinocchio.
-- `project_dynamics`: the mirrored mass matrix, J̇_tf qd and eq 3's A = J_tfᵀ M J_tf,
+- `project_dynamics`: J̇_tf qd and eq 3's A = J_tfᵀ M J_tf,
   h = J_tfᵀ (M J̇_tf qd + nle + D v), the products over J_tf's structural nonzeros (CSC).
 - `qp_kernel.body_com_theta`: the body CoM and θ.
 
@@ -89,15 +89,12 @@ def minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h, q_body, 
 
 
 @njit(cache=True, error_model="numpy")
-def project_dynamics(M_upper, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar,
-                     M_sym, MJ, f, A, h):
-    """Eq 3 in place: M_sym = M_upper with its upper triangle mirrored (Pinocchio's crba
-    fills the upper one), f = M J̇_tf qd + nle + D v, MJ = M J_tf, A = J_tfᵀ MJ, h = J_tfᵀ f.
-    Column j of J_tf has its nonzeros at rows[col_ptr[j] : col_ptr[j + 1]]."""
+def project_dynamics(M_sym, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar,
+                     MJ, f, A, h):
+    """Eq 3 in place from the full (symmetric) mass matrix: f = M J̇_tf qd + nle + D v,
+    MJ = M J_tf, A = J_tfᵀ MJ, h = J_tfᵀ f. Column j of J_tf has its nonzeros at
+    rows[col_ptr[j] : col_ptr[j + 1]]."""
     nv, n_min = J_tf.shape
-    for i in range(nv):
-        for j in range(nv):
-            M_sym[i, j] = M_upper[i, j] if i <= j else M_upper[j, i]
     # J̇_tf qd (`WipModel.transform_jacobian_dot_v`): nonzero at 0, 2, 3, 5 in 3D only
     for i in range(nv):
         f[i] = 0.0
@@ -131,21 +128,21 @@ def project_dynamics(M_upper, nle, J_tf, col_ptr, rows, damping, v_full, qd_min,
 def compute(q, v, consts, rbd_arrays, rbd_work, bufs):
     """`WipModel.compute` in one call: the minimal state (eq 2), M and nle of the
     heading-frame configuration (`rbd_kernel.dynamics`), eq 3's A, h, the kinematics pass at
-    the body rates (`rbd_kernel.kinematics`: CoM, task frames, wheel origins), the axle
+    the body rates (`rbd_kernel.kinematics_same_q`: CoM, task frames, wheel origins), the axle
     midpoint and the body CoM's θ (III-B-2). `consts`, `bufs`: `WipData.kernel_consts`,
     `WipData.kernel_bufs`. Returns (ψ, q1, X0, Y0, θ, θ̇, J̇_θ q̇); the last three are also
     written into `theta_terms` (the fused QP tick reads them there)."""
     planar, iq_body, iv_body, col_ptr, rows, damping, com_scale = consts
-    (J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body, M, nle, M_sym, MJ, force, A, h,
+    (J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body, M, nle, MJ, force, A, h,
      wheel_pos, com, vcom, acom, Jc, frame_jac, frame_vel, frame_acc, frame_pose, axle,
      J_com_body, com_body, com_vel, com_drift, J_theta, theta_terms) = bufs
     psi, q1, X0, Y0 = minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h,
                                     q_body, qd_min, v_full, v_body)
     rbd_kernel.dynamics(rbd_arrays, rbd_work, q_h, v_full, M, nle)
-    project_dynamics(M, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar, M_sym,
-                     MJ, force, A, h)
-    rbd_kernel.kinematics(rbd_arrays, rbd_work, q_h, v_body, wheel_pos, com, vcom, acom, Jc,
-                          frame_jac, frame_vel, frame_acc, frame_pose)
+    project_dynamics(M, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar, MJ,
+                     force, A, h)
+    rbd_kernel.kinematics_same_q(rbd_arrays, rbd_work, v_body, wheel_pos, com, vcom, acom, Jc,
+                                 frame_jac, frame_vel, frame_acc, frame_pose)
     n_wheels = wheel_pos.shape[0]
     for r in range(3):  # the axle midpoint: the mean of the wheel origins
         if n_wheels == 2:

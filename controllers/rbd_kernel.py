@@ -544,7 +544,18 @@ def kinematics(arrays, work, q, v, joint_pos_out, com_out, vcom_out, acom_out, J
     tasks' frame terms: joint origins (oMi translations of `joint_ids`), CoM, its velocity,
     drift and Jacobian (III-B-2), and per frame of `frame_ids` J, v, classical a (LWA, linear
     then angular) and oMf (eq 16's r_ee, φ_ee rows)."""
-    _forward(arrays, work, q, v)
+    _placements(arrays, work, q)
+    _columns(arrays, work)
+    kinematics_same_q(arrays, work, v, joint_pos_out, com_out, vcom_out, acom_out, Jcom_out,
+                      J_frames_out, v_frames_out, a_frames_out, oMf_out)
+
+
+@njit(cache=True, error_model="numpy")
+def kinematics_same_q(arrays, work, v, joint_pos_out, com_out, vcom_out, acom_out, Jcom_out,
+                      J_frames_out, v_frames_out, a_frames_out, oMf_out):
+    """`kinematics` right after `dynamics` (or `kinematics`) at the same q, at another v: the
+    body placements and motion columns depend on q only, so they are reused from `work`."""
+    _motion(arrays, work, v)
     joint_body, op = arrays[15], work[1]
     for k in range(joint_body.shape[0]):
         b = joint_body[k]

@@ -227,3 +227,24 @@ def test_kernels_are_callable_from_njit_code():
     np.testing.assert_array_equal(M_fused, rig.M)
     _check_kinematics(rig, q, v)
     np.testing.assert_array_equal(Jcom_fused, rig.Jcom)
+
+
+@pytest.mark.parametrize("name", ["krang", "wip7"])
+def test_kinematics_after_dynamics_reuses_the_placements_exactly(name):
+    """`kinematics_same_q` after `dynamics` at the same q (what dynamics_kernel.compute does,
+    with another v) gives `kinematics`' outputs bit for bit."""
+    rig, robot = _robot_rig(name)
+    rng = np.random.default_rng(8)
+    for q, v in list(_states(rig, robot, seed=8))[:5]:
+        v_other = rng.normal(size=v.shape)
+        rig.run_kinematics(q, v_other)
+        want = [a.copy() for a in (rig.joint_pos, rig.com, rig.vcom, rig.acom, rig.Jcom,
+                                   rig.J_f, rig.v_f, rig.a_f, rig.oMf)]
+        rig.run_dynamics(q, v)
+        rbd_kernel.kinematics_same_q(rig.rbd.arrays, rig.work, v_other, rig.joint_pos, rig.com,
+                                     rig.vcom, rig.acom, rig.Jcom, rig.J_f, rig.v_f, rig.a_f,
+                                     rig.oMf)
+        got = (rig.joint_pos, rig.com, rig.vcom, rig.acom, rig.Jcom, rig.J_f, rig.v_f, rig.a_f,
+               rig.oMf)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
