@@ -284,7 +284,7 @@ class HierarchicalController:
         """Start a re-solve from this tick's state (§IV). `mpc_params.stages_per_tick` = 0
         solves it now (the paper's timing). n > 0 spreads it: this tick builds the DDP problem
         (WIPM state, λ(q), reference window), the next ones run n stages of it each
-        (`_advance_mpc`), and it is applied when it ends, ~3-4 ticks later, so that no tick
+        (`_advance_mpc`), and it is applied when it ends, ~4-6 ticks later, so that no tick
         carries a whole solve. The plan is the same either way."""
         if self._mpc_job is not None:  # not finished within a period: finish it first
             self._advance_mpc(all_stages=True)

@@ -49,8 +49,9 @@ class MpcParams:
     max_iter: int = 3
     tol_rel: float = 1e-4
     # Stages (rollout | backward pass | line search) of a re-solve run per control tick: 1
-    # spreads a solve over ~2-4 ticks so that no tick carries a whole one (p99 tick ×2 instead of
-    # ×3.7 the median); 0: the whole solve in the tick that starts it (the paper's timing).
+    # spreads a solve over the ~4-6 ticks after it starts so that no tick carries a whole one
+    # (docs/performance.md: p99 tick ~2.5× the median instead of ~4.5×); 0: the whole solve in
+    # the tick that starts it (the paper's timing).
     stages_per_tick: int = 1
 
     @classmethod
@@ -141,8 +142,8 @@ class Mpc:
               ref_U: np.ndarray | None = None,
               warm_start: np.ndarray | None = None) -> ddp.DdpJob:
         """`solve` in three steps: start (validate, load the workspace; raises on bad inputs),
-        `job.run()` (the compiled solve: nogil, may run on another thread), `finish(job)`.
-        One job at a time: the workspace is the Mpc's."""
+        `job.run()` or `job.advance(n)` (the compiled solve, whole or a few stages at a time),
+        `finish(job)`. One job at a time: the workspace is the Mpc's."""
         t_start = time.perf_counter()
         ws = self._ensure_workspace()
         if warm_start is None:

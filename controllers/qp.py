@@ -167,26 +167,25 @@ class WeightedTaskQp:
             problem = self.build_reference(data, tasks, tau0)
             return problem, self.solve(problem)
         t0 = time.perf_counter()
-        tau0 = self.clamp_tau0(tau0)
-        stack, gains = self._stack_and_gains(data, tasks, python_rows_only=True)
-        lim = self._gamma_lim
-        lim[0] = self.tau1_limit(tau0)
+        tau0, stack, gains = self._prepare(data, tasks, tau0, python_rows_only=True)
         n, wip = self.wip.n_body, self.wip
         out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
         code = qp_kernel.low_level_tick(stack.table, stack.targets, gains, data.task_inputs,
                                         data.qp_inputs, self._limits, tau0, self._qp_bufs, out)
-        problem = QpProblem(self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo,
-                            self._x_hi, self._p, tau0, [], stack)
+        problem = self._problem(tau0, stack)
         if code == qp_kernel.SOLVED:
             sol = QpSolution(*out, "solved", 0, 1e6 * (time.perf_counter() - t0), False, True)
             self.prev_qdd = sol.qdd
             return problem, sol
         return problem, self._solve_after(problem, code, t0)
 
-    def _stack_and_gains(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
-                         python_rows_only: bool) -> tuple[TaskStack, np.ndarray]:
-        """The task stack of this task list and this tick's gains; the tasks write their rows
+    def _prepare(self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float,
+                 python_rows_only: bool) -> tuple[float, TaskStack, np.ndarray]:
+        """What both compiled builds start with: τ0 clamped (eq 5) and |τ1|'s limit set from
+        it, the task stack of this task list and this tick's gains; the tasks write their rows
         (all of them, or with `python_rows_only` those `qp_kernel.task_rows` cannot)."""
+        tau0 = self.clamp_tau0(tau0)
+        self._gamma_lim[0] = self.tau1_limit(tau0)
         stack = self._stack
         if stack is None or not stack.matches(tasks):
             stack = self._stack = TaskStack(tasks, self.wip.n_body)
@@ -201,7 +200,12 @@ class WeightedTaskQp:
                     task.write_terms(self.wip, data, rows[i])
             else:
                 gains += _INACTIVE
-        return stack, stack.set_gains(gains)
+        return tau0, stack, stack.set_gains(gains)
+
+    def _problem(self, tau0: float, stack: TaskStack) -> QpProblem:
+        """The compiled builds' problem: views of the QP's buffers."""
+        return QpProblem(self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo,
+                         self._x_hi, self._p, tau0, [], stack)
 
     # --- build ---------------------------------------------------------------------------
     def build(self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float) -> QpProblem:
@@ -209,19 +213,16 @@ class WeightedTaskQp:
         if self.reference:
             return self.build_reference(data, tasks, tau0)
         wip = self.wip
-        tau0 = self.clamp_tau0(tau0)
-        stack, gains = self._stack_and_gains(data, tasks, python_rows_only=False)
-        lim = self._gamma_lim
-        lim[0] = self.tau1_limit(tau0)
+        tau0, stack, gains = self._prepare(data, tasks, tau0, python_rows_only=False)
         k = wip.n_wheel_coords
         qp_kernel.build_qp(
-            data.A, data.h, k, wip.wheel_radius_m, tau0, lim, data.q_body, data.qd_min[k:],
+            data.A, data.h, k, wip.wheel_radius_m, tau0, self._gamma_lim, data.q_body,
+            data.qd_min[k:],
             self.joint_lo, self.joint_hi, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG,
             stack.J, stack.terms, stack.meta, gains, TIKHONOV,
             self._H, self._c, self._calA, self._p, self._bounds, self._Gw, stack.error_norms,
         )
-        return QpProblem(self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo,
-                         self._x_hi, self._p, tau0, [], stack)
+        return self._problem(tau0, stack)
 
     def build_reference(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
                         tau0: float) -> QpProblem:
@@ -414,6 +415,3 @@ def _active_dict(stack: TaskStack, values: np.ndarray) -> dict[str, float]:
     return {name: v for name, v, on in zip(stack.names, values.tolist(), stack.active,
                                             strict=True) if on}
 
-
-def finite_or(value: float, default: float = 0.0) -> float:
-    return value if math.isfinite(value) else default

@@ -87,13 +87,23 @@ class ComAngleTask(Task):
     name, dim, kind = "com_angle", 1, qp_kernel.TASK_COM_ANGLE
 
     def __init__(self):
-        self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = 0.0, 0.0, 0.0
         self.target_vector = np.zeros(3)  # θ^d, θ̇^d, θ̈^d
 
     def set_reference(self, theta: float, theta_dot: float, theta_ddot: float) -> None:
-        self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = theta, theta_dot, theta_ddot
         v = self.target_vector
         v[0], v[1], v[2] = theta, theta_dot, theta_ddot
+
+    @property
+    def theta_ref(self) -> float:
+        return float(self.target_vector[0])
+
+    @property
+    def theta_dot_ref(self) -> float:
+        return float(self.target_vector[1])
+
+    @property
+    def theta_ddot_ref(self) -> float:
+        return float(self.target_vector[2])
 
     def feedforward(self) -> np.ndarray:
         return np.array([self.theta_ddot_ref])
