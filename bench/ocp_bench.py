@@ -12,63 +12,29 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
 from controllers import ddp, wipm
 from controllers.interface import Goal
+from controllers.planning import PLAN_DT_S, PLAN_HORIZON_S
 
 
-@dataclass
-class Ocp:
-    params: wipm.WipmParams
-    x0: np.ndarray
-    X_ref: np.ndarray
-    Q: np.ndarray
-    R: np.ndarray
-    Q_f: np.ndarray
-    dt: float
-    goal: Goal
-
-    @property
-    def N(self) -> int:
-        return self.X_ref.shape[0] - 1
-
-
-def controller_ocp(ctrl, goal: Goal, t_f: float, dt: float = 0.01) -> Ocp:
-    """The OCP the controller's planner solves from its current state (spatial model)."""
+def controller_ocp(ctrl, goal: Goal, t_f: float) -> ddp.PlanProblem:
+    """The OCP the controller's planner solves from its current state (8-state WIPM), over
+    t_f instead of the planner's horizon."""
     x0 = ctrl.wipm_state()
-    planner = getattr(ctrl, "planner", None)
-    weights = planner.weights(True) if planner is not None else ctrl.plan_weights
-    ref, weights = ddp.goal_reference(x0, goal, weights)
-    N = int(round(t_f / dt))
-    ramp = planner.ramp_s(x0, goal) if planner is not None else None
-    if ramp is not None:
-        X_ref = ddp.ramped_reference(x0, ref, N, dt, ramp)
-    else:
-        X_ref = np.tile(ref, (N + 1, 1))
-    Q, R, Q_f = (np.diag(np.asarray(w, dtype=float))
-                 for w in (weights.state, weights.control, weights.terminal))
-    return Ocp(ctrl.wipm_params(), x0, X_ref, Q, R, Q_f, dt, goal)
+    planner = ctrl.planner
+    return ddp.plan_problem(ctrl.wipm_params(), x0, goal, t_f, PLAN_DT_S,
+                            planner.weights(wipm.is_spatial(x0)), planner.ramp_s(x0, goal))
 
 
-def solve_with_ddp(ocp: Ocp) -> tuple[ddp.DdpResult, float, np.ndarray, np.ndarray]:
-    """(result, ms incl. the LQR start, initial U, initial X) — plan_trajectory's two steps."""
-    dyn = ddp.Dynamics.wipm(ocp.params, True, ocp.dt)
+def solve_with_ddp(ocp: ddp.PlanProblem) -> tuple[ddp.DdpResult, float]:
+    """(the plan, ms of `ddp.solve_plan`: its LQR start included)."""
     t0 = time.perf_counter()
-    U0 = ddp.lqr_initial_controls(dyn, ocp.x0, ocp.X_ref, ocp.Q, ocp.R, ocp.Q_f,
-                                  float(ocp.x0[wipm.SP_PSI]), ocp.params)
-    if U0 is None:
-        U0 = np.zeros((ocp.N, dyn.nu))
-    result = ddp.solve_ddp(dyn, ocp.x0, U0, ocp.X_ref, ocp.Q, ocp.R, ocp.Q_f)
-    ms = 1e3 * (time.perf_counter() - t0)
-    X0 = np.zeros((ocp.N + 1, dyn.nx))
-    X0[0] = ocp.x0
-    for i in range(ocp.N):
-        X0[i + 1] = wipm.step(ocp.params, X0[i], U0[i], ocp.dt)
-    return result, ms, U0, X0
+    result = ddp.solve_plan(ocp)
+    return result, 1e3 * (time.perf_counter() - t0)
 
 
 def casadi_step(p: np.ndarray, dt: float) -> ca.Function:
@@ -91,21 +57,22 @@ def casadi_step(p: np.ndarray, dt: float) -> ca.Function:
     return ca.Function("wipm_step", [x, u], [xn])
 
 
-def model_check(ocp: Ocp, F: ca.Function, n: int = 50) -> float:
+def model_check(ocp: ddp.PlanProblem, F: ca.Function, n: int = 50) -> float:
     """max |CasADi step - numba step| over random states and controls."""
     rng = np.random.default_rng(0)
     worst = 0.0
     for _ in range(n):
         x = rng.normal(scale=0.3, size=8)
         u = rng.normal(scale=2.0, size=2)
-        ref = wipm.step(ocp.params, x, u, ocp.dt)
+        ref = wipm.step(ocp.params, x, u, ocp.dynamics.dt)
         worst = max(worst, float(np.max(np.abs(np.array(F(x, u)).ravel() - ref))))
     return worst
 
 
-def solve_with_ipopt(ocp: Ocp, U0: np.ndarray, X0: np.ndarray) -> dict:
+def solve_with_ipopt(ocp: ddp.PlanProblem, U0: np.ndarray, X0: np.ndarray) -> dict:
+    """IPOPT on the multiple-shooting transcription (8-state model), started from (U0, X0)."""
     p = ocp.params.packed_for(True)
-    F = casadi_step(p, ocp.dt)
+    F = casadi_step(p, ocp.dynamics.dt)
     N, nx, nu = ocp.N, 8, 2
     t_build = time.perf_counter()
     w = ca.SX.sym("w", nx * (N + 1) + nu * N)
@@ -135,10 +102,10 @@ def solve_with_ipopt(ocp: Ocp, U0: np.ndarray, X0: np.ndarray) -> dict:
             "model_check_max_abs": model_check(ocp, F)}
 
 
-def compare(ocp: Ocp) -> dict:
+def compare(ocp: ddp.PlanProblem) -> dict:
     solve_with_ddp(ocp)  # first call: JIT/cache load out of the timing
-    result, ddp_ms, U0, X0 = solve_with_ddp(ocp)
-    ip = solve_with_ipopt(ocp, U0, X0)
+    result, ddp_ms = solve_with_ddp(ocp)
+    ip = solve_with_ipopt(ocp, *ddp.initial_guess(ocp))  # the DDP's own start
     rel = abs(result.cost - ip["cost"]) / max(abs(ip["cost"]), 1e-300)
     return {
         "ocp_steps": ocp.N,
@@ -158,16 +125,12 @@ def compare(ocp: Ocp) -> dict:
 
 
 def time_full_plan(ctrl, goal: Goal, repeats: int) -> list[float]:
-    """ms of the controller's own plan call (t_f 20 s, 2000 steps) from its current state."""
+    """ms of the controller's own plan call (`Planner.plan`) from its current state."""
     out = []
-    planner = getattr(ctrl, "planner", None)
     for _ in range(repeats):
         params, x0 = ctrl.wipm_params(), ctrl.wipm_state()
         t0 = time.perf_counter()
-        if planner is not None:
-            plan = planner.plan(params, x0, goal)
-        else:
-            plan = ddp.plan_trajectory(params, x0, goal, 20.0, 0.01, weights=ctrl.plan_weights)
+        plan = ctrl.planner.plan(params, x0, goal)
         out.append(1e3 * (time.perf_counter() - t0))
-        assert plan.X.shape[0] == 2001, plan.X.shape
+        assert plan.X.shape[0] == int(round(PLAN_HORIZON_S / PLAN_DT_S)) + 1, plan.X.shape
     return out

@@ -819,8 +819,8 @@ def goal_reference(x0: np.ndarray, goal: Goal, weights: PlanWeights) -> tuple[np
 
 def lqr_initial_controls(dynamics: Dynamics, x0: np.ndarray, X_ref: np.ndarray, Q: np.ndarray,
                          R: np.ndarray, Q_f: np.ndarray, heading_rad: float,
-                         params: wipm.WipmParams) -> np.ndarray | None:
-    """Controls of a finite-horizon LQR (upright linearization) rolled out on the WIPM.
+                         params: wipm.WipmParams) -> tuple[np.ndarray, np.ndarray] | None:
+    """(U, X) of a finite-horizon LQR (upright linearization) rolled out on the WIPM.
 
     None when that rollout leaves the state bounds (the caller then starts from zeros).
     """
@@ -833,7 +833,7 @@ def lqr_initial_controls(dynamics: Dynamics, x0: np.ndarray, X_ref: np.ndarray, 
     X = np.zeros((N + 1, dynamics.nx))
     code, _ = _lqr_rollout(dynamics.kind, dynamics.packed, dynamics.dt, x0, X_ref, K, U, X,
                            dynamics.state_abs_max)
-    return U if code == 0 else None
+    return (U, X) if code == 0 else None
 
 
 def min_jerk(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -868,18 +868,28 @@ def ramped_reference(x0: np.ndarray, ref: np.ndarray, N: int, dt: float,
     return X_ref
 
 
-def plan_trajectory(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = 20.0,
-                    dt: float = 0.01, weights: PlanWeights | None = None,
-                    options: DdpOptions | None = None,
-                    ramp_s: float | None = None) -> DdpResult:
-    """DDP reference trajectory over the full horizon t_f to a ground goal (§III-B3, §IV).
+@dataclass(frozen=True)
+class PlanProblem:
+    """The plan's optimal-control problem (§III-B3): the WIPM with λ(q) frozen at `params`,
+    x0, the reference and the diagonal weights (`plan_problem`)."""
 
-    x0 has 4 entries (planar, goal.x_m is the target x) or 8 (3D: target X0, Y0 and, when
-    goal.heading_rad is set, ψ). λ(q) is frozen at `params` as in the paper. Starts from an
-    LQR rollout. Raises ControllerError subclasses on non-finite/diverging inputs.
-    `ramp_s`: None tracks the goal itself (the paper); a duration ramps the reference to the
-    goal along a minimum-jerk profile (`ramped_reference`).
-    """
+    params: wipm.WipmParams
+    dynamics: Dynamics
+    x0: np.ndarray
+    X_ref: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    Q_f: np.ndarray
+
+    @property
+    def N(self) -> int:
+        return self.X_ref.shape[0] - 1
+
+
+def plan_problem(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = 20.0,
+                 dt: float = 0.01, weights: PlanWeights | None = None,
+                 ramp_s: float | None = None) -> PlanProblem:
+    """The problem `plan_trajectory` solves (see there; raises on bad inputs)."""
     x0 = np.asarray(x0, dtype=float)
     _check_finite("x0", x0)
     spatial = wipm.is_spatial(x0)
@@ -892,9 +902,39 @@ def plan_trajectory(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: fl
                                                                               ramp_s)
     Q, R, Q_f = (np.diag(np.asarray(w, dtype=float))
                  for w in (weights.state, weights.control, weights.terminal))
-    dynamics = Dynamics.wipm(params, spatial, dt)
-    heading = float(x0[wipm.SP_PSI]) if spatial else 0.0
-    U_init = lqr_initial_controls(dynamics, x0, X_ref, Q, R, Q_f, heading, params)
-    if U_init is None:
-        U_init = np.zeros((N, dynamics.nu))
-    return solve_ddp(dynamics, x0, U_init, X_ref, Q, R, Q_f, options=options)
+    return PlanProblem(params, Dynamics.wipm(params, spatial, dt), x0, X_ref, Q, R, Q_f)
+
+
+def initial_guess(pb: PlanProblem) -> tuple[np.ndarray, np.ndarray]:
+    """(U, X) the plan's DDP starts from: the LQR rollout, or zero controls (and their
+    rollout) when that leaves the state bounds."""
+    heading = float(pb.x0[wipm.SP_PSI]) if wipm.is_spatial(pb.x0) else 0.0
+    start = lqr_initial_controls(pb.dynamics, pb.x0, pb.X_ref, pb.Q, pb.R, pb.Q_f, heading,
+                                 pb.params)
+    if start is not None:
+        return start
+    dyn = pb.dynamics
+    U, X = np.zeros((pb.N, dyn.nu)), np.zeros((pb.N + 1, dyn.nx))
+    _rollout(dyn.kind, dyn.packed, dyn.dt, pb.x0, U, X, dyn.state_abs_max)
+    return U, X
+
+
+def solve_plan(pb: PlanProblem, options: DdpOptions | None = None) -> DdpResult:
+    """DDP from the LQR start (`initial_guess`): the plan."""
+    U_init, _ = initial_guess(pb)
+    return solve_ddp(pb.dynamics, pb.x0, U_init, pb.X_ref, pb.Q, pb.R, pb.Q_f, options=options)
+
+
+def plan_trajectory(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = 20.0,
+                    dt: float = 0.01, weights: PlanWeights | None = None,
+                    options: DdpOptions | None = None,
+                    ramp_s: float | None = None) -> DdpResult:
+    """DDP reference trajectory over the full horizon t_f to a ground goal (§III-B3, §IV).
+
+    x0 has 4 entries (planar, goal.x_m is the target x) or 8 (3D: target X0, Y0 and, when
+    goal.heading_rad is set, ψ). λ(q) is frozen at `params` as in the paper. Starts from an
+    LQR rollout. Raises ControllerError subclasses on non-finite/diverging inputs.
+    `ramp_s`: None tracks the goal itself (the paper); a duration ramps the reference to the
+    goal along a minimum-jerk profile (`ramped_reference`).
+    """
+    return solve_plan(plan_problem(params, x0, goal, t_f, dt, weights, ramp_s), options)
