@@ -38,14 +38,18 @@ import numpy as np
 from bench import floor, loop_bench, ocp_bench, qp_bench, tick_profile
 from controllers.hierarchical import HierarchicalController
 from controllers.interface import Targets
+from server.loop import jsonable
 from server.runner import prepare_scenario
 
 REPO = Path(__file__).resolve().parent.parent
 
 FULL = {"krang_s": 15.0, "wip7_s": 12.0, "qp_record_s": 3.0, "qp_every": 10,
-        "ddp_repeats": 5, "ocp_t_f": 20.0, "startup_runs": 3, "cold": True, "profile_s": 4.0}
+        "ddp_repeats": 5, "ocp_t_f": 20.0, "startup_runs": 3, "cold": True, "profile_s": 4.0,
+        "floor_settle_s": 1.0, "floor_calls": 2000}
 QUICK = {"krang_s": 0.5, "wip7_s": 0.5, "qp_record_s": 0.2, "qp_every": 10,
-         "ddp_repeats": 1, "ocp_t_f": 0.5, "startup_runs": 1, "cold": False, "profile_s": 0.2}
+         "ddp_repeats": 1, "ocp_t_f": 0.5, "startup_runs": 1, "cold": False, "profile_s": 0.2,
+         "floor_settle_s": 0.2, "floor_calls": 200}
+LOOPS = (("krang", "cup-tray"), ("wip7", "goal"))  # the closed loops, each with its floor
 
 # (key, target, "min" | "max") of the table; ratios are checked against their figure.
 TARGETS = [
@@ -69,7 +73,7 @@ def add_arguments(parser) -> None:
 def main(args) -> int:
     results = run_all(quick=bool(args.quick), log=lambda msg: print(msg, file=sys.stderr))
     if args.json:
-        print(json.dumps(results, indent=2, default=_jsonable))
+        print(json.dumps(jsonable(results), indent=2))
     else:
         print(table(results))
     return 0
@@ -81,29 +85,25 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
                  "machine": machine()}
     log("startup ...")
     out.update(startup(cfg["startup_runs"], cfg["cold"]))
-    log("krang cup-tray loop (MPC spread over ticks, then each solve in one tick) ...")
-    krang = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"])
+    for robot, scenario in LOOPS:
+        log(f"{robot} {scenario} loop, floor, profile ...")
+        out[robot] = loop_bench.run_loop(robot, scenario, cfg[f"{robot}_s"]).figures()
+        out[robot].update(floor.tick_floor(robot, scenario, cfg["floor_settle_s"],
+                                           cfg["floor_calls"]))
+        out[robot].update(tick_profile.tick_profile(robot, scenario, cfg["profile_s"]))
+    log("krang cup-tray loop with each MPC solve in one tick ...")
     inline = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], mpc_stages_per_tick=0)
-    out["krang"] = krang.figures()
     out["krang_mpc_one_tick"] = {k: v for k, v in inline.figures().items()
                                  if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")}
-    out["krang"].update(floor.tick_floor("krang", "cup-tray", settle_s=0.2 if quick else 1.0,
-                                         n=200 if quick else 2000))
-    out["krang"].update(tick_profile.tick_profile("krang", "cup-tray", cfg["profile_s"]))
-    out["mpc_resolve_ms_p50"] = _pct(inline.mpc_ms, 50)  # each solve in one piece
-    out["mpc_resolve_ms_p99"] = _pct(inline.mpc_ms, 99)
+    out["mpc_resolve_ms_p50"] = loop_bench.pct(inline.mpc_ms, 50)  # each solve in one piece
+    out["mpc_resolve_ms_p99"] = loop_bench.pct(inline.mpc_ms, 99)
     out["mpc_solves"] = int(len(inline.mpc_ms))
-    log("wip7 goal loop ...")
-    out["wip7"] = loop_bench.run_loop("wip7", "goal", cfg["wip7_s"]).figures()
-    out["wip7"].update(floor.tick_floor("wip7", "goal", settle_s=0.2 if quick else 1.0,
-                                        n=200 if quick else 2000))
-    out["wip7"].update(tick_profile.tick_profile("wip7", "goal", cfg["profile_s"]))
     log("QPs: record, PIQP, SLSQP ...")
     rec = loop_bench.run_loop("krang", "cup-tray", cfg["qp_record_s"],
                               record_qp_every=cfg["qp_every"])
-    out.update(qp_bench.compare(_krang_controller()[0].qp, rec.qp_problems))
-    log("DDP full plan, DDP vs IPOPT ...")
     ctrl, goal = _krang_controller()
+    out.update(qp_bench.compare(ctrl.qp, rec.qp_problems))
+    log("DDP full plan, DDP vs IPOPT ...")
     ocp_bench.time_full_plan(ctrl, goal, 1)  # numba cache load / JIT out of the timing
     plan_ms = ocp_bench.time_full_plan(ctrl, goal, cfg["ddp_repeats"])
     out["ddp_full_ms"] = float(np.median(plan_ms))
@@ -202,17 +202,7 @@ def _get(results: dict, key: str):
     return node
 
 
-def _pct(values: np.ndarray, q: float) -> float | None:
-    return float(np.percentile(values, q)) if len(values) else None
-
-
 def _fmt(value) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
-    return str(value)
-
-
-def _jsonable(value):
-    if isinstance(value, np.generic):
-        return value.item()
     return str(value)

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from controllers.hierarchical import HierarchicalController
-from server.runner import _apply_pushes, prepare_scenario
+from server.runner import FALL_THETA_RAD, ScenarioRig, _apply_pushes, prepare_scenario
 
 SNAPSHOT_EVERY = 10  # ticks between the states the bare mj_step is timed from
 
@@ -24,13 +24,15 @@ SNAPSHOT_EVERY = 10  # ticks between the states the bare mj_step is timed from
 class LoopRun:
     """What one closed-loop run measured (times in µs unless named otherwise)."""
 
-    robot: str
-    scenario: str
+    rig: ScenarioRig  # what ran (its controller and sim in their final state)
     sim_s: float
     wall_s: float
     tick_us: np.ndarray
-    ctrl_us: np.ndarray
-    mjstep_us: np.ndarray
+    read_us: np.ndarray  # pushes + backend.read
+    ctrl_us: np.ndarray  # controller.step
+    write_us: np.ndarray  # backend.write
+    step_us: np.ndarray  # mj_step inside the loop
+    mjstep_us: np.ndarray  # bare mj_step from the loop's snapshots
     mpc_ms: np.ndarray
     fell: bool
     qp_problems: list = field(default_factory=list)
@@ -47,8 +49,8 @@ class LoopRun:
             "mjstep_us_p50": mj50,
             "tick_over_mjstep": p50 / mj50,
             # the machine's own jitter: ticks that did no MPC work at all
-            "tick_us_p50_no_mpc_work": _pct(self.tick_us[~self.mpc_work], 50),
-            "tick_us_p99_no_mpc_work": _pct(self.tick_us[~self.mpc_work], 99),
+            "tick_us_p50_no_mpc_work": pct(self.tick_us[~self.mpc_work], 50),
+            "tick_us_p99_no_mpc_work": pct(self.tick_us[~self.mpc_work], 99),
             "ticks": int(len(self.tick_us)),
             "fell": self.fell,
         }
@@ -67,7 +69,8 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
         _record_qps(ctrl, problems, record_qp_every)
     ctrl.reset(backend.read(), targets)
     n = int(round(duration_s / backend.dt_s))
-    tick, ctrl_us, mpc_ms = np.empty(n), np.empty(n), []
+    parts = np.empty((5, n))  # tick, read, controller, write, mj_step [s]
+    mpc_ms: list[float] = []
     mpc_work = np.zeros(n, dtype=bool)  # the tick started, advanced or applied an MPC solve
     snapshots = []
     last_mpc = None
@@ -76,61 +79,61 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
     snapshot_s = 0.0  # kept out of the wall time: not part of the loop
     wall0 = time.perf_counter()
     i = 0
+    pending = False  # a spread solve was pending when this tick started
     for i in range(n):
         t0 = time.perf_counter()
         _apply_pushes(backend, rig.scenario, backend.t_s)
         state = backend.read()
-        pending = getattr(ctrl, "mpc_pending", False)
         t1 = time.perf_counter()
         out = ctrl.step(state, targets)
         t2 = time.perf_counter()
         backend.write(out.tau)
-        mujoco.mj_step(m, d)
         t3 = time.perf_counter()
-        tick[i], ctrl_us[i] = 1e6 * (t3 - t0), 1e6 * (t2 - t1)
+        mujoco.mj_step(m, d)
+        t4 = time.perf_counter()
+        parts[:, i] = (t4 - t0, t1 - t0, t2 - t1, t3 - t2, t4 - t3)
         mpc_work[i] = pending or ctrl.t_last_mpc == state.t_s
+        pending = getattr(ctrl, "mpc_pending", False)
         if ctrl.t_last_mpc != last_mpc and ctrl.last_mpc is not None:
             mpc_ms.append(ctrl.last_mpc.solve_ms)
             last_mpc = ctrl.t_last_mpc
         if i % SNAPSHOT_EVERY == 0:
             t_snap = time.perf_counter()
-            snapshots.append(_snapshot(d))
+            snapshots.append(snapshot(m, d))
             snapshot_s += time.perf_counter() - t_snap
-        if abs(ctrl.data.theta) > 1.0 or not np.isfinite(d.qacc).all():
+        if abs(ctrl.data.theta) > FALL_THETA_RAD or not np.isfinite(d.qacc).all():
             fell = True
             break
     wall = time.perf_counter() - wall0 - snapshot_s
-    k = i + 1
-    return LoopRun(robot_name, scenario_name, float(d.time), wall, tick[:k], ctrl_us[:k],
-                   bare_mjstep_us(m, snapshots), np.array(mpc_ms), fell, problems, mpc_work[:k])
+    tick_us, read_us, ctrl_us, write_us, step_us = 1e6 * parts[:, : i + 1]
+    return LoopRun(rig, float(d.time), wall, tick_us, read_us, ctrl_us, write_us, step_us,
+                   bare_mjstep_us(m, snapshots), np.array(mpc_ms), fell, problems,
+                   mpc_work[: i + 1])
 
 
-def _pct(values: np.ndarray, q: float) -> float | None:
+def pct(values: np.ndarray, q: float) -> float | None:
+    """The q-th percentile, None of no values."""
     return float(np.percentile(values, q)) if len(values) else None
 
 
-_SNAPSHOT_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "xfrc_applied",
-                    "qfrc_applied", "mocap_pos", "mocap_quat")
+_STATE = mujoco.mjtState.mjSTATE_INTEGRATION  # all mj_step reads (warm start included)
 
 
-def _snapshot(d: mujoco.MjData) -> tuple:
+def snapshot(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
     """What mj_step reads from the data (a full MjData copy costs ~0.5 ms: its arena)."""
-    return (float(d.time), *(getattr(d, f).copy() for f in _SNAPSHOT_FIELDS))
+    state = np.empty(mujoco.mj_stateSize(m, _STATE))
+    mujoco.mj_getState(m, d, state, _STATE)
+    return state
 
 
-def _restore(d: mujoco.MjData, snap: tuple) -> None:
-    d.time = snap[0]
-    for name, value in zip(_SNAPSHOT_FIELDS, snap[1:], strict=True):
-        getattr(d, name)[:] = value
-
-
-def bare_mjstep_us(m: mujoco.MjModel, snapshots: list) -> np.ndarray:
-    """mj_step alone from each closed-loop snapshot (restored each time), µs."""
+def bare_mjstep_us(m: mujoco.MjModel, snapshots: list, passes: int = 3) -> np.ndarray:
+    """mj_step alone from each snapshot (restored each time, outside the timing), µs; `passes`
+    over them (3: enough samples for a median at any run length)."""
     work = mujoco.MjData(m)
     out = []
-    for _ in range(3):  # 3 passes: enough samples for a median at any run length
+    for _ in range(passes):
         for snap in snapshots:
-            _restore(work, snap)
+            mujoco.mj_setState(m, work, snap, _STATE)
             t0 = time.perf_counter()
             mujoco.mj_step(m, work)
             out.append(time.perf_counter() - t0)
