@@ -182,14 +182,15 @@ class RecordReader:
         os.set_blocking(fd, False)
         self.eof = False
         self._pending = b""
+        self._early: list = []  # records that came with or before `ready` (wait_ready)
         self._poll = select.poll()  # poll(0) on an idle pipe: ~0.3 µs; a failed read: ~2 µs
         self._poll.register(fd, select.POLLIN)
 
     def drain(self) -> list:
         """Every complete record waiting now ([] most ticks: one poll, no read)."""
+        out, self._early = self._early, []
         if self.eof or not self._poll.poll(0):
-            return []
-        out: list = []
+            return out
         while True:
             try:
                 chunk = os.read(self.fd, 65536)
@@ -207,12 +208,17 @@ class RecordReader:
         return out
 
     def wait_ready(self, timeout_s: float) -> ReadyRecord | None:
-        """Block (the main thread, before the loop owns the pipe) until `ready` or EOF."""
+        """Block (the main thread, before the loop owns the pipe) until `ready` or EOF. The
+        other records read meanwhile (an operator's liveliness token, replayed by the child's
+        subscriber before it is ready) stay queued for the loop's next `drain`."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not self.eof:
-            for rec in self.drain():
+            records = self.drain()
+            for i, rec in enumerate(records):
                 if isinstance(rec, ReadyRecord):
+                    self._early = records[:i] + records[i + 1 :]
                     return rec
+            self._early = records
             time.sleep(0.01)
         return None
 

@@ -24,8 +24,10 @@ from server.backends import make_backend
 from server.bridge import ControlLoop
 from server.bridge_io import (
     REC_ALIVE,
+    REC_READY,
     AliveRecord,
     CommandRecord,
+    ReadyRecord,
     RecordReader,
     Seqlock,
     TelemetryFrame,
@@ -258,3 +260,20 @@ def test_late_streaks_are_attributed_to_the_tick_that_began_them(wip_loop):
         else:
             loop._late_streak_mpc = None  # what _run does on an on-time tick
     assert loop.stats.deadline_misses == 4 and loop.stats.deadline_misses_mpc == 2
+
+
+def test_records_before_ready_are_kept_for_the_loop():
+    """An operator's liveliness token the child replays before (or with) `ready` is not lost
+    in `wait_ready`: the loop's first drain returns it, in order, with what came after."""
+    r, w = os.pipe()
+    reader = RecordReader(r)
+    os.write(w, encode_record(REC_ALIVE, code=1, rx_s=1.0, text="op-a"))
+    os.write(w, encode_record(REC_READY, text="zid-1")
+             + encode_record(REC_ALIVE, code=1, rx_s=2.0, text="op-b"))
+    ready = reader.wait_ready(1.0)
+    assert ready == ReadyRecord("zid-1")
+    os.write(w, encode_record(REC_ALIVE, code=0, rx_s=3.0, text="op-a"))
+    assert reader.drain() == [AliveRecord("op-a", True, 1.0), AliveRecord("op-b", True, 2.0),
+                              AliveRecord("op-a", False, 3.0)]
+    assert reader.drain() == []
+    os.close(w)
