@@ -22,7 +22,8 @@ from server.api import bearer_auth
 
 
 def create_teleop_router(remote: Any, token: str | None = None) -> APIRouter:
-    """`remote`: a server.remote.RemoteLoop (arm(), release(), estop(), teleop_status())."""
+    """`remote`: a server.remote.RemoteLoop (arm(), unreachable(), release(), estop(),
+    teleop_status())."""
     router = APIRouter(prefix="/api/teleop", tags=["teleop"])
     auth = Depends(bearer_auth(token))
 
@@ -31,8 +32,8 @@ def create_teleop_router(remote: Any, token: str | None = None) -> APIRouter:
 
     @router.post("/arm", status_code=202, dependencies=[auth])
     def arm() -> dict[str, Any]:
-        _require_bridge(remote)
-        remote.arm()
+        if not remote.arm():
+            raise HTTPException(503, remote.unreachable())
         return queued("arm")
 
     @router.post("/release", status_code=202, dependencies=[auth])
@@ -51,12 +52,3 @@ def create_teleop_router(remote: Any, token: str | None = None) -> APIRouter:
         return remote.teleop_status()
 
     return router
-
-
-def _require_bridge(remote: Any) -> None:
-    view = remote.teleop_status()
-    if not view["bridge_alive"]:
-        raise HTTPException(503, f"bridge {view['robot_id']!r} is not reachable (no liveliness "
-                                 "token); nothing to arm")
-
-

@@ -184,7 +184,8 @@ class ControlLoop:
         self.telemetry = telemetry
         self.profile = telemetry.profile if telemetry is not None else TickProfile()
         nu = robot.mj_model.nu
-        self._frame = TelemetryFrame(TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, nu))
+        self._frame = TelemetryFrame(telemetry.layout if telemetry is not None else
+                                     TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, nu))
         self._texts: tuple[str, str] | None = None
         self._rejects_seen = -1
         self._frame_countdown = 0  # the first tick writes a frame
@@ -410,7 +411,7 @@ class ControlLoop:
         SCALARS_PACK.pack_into(
             frame.raw.data, 0,
             state.t_s, now_s, proto.MODE_CODES[s.mode], s.operator is not None,
-            _nan_if_none(s.last_rx_s), _nan_if_none(s.stop_since_s), s.accepted,
+            _number(s.last_rx_s), _number(s.stop_since_s), s.accepted,
             m["x"], m["y"], m["psi"], m["v"], m["omega"], m["pitch"],
             _number(d.get("theta")), _number(d.get("theta_ref")), _number(d.get("qp_status")),
             _number(d.get("qp_solve_us")), _number(d.get("mpc_solve_ms")),
@@ -437,10 +438,6 @@ def _reject_vector(rejected) -> list[float]:
         key = reason if reason in out else "other"
         out[key] += n
     return list(out.values())
-
-
-def _nan_if_none(x: float | None) -> float:
-    return math.nan if x is None else x
 
 
 # --- the I/O process, from the control process's main thread ----------------------------------
@@ -602,13 +599,13 @@ def main(args: argparse.Namespace) -> int:
     params = SafetyParams(watchdog_s=args.watchdog_ms / 1e3, max_delay_s=args.max_delay_ms / 1e3)
     overrun_stop = args.overrun_stop == "on" or (args.overrun_stop == "auto"
                                                   and args.backend != "sim")
-    layout = TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, robot.mj_model.nu)
-    segment = TelemetrySegment.create(layout)
+    segment = TelemetrySegment.create(
+        TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, robot.mj_model.nu))
     loop = ControlLoop(robot, backend, controller, SafetySupervisor(params), args.fall_pitch_rad,
                        overrun_stop=overrun_stop, telemetry=segment, cpus=args.control_cpus,
                        wait=args.wait)
     boot_id = uuid.uuid4().hex[:12]
-    io = IoSupervisor(loop, io_spec(args, robot, backend.dt_s, tray, boot_id, segment, layout))
+    io = IoSupervisor(loop, io_spec(args, robot, backend.dt_s, tray, boot_id, segment))
     loop.start()
     try:
         if not io.start():
@@ -626,14 +623,15 @@ def main(args: argparse.Namespace) -> int:
 
 
 def io_spec(args, robot: Robot, dt_s: float, tray: bool | None, boot_id: str,
-            segment: TelemetrySegment, layout: TelemetryLayout) -> dict[str, Any]:
+            segment: TelemetrySegment) -> dict[str, Any]:
     """What the I/O child needs (JSON on its stdin): keys, Zenoh profile, rates, the shared
     segment and its sizes, the robot (for the state frame's CoM) and the config answer."""
     return {"robot": robot.name, "tray": tray, "robot_id": args.robot_id,
             "zenoh_config": args.zenoh_config, "listen": args.listen, "connect": args.connect,
             "status_hz": args.status_hz, "state_hz": args.state_hz, "boot_id": boot_id,
             "cpus": args.io_cpus,
-            "shm": segment.name, "sizes": [layout.nq, layout.nv, layout.nu],
+            "shm": segment.name,
+            "sizes": [segment.layout.nq, segment.layout.nv, segment.layout.nu],
             "info": build_info(args, robot, dt_s)}
 
 

@@ -252,9 +252,6 @@ class Seqlock:
         hdr[1] = crc
         hdr[0] = seq + 2
 
-    def sequence(self) -> int:
-        return int(self._hdr[0])
-
     def try_read(self, out: np.ndarray) -> int | None:
         """Copy the payload into `out` (uint8); the frame's sequence number, or None if torn."""
         hdr = self._hdr
@@ -479,9 +476,6 @@ class IoProcess:
     def pid(self) -> int | None:
         return None if self.proc is None else self.proc.pid
 
-    def exited(self) -> bool:
-        return self.proc is None or self.proc.poll() is not None
-
     def terminate(self, timeout_s: float = 5.0) -> None:
         if self.proc is None or self.proc.poll() is not None:
             return
@@ -498,6 +492,15 @@ class IoProcess:
 
 
 # --- the child ------------------------------------------------------------------------------
+# the telemetry scalar behind each entry of the state frame's diag (proto.DIAG_NAMES; its
+# rejected_total is the sum of the reject counters)
+_DIAG_SCALARS = {"theta_rad": "theta", "theta_ref_rad": "theta_ref", "pitch_rad": "pitch",
+                 "psi_rad": "psi", "v_mps": "v", "omega_radps": "omega",
+                 "qp_status": "qp_status", "qp_solve_us": "qp_solve_us",
+                 "mpc_solve_ms": "mpc_solve_ms", "tick_us": "tick_us",
+                 "deadline_misses": "deadline_misses"}
+
+
 class StatusBuilder:
     """Status JSON and state frames from a telemetry frame (the formats of docs/protocol.md)."""
 
@@ -571,11 +574,9 @@ class StatusBuilder:
         flags = (proto.FLAG_FALLEN if mode == "fallen" else 0) | (
             proto.FLAG_LEASED if self._s("leased") else 0)
         rejected_total = float(sum(self._rejected().values()))
-        s = self._s
-        diag = np.array([s("theta"), s("theta_ref"), s("pitch"), s("psi"), s("v"), s("omega"),
-                         s("qp_status"), s("qp_solve_us"), s("mpc_solve_ms"), s("tick_us"),
-                         s("deadline_misses"), rejected_total])
-        frame = proto.StateFrame(self._seq, s("t_sim_s"), time.monotonic(), mode, flags, q,
+        diag = np.array([rejected_total if name == "rejected_total"
+                         else self._s(_DIAG_SCALARS[name]) for name in proto.DIAG_NAMES])
+        frame = proto.StateFrame(self._seq, self._s("t_sim_s"), time.monotonic(), mode, flags, q,
                                  f[lay.v].copy(), f[lay.tau].copy(), np.asarray(com), diag)
         return self._encoder.encode(frame)
 

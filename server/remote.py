@@ -122,10 +122,22 @@ class RemoteLoop:
         return lambda: self._subscribers.remove(callback) if callback in self._subscribers else None
 
     # --- operator actions ---------------------------------------------------------------------
-    def arm(self) -> None:
+    def arm(self) -> bool:
+        """Ask the bridge for the lease; False, with nothing sent, while it is not reachable
+        (`unreachable()` says why: the one rule the API's 503 and the UI's notice share)."""
+        if self.unreachable() is not None:
+            return False
         self._drive = (0.0, 0.0)
         self._arm_sent_s = time.monotonic()  # heartbeats start now, before status confirms
         self._send("arm")
+        return True
+
+    def unreachable(self) -> str | None:
+        """Why there is nothing to arm (no liveliness token from the bridge), or None."""
+        if self.bridge_alive:
+            return None
+        return (f"bridge {self.keys.robot_id!r} is not reachable (no liveliness token); "
+                "nothing to arm")
 
     def estop(self) -> None:
         self._drive = (0.0, 0.0)

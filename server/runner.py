@@ -201,11 +201,9 @@ class RunMonitor:
         # Tree edges (child, parent) as indices into the sampled body positions (Fig. 3b).
         self.body_edges = [(order.index(b), order.index(int(m.body_parentid[b])))
                            for b in order if int(m.body_parentid[b]) in self.robot_bodies]
-        self.wheel_bodies = {
-            _id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]
-        }
+        wheel_bodies = {_id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]}
         self._falls_on_floor = np.zeros(m.nbody, dtype=bool)  # per body: robot, not a wheel
-        self._falls_on_floor[list(self.robot_bodies - self.wheel_bodies)] = True
+        self._falls_on_floor[list(self.robot_bodies - wheel_bodies)] = True
         self.psi0 = self._heading()
         self.ee0 = {k: self._ee_in_heading(i) for k, i in self.site_ids.items()}
         self.cup = CupWatch(m)

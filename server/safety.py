@@ -119,7 +119,8 @@ class SafetySupervisor:
             self._end_lease("lease_lost", now_s)
 
     def on_reject(self, reason: str) -> Decision:
-        """Count a payload rejected before it reached the supervisor (malformed, invalid...)."""
+        """Count a rejected payload (malformed, invalid... or not armed): the one place the
+        reject counters change."""
         self.rejected[reason] += 1
         self.reject_count += 1
         return Decision(False, reason)
@@ -213,9 +214,7 @@ class SafetySupervisor:
             return Decision(True)
         if self.mode != ARMED:
             # the command proves the operator alive (counted above) but moves nothing
-            self.rejected["not_armed"] += 1
-            self.reject_count += 1
-            return Decision(False, "not_armed")
+            return self.on_reject("not_armed")
         if apply is not None:
             self.targets = apply(self.targets)
         return Decision(True)

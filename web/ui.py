@@ -407,15 +407,13 @@ class WheelieUi:
             if panel is not None:
                 panel.notify("Read-only", f"Request the operator role to {action}.")
             return False
-        view = self.loop.teleop_status()
-        if action == "arm" and not view["bridge_alive"]:  # as POST /api/teleop/arm's 503
-            if panel is not None:
-                panel.notify("Not armed", f"bridge {view['robot_id']!r} is not reachable (no "
-                             "liveliness token); nothing to arm", "red")
-            return False
         for other in self._panel_list():
             other.hold_drive()
-        getattr(self.loop, action)()  # estop is sent even when the bridge looks gone
+        # estop is sent even when the bridge looks gone; arm is refused then (as the API's 503)
+        if getattr(self.loop, action)() is False:
+            if panel is not None:
+                panel.notify("Not armed", self.loop.unreachable(), "red")
+            return False
         log.info("remote %s from UI client %s", action, client_id)
         if action == "estop":
             for other in self._panel_list():
