@@ -1,7 +1,7 @@
 """The low-level QP (eq 8, 16) on PIQP vs scipy's SLSQP, on QPs recorded from a closed-loop run.
 
 PIQP runs through the controller's own code path (`WeightedTaskQp._piqp`: one solver kept
-between problems, `update` then `solve`, eps_abs 1e-8). SLSQP is the algorithm the paper's
+between problems, `update` then `solve`, `controllers.qp.PIQP_SETTINGS`). SLSQP is the algorithm the paper's
 authors used (through NLopt), warm-started from its previous optimum as they did; its tolerance
 is tightened (ftol 1e-12) so that both optima can be compared at 1e-6. A third solve of each
 problem at 1e-12 says which optimum the difference comes from (SLSQP's: PIQP is within ~1e-9).

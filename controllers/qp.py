@@ -33,6 +33,15 @@ LIMIT_LOOKAHEAD_S = 0.1  # joint limits: stop within this horizon (acceleration 
 ACTIVE_TOL = 1e-3  # a torque within 0.1 % of its limit counts as active
 ACC_BOUND_BIG = 1e4  # |q̈| box of unlimited joints (and of q1)
 _INACTIVE = (0.0, 0.0, 0.0, 0.0)  # a disabled task's gains row
+# PIQP's settings for the low-level QP (bench/qp_bench.py measures them on recorded problems).
+# One Ruiz pass, computed at setup and reused by every `update`: the problems of consecutive
+# ticks have one structure and nearly one scaling, and PIQP's default (10 passes redone per
+# update) costs ~10 µs and two more iterations here, without a more accurate optimum.
+# tau 0.995 is IPOPT's fraction-to-boundary (PIQP's default is 0.99): one iteration fewer.
+# On Krang and wip7 runs the optima stay within 1e-8 / 7e-7 of an exact active-set solve,
+# as close as PIQP's defaults.
+PIQP_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-9, "preconditioner_iter": 1,
+                 "preconditioner_reuse_on_update": True, "tau": 0.995}
 
 
 class TaskStack:
@@ -350,8 +359,8 @@ class WeightedTaskQp:
         try:
             if self.solver is None:
                 self.solver = piqp.DenseSolver()
-                self.solver.settings.eps_abs = 1e-8
-                self.solver.settings.eps_rel = 1e-9
+                for name, value in PIQP_SETTINGS.items():
+                    setattr(self.solver.settings, name, value)
                 self.solver.setup(H, pb.c, None, None, G, pb.g_lo, pb.g_hi, pb.x_lo, pb.x_hi)
             else:
                 self.solver.update(
