@@ -48,6 +48,8 @@ class LoopRun:
             "controller_us_p50": float(np.percentile(self.ctrl_us, 50)),
             "mjstep_us_p50": mj50,
             "tick_over_mjstep": p50 / mj50,
+            # the machine's jitter on a fixed workload: the bare mj_step's own spread
+            "mjstep_p99_over_p50": float(np.percentile(self.mjstep_us, 99)) / mj50,
             # the machine's own jitter: ticks that did no MPC work at all
             "tick_us_p50_no_mpc_work": pct(self.tick_us[~self.mpc_work], 50),
             "tick_us_p99_no_mpc_work": pct(self.tick_us[~self.mpc_work], 99),

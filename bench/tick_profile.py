@@ -37,6 +37,7 @@ STAGES = ("read", *(stage for stage, _, _ in CONTROLLER_STAGES), "write", "mj_st
 
 def tick_profile(robot_name: str, scenario_name: str, duration_s: float = 2.0) -> dict:
     """Mean µs per tick of each stage (`profile_<stage>_us`) and of the whole tick."""
+    run_loop(robot_name, scenario_name, 0.02)  # numba's cache loads (~0.5 s) out of the means
     with timed_calls([(owner, name) for _, owner, name in CONTROLLER_STAGES]) as calls:
         run = run_loop(robot_name, scenario_name, duration_s)
     n = len(run.tick_us)

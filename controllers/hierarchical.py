@@ -51,14 +51,15 @@ class HighLevelTargets:
     θ̈_ref, τ0 (N) from t_s on, steps of dt_s. `at(t)` samples them: θ, θ̇ linear between the
     predicted states, θ̈_ref and τ0 those of the step. Until the next solve is applied (every
     T_s = one step, or a few ticks later when a solve is spread over ticks) the low level keeps
-    following this prediction."""
+    following this prediction. Python floats (`at` runs every tick: numpy scalars cost ~3 µs
+    there for the same IEEE arithmetic)."""
 
     t_s: float = -math.inf
     dt_s: float = 0.01
-    theta: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    theta_dot: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    theta_ddot: np.ndarray = field(default_factory=lambda: np.zeros(1))
-    tau0: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    theta: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    theta_dot: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    theta_ddot: list[float] = field(default_factory=lambda: [0.0])
+    tau0: list[float] = field(default_factory=lambda: [0.0])
 
     def at(self, t_s: float) -> tuple[float, float, float, float]:
         """(θ, θ̇, θ̈_ref, τ0) at t_s (clamped to the prediction; zeros before any solve)."""
@@ -69,9 +70,8 @@ class HighLevelTargets:
         j = min(int(s), last)
         frac = min(s - j, 1.0)
         th, thd = self.theta, self.theta_dot
-        return (float(th[j] + frac * (th[j + 1] - th[j])),
-                float(thd[j] + frac * (thd[j + 1] - thd[j])),
-                float(self.theta_ddot[j]), float(self.tau0[j]))
+        return (th[j] + frac * (th[j + 1] - th[j]), thd[j] + frac * (thd[j + 1] - thd[j]),
+                self.theta_ddot[j], self.tau0[j])
 
 
 class HierarchicalController:
@@ -324,9 +324,9 @@ class HierarchicalController:
         thd = wipm.SP_THETA_DOT if self.spatial else wipm.PL_THETA_DOT
         U = result.U
         self.hl = HighLevelTargets(
-            t_s=t_s, dt_s=float(self.mpc_params.dt), theta=result.X_pred[:, th],
-            theta_dot=result.X_pred[:, thd], theta_ddot=U[:, 0],
-            tau0=U[:, 1] if self.spatial else np.zeros(len(U)))
+            t_s=t_s, dt_s=float(self.mpc_params.dt), theta=result.X_pred[:, th].tolist(),
+            theta_dot=result.X_pred[:, thd].tolist(), theta_ddot=U[:, 0].tolist(),
+            tau0=U[:, 1].tolist() if self.spatial else [0.0] * len(U))
 
     def _mpc_failed(self) -> None:
         self.counters["mpc_failures"] += 1

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import mujoco
+import numba
 import numpy as np
 import pinocchio as pin
 
@@ -162,14 +163,11 @@ class Robot:
 
     # --- conventions ------------------------------------------------------------------
     def mj_to_pin(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """MuJoCo (qpos, qvel) of the whole scene → Pinocchio (q, v) of the robot."""
-        q = np.array(qpos[: self.nq_robot], dtype=float)
-        v = np.array(qvel[: self.nv_robot], dtype=float)
-        if self.has_free_root:
-            quat_wxyz = q[3:7].copy()
-            q[3:6], q[6] = quat_wxyz[1:], quat_wxyz[0]
-            v[:3] = quat_wxyz_to_matrix(quat_wxyz).T @ v[:3]
-        return q, v
+        """MuJoCo (qpos, qvel) of the whole scene → Pinocchio (q, v) of the robot (new arrays;
+        compiled for a free root: it runs every tick, and its numpy form cost ~10 µs)."""
+        if not self.has_free_root:  # slide/hinge roots: the same coordinates in both engines
+            return qpos[: self.nq_robot].copy(), qvel[: self.nv_robot].copy()
+        return _free_root_mj_to_pin(qpos, qvel, self.nq_robot, self.nv_robot)
 
     def pin_to_mj(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pinocchio (q, v) → the robot's part of MuJoCo (qpos, qvel)."""
@@ -206,6 +204,25 @@ class Robot:
 
     def pin_mass_kg(self) -> float:
         return float(sum(self.pin_model.inertias[i].mass for i in range(self.pin_model.njoints)))
+
+
+@numba.njit(cache=True)
+def _free_root_mj_to_pin(qpos, qvel, nq, nv):
+    """`Robot.mj_to_pin` of a free root: its quaternion wxyz → xyzw and its linear velocity
+    world → local (v_local = Rᵀ v_world, R of the unit quaternion)."""
+    q, v = qpos[:nq].copy(), qvel[:nv].copy()
+    w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
+    q[3], q[4], q[5], q[6] = x, y, z, w
+    R = np.empty((3, 3))
+    R[0, 0] = w * w + x * x - y * y - z * z
+    R[1, 1] = w * w - x * x + y * y - z * z
+    R[2, 2] = w * w - x * x - y * y + z * z
+    R[0, 1], R[1, 0] = 2.0 * (x * y - w * z), 2.0 * (x * y + w * z)
+    R[0, 2], R[2, 0] = 2.0 * (x * z + w * y), 2.0 * (x * z - w * y)
+    R[1, 2], R[2, 1] = 2.0 * (y * z - w * x), 2.0 * (y * z + w * x)
+    for j in range(3):
+        v[j] = R[0, j] * qvel[0] + R[1, j] * qvel[1] + R[2, j] * qvel[2]
+    return q, v
 
 
 def quat_wxyz_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
