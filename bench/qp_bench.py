@@ -1,10 +1,12 @@
 """The low-level QP (eq 8, 16) on PIQP vs scipy's SLSQP, on QPs recorded from a closed-loop run.
 
 PIQP runs through the controller's own code path (`WeightedTaskQp._piqp`: one solver kept
-between problems, `update` then `solve`, `controllers.qp.PIQP_SETTINGS`). SLSQP is the algorithm the paper's
-authors used (through NLopt), warm-started from its previous optimum as they did; its tolerance
-is tightened (ftol 1e-12) so that both optima can be compared at 1e-6. A third solve of each
-problem at 1e-12 says which optimum the difference comes from (SLSQP's: PIQP is within ~1e-9).
+between problems, `update` then `solve`, `controllers.qp.PIQP_SETTINGS`). SLSQP is the
+algorithm the paper's authors used (through NLopt), warm-started from its previous optimum as
+they did; its tolerance is tightened (ftol 1e-12) so that both optima can be compared at 1e-6,
+and its cost is taken relative to the warm start (`_centered_cost`) so that ftol is not below
+the cost's rounding. A third solve of each problem at 1e-12 says which optimum the difference
+comes from (SLSQP's: PIQP is within ~1e-9).
 """
 
 from __future__ import annotations
@@ -53,11 +55,12 @@ def slsqp_solutions(records: list[dict],
             {"type": "ineq", "fun": lambda x, G=G, hi=hi: hi - G @ x, "jac": lambda x, G=G: -G},
         ]
         x0 = np.clip(x_prev, rec["x_lo"], rec["x_hi"])
+        g0 = H @ x0 + c
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = minimize(
-                lambda x, H=H, c=c: 0.5 * x @ H @ x + c @ x, x0,
+                lambda x, H=H, g0=g0, x0=x0: _centered_cost(H, g0, x - x0), x0,
                 jac=lambda x, H=H, c=c: H @ x + c, method="SLSQP",
                 bounds=list(zip(rec["x_lo"], rec["x_hi"], strict=True)), constraints=cons,
                 options={"ftol": ftol, "maxiter": 500},
@@ -66,6 +69,14 @@ def slsqp_solutions(records: list[dict],
         xs.append(res.x)
         x_prev = res.x
     return np.array(xs), np.array(us)
+
+
+def _centered_cost(H: np.ndarray, g0: np.ndarray, dx: np.ndarray) -> float:
+    """The QP's cost minus its value at the warm start x0 (dx = x - x0, g0 = H x0 + c): the
+    same minimizer, but evaluated without cancellation. SLSQP stops on |Δf| < ftol; the plain
+    ½xᵀHx + cᵀx is ~-2e3 here, whose rounding (~5e-13) is as large as ftol, so the test
+    compared noise (optima up to 1.1e-6 off instead of 7e-7, same iterations and time)."""
+    return 0.5 * dx @ H @ dx + g0 @ dx
 
 
 def reference_solutions(records: list[dict]) -> np.ndarray:
