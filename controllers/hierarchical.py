@@ -20,9 +20,16 @@ import numpy as np
 from controllers import ddp, mpc, wipm
 from controllers.dynamics import WipData, WipModel
 from controllers.errors import ControllerError, NonFiniteError, all_finite
-from controllers.interface import ControlOutput, Goal, RobotState, Targets, TaskParams
+from controllers.interface import (
+    ControlOutput,
+    Goal,
+    LazyDiagnostics,
+    RobotState,
+    Targets,
+    TaskParams,
+)
 from controllers.planning import PLAN_DT_S, Planner
-from controllers.qp import WeightedTaskQp, task_errors, task_residuals
+from controllers.qp import WeightedTaskQp, task_norms
 from controllers.tasks import (
     ComAngleTask,
     EeOrientationTask,
@@ -340,26 +347,34 @@ class HierarchicalController:
         theta, theta_dot, theta_ddot, self.tau0_ref = self.hl.at(t_s)
         self.tasks["com_angle"].set_reference(theta, theta_dot, theta_ddot)
 
-    def _diagnostics(self, problem, sol) -> dict:
-        res = self.last_mpc
+    def _diagnostics(self, problem, sol) -> LazyDiagnostics:
+        """This tick's diagnostics, built when read (`_diagnostics_dict`); the snapshot copies
+        what the next tick overwrites (the task norms in the QP's buffers, the counters)."""
         theta_task = self.tasks["com_angle"]
+        return LazyDiagnostics(self._diagnostics_dict, sol, problem.tau0,
+                               task_norms(problem, sol), self.last_mpc, self.data.theta,
+                               theta_task.theta_ref, theta_task.theta_ddot_ref,
+                               dict(self.counters))
+
+    def _diagnostics_dict(self, sol, tau0, norms, res, theta, theta_ref, theta_ddot_ref,
+                          counters) -> dict:
         return {
             "qp_status": sol.status,
             "qp_iter": sol.iterations,
             "qp_solve_us": sol.solve_us,
             "qp_fallback": sol.fallback,
             "active_limits": self.qp.active_limits(sol.tau, self.robot.actuator_names),
-            "task_residuals": task_residuals(problem, sol),
-            "task_errors": task_errors(problem),
+            "task_residuals": norms.residual_dict(),
+            "task_errors": norms.error_dict(),
             "mpc_cost": None if res is None else res.cost,
             "mpc_solve_ms": None if res is None else res.solve_ms,
             "mpc_iter": None if res is None else res.iterations,
             "mpc_status": None if res is None else res.status,
-            "theta": self.data.theta,
-            "theta_ref": theta_task.theta_ref,
-            "theta_ddot_ref": theta_task.theta_ddot_ref,
-            "tau0": problem.tau0,
-            **self.counters,
+            "theta": theta,
+            "theta_ref": theta_ref,
+            "theta_ddot_ref": theta_ddot_ref,
+            "tau0": tau0,
+            **counters,
         }
 
     # --- views for UIs and runners -------------------------------------------------------

@@ -5,6 +5,7 @@ See docs/architecture.md. All arrays are SI; `RobotState` uses Pinocchio's conve
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -68,7 +69,41 @@ class TaskParams:
 @dataclass
 class ControlOutput:
     tau: np.ndarray  # actuator torques, MJCF actuator order, clamped to limits [N·m]
-    diagnostics: dict[str, Any]
+    diagnostics: Mapping[str, Any]  # a dict, or a LazyDiagnostics
+
+
+class LazyDiagnostics(Mapping):
+    """A tick's diagnostics, built into a dict by `build(*snapshot)` when first read.
+
+    Most ticks' diagnostics are never read (recorders, monitors and telemetry sample them at
+    100 Hz or less), and building them every tick cost ~10 % of a Krang tick. `snapshot` must
+    hold copies of whatever the next tick overwrites, so that a late read sees this tick."""
+
+    __slots__ = ("_build", "_snapshot", "_dict")
+
+    def __init__(self, build: Callable[..., dict[str, Any]], *snapshot: Any):
+        self._build, self._snapshot, self._dict = build, snapshot, None
+
+    def _built(self) -> dict[str, Any]:
+        if self._dict is None:
+            self._dict = self._build(*self._snapshot)
+            self._build = self._snapshot = None
+        return self._dict
+
+    def __getitem__(self, key: str) -> Any:
+        return self._built()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._built())
+
+    def __len__(self) -> int:
+        return len(self._built())
+
+    def __repr__(self) -> str:
+        return f"LazyDiagnostics({self._built()!r})"
+
+    def __reduce__(self):  # copies and pickles are of the dict, not of the controller it reads
+        return dict, (self._built(),)
 
 
 class Controller(Protocol):

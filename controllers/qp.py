@@ -400,24 +400,57 @@ def _norm(x: np.ndarray) -> float:
     return math.sqrt(float(x.dot(x)))
 
 
-def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
-    """‖J q̈ - b‖ per task: how far each task is from its reference acceleration (the fused
-    tick has computed them already when it solved)."""
+@dataclass(frozen=True)
+class TaskNorms:
+    """One tick's per-task norms, copied out of the QP's buffers (the next build overwrites
+    them): ‖J q̈ - b‖ (how far each task is from its reference acceleration) and
+    ‖x_t - x^d‖, of the active tasks."""
+
+    names: list[str]
+    residuals: list[float]
+    errors: list[float]
+
+    def residual_dict(self) -> dict[str, float]:
+        return dict(zip(self.names, self.residuals, strict=True))
+
+    def error_dict(self) -> dict[str, float]:
+        return dict(zip(self.names, self.errors, strict=True))
+
+
+def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:
+    """The norms of `problem`'s tasks at `sol` (the fused tick has computed them already when
+    it solved)."""
     st, qdd = problem.stack, sol.qdd
     if st is None:
-        return {name: _norm(P @ qdd - b) for name, _, P, b, _ in problem.task_rows}
+        rows = problem.task_rows
+        return TaskNorms([name for name, *_ in rows],
+                         [_norm(P @ qdd - b) for _, _, P, b, _ in rows],
+                         [_norm(terms.error) for *_, terms in rows])
     if not sol.residuals_computed:
         qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
                                  np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
-    return _active_dict(st, st.residual_norms)
+    on = st.active
+    names = [name for name, a in zip(st.names, on, strict=True) if a]
+    if len(names) == len(on):
+        return TaskNorms(names, st.residual_norms.tolist(), st.error_norms.tolist())
+    return TaskNorms(names, _active(st.residual_norms, on), _active(st.error_norms, on))
+
+
+def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
+    """‖J q̈ - b‖ per active task."""
+    return task_norms(problem, sol).residual_dict()
 
 
 def task_errors(problem: QpProblem) -> dict[str, float]:
-    """‖x_t - x^d‖ per task (computed by the compiled build when there is a stack)."""
+    """‖x_t - x^d‖ per active task (computed by the compiled build when there is a stack)."""
     st = problem.stack
     if st is None:
         return {name: _norm(terms.error) for name, _, _, _, terms in problem.task_rows}
     return _active_dict(st, st.error_norms)
+
+
+def _active(values: np.ndarray, on: list[bool]) -> list[float]:
+    return [v for v, a in zip(values.tolist(), on, strict=True) if a]
 
 
 def _active_dict(stack: TaskStack, values: np.ndarray) -> dict[str, float]:

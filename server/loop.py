@@ -52,7 +52,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -172,7 +172,7 @@ class Snapshot:
 
 def jsonable(value: Any) -> Any:
     """Diagnostics → JSON types: arrays to lists, numpy scalars to Python, non-finite to None."""
-    if isinstance(value, dict):
+    if isinstance(value, Mapping):  # dicts, and the controllers' LazyDiagnostics
         return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [jsonable(v) for v in value]
