@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import piqp
@@ -58,6 +59,7 @@ class TaskStack:
         self.meta = np.zeros((len(tasks), 2), dtype=np.intp)  # row offset, dim
         self.meta[:, 0], self.meta[:, 1] = offsets[:-1], dims
         self.active = [False] * len(tasks)
+        self._active_names: dict[tuple, tuple[list[str], list[int]]] = {}
         self.gains = np.zeros(4 * len(tasks))  # (active, w², kp, kv) per task, set by build
         self.error_norms = np.zeros(len(tasks))
         self.residual_norms = np.zeros(len(tasks))
@@ -77,6 +79,15 @@ class TaskStack:
                      t[qp_kernel.FEEDFORWARD, o : o + d])
             for o, d in zip(offsets[:-1].tolist(), dims, strict=True)
         ]
+
+    def active_names(self) -> tuple[list[str], list[int]]:
+        """The active tasks' names and indices (kept per on/off pattern: asked every tick)."""
+        key = tuple(self.active)
+        found = self._active_names.get(key)
+        if found is None:
+            index = [i for i, on in enumerate(key) if on]
+            found = self._active_names[key] = ([self.names[i] for i in index], index)
+        return found
 
     def set_gains(self, gains: list[float]) -> np.ndarray:
         """This tick's (active, w², kp, kv) per task, flat (kept for the residuals)."""
@@ -400,11 +411,10 @@ def _norm(x: np.ndarray) -> float:
     return math.sqrt(float(x.dot(x)))
 
 
-@dataclass(frozen=True)
-class TaskNorms:
+class TaskNorms(NamedTuple):
     """One tick's per-task norms, copied out of the QP's buffers (the next build overwrites
     them): ‖J q̈ - b‖ (how far each task is from its reference acceleration) and
-    ‖x_t - x^d‖, of the active tasks."""
+    ‖x_t - x^d‖, of the active tasks. (A named tuple: it is made every tick.)"""
 
     names: list[str]
     residuals: list[float]
@@ -429,11 +439,9 @@ def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:
     if not sol.residuals_computed:
         qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
                                  np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
-    on = st.active
-    names = [name for name, a in zip(st.names, on, strict=True) if a]
-    if len(names) == len(on):
-        return TaskNorms(names, st.residual_norms.tolist(), st.error_norms.tolist())
-    return TaskNorms(names, _active(st.residual_norms, on), _active(st.error_norms, on))
+    names, index = st.active_names()
+    residuals, errors = st.residual_norms.tolist(), st.error_norms.tolist()
+    return TaskNorms(names, [residuals[i] for i in index], [errors[i] for i in index])
 
 
 def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
@@ -446,14 +454,9 @@ def task_errors(problem: QpProblem) -> dict[str, float]:
     st = problem.stack
     if st is None:
         return {name: _norm(terms.error) for name, _, _, _, terms in problem.task_rows}
-    return _active_dict(st, st.error_norms)
+    names, index = st.active_names()
+    errors = st.error_norms.tolist()
+    return dict(zip(names, [errors[i] for i in index], strict=True))
 
 
-def _active(values: np.ndarray, on: list[bool]) -> list[float]:
-    return [v for v, a in zip(values.tolist(), on, strict=True) if a]
-
-
-def _active_dict(stack: TaskStack, values: np.ndarray) -> dict[str, float]:
-    return {name: v for name, v, on in zip(stack.names, values.tolist(), stack.active,
-                                            strict=True) if on}
 
