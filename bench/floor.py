@@ -14,12 +14,16 @@ Jacobians, frame placements, CoM, CoM Jacobian, the frame queries), timed from P
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 
+import mujoco
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
-from bench.loop_bench import bare_mjstep_us, run_loop, snapshot
+from bench.loop_bench import STATE, bare_mjstep_us, run_loop, snapshot
 from bench.timing import timed_calls
 from controllers import ddp, dynamics_kernel, qp_kernel
 from controllers.dynamics import WORLD_ALIGNED
@@ -81,3 +85,60 @@ def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
     out["floor_pinocchio_equivalent_us"] = (_median_us(pinocchio_passes, n)
                                             + _median_us(frame_queries, n))
     return out
+
+
+def tick_jitter(robot_name: str, scenario_name: str, settle_s: float = 1.0,
+                n: int = 5000) -> dict:
+    """The floor of the tick's p99/p50 on this machine: after `settle_s` of the scenario, one
+    tick (read, controller.step, write, mj_step) repeated `n` times on the same inputs (the
+    MuJoCo state restored before each, the clock advanced by 0.1 µs so that no MPC solve
+    starts): the same work every time, so all its spread is the machine's and the runtime's
+    (interrupts, the hypervisor, caches, the allocator). Beside it, a compiled workload of
+    the same length (`fixed_work_*`: a few instructions in a loop, no memory traffic)."""
+    run = run_loop(robot_name, scenario_name, settle_s)
+    backend, ctrl, targets = run.rig.backend, run.rig.controller, run.rig.targets
+    m, d = backend.model, backend.data
+    snap, state = snapshot(m, d), backend.read()
+    clock = iter((state.t_s + 1e-7 * np.arange(1, n + 51)).tolist())
+    for _ in range(50):  # the open MPC solve ends and is applied (a stage per tick) first
+        ctrl.step(dataclasses.replace(state, t_s=next(clock)), targets)
+    out = np.empty(n)
+    for i in range(n):
+        mujoco.mj_setState(m, d, snap, STATE)
+        t0 = time.perf_counter()
+        backend.read()
+        tau = ctrl.step(dataclasses.replace(state, t_s=next(clock)), targets).tau
+        backend.write(tau)
+        mujoco.mj_step(m, d)
+        out[i] = time.perf_counter() - t0
+    p50, p99 = np.percentile(1e6 * out, [50, 99])
+    return {"same_tick_us_p50": float(p50), "same_tick_us_p99": float(p99),
+            "same_tick_p99_over_p50": float(p99 / p50), **fixed_work_jitter(p50, n)}
+
+
+@njit(cache=True)
+def _fixed_work(x: np.ndarray, reps: int) -> float:
+    total = 0.0
+    for r in range(reps):
+        for i in range(x.shape[0]):
+            total += math.sqrt(x[i] * r + 1.0)
+    return total
+
+
+def fixed_work_jitter(target_us: float, n: int = 5000) -> dict:
+    """One compiled, allocation-free workload of ~`target_us` (the same instructions every
+    call, no Python inside) timed `n` times back to back: the jitter of the machine alone."""
+    x = np.linspace(0.0, 1.0, 256)
+    reps = 1
+    while _median_us(lambda r=reps: _fixed_work(x, r), 50) < target_us / 2:  # calibrate
+        reps *= 2
+    reps = max(1, int(reps * target_us / _median_us(lambda r=reps: _fixed_work(x, r), 200)))
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        _fixed_work(x, reps)
+        out[i] = time.perf_counter() - t0
+    p50, p99 = np.percentile(1e6 * out, [50, 99])
+    return {"fixed_work_us_p50": float(p50), "fixed_work_us_p99": float(p99),
+            "fixed_work_p99_over_p50": float(p99 / p50)}
+

@@ -45,10 +45,10 @@ REPO = Path(__file__).resolve().parent.parent
 
 FULL = {"krang_s": 15.0, "wip7_s": 12.0, "qp_record_s": 3.0, "qp_every": 10,
         "ddp_repeats": 5, "ocp_t_f": 20.0, "startup_runs": 3, "cold": True, "profile_s": 4.0,
-        "floor_settle_s": 1.0, "floor_calls": 2000}
+        "floor_settle_s": 1.0, "floor_calls": 2000, "jitter_calls": 5000}
 QUICK = {"krang_s": 0.5, "wip7_s": 0.5, "qp_record_s": 0.2, "qp_every": 10,
          "ddp_repeats": 1, "ocp_t_f": 0.5, "startup_runs": 1, "cold": False, "profile_s": 0.2,
-         "floor_settle_s": 0.2, "floor_calls": 200}
+         "floor_settle_s": 0.2, "floor_calls": 200, "jitter_calls": 200}
 LOOPS = (("krang", "cup-tray"), ("wip7", "goal"))  # the closed loops, each with its floor
 
 # (key, target, "min" | "max") of the table; ratios are checked against their figure.
@@ -91,6 +91,8 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
         out[robot].update(floor.tick_floor(robot, scenario, cfg["floor_settle_s"],
                                            cfg["floor_calls"]))
         out[robot].update(tick_profile.tick_profile(robot, scenario, cfg["profile_s"]))
+    out["krang"].update(floor.tick_jitter("krang", "cup-tray", cfg["floor_settle_s"],
+                                          cfg["jitter_calls"]))
     log("krang cup-tray loop with each MPC solve in one tick ...")
     inline = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], mpc_stages_per_tick=0)
     out["krang_mpc_one_tick"] = {k: v for k, v in inline.figures().items()

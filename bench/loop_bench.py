@@ -118,13 +118,13 @@ def pct(values: np.ndarray, q: float) -> float | None:
     return float(np.percentile(values, q)) if len(values) else None
 
 
-_STATE = mujoco.mjtState.mjSTATE_INTEGRATION  # all mj_step reads (warm start included)
+STATE = mujoco.mjtState.mjSTATE_INTEGRATION  # all mj_step reads (warm start included)
 
 
 def snapshot(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
     """What mj_step reads from the data (a full MjData copy costs ~0.5 ms: its arena)."""
-    state = np.empty(mujoco.mj_stateSize(m, _STATE))
-    mujoco.mj_getState(m, d, state, _STATE)
+    state = np.empty(mujoco.mj_stateSize(m, STATE))
+    mujoco.mj_getState(m, d, state, STATE)
     return state
 
 
@@ -135,7 +135,7 @@ def bare_mjstep_us(m: mujoco.MjModel, snapshots: list, passes: int = 3) -> np.nd
     out = []
     for _ in range(passes):
         for snap in snapshots:
-            mujoco.mj_setState(m, work, snap, _STATE)
+            mujoco.mj_setState(m, work, snap, STATE)
             t0 = time.perf_counter()
             mujoco.mj_step(m, work)
             out.append(time.perf_counter() - t0)
