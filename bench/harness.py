@@ -16,6 +16,9 @@ Figures (docs/performance.md explains each and records dated runs):
   over mj_step is the best tick_over_mjstep Python glue could reach.
 - krang.profile_*_us / wip7.profile_*_us: the mean µs per tick of each stage of the loop
   (bench/tick_profile.py): where the time above the floor goes.
+- krang.same_tick_* / krang.fixed_work_*: the floor of the tick's p99/p50 (bench/floor.py:
+  the same tick repeated on the same inputs; a compiled loop of its length), and
+  mjstep_p99_over_p50: the bare mj_step's own spread.
 - startup_s: process start to the first control tick (numba cache warm); startup_cold_cache_s:
   the same with an empty numba cache (JIT compilation included).
 `--quick` shrinks every count (CI smoke test of the harness, < ~60 s); its figures are not the
