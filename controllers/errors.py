@@ -10,6 +10,7 @@ import math
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 
 class ControllerError(Exception):
@@ -38,7 +39,17 @@ class ModelError(ControllerError):
 
 
 def all_finite(x: np.ndarray) -> bool:
-    """np.isfinite(x).all() with a one-call fast path: a finite sum has finite terms, and the
-    full test runs only when the sum is not finite (which also catches finite terms whose sum
-    overflows)."""
-    return math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())
+    """np.isfinite(x).all(). A contiguous float64 array (every per-tick caller's: the measured
+    state, the torques) goes through one compiled loop (~0.2 µs; numpy's sum or isfinite cost
+    ~0.8 µs from Python); anything else through numpy."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
+        return _all_finite_flat(x if x.ndim == 1 else x.reshape(-1))
+    return bool(np.isfinite(x).all())
+
+
+@njit(cache=True)
+def _all_finite_flat(x: np.ndarray) -> bool:
+    for i in range(x.shape[0]):  # noqa: SIM110 (a loop: numba compiles no generators)
+        if not math.isfinite(x[i]):
+            return False
+    return True
