@@ -27,6 +27,7 @@ import numpy as np
 import pinocchio as pin
 
 from controllers import dynamics_kernel
+from controllers.arena import Arena
 from controllers.errors import ModelError
 from controllers.rbd_kernel import RbdModel
 from robots import Robot
@@ -228,7 +229,7 @@ class WipModel:
         (data.psi, data.q1, data.X0_m, data.Y0_m, data.theta, data.theta_dot,
          data.theta_drift) = dynamics_kernel.compute(
             np.asarray(q, dtype=float), np.asarray(v, dtype=float), data.kernel_consts,
-            self.rbd.arrays, data.rbd_work, data.kernel_bufs)
+            self.rbd.arrays, data.arena.buffer, data.arena.layout)
 
 
 @dataclass
@@ -283,7 +284,7 @@ class WipData:
     wheel_origins: np.ndarray = field(init=False, repr=False)
     rbd_work: tuple = field(init=False, repr=False)
     kernel_consts: tuple = field(init=False, repr=False)
-    kernel_bufs: tuple = field(init=False, repr=False)
+    arena: Arena = field(init=False, repr=False)  # compute's arrays, one buffer
     theta_terms: np.ndarray = field(init=False, repr=False)  # θ, θ̇, J̇_θq̇ (compiled compute)
     task_inputs: tuple = field(init=False, repr=False)  # what `qp_kernel.task_rows` reads
     qp_inputs: tuple = field(init=False, repr=False)  # ... and `qp_kernel.build_qp`
@@ -330,19 +331,24 @@ class WipData:
         self.kernel_consts = (m.planar, self.iq_body.astype(np.int64),
                               self.iv_body.astype(np.int64), self.jtf_col_ptr, self.jtf_rows,
                               np.ascontiguousarray(m.damping_v, dtype=float), com_scale)
-        c = self.com_total
         self.theta_terms = np.zeros(3)
-        self.kernel_bufs = (
-            self.J_tf, self.J_tf_body, self.q_h, self.q_body, self.qd_min, self.v_full,
-            self.v_body, self.M_sym, self.nle, self.MJ, self.force_nv, self.A,
-            self.h, self.wheel_origins, c[0], c[1], c[2], self.Jc_total, self.frame_jac,
-            self.frame_vel, self.frame_acc, self.frame_pose, self.axle_in_world_m,
-            self.J_com_body, self.com_body_in_heading_m, self.com_body_vel_in_heading,
-            self.com_body_drift, self.J_theta, self.theta_terms)
+        self._to_arena()
         self.task_inputs = (self.frame_jac, self.frame_vel, self.frame_acc, self.frame_pose,
                             self.J_tf_body, self.axle_in_world_m, self.J_theta,
                             self.theta_terms, self.q_body, self.qd_min)
         self.qp_inputs = (self.A, self.h, self.q_body, self.qd_min)
+
+    def _to_arena(self) -> None:
+        """The compiled compute's arrays (dynamics_kernel.BUFFERS, then the rigid-body
+        workspace) become views of one buffer (`arena`): its call unboxes two arrays, not 38."""
+        names = dynamics_kernel.BUFFERS
+        arena = Arena([getattr(self, name) for name in names] + list(self.rbd_work))
+        if arena.ndims != dynamics_kernel.BUFFER_NDIMS + dynamics_kernel.WORK_NDIMS:
+            raise ModelError("compute's buffers changed shape", ndims=arena.ndims)
+        for name, view in zip(names, arena.views, strict=False):
+            setattr(self, name, view)
+        self.rbd_work = tuple(arena.views[len(names) :])
+        self.arena = arena
 
     @property
     def wipm(self) -> dict[str, float]:
