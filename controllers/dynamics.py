@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from controllers import dynamics_kernel
+from controllers import dynamics_kernel, dynamics_layout
 from controllers.arena import Arena
 from controllers.errors import ModelError
 from controllers.rbd_kernel import RbdModel
@@ -286,8 +286,6 @@ class WipData:
     kernel_consts: tuple = field(init=False, repr=False)
     arena: Arena = field(init=False, repr=False)  # compute's arrays, one buffer
     theta_terms: np.ndarray = field(init=False, repr=False)  # θ, θ̇, J̇_θq̇ (compiled compute)
-    task_inputs: tuple = field(init=False, repr=False)  # what `qp_kernel.task_rows` reads
-    qp_inputs: tuple = field(init=False, repr=False)  # ... and `qp_kernel.build_qp`
 
     def __post_init__(self):
         m = self.model
@@ -333,17 +331,13 @@ class WipData:
                               np.ascontiguousarray(m.damping_v, dtype=float), com_scale)
         self.theta_terms = np.zeros(3)
         self._to_arena()
-        self.task_inputs = (self.frame_jac, self.frame_vel, self.frame_acc, self.frame_pose,
-                            self.J_tf_body, self.axle_in_world_m, self.J_theta,
-                            self.theta_terms, self.q_body, self.qd_min)
-        self.qp_inputs = (self.A, self.h, self.q_body, self.qd_min)
 
     def _to_arena(self) -> None:
         """The compiled compute's arrays (dynamics_kernel.BUFFERS, then the rigid-body
         workspace) become views of one buffer (`arena`): its call unboxes two arrays, not 38."""
-        names = dynamics_kernel.BUFFERS
+        names = dynamics_layout.BUFFERS
         arena = Arena([getattr(self, name) for name in names] + list(self.rbd_work))
-        if arena.ndims != dynamics_kernel.BUFFER_NDIMS + dynamics_kernel.WORK_NDIMS:
+        if arena.ndims != dynamics_layout.BUFFER_NDIMS + dynamics_layout.WORK_NDIMS:
             raise ModelError("compute's buffers changed shape", ndims=arena.ndims)
         for name, view in zip(names, arena.views, strict=False):
             setattr(self, name, view)

@@ -26,7 +26,7 @@ import numpy as np
 from numba import njit
 
 from controllers import qp_kernel, rbd_kernel
-from controllers.arena import view1, view2, view3
+from controllers.dynamics_layout import BUFFERS, data_views, rbd_work_views
 
 
 @njit(cache=True, error_model="numpy")
@@ -137,9 +137,9 @@ def compute(q, v, consts, rbd_arrays, buf, layout):
     planar, iq_body, iv_body, col_ptr, rows, damping, com_scale = consts
     (J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body, M, nle, MJ, force, A, h,
      wheel_pos, com_total, Jc, frame_jac, frame_vel, frame_acc, frame_pose, axle,
-     J_com_body, com_body, com_vel, com_drift, J_theta, theta_terms) = _buffers(buf, layout)
+     J_com_body, com_body, com_vel, com_drift, J_theta, theta_terms) = data_views(buf, layout)
     com, vcom, acom = com_total[0], com_total[1], com_total[2]
-    rbd_work = _rbd_work(buf, layout, len(BUFFERS))
+    rbd_work = rbd_work_views(buf, layout, len(BUFFERS))
     psi, q1, X0, Y0 = minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h,
                                     q_body, qd_min, v_full, v_body)
     rbd_kernel.dynamics(rbd_arrays, rbd_work, q_h, v_full, M, nle)
@@ -161,37 +161,6 @@ def compute(q, v, consts, rbd_arrays, buf, layout):
         com_drift, J_theta)
     theta_terms[0], theta_terms[1], theta_terms[2] = theta, theta_dot, theta_drift
     return psi, q1, X0, Y0, theta, theta_dot, theta_drift
-
-
-# The WipData arrays `compute` reads and writes, in the arena in this order (their number of
-# dimensions in BUFFER_NDIMS), then the rigid-body passes' workspace (rbd_kernel.WORK_NAMES,
-# WORK_NDIMS). `_buffers` / `_rbd_work` take the views back in the same order.
-BUFFERS = ("J_tf", "J_tf_body", "q_h", "q_body", "qd_min", "v_full", "v_body", "M_sym", "nle",
-           "MJ", "force_nv", "A", "h", "wheel_origins", "com_total", "Jc_total", "frame_jac",
-           "frame_vel", "frame_acc", "frame_pose", "axle_in_world_m", "J_com_body",
-           "com_body_in_heading_m", "com_body_vel_in_heading", "com_body_drift", "J_theta",
-           "theta_terms")
-BUFFER_NDIMS = (2, 2, 1, 1, 1, 1, 1, 2, 1, 2, 1, 2, 1, 2, 2, 2, 3, 2, 2, 3, 1, 2, 1, 1, 1, 1, 1)
-WORK_NDIMS = (3, 2, 2, 2, 2, 1, 2, 3, 2, 1, 2)
-
-
-@njit(cache=True, inline="always")
-def _buffers(b, lay):
-    return (view2(b, lay, 0), view2(b, lay, 1), view1(b, lay, 2), view1(b, lay, 3),
-            view1(b, lay, 4), view1(b, lay, 5), view1(b, lay, 6), view2(b, lay, 7),
-            view1(b, lay, 8), view2(b, lay, 9), view1(b, lay, 10), view2(b, lay, 11),
-            view1(b, lay, 12), view2(b, lay, 13), view2(b, lay, 14), view2(b, lay, 15),
-            view3(b, lay, 16), view2(b, lay, 17), view2(b, lay, 18), view3(b, lay, 19),
-            view1(b, lay, 20), view2(b, lay, 21), view1(b, lay, 22), view1(b, lay, 23),
-            view1(b, lay, 24), view1(b, lay, 25), view1(b, lay, 26))
-
-
-@njit(cache=True, inline="always")
-def _rbd_work(b, lay, k):
-    return (view3(b, lay, k), view2(b, lay, k + 1), view2(b, lay, k + 2),
-            view2(b, lay, k + 3), view2(b, lay, k + 4), view1(b, lay, k + 5),
-            view2(b, lay, k + 6), view3(b, lay, k + 7), view2(b, lay, k + 8),
-            view1(b, lay, k + 9), view2(b, lay, k + 10))
 
 
 def csc_pattern(J_pattern: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -24,6 +24,7 @@ import numpy as np
 import piqp
 
 from controllers import qp_kernel
+from controllers.arena import Arena
 from controllers.dynamics import WipData, WipModel, isolated_manipulator
 from controllers.errors import all_finite
 from controllers.interface import TaskParams
@@ -156,24 +157,25 @@ class WeightedTaskQp:
         self._init_buffers()
 
     def _init_buffers(self) -> None:
-        """Preallocated workspaces of the compiled path (the problem's arrays are views)."""
-        n = self.wip.n_body
-        self._H, self._calA, self._L = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
-        self._vec = np.zeros((6, n))  # c, p, g_lo, g_hi, x_lo, x_hi
+        """Preallocated workspaces of the compiled path (the problem's arrays are views), all
+        in one arena (`qp_kernel.QP_BUFFERS`' order) with the tick's constants:
+        `low_level_tick` unboxes a few arrays, not ~35."""
+        wip, n = self.wip, self.wip.n_body
+        self._T2 = LIMIT_LOOKAHEAD_S**2
+        consts = [wip.wheel_radius_m, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG, TIKHONOV,
+                  self._r_over_l]
+        arena = Arena([np.zeros((n, n)), np.zeros((6, n)), np.zeros((n, n)), np.zeros((n, 2)),
+                       np.zeros((n, n)), np.zeros(12), self._gamma_lim, self.joint_lo,
+                       self.joint_hi, wip.torque_limits_nm, np.array(consts)])
+        (self._H, self._vec, self._calA, self._Gw, self._L, _, self._gamma_lim, self.joint_lo,
+         self.joint_hi, self._tau_lim, _) = arena.views
         self._c, self._p, self._g_lo, self._g_hi, self._x_lo, self._x_hi = self._vec
         self._bounds = self._vec[2:]
-        self._Gw = np.zeros((n, 2))
         self._stack: TaskStack | None = None
-        self._T2 = LIMIT_LOOKAHEAD_S**2
-        self._tau_lim = np.ascontiguousarray(self.wip.torque_limits_nm, dtype=float)
-        wip = self.wip
-        # the fused tick's constant arguments (`qp_kernel.low_level_tick`)
-        self._limits = (wip.n_wheel_coords, wip.wheel_radius_m, self._gamma_lim, self.joint_lo,
-                        self.joint_hi, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG, TIKHONOV,
-                        self._r_over_l, wip.planar, self.act_body.astype(np.int64),
-                        self.act_wheels.astype(np.int64), self._tau_lim)
-        self._qp_bufs = (self._H, self._c, self._calA, self._p, self._bounds, self._Gw,
-                         self._L, np.zeros(12))
+        # the fused tick's other arguments (`qp_kernel.low_level_tick`)
+        self._fused = (arena.buffer, arena.layout,
+                       np.array([wip.n_wheel_coords, int(wip.planar)], dtype=np.int64),
+                       self.act_body.astype(np.int64), self.act_wheels.astype(np.int64))
 
     # --- the fused tick ------------------------------------------------------------------
     def build_solve(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
@@ -190,8 +192,8 @@ class WeightedTaskQp:
         tau0, stack, gains = self._prepare(data, tasks, tau0, python_rows_only=True)
         n, wip = self.wip.n_body, self.wip
         out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
-        code = qp_kernel.low_level_tick(stack.table, stack.targets, gains, data.task_inputs,
-                                        data.qp_inputs, self._limits, tau0, self._qp_bufs, out)
+        code = qp_kernel.low_level_tick(stack.table, stack.targets, gains, data.arena.buffer,
+                                        data.arena.layout, *self._fused, tau0, out)
         problem = self._problem(tau0, stack)
         if code == qp_kernel.SOLVED:
             sol = QpSolution(*out, "solved", 0, 1e6 * (time.perf_counter() - t0), False, True)

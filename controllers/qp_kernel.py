@@ -34,6 +34,9 @@ import math
 import numpy as np
 from numba import njit
 
+from controllers import dynamics_layout
+from controllers.arena import view1, view2
+
 SOLVED, CONSTRAINED, NOT_POSITIVE_DEFINITE = 0, 1, 2
 DRIFT, ERROR, VELOCITY, FEEDFORWARD, TARGET = 0, 1, 2, 3, 4  # rows of `terms`
 # `Task.kind`: the tasks whose rows `task_rows` writes (TASK_PYTHON: the task writes its own)
@@ -406,7 +409,7 @@ def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, k, scratch):
     """The rows of every active task of a compiled kind, as its `Task.write_terms` writes them
     (the same operations: tests/controllers/test_qp_kernel.py checks them bit-equal).
     `targets[t]`: task t's `target_vector`; `slots[t]`: its frame in the `kin` arrays
-    (`WipData.task_inputs`); rows that are never written stay zero."""
+    (`dynamics_layout.qp_inputs`); rows that are never written stay zero."""
     (frame_jac, frame_vel, frame_acc, frame_pose, J_tf_body, axle, J_theta, theta_terms,
      q_body, qd_min) = kin
     for t in range(kinds.shape[0]):
@@ -447,18 +450,33 @@ def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, k, scratch):
                 velocity[r] = qd_min[k + r]
 
 
+# `WeightedTaskQp`'s arena, in this order (consts: R, T, T², the unlimited |q̈| box, the
+# Tikhonov weight, R / L).
+QP_BUFFERS = ("H", "vec", "calA", "Gw", "L", "scratch", "gamma_lim", "joint_lo", "joint_hi",
+              "tau_lim", "consts")
+
+
 @njit(cache=True, error_model="numpy")
-def low_level_tick(task_tab, targets, gains, kin, dyn, limits, tau0, qp_bufs, out):
+def low_level_tick(task_tab, targets, gains, data_buf, data_layout, qp_buf, qp_layout, ints,
+                   act_body, act_wheels, tau0, out):
     """The low-level QP of one tick in one call (the fused tick): the compiled tasks' rows
     (`task_rows`), eq 7 + the eq 8/16 cost + bounds (`build_qp`), the cost's minimizer checked
     against the bounds (`solve_unconstrained`) and, when it is the optimum, the residuals.
     Returns SOLVED / CONSTRAINED / NOT_POSITIVE_DEFINITE (then the caller solves the built
-    problem with PIQP). The tuples: `WeightedTaskQp._fused_args`."""
+    problem with PIQP). `data_buf`, `data_layout`: `WipData.arena`; `qp_buf`, `qp_layout`:
+    `WeightedTaskQp`'s arena (QP_BUFFERS); `ints`: (n wheel coordinates, planar)."""
     kinds, slots, meta, J, terms, error_norms, residual_norms = task_tab
-    A, h, q_body, qd_min = dyn
-    (k, R, gamma_lim, joint_lo, joint_hi, T, T2, big, tikhonov, r_over_l, planar, act_body,
-     act_wheels, tau_lim) = limits
-    H, c, calA, p, bounds, Gw, L, scratch = qp_bufs
+    kin, (A, h, q_body, qd_min) = dynamics_layout.qp_inputs(data_buf, data_layout)
+    H, vec, calA, Gw, L, scratch = (view2(qp_buf, qp_layout, 0), view2(qp_buf, qp_layout, 1),
+                                    view2(qp_buf, qp_layout, 2), view2(qp_buf, qp_layout, 3),
+                                    view2(qp_buf, qp_layout, 4), view1(qp_buf, qp_layout, 5))
+    gamma_lim, joint_lo, joint_hi = (view1(qp_buf, qp_layout, 6), view1(qp_buf, qp_layout, 7),
+                                     view1(qp_buf, qp_layout, 8))
+    tau_lim, consts = view1(qp_buf, qp_layout, 9), view1(qp_buf, qp_layout, 10)
+    R, T, T2, big, tikhonov, r_over_l = (consts[0], consts[1], consts[2], consts[3], consts[4],
+                                         consts[5])
+    k, planar = ints[0], ints[1] != 0
+    c, p, bounds = vec[0], vec[1], vec[2:]
     qdd, gamma, tau = out
     task_rows(kinds, slots, targets, gains, meta, J, terms, kin, k, scratch)
     build_qp(A, h, k, R, tau0, gamma_lim, q_body, qd_min[k:], joint_lo, joint_hi, T, T2, big,
