@@ -85,9 +85,10 @@ class LazyDiagnostics(Mapping):
         self._build, self._snapshot, self._dict = build, snapshot, None
 
     def _built(self) -> dict[str, Any]:
+        # Readers may be other threads (the API's snapshots): two of them may both build it,
+        # equally; the snapshot is kept (not cleared) so that neither finds it gone.
         if self._dict is None:
             self._dict = self._build(*self._snapshot)
-            self._build = self._snapshot = None
         return self._dict
 
     def __getitem__(self, key: str) -> Any:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import pickle
+import threading
 
 from controllers.interface import LazyDiagnostics
 from server.loop import jsonable
@@ -46,3 +47,20 @@ def test_copies_and_pickles_are_plain_dicts():
     for other in (copy.deepcopy(diag), copy.copy(diag), pickle.loads(pickle.dumps(diag))):
         assert type(other) is dict and other == {"x": 1.0, "nested": {"y": 2.0}}
     assert dict(diag) == {**diag} and "x" in diag and diag.get("z") is None
+
+
+def test_readers_in_threads_all_see_the_same_dict():
+    calls = []
+    diags = [LazyDiagnostics(lambda i: calls.append(i) or {"i": i}, i) for i in range(200)]
+    seen: list[list[dict]] = [[] for _ in range(4)]
+
+    def read(k):
+        seen[k] = [dict(d) for d in diags]
+
+    threads = [threading.Thread(target=read, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(s == [{"i": i} for i in range(200)] for s in seen)
+    assert set(calls) == set(range(200))
