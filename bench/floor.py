@@ -30,14 +30,25 @@ from controllers.dynamics import WORLD_ALIGNED
 from controllers.hierarchical import MPC_PERIOD_S
 
 
-def _median_us(fn, n: int) -> float:
+def _samples_us(fn, n: int) -> np.ndarray:
+    """µs of each of n calls of fn (after one call out of the timing)."""
     fn()
     out = np.empty(n)
     for i in range(n):
         t0 = time.perf_counter()
         fn()
         out[i] = time.perf_counter() - t0
-    return 1e6 * float(np.median(out))
+    return 1e6 * out
+
+
+def _median_us(fn, n: int) -> float:
+    return float(np.median(_samples_us(fn, n)))
+
+
+def _spread(prefix: str, samples_us: np.ndarray) -> dict:
+    p50, p99 = np.percentile(samples_us, [50, 99])
+    return {f"{prefix}_us_p50": float(p50), f"{prefix}_us_p99": float(p99),
+            f"{prefix}_p99_over_p50": float(p99 / p50)}
 
 
 def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
@@ -46,7 +57,10 @@ def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
                (qp_kernel, "low_level_tick")]
     with timed_calls(kernels) as calls:  # the controller calls them as module attributes
         run = run_loop(robot_name, scenario_name, settle_s, mpc_stages_per_tick=0)
-    kernel_us = {name: 1e6 * float(np.median(v)) if v else 0.0 for name, v in calls.items()}
+    missing = [name for name, v in calls.items() if not v]
+    if missing:  # a kernel the loop no longer calls through its module attribute
+        raise RuntimeError(f"the closed loop made no timed call of {missing}")
+    kernel_us = {name: 1e6 * float(np.median(v)) for name, v in calls.items()}
     rig = run.rig
     backend, ctrl = rig.backend, rig.controller
     wip, data = ctrl.wip, ctrl.data
@@ -111,9 +125,8 @@ def tick_jitter(robot_name: str, scenario_name: str, settle_s: float = 1.0,
         backend.write(tau)
         mujoco.mj_step(m, d)
         out[i] = time.perf_counter() - t0
-    p50, p99 = np.percentile(1e6 * out, [50, 99])
-    return {"same_tick_us_p50": float(p50), "same_tick_us_p99": float(p99),
-            "same_tick_p99_over_p50": float(p99 / p50), **fixed_work_jitter(p50, n)}
+    same = _spread("same_tick", 1e6 * out)
+    return {**same, **fixed_work_jitter(same["same_tick_us_p50"], n)}
 
 
 @njit(cache=True)
@@ -133,12 +146,5 @@ def fixed_work_jitter(target_us: float, n: int = 5000) -> dict:
     while _median_us(lambda r=reps: _fixed_work(x, r), 50) < target_us / 2:  # calibrate
         reps *= 2
     reps = max(1, int(reps * target_us / _median_us(lambda r=reps: _fixed_work(x, r), 200)))
-    out = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        _fixed_work(x, reps)
-        out[i] = time.perf_counter() - t0
-    p50, p99 = np.percentile(1e6 * out, [50, 99])
-    return {"fixed_work_us_p50": float(p50), "fixed_work_us_p99": float(p99),
-            "fixed_work_p99_over_p50": float(p99 / p50)}
+    return _spread("fixed_work", _samples_us(lambda: _fixed_work(x, reps), n))
 

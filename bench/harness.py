@@ -52,7 +52,6 @@ FULL = {"krang_s": 15.0, "wip7_s": 12.0, "qp_record_s": 3.0, "qp_every": 10,
 QUICK = {"krang_s": 0.5, "wip7_s": 0.5, "qp_record_s": 0.2, "qp_every": 10,
          "ddp_repeats": 1, "ocp_t_f": 0.5, "startup_runs": 1, "cold": False, "profile_s": 0.2,
          "floor_settle_s": 0.2, "floor_calls": 200, "jitter_calls": 200}
-LOOPS = (("krang", "cup-tray"), ("wip7", "goal"))  # the closed loops, each with its floor
 
 # (key, target, "min" | "max") of the table; ratios are checked against their figure.
 TARGETS = [
@@ -88,7 +87,7 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
                  "machine": machine()}
     log("startup ...")
     out.update(startup(cfg["startup_runs"], cfg["cold"]))
-    for robot, scenario in LOOPS:
+    for robot, scenario in loop_bench.LOOPS:
         log(f"{robot} {scenario} loop, floor, profile ...")
         out[robot] = loop_bench.run_loop(robot, scenario, cfg[f"{robot}_s"]).figures()
         out[robot].update(floor.tick_floor(robot, scenario, cfg["floor_settle_s"],

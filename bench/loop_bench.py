@@ -18,6 +18,7 @@ from controllers.hierarchical import HierarchicalController
 from server.runner import FALL_THETA_RAD, ScenarioRig, _apply_pushes, prepare_scenario
 
 SNAPSHOT_EVERY = 10  # ticks between the states the bare mj_step is timed from
+LOOPS = (("krang", "cup-tray"), ("wip7", "goal"))  # the benchmarked loops (robot, scenario)
 
 
 @dataclass

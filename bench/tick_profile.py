@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.loop_bench import run_loop
+from bench.loop_bench import LOOPS, run_loop
 from bench.timing import timed_calls
 from controllers.dynamics import WipModel
 from controllers.hierarchical import HierarchicalController
@@ -53,7 +53,7 @@ def tick_profile(robot_name: str, scenario_name: str, duration_s: float = 2.0) -
 
 def main() -> None:
     """`python -m bench.tick_profile`: the Krang cup-tray and wip7 goal profiles (4 s each)."""
-    for robot, scenario in (("krang", "cup-tray"), ("wip7", "goal")):
+    for robot, scenario in LOOPS:
         prof = tick_profile(robot, scenario, 4.0)
         print(f"{robot} {scenario}: " + ", ".join(
             f"{k[len('profile_'):-3]} {v:.1f}" for k, v in prof.items()) + " (µs per tick)")

@@ -13,6 +13,8 @@ def timed_calls(targets: list[tuple[object, str]]) -> Iterator[dict[str, list[fl
     callers look it up) records the seconds of every call: yields {name: [s, ...]}. The
     originals are back on exit, also after an error."""
     calls: dict[str, list[float]] = {name: [] for _, name in targets}
+    if len(calls) != len(targets):  # one list per name: two owners' `compute` would merge
+        raise ValueError(f"targets share a name: {[name for _, name in targets]}")
     originals = [(owner, name, getattr(owner, name)) for owner, name in targets]
     for owner, name, fn in originals:
         setattr(owner, name, _timed(fn, calls[name]))

@@ -282,7 +282,6 @@ class WipData:
     com_total: np.ndarray = field(init=False, repr=False)  # c, ċ, J̇q̇ of the whole robot
     Jc_total: np.ndarray = field(init=False, repr=False)
     wheel_origins: np.ndarray = field(init=False, repr=False)
-    rbd_work: tuple = field(init=False, repr=False)
     kernel_consts: tuple = field(init=False, repr=False)
     arena: Arena = field(init=False, repr=False)  # compute's arrays, one buffer
     theta_terms: np.ndarray = field(init=False, repr=False)  # θ, θ̇, J̇_θq̇ (compiled compute)
@@ -324,7 +323,6 @@ class WipData:
         self.nle = np.zeros(nv)
         self.com_total, self.Jc_total = np.zeros((3, 3)), np.zeros((3, nv))
         self.wheel_origins = np.zeros((len(m.jid_wheels), 3))
-        self.rbd_work = m.rbd.workspace()
         com_scale = (m.mass_body_kg + m.mass_wheels_kg) / m.mass_body_kg
         self.kernel_consts = (m.planar, self.iq_body.astype(np.int64),
                               self.iv_body.astype(np.int64), self.jtf_col_ptr, self.jtf_rows,
@@ -333,15 +331,14 @@ class WipData:
         self._to_arena()
 
     def _to_arena(self) -> None:
-        """The compiled compute's arrays (dynamics_kernel.BUFFERS, then the rigid-body
+        """The compiled compute's arrays (dynamics_layout.BUFFERS, then a fresh rigid-body
         workspace) become views of one buffer (`arena`): its call unboxes two arrays, not 38."""
         names = dynamics_layout.BUFFERS
-        arena = Arena([getattr(self, name) for name in names] + list(self.rbd_work))
+        arena = Arena([getattr(self, name) for name in names] + list(self.model.rbd.workspace()))
         if arena.ndims != dynamics_layout.BUFFER_NDIMS + dynamics_layout.WORK_NDIMS:
             raise ModelError("compute's buffers changed shape", ndims=arena.ndims)
         for name, view in zip(names, arena.views, strict=False):
             setattr(self, name, view)
-        self.rbd_work = tuple(arena.views[len(names) :])
         self.arena = arena
 
     @property

@@ -40,8 +40,8 @@ _INACTIVE = (0.0, 0.0, 0.0, 0.0)  # a disabled task's gains row
 # ticks have one structure and nearly one scaling, and PIQP's default (10 passes redone per
 # update) costs ~10 µs and two more iterations here, without a more accurate optimum.
 # tau 0.995 is IPOPT's fraction-to-boundary (PIQP's default is 0.99): one iteration fewer.
-# On Krang and wip7 runs the optima stay within 1e-8 / 7e-7 of an exact active-set solve,
-# as close as PIQP's defaults.
+# On QPs recorded from Krang and wip7 runs the optima stay within 8.4e-9 / 2.7e-7 of a 1e-12
+# solve, as close as with PIQP's defaults (1.7e-8 / 1.3e-7; docs/performance.md).
 PIQP_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-9, "preconditioner_iter": 1,
                  "preconditioner_reuse_on_update": True, "tau": 0.995}
 
@@ -433,17 +433,15 @@ def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:
     """The norms of `problem`'s tasks at `sol` (the fused tick has computed them already when
     it solved)."""
     st, qdd = problem.stack, sol.qdd
+    names, errors = _error_norms(problem)
     if st is None:
-        rows = problem.task_rows
-        return TaskNorms([name for name, *_ in rows],
-                         [_norm(P @ qdd - b) for _, _, P, b, _ in rows],
-                         [_norm(terms.error) for *_, terms in rows])
+        return TaskNorms(names, [_norm(P @ qdd - b) for _, _, P, b, _ in problem.task_rows],
+                         errors)
     if not sol.residuals_computed:
         qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
                                  np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
-    names, index = st.active_names()
-    residuals, errors = st.residual_norms.tolist(), st.error_norms.tolist()
-    return TaskNorms(names, [residuals[i] for i in index], [errors[i] for i in index])
+    residuals = st.residual_norms.tolist()
+    return TaskNorms(names, [residuals[i] for i in st.active_names()[1]], errors)
 
 
 def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
@@ -453,12 +451,15 @@ def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
 
 def task_errors(problem: QpProblem) -> dict[str, float]:
     """‖x_t - x^d‖ per active task (computed by the compiled build when there is a stack)."""
+    return dict(zip(*_error_norms(problem), strict=True))
+
+
+def _error_norms(problem: QpProblem) -> tuple[list[str], list[float]]:
+    """(names, ‖x_t - x^d‖) of the active tasks."""
     st = problem.stack
     if st is None:
-        return {name: _norm(terms.error) for name, _, _, _, terms in problem.task_rows}
+        rows = problem.task_rows
+        return [name for name, *_ in rows], [_norm(terms.error) for *_, terms in rows]
     names, index = st.active_names()
     errors = st.error_norms.tolist()
-    return dict(zip(names, [errors[i] for i in index], strict=True))
-
-
-
+    return names, [errors[i] for i in index]

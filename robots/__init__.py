@@ -213,15 +213,13 @@ def _free_root_mj_to_pin(qpos, qvel, nq, nv):
     q, v = qpos[:nq].copy(), qvel[:nv].copy()
     w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
     q[3], q[4], q[5], q[6] = x, y, z, w
-    R = np.empty((3, 3))
-    R[0, 0] = w * w + x * x - y * y - z * z
-    R[1, 1] = w * w - x * x + y * y - z * z
-    R[2, 2] = w * w - x * x - y * y + z * z
-    R[0, 1], R[1, 0] = 2.0 * (x * y - w * z), 2.0 * (x * y + w * z)
-    R[0, 2], R[2, 0] = 2.0 * (x * z + w * y), 2.0 * (x * z - w * y)
-    R[1, 2], R[2, 1] = 2.0 * (y * z - w * x), 2.0 * (y * z + w * x)
-    for j in range(3):
-        v[j] = R[0, j] * qvel[0] + R[1, j] * qvel[1] + R[2, j] * qvel[2]
+    a, b, c = qvel[0], qvel[1], qvel[2]  # v_world; v_local[j] = Σ_i R[i, j] v_world[i]
+    v[0] = (w * w + x * x - y * y - z * z) * a + 2.0 * (x * y + w * z) * b \
+        + 2.0 * (x * z - w * y) * c
+    v[1] = 2.0 * (x * y - w * z) * a + (w * w - x * x + y * y - z * z) * b \
+        + 2.0 * (y * z + w * x) * c
+    v[2] = 2.0 * (x * z + w * y) * a + 2.0 * (y * z - w * x) * b \
+        + (w * w - x * x - y * y + z * z) * c
     return q, v
 
 

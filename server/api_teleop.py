@@ -32,8 +32,9 @@ def create_teleop_router(remote: Any, token: str | None = None) -> APIRouter:
 
     @router.post("/arm", status_code=202, dependencies=[auth])
     def arm() -> dict[str, Any]:
-        if not remote.arm():
-            raise HTTPException(503, remote.unreachable())
+        refusal = remote.arm()
+        if refusal is not None:
+            raise HTTPException(503, refusal)
         return queued("arm")
 
     @router.post("/release", status_code=202, dependencies=[auth])

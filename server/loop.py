@@ -248,16 +248,15 @@ class FallDetector:
         d = com - axle
         return float(math.atan2(math.hypot(d[0], d[1]), d[2]))
 
+    def touches_world(self, data: mujoco.MjData) -> bool:
+        """A robot geom other than a wheel in contact with a world geom (the contact arrays at
+        once: a Python loop over the contacts cost ~0.2 ms per call)."""
+        g1, g2 = data.contact.geom1, data.contact.geom2
+        world, body = self._is_world_geom, self._is_robot_nonwheel
+        return bool(((world[g1] & body[g2]) | (world[g2] & body[g1])).any())
+
     def fallen(self, data: mujoco.MjData) -> bool:
-        if self.com_lean_rad(data) > FALL_ANGLE_RAD:
-            return True
-        for i in range(data.ncon):
-            g1, g2 = int(data.contact[i].geom1), int(data.contact[i].geom2)
-            if (self._is_world_geom[g1] and self._is_robot_nonwheel[g2]) or (
-                self._is_world_geom[g2] and self._is_robot_nonwheel[g1]
-            ):
-                return True
-        return False
+        return self.com_lean_rad(data) > FALL_ANGLE_RAD or self.touches_world(data)
 
 
 @dataclass

@@ -122,15 +122,17 @@ class RemoteLoop:
         return lambda: self._subscribers.remove(callback) if callback in self._subscribers else None
 
     # --- operator actions ---------------------------------------------------------------------
-    def arm(self) -> bool:
-        """Ask the bridge for the lease; False, with nothing sent, while it is not reachable
-        (`unreachable()` says why: the one rule the API's 503 and the UI's notice share)."""
-        if self.unreachable() is not None:
-            return False
+    def arm(self) -> str | None:
+        """Ask the bridge for the lease; None when sent, else why not (`unreachable()`, with
+        nothing sent: the one refusal the API's 503 and the UI's notice both show; returned,
+        not asked again, since the liveliness callback may change it in between)."""
+        refusal = self.unreachable()
+        if refusal is not None:
+            return refusal
         self._drive = (0.0, 0.0)
         self._arm_sent_s = time.monotonic()  # heartbeats start now, before status confirms
         self._send("arm")
-        return True
+        return None
 
     def unreachable(self) -> str | None:
         """Why there is nothing to arm (no liveliness token from the bridge), or None."""

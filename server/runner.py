@@ -21,7 +21,7 @@ import numpy as np
 from controllers.interface import Targets
 from robots import RobotError, list_robots, load_robot
 from server.backends import SimBackend, SimDivergedError
-from server.loop import ControllerUnavailableError, make_controller
+from server.loop import ControllerUnavailableError, FallDetector, jsonable, make_controller
 from server.monitors import CupWatch, cup_in_tray_m
 from server.scenarios import Scenario, ScenarioError, load_scenario
 
@@ -147,7 +147,7 @@ def run_scenario(
             if i % RECORD_EVERY == 0:  # metrics at 100 Hz: per-tick checks cost as much as
                 monitor.observe(ctrl, output)  # the controller itself
                 rec.record_state(backend.t_s, backend.data.qpos, backend.data.qvel)
-                rec.record_diagnostics(backend.t_s, _jsonable(output.diagnostics))
+                rec.record_diagnostics(backend.t_s, jsonable(output.diagnostics))
             if progress is not None and i % 100 == 0:
                 progress(i / n_ticks)
             if monitor.fell:
@@ -195,15 +195,12 @@ class RunMonitor:
         self.tray_site = _id(m, mujoco.mjtObj.mjOBJ_SITE, "tray_center")
         self.cup_site = _id(m, mujoco.mjtObj.mjOBJ_SITE, "cup_bottom") if robot.scene.cup else -1
         self.base = _id(m, mujoco.mjtObj.mjOBJ_BODY, robot.frames["base_body"])
-        self.floor = _id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         self.robot_bodies = _robot_body_ids(robot)
         order = sorted(self.robot_bodies)
         # Tree edges (child, parent) as indices into the sampled body positions (Fig. 3b).
         self.body_edges = [(order.index(b), order.index(int(m.body_parentid[b])))
                            for b in order if int(m.body_parentid[b]) in self.robot_bodies]
-        wheel_bodies = {_id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]}
-        self._falls_on_floor = np.zeros(m.nbody, dtype=bool)  # per body: robot, not a wheel
-        self._falls_on_floor[list(self.robot_bodies - wheel_bodies)] = True
+        self._fall = FallDetector(robot)
         self.psi0 = self._heading()
         self.ee0 = {k: self._ee_in_heading(i) for k, i in self.site_ids.items()}
         self.cup = CupWatch(m)
@@ -256,12 +253,8 @@ class RunMonitor:
         return pos, Rh.T @ self.d.site_xmat[site].reshape(3, 3)
 
     def _touches_floor(self) -> bool:
-        """A robot body other than a wheel in contact with the floor (the contact list's
-        geom arrays at once: a Python loop over contacts cost ~0.2 ms per call)."""
-        g1, g2 = self.d.contact.geom1, self.d.contact.geom2
-        other = np.where(g1 == self.floor, g2, np.where(g2 == self.floor, g1, -1))
-        other = other[other >= 0]
-        return bool(self._falls_on_floor[self.m.geom_bodyid[other]].any())
+        """A robot body other than a wheel on the floor (`FallDetector.touches_world`)."""
+        return self._fall.touches_world(self.d)
 
     # --- per tick ------------------------------------------------------------------------
     def observe(self, ctrl, output) -> None:
@@ -379,17 +372,3 @@ def _r(value, digits: int = 6):
     if value is None or not math.isfinite(value):
         return None
     return round(float(value), digits)
-
-
-def _jsonable(diag: dict) -> dict:
-    out = {}
-    for k, v in diag.items():
-        if isinstance(v, float | int | str | bool) or v is None:
-            out[k] = v
-        elif isinstance(v, dict):
-            out[k] = {kk: float(vv) for kk, vv in v.items()}
-        elif isinstance(v, list | tuple):
-            out[k] = list(v)
-        else:
-            out[k] = str(v)
-    return out

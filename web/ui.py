@@ -410,9 +410,10 @@ class WheelieUi:
         for other in self._panel_list():
             other.hold_drive()
         # estop is sent even when the bridge looks gone; arm is refused then (as the API's 503)
-        if getattr(self.loop, action)() is False:
+        refusal = getattr(self.loop, action)()  # arm's reason, or None (estop, release: None)
+        if refusal is not None:
             if panel is not None:
-                panel.notify("Not armed", self.loop.unreachable(), "red")
+                panel.notify("Not armed", refusal, "red")
             return False
         log.info("remote %s from UI client %s", action, client_id)
         if action == "estop":
