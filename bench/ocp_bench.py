@@ -24,10 +24,7 @@ from controllers.planning import PLAN_DT_S, PLAN_HORIZON_S
 def controller_ocp(ctrl, goal: Goal, t_f: float) -> ddp.PlanProblem:
     """The OCP the controller's planner solves from its current state (8-state WIPM), over
     t_f instead of the planner's horizon."""
-    x0 = ctrl.wipm_state()
-    planner = ctrl.planner
-    return ddp.plan_problem(ctrl.wipm_params(), x0, goal, t_f, PLAN_DT_S,
-                            planner.weights(wipm.is_spatial(x0)), planner.ramp_s(x0, goal))
+    return ctrl.planner.problem(ctrl.wipm_params(), ctrl.wipm_state(), goal, t_f)
 
 
 def solve_with_ddp(ocp: ddp.PlanProblem) -> tuple[ddp.DdpResult, float]:

@@ -65,6 +65,10 @@ class Planner:
 
     def plan(self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal) -> ddp.DdpResult:
         """The DDP reference trajectory from x0 to the goal (raises ControllerError)."""
-        return ddp.plan_trajectory(params, x0, goal, PLAN_HORIZON_S, PLAN_DT_S,
-                                   weights=self.weights(wipm.is_spatial(x0)),
-                                   ramp_s=self.ramp_s(x0, goal))
+        return ddp.solve_plan(self.problem(params, x0, goal))
+
+    def problem(self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal,
+                t_f: float = PLAN_HORIZON_S) -> ddp.PlanProblem:
+        """The optimal-control problem `plan` solves (over t_f: benchmarks shorten it)."""
+        return ddp.plan_problem(params, x0, goal, t_f, PLAN_DT_S,
+                                self.weights(wipm.is_spatial(x0)), self.ramp_s(x0, goal))
