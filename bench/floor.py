@@ -93,6 +93,8 @@ def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
         "mpc_kernel_amortized": kernel_us["_solve_kernel"] * backend.dt_s / MPC_PERIOD_S,
     }
     figures["sum"] = float(sum(figures.values()))
+    # the loop's own core: the MPC's solves run on the worker thread (server/mpc_thread.py)
+    figures["loop_thread"] = figures["sum"] - figures["mpc_kernel_amortized"]
     out = {f"floor_{k}_us": v for k, v in figures.items()}
     out["floor_over_mjstep"] = figures["sum"] / figures["mj_step"]
     out["floor_piqp_update_solve_us"] = _median_us(lambda: ctrl.qp._piqp(problem), n)

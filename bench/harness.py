@@ -5,8 +5,10 @@ Figures (docs/performance.md explains each and records dated runs):
   spread over ticks as the robots' default `stages_per_tick = 1` does) on the cup-tray / goal
   scenarios: realtime_factor = sim time / wall time, tick_us_p50/p99 (read → controller → write
   → mj_step), mjstep_us_p50 (bare mj_step of the same model, same run), tick_over_mjstep.
-  krang_mpc_one_tick.*: the same Krang loop with each re-solve inside one tick (the paper's
-  timing, `stages_per_tick = 0`), measured in the same run.
+  The spread solves run on the product's worker thread (server/mpc_thread.py: the same plans
+  at the same ticks); krang_inline_stages.*: the same Krang loop with those stages inside the
+  ticks; krang_mpc_one_tick.*: with each re-solve inside one tick (the paper's timing,
+  `stages_per_tick = 0`); all measured in the same run.
 - qp_*: PIQP (the controller's path) vs scipy SLSQP on QPs recorded from a Krang cup-tray run.
 - mpc_resolve_ms_p50/p99: the MPC's warm re-solves (8-state WIPM, 1 s horizon) in the
   one-tick Krang run.
@@ -95,6 +97,10 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
         out[robot].update(tick_profile.tick_profile(robot, scenario, cfg["profile_s"]))
     out["krang"].update(floor.tick_jitter("krang", "cup-tray", cfg["floor_settle_s"],
                                           cfg["jitter_calls"]))
+    log("krang cup-tray loop with the MPC's stages in the ticks ...")
+    staged = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], inline_stages=True)
+    out["krang_inline_stages"] = {k: v for k, v in staged.figures().items()
+                                  if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")}
     log("krang cup-tray loop with each MPC solve in one tick ...")
     inline = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], mpc_stages_per_tick=0)
     out["krang_mpc_one_tick"] = {k: v for k, v in inline.figures().items()

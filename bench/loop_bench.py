@@ -1,7 +1,8 @@
 """Closed-loop figures: the hierarchical controller and MuJoCo at 1 kHz on a scenario.
 
 One tick = read state → controller.step (dynamics, QP, MPC every 10 ms) → write → mj_step, the
-loop of `wheelie run` without its recorder and metrics monitor. The bare `mj_step` of the same
+loop of `wheelie run` without its recorder and metrics monitor (the MPC's spread solves on the
+product's worker thread, server/mpc_thread.py, as there). The bare `mj_step` of the same
 model is timed in the same run, from snapshots of the closed-loop states (so contacts and
 solver work match), the fields mj_step reads restored before each step.
 """
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from controllers import ddp
 from controllers.hierarchical import HierarchicalController
 from server.runner import FALL_THETA_RAD, ScenarioRig, _apply_pushes, prepare_scenario
 
@@ -60,12 +62,17 @@ class LoopRun:
 
 
 def run_loop(robot_name: str, scenario_name: str, duration_s: float,
-             record_qp_every: int = 0, mpc_stages_per_tick: int | None = None) -> LoopRun:
+             record_qp_every: int = 0, mpc_stages_per_tick: int | None = None,
+             inline_stages: bool = False) -> LoopRun:
     """Run the scenario for duration_s of sim time; optionally keep copies of the QPs.
-    `mpc_stages_per_tick`: overrides the robot's `[controller.mpc] stages_per_tick`."""
+    `mpc_stages_per_tick`: overrides the robot's `[controller.mpc] stages_per_tick`;
+    `inline_stages`: the spread solves' stages in the ticks (`ddp.InlineStages`) instead of the
+    product's worker thread (server/mpc_thread.py)."""
     rig = prepare_scenario(robot_name, scenario_name)
     if mpc_stages_per_tick is not None:
         rig.controller.mpc_params.stages_per_tick = int(mpc_stages_per_tick)
+    if inline_stages:
+        rig.controller.stage_runner = ddp.InlineStages()
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     problems: list = []
     if record_qp_every:

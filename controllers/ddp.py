@@ -30,6 +30,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from types import SimpleNamespace
+from typing import Protocol
 
 import numpy as np
 from numba import njit
@@ -50,9 +51,10 @@ STATUS_DIVERGED = 4
 STATUS_NAMES = ("converged", "max_iter", "stalled", "nonfinite", "diverged")
 
 # info vector: the kernel's results and, between stages, its loop state
+# (INFO_STAGES: the stages run so far, rollout | backward pass | line search)
 (INFO_STATUS, INFO_ITER, INFO_MU, INFO_REJECTED, INFO_FAIL_STEP, INFO_COST, INFO_STAGE, INFO_DMU,
- INFO_DV1, INFO_DV2) = range(10)
-N_INFO = 10
+ INFO_DV1, INFO_DV2, INFO_STAGES) = range(11)
+N_INFO = 11
 # stages of a solve (`_solve_kernel`)
 STAGE_INIT, STAGE_BACKWARD, STAGE_FORWARD, STAGE_DONE = 0.0, 1.0, 2.0, 3.0
 ALL_STAGES = 1 << 30  # max_stages of an uninterrupted solve
@@ -487,21 +489,24 @@ def _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel, mu_
             _done(info, STATUS_STALLED)
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
-                  max_stages, nx, nu):
+def solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
+                 max_stages, nx, nu):
     """The DDP loop as stages (rollout | backward pass | line search), resumable: runs at
     most max_stages of them from `info[INFO_STAGE]` (STAGE_INIT starts a solve) and
     returns; `info[INFO_STAGE] == STAGE_DONE` when the solve has ended. The stages do the
     operations of one uninterrupted loop in the same order, so a solve cut into pieces
     gives the same plan to the last bit. U (in: initial controls, out: plan) and X are
     updated in place. `settings` and `work` are tuples (CPython passes calls of more than ~30
-    arguments as *args, which numba cannot inline)."""
+    arguments as *args, which numba cannot inline). Kernels that embed it: `kernels` below,
+    server/mpc_thread.py's worker."""
     max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max, n_line_search, accept_ratio = settings
     X, K, kff, Xn, Un, cost_log, info = work
     dx = np.empty(nx)
     du = np.empty(nu)
     for _ in range(max_stages):
         stage = info[INFO_STAGE]
+        if stage != STAGE_DONE:
+            info[INFO_STAGES] += 1.0
         if stage == STAGE_INIT:
             _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X,
                         cost_log, info, dx, du, nx, nu)
@@ -524,16 +529,17 @@ def kernels(nx: int, nu: int) -> SimpleNamespace:
     into it (`inline="always"`), so numba unrolls their small loops (×2-3 faster than with
     run-time sizes) with the arithmetic and its order unchanged: bit-identical results. The
     closure holds only the two ints, so numba's on-disk cache finds it again in every process.
+    It releases the GIL: a server may run an MPC's solve on another thread (`StageRunner`).
     """
 
-    @njit(cache=True, error_model="numpy")
+    @njit(cache=True, nogil=True, error_model="numpy")
     def solve(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
               mu_init, mu_min, mu_max, n_line_search, accept_ratio, X, K, kff, Xn, Un,
               cost_log, info, max_stages):
         settings = (max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max, n_line_search,
                     accept_ratio)
         work = (X, K, kff, Xn, Un, cost_log, info)
-        _solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
+        solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
                       max_stages, nx, nu)
 
     return SimpleNamespace(solve=solve)
@@ -651,6 +657,11 @@ class DdpJob:
     def done(self) -> bool:
         return self.workspace.info[INFO_STAGE] == STAGE_DONE
 
+    @property
+    def stages(self) -> int:
+        """Stages run so far (the one that ended the solve included)."""
+        return int(self.workspace.info[INFO_STAGES])
+
     def advance(self, max_stages: int) -> bool:
         """Run up to max_stages stages (rollout | backward pass | line search); True when the
         solve has ended. Pieces give the same plan as one `run`, bit for bit."""
@@ -663,6 +674,33 @@ class DdpJob:
         """Run the solve to its end."""
         self.advance(ALL_STAGES)
         return self
+
+
+class StageRunner(Protocol):
+    """Who runs the stages of a solve spread over control ticks (an MPC's re-solve).
+
+    `submit(job)` hands over a prepared job; `ended_within(job, max_stages)` says whether the
+    solve ends within its first max_stages stages, and when True it has ended (its workspace
+    holds the result). The answer is a property of the job, not of when it is asked: any runner
+    gives the controller the same plan at the same tick, bit for bit. `InlineStages` (the
+    default) runs them in the caller's thread when asked; a server may run them elsewhere
+    (server/mpc_thread.py) while the loop goes on."""
+
+    def submit(self, job: DdpJob) -> None: ...
+
+    def ended_within(self, job: DdpJob, max_stages: int) -> bool: ...
+
+
+class InlineStages:
+    """`StageRunner` in the caller's thread: `ended_within` runs the stages not yet run."""
+
+    def submit(self, job: DdpJob) -> None:
+        pass
+
+    def ended_within(self, job: DdpJob, max_stages: int) -> bool:
+        if not job.done and max_stages > job.stages:
+            job.advance(max_stages - job.stages)
+        return job.done and job.stages <= max_stages
 
 
 def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
@@ -697,6 +735,7 @@ def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: n
     Qfm = weight_matrix(Q_f, nx, "Q_f")
     ws.U[:, :] = U_init
     ws.info[INFO_STAGE] = STAGE_INIT
+    ws.info[INFO_STAGES] = 0.0
     cost_log = np.full(options.max_iter + 1, np.nan)
     args = (dynamics.kind, dynamics.packed, dynamics.dt, x0, ws.U, np.ascontiguousarray(X_ref),
             U_ref, Qm, Rm, Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,

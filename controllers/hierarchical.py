@@ -104,7 +104,10 @@ class HierarchicalController:
         self.hl = HighLevelTargets()
         self.t_last_mpc = -math.inf  # when the last MPC solve was started
         self.tau0_ref = 0.0  # the MPC's τ0 for this tick (eq 5)
-        self._mpc_job: tuple | None = None  # (t_s, DdpJob) of a solve spread over ticks
+        self._mpc_job: list | None = None  # [t_s, DdpJob, stage budget] of a spread solve
+        # who runs a spread solve's stages (inline; a server may give it a thread): the plan
+        # and the tick it is applied at are the same with any runner
+        self.stage_runner: ddp.StageRunner = ddp.InlineStages()
         self.psi_unwrapped = 0.0
         self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
         self.last_mpc: mpc.MpcResult | None = None
@@ -304,7 +307,8 @@ class HierarchicalController:
             self._mpc_failed()
             return
         if int(self.mpc_params.stages_per_tick) > 0 and self.hl.t_s > -math.inf:
-            self._mpc_job = (t_s, job)
+            self._mpc_job = [t_s, job, 0]
+            self.stage_runner.submit(job)
             return
         self._apply_finished(t_s, job.run())  # the paper's timing, or nothing to follow yet
 
@@ -314,11 +318,14 @@ class HierarchicalController:
         return self._mpc_job is not None
 
     def _advance_mpc(self, all_stages: bool = False) -> None:
-        """This tick's stages of a spread solve; apply it when it has ended."""
-        t_s, job = self._mpc_job
-        if job.advance(ddp.ALL_STAGES if all_stages else int(self.mpc_params.stages_per_tick)):
+        """This tick's stages of a spread solve (`stages_per_tick` more of them); apply it
+        when it has ended within the stages of the ticks so far."""
+        pending = self._mpc_job
+        pending[2] = ddp.ALL_STAGES if all_stages else (
+            pending[2] + int(self.mpc_params.stages_per_tick))
+        if self.stage_runner.ended_within(pending[1], pending[2]):
             self._mpc_job = None
-            self._apply_finished(t_s, job)
+            self._apply_finished(pending[0], pending[1])
 
     def _apply_finished(self, t_s: float, job) -> None:
         try:

@@ -107,7 +107,9 @@ class ControllerUnavailableError(LoopError):
 
 def make_controller(robot: Robot, kind: str) -> Controller:
     """The product's controller factory: imported lazily so the server starts (and reports a clear
-    error) even where a controller module is missing."""
+    error) even where a controller module is missing. A controller that spreads its MPC solves
+    over ticks (`stage_runner`) gets them run on a worker thread (server/mpc_thread.py: the same
+    plans at the same ticks, off the loop's core)."""
     if kind == "hierarchical":
         module_name, class_name = "controllers.hierarchical", "HierarchicalController"
     elif kind == "decoupled":
@@ -119,7 +121,12 @@ def make_controller(robot: Robot, kind: str) -> Controller:
         cls = getattr(module, class_name)
     except (ImportError, AttributeError) as exc:
         raise ControllerUnavailableError(kind, f"{module_name}.{class_name}: {exc}") from exc
-    return cls(robot)
+    controller = cls(robot)
+    if hasattr(controller, "stage_runner"):
+        from server.mpc_thread import runner_for_platform
+
+        controller.stage_runner = runner_for_platform()
+    return controller
 
 
 @dataclass(frozen=True)

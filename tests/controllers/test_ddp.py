@@ -185,3 +185,21 @@ def test_unfinished_job_cannot_be_read():
     job.advance(1)
     with pytest.raises(ControllerError, match="not finished"):
         ddp.finish_ddp(job)
+
+
+def test_stage_count_and_inline_runner_agree_with_piecewise_advance():
+    """`DdpJob.stages` counts the stages a solve ran; `InlineStages.ended_within(job, n)` is
+    True exactly from the budget that one-stage `advance` calls needed (StageRunner's rule)."""
+    piecewise = ddp.prepare_ddp(*_staged_problem())
+    calls = 1
+    while not piecewise.advance(1):
+        calls += 1
+    assert piecewise.stages == calls
+    whole = ddp.prepare_ddp(*_staged_problem()).run()
+    assert whole.stages == calls
+    job = ddp.prepare_ddp(*_staged_problem())
+    runner = ddp.InlineStages()
+    runner.submit(job)
+    answers = [runner.ended_within(job, budget) for budget in range(1, calls + 2)]
+    assert answers == [False] * (calls - 1) + [True, True]
+    np.testing.assert_array_equal(ddp.finish_ddp(job).U, ddp.finish_ddp(whole).U)

@@ -1,0 +1,239 @@
+"""The MPC's spread re-solves on a worker thread (`controllers.ddp.StageRunner`).
+
+The hierarchical controller starts a re-solve every 10 ms and, with `stages_per_tick` = n,
+applies it at the first tick after which n stages per tick would have finished it. Inline, those
+stages run inside the control ticks (~20 µs of a ~115 µs Krang tick, amortized). Here the whole
+solve runs on a worker thread as soon as it is submitted, on the other core, and `ended_within`
+answers what the inline stages would have: the same plan, applied at the same tick, bit for bit
+(MJPC's planner runs beside its physics the same way; this one keeps the inline schedule, so
+runs stay reproducible). The control loop waits only when the worker has not yet got as far as
+the inline stages would have.
+
+The worker lives in one compiled call (`serve_kernel`) that never needs the GIL: a Python
+thread handing jobs over through Events paid ~50 µs per hand-over in GIL switches and idle-core
+wake-ups, more than the solve it moved (docs/performance.md). The kernel polls a mailbox of
+int64s (sleeping `POLL_US` between looks), solves each posted job from the runner's own copies
+of its inputs into the job's workspace, and returns to Python after `IDLE_S` without a job (a
+paused loop costs no CPU); the next submit wakes the thread into it again. Linux only (the
+kernel calls libc's usleep and clock_gettime); `runner_for_platform` gives the inline runner
+elsewhere.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import functools
+import sys
+import threading
+import time
+import weakref
+
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from controllers import ddp
+
+POLL_US = 20  # the worker's sleep between looks at its mailbox
+PR_SET_TIMERSLACK = 29  # prctl option (linux/prctl.h)
+IDLE_S = 0.2  # without a job for this long, the worker leaves its kernel (and sleeps)
+WAIT_S = 20e-6  # `ended_within`'s sleep while it waits for the worker (releases the GIL)
+# mailbox slots: jobs posted / solved, a request to leave the kernel, the kernel running,
+# the last solve's start and end (CLOCK_MONOTONIC ns)
+POSTED, SOLVED, LEAVE, RUNNING, T_START_NS, T_END_NS = range(6)
+# the job's scalars, in the runner's float buffer
+(S_KIND, S_DT, S_MAX_ITER, S_TOL_REL, S_TOL_GRAD, S_MU_INIT, S_MU_MIN, S_MU_MAX,
+ S_LINE_SEARCH, S_ACCEPT) = range(10)
+
+
+@intrinsic
+def _usleep(typingctx, us):
+    """libc usleep(us): the worker's idle wait (an opaque call: the mailbox is read again)."""
+    def codegen(context, builder, signature, args):
+        i32 = ir.IntType(32)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(i32, [i32]),
+                                            "usleep")
+        return builder.call(fn, [builder.trunc(args[0], i32)])
+    return types.int32(types.int64), codegen
+
+
+@intrinsic
+def _monotonic_ns(typingctx):
+    """clock_gettime(CLOCK_MONOTONIC) in ns (the clock of time.perf_counter on Linux)."""
+    def codegen(context, builder, signature, args):
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        timespec = ir.LiteralStructType([i64, i64])
+        ts = cgutils.alloca_once(builder, timespec)
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(i32, [i32, timespec.as_pointer()]), "clock_gettime")
+        builder.call(fn, [ir.Constant(i32, 1), ts])  # CLOCK_MONOTONIC
+        sec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 0))
+        nsec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 1))
+        return builder.add(builder.mul(sec, ir.Constant(i64, 1_000_000_000)), nsec)
+    return types.int64(), codegen
+
+
+@intrinsic
+def _fence(typingctx):
+    """A full memory fence: the plan is in memory before the mailbox says it is solved."""
+    def codegen(context, builder, signature, args):
+        builder.fence("seq_cst")
+        return context.get_dummy_value()
+    return types.void(), codegen
+
+
+@functools.cache
+def serve_kernel(nx: int, nu: int):
+    """The worker's compiled loop for nx states and nu controls (`ddp.solve_stages` inlined,
+    as in `ddp.kernels`: the same arithmetic, so the same plan)."""
+
+    @njit(cache=True, nogil=True, error_model="numpy")
+    def serve(mail, scalars, p, x0, U, Xref, Uref, Q, R, Qf, bounds, X, K, kff, Xn, Un,
+              cost_log, info, poll_us, idle_polls):
+        idle = 0
+        while mail[LEAVE] == 0 and idle < idle_polls:
+            posted = mail[POSTED]
+            if posted == mail[SOLVED]:
+                idle += 1
+                _usleep(poll_us)
+                continue
+            mail[T_START_NS] = _monotonic_ns()
+            settings = (int(scalars[S_MAX_ITER]), scalars[S_TOL_REL], scalars[S_TOL_GRAD],
+                        scalars[S_MU_INIT], scalars[S_MU_MIN], scalars[S_MU_MAX],
+                        int(scalars[S_LINE_SEARCH]), scalars[S_ACCEPT])
+            ddp.solve_stages(int(scalars[S_KIND]), p, scalars[S_DT], x0, U, Xref, Uref, Q, R,
+                             Qf, bounds, settings, (X, K, kff, Xn, Un, cost_log, info),
+                             ddp.ALL_STAGES, nx, nu)
+            mail[T_END_NS] = _monotonic_ns()
+            _fence()
+            mail[SOLVED] = posted
+            idle = 0
+        mail[RUNNING] = 0
+
+    return serve
+
+
+class ThreadStages:
+    """A `StageRunner` with one worker thread (started at the first submit; it ends when the
+    runner is closed or garbage-collected)."""
+
+    def __init__(self, poll_us: int = POLL_US, idle_s: float = IDLE_S) -> None:
+        self._mail = np.zeros(6, dtype=np.int64)
+        self._wake = threading.Event()
+        self._lock = threading.Lock()  # the worker's entry vs new buffers (`_rebind`)
+        self._box: list = [None]  # the kernel's arguments, read by the worker at entry
+        self._poll = (int(poll_us), max(int(idle_s * 1e6 / max(poll_us, 1)), 1))
+        self._bound: tuple | None = None  # (workspace id, shapes) of the buffers
+        self._workspace = None  # the workspace of `_bound` (kept alive: its id stays unique)
+        self._buffers: tuple = ()
+        self._job: ddp.DdpJob | None = None
+        self._closed = [False]
+        self._thread: threading.Thread | None = None
+        weakref.finalize(self, _close, self._closed, self._mail, self._wake)
+
+    # --- StageRunner ---------------------------------------------------------------------
+    def submit(self, job: ddp.DdpJob) -> None:
+        """Post `job` to the worker (after the previous one: they may share a workspace)."""
+        if self._closed[0]:
+            raise RuntimeError("ThreadStages.submit after close")
+        self._wait(lambda mail: mail[SOLVED] == mail[POSTED])
+        self._load(job)
+        self._job = job
+        self._mail[POSTED] += 1
+        if self._thread is None:
+            self._thread = threading.Thread(
+                target=_work, args=(self._mail, self._wake, self._lock, self._box,
+                                    self._closed, self._poll), name="mpc-stages", daemon=True)
+            self._thread.start()
+        self._wake.set()  # after the post: a worker leaving its kernel now comes back for it
+
+    def ended_within(self, job: ddp.DdpJob, max_stages: int) -> bool:
+        """True when the solve ends within max_stages stages (it has ended then); waits while
+        the worker has run fewer stages than that and not ended."""
+        if job is not self._job:
+            raise ValueError("ended_within: not the job this runner was given last")
+        mail = self._mail
+        # the stage count only grows: a stale read waits longer, never answers wrong
+        self._wait(lambda mail: mail[SOLVED] == mail[POSTED] or job.stages > max_stages)
+        if mail[SOLVED] != mail[POSTED]:
+            return False
+        job.cost_log[:] = self._buffers[-1]
+        job.busy_s += 1e-9 * float(mail[T_END_NS] - mail[T_START_NS])
+        return job.done and job.stages <= max_stages
+
+    def close(self) -> None:
+        _close(self._closed, self._mail, self._wake)
+
+    # --- internals -----------------------------------------------------------------------
+    def _wait(self, ready) -> None:
+        """Sleep (the GIL released: the worker may need it to enter its kernel) until ready."""
+        while not ready(self._mail):
+            time.sleep(WAIT_S)
+
+    def _load(self, job: ddp.DdpJob) -> None:
+        """Copy the job's inputs into the runner's buffers (new buffers, and the worker out of
+        its kernel to take them, when the job's workspace or shapes differ)."""
+        (kind, p, dt, x0, _, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
+         mu_init, mu_min, mu_max, n_line_search, accept_ratio, *_, cost_log, _) = job.args
+        key = (id(job.workspace), p.shape, cost_log.shape)
+        if self._bound != key:
+            self._rebind(key, job)
+        scalars, *inputs = self._buffers
+        scalars[:] = (kind, dt, max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max,
+                      n_line_search, accept_ratio)
+        for buf, value in zip(inputs, (p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log),
+                              strict=True):
+            buf[...] = value
+
+    def _rebind(self, key: tuple, job: ddp.DdpJob) -> None:
+        """Buffers for this job's shapes, and its workspace as the kernel's outputs."""
+        (_, p, _, x0, U, Xref, Uref, Q, R, Qf, bounds, *_, X, K, kff, Xn, Un, cost_log,
+         info) = job.args
+        with self._lock:  # no worker enters the kernel with the old arguments meanwhile
+            self._mail[LEAVE] = 1
+            self._wait(lambda mail: mail[RUNNING] == 0)
+            self._buffers = (np.zeros(10), *(np.empty_like(a) for a in
+                                            (p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log)))
+            scalars, p_b, x0_b, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, log_b = self._buffers
+            self._box[0] = (serve_kernel(job.workspace.nx, job.workspace.nu), self._mail,
+                            scalars, p_b, x0_b, U, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, X,
+                            K, kff, Xn, Un, log_b, info)
+            self._bound, self._workspace = key, job.workspace
+            self._mail[LEAVE] = 0
+
+
+def _work(mail: np.ndarray, wake: threading.Event, lock: threading.Lock, box: list,
+          closed: list, poll: tuple[int, int]) -> None:
+    """The worker thread: into the kernel when woken, back to sleep when it idles out (it
+    holds no reference to its runner, which may then be collected)."""
+    _tight_timer_slack()
+    while True:
+        wake.wait()
+        wake.clear()
+        with lock:
+            if closed[0]:
+                return
+            mail[RUNNING] = 1  # the kernel clears it when it returns
+            serve, *args = box[0]
+        serve(*args, *poll)
+
+
+def _tight_timer_slack() -> None:
+    """This thread's sleeps end on time (Linux's default timer slack lets a 20 µs usleep
+    last ~70 µs: the worker would notice a job that much later)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).prctl(PR_SET_TIMERSLACK, 1000, 0, 0, 0)  # 1 µs
+
+
+def _close(closed: list, mail: np.ndarray, wake: threading.Event) -> None:
+    closed[0] = True
+    mail[LEAVE] = 1
+    wake.set()
+
+
+def runner_for_platform() -> ddp.StageRunner:
+    """The worker thread where its kernel runs (Linux), else the inline stages."""
+    return ThreadStages() if sys.platform.startswith("linux") else ddp.InlineStages()

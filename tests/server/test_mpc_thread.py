@@ -1,0 +1,149 @@
+"""The MPC's spread solves on a worker thread (server/mpc_thread.py) vs inline stages.
+
+`ThreadStages` must be invisible in the results: `ended_within` answers what the inline stages
+would (the same tick), and the plan is the same to the last bit, on the real MuJoCo loop of
+both robots (8-state and 4-state WIPM kernels). And the worker must come and go: it leaves its
+compiled loop when idle, comes back for the next job, takes new buffers when the horizon
+changes, and ends with its runner.
+"""
+
+from __future__ import annotations
+
+import gc
+import sys
+import time
+
+import mujoco
+import numpy as np
+import pytest
+
+from controllers import ddp, wipm
+from server.loop import make_controller
+from server.mpc_thread import RUNNING, ThreadStages
+from server.runner import prepare_scenario
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux worker")
+
+PARAMS = wipm.WipmParams.krang_like()
+
+
+def _problem(N: int = 100, goal_x: float = 1.0):
+    x0 = np.array([0.0, 0.2, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    ref = np.zeros(8)
+    ref[wipm.SP_X0], ref[wipm.SP_Y0] = goal_x, 0.3
+    weights = ddp.PlanWeights.default(spatial=True)
+    Q, R, Qf = (np.diag(w) for w in (weights.state, weights.control, weights.terminal))
+    return (ddp.Dynamics.wipm(PARAMS, True, 0.01), x0, np.zeros((N, 2)),
+            np.tile(ref, (N + 1, 1)), Q, R, Qf)
+
+
+def _stages_needed(problem) -> int:
+    return ddp.prepare_ddp(*problem).run().stages
+
+
+def _solve_on(runner: ThreadStages, problem, workspace=None) -> ddp.DdpResult:
+    job = ddp.prepare_ddp(*problem, workspace=workspace)
+    runner.submit(job)
+    assert runner.ended_within(job, ddp.ALL_STAGES)
+    return ddp.finish_ddp(job)
+
+
+def _assert_same_plan(a: ddp.DdpResult, b: ddp.DdpResult) -> None:
+    for name in ("X", "U", "K", "k", "cost_log"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert (a.cost, a.iterations, a.status) == (b.cost, b.iterations, b.status)
+
+
+def test_answers_as_the_inline_stages_and_gives_their_plan():
+    problem = _problem()
+    needed = _stages_needed(problem)
+    assert needed >= 4
+    runner = ThreadStages()
+    job = ddp.prepare_ddp(*problem)
+    runner.submit(job)
+    answers = [runner.ended_within(job, budget) for budget in range(1, needed + 2)]
+    assert answers == [False] * (needed - 1) + [True, True]
+    threaded = ddp.finish_ddp(job)
+    _assert_same_plan(threaded, ddp.solve_ddp(*problem))
+    assert threaded.solve_ms > 0.0  # the worker's solve time is counted
+    runner.close()
+
+
+def test_leaves_its_kernel_when_idle_and_comes_back():
+    runner = ThreadStages(idle_s=0.005)
+    first = _solve_on(runner, _problem())
+    deadline = time.monotonic() + 5.0
+    while runner._mail[RUNNING] and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert runner._mail[RUNNING] == 0 and runner._thread.is_alive()  # asleep, not spinning
+    _assert_same_plan(_solve_on(runner, _problem()), first)
+    runner.close()
+
+
+def test_new_horizon_or_workspace_gets_new_buffers():
+    runner = ThreadStages()
+    for N, goal_x in ((100, 1.0), (60, 0.5), (100, 2.0)):
+        problem = _problem(N, goal_x)
+        _assert_same_plan(_solve_on(runner, problem), ddp.solve_ddp(*problem))
+    workspace = ddp.DdpWorkspace(100, 8, 2)  # a job of another workspace, same shapes
+    problem = _problem(100, 1.5)
+    _assert_same_plan(_solve_on(runner, problem, workspace), ddp.solve_ddp(*problem))
+    runner.close()
+
+
+def test_a_closed_or_dropped_runner_ends_its_thread():
+    closed = ThreadStages()
+    _solve_on(closed, _problem())
+    closed.close()
+    closed._thread.join(timeout=5.0)
+    assert not closed._thread.is_alive()
+    with pytest.raises(RuntimeError, match="after close"):
+        closed.submit(ddp.prepare_ddp(*_problem()))
+    dropped = ThreadStages()
+    _solve_on(dropped, _problem())
+    thread = dropped._thread
+    del dropped
+    gc.collect()
+    thread.join(timeout=5.0)
+    assert not thread.is_alive()
+
+
+def test_another_job_than_the_last_submitted_is_refused():
+    runner = ThreadStages()
+    runner.submit(ddp.prepare_ddp(*_problem()))
+    with pytest.raises(ValueError, match="not the job"):
+        runner.ended_within(ddp.prepare_ddp(*_problem()), 1)
+    runner.close()
+
+
+def test_the_product_factory_gives_the_hierarchical_controller_the_worker(robot):
+    assert isinstance(make_controller(robot, "hierarchical").stage_runner, ThreadStages)
+
+
+def _closed_loop(robot: str, scenario: str, inline: bool, ticks: int):
+    rig = prepare_scenario(robot, scenario)
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+    if inline:
+        ctrl.stage_runner = ddp.InlineStages()
+    ctrl.reset(backend.read(), targets)
+    taus, applied_at, last = [], [], None
+    for i in range(ticks):
+        tau = ctrl.step(backend.read(), targets).tau
+        if ctrl.last_mpc is not last:
+            applied_at.append(i)
+            last = ctrl.last_mpc
+        taus.append(tau)
+        backend.write(tau)
+        mujoco.mj_step(backend.model, backend.data)
+    return np.array(taus), applied_at, ctrl
+
+
+@pytest.mark.parametrize("robot, scenario", [("krang", "cup-tray"), ("wip7", "goal")])
+def test_closed_loop_is_bit_identical_to_inline_stages(robot, scenario):
+    threaded, applied_threaded, ctrl = _closed_loop(robot, scenario, inline=False, ticks=400)
+    assert isinstance(ctrl.stage_runner, ThreadStages)
+    inline, applied_inline, _ = _closed_loop(robot, scenario, inline=True, ticks=400)
+    assert applied_threaded == applied_inline and len(applied_inline) >= 39
+    assert any(i % 10 for i in applied_inline)  # spread: applied ticks after their start
+    np.testing.assert_array_equal(threaded, inline)
+    assert ctrl.counters["mpc_failures"] == 0
