@@ -52,7 +52,7 @@ class TaskStack:
     Its layout is fixed by the tasks and their dims; rows of a task are written only by it."""
 
     def __init__(self, tasks: list[tuple[Task, TaskParams]], n: int):
-        self.key = [(task, task.dim) for task, _ in tasks]
+        self.tasks = [task for task, _ in tasks]  # (a task's dim is fixed at its construction)
         self.names = [task.name for task, _ in tasks]
         dims = [int(task.dim) for task, _ in tasks]
         offsets = np.concatenate([[0], np.cumsum(dims)]).astype(np.intp)
@@ -96,7 +96,7 @@ class TaskStack:
         return self.gains
 
     def matches(self, tasks: list[tuple[Task, TaskParams]]) -> bool:
-        return self.key == [(task, task.dim) for task, _ in tasks]
+        return self.tasks == [task for task, _ in tasks]  # (list == tries `is` first)
 
 
 @dataclass
@@ -214,10 +214,10 @@ class WeightedTaskQp:
         active, rows, python_rows = stack.active, stack.rows, stack.python_rows
         gains: list[float] = []  # per task: active, w², kp, kv (one array conversion below)
         for i, (task, params) in enumerate(tasks):
-            on = params.enabled and params.weight > 0.0
-            active[i] = on
+            w = params.weight
+            on = active[i] = params.enabled and w > 0.0
             if on:
-                gains += (1.0, params.weight**2, params.kp, params.kv)
+                gains += (1.0, w * w, params.kp, params.kv)  # (w * w == w**2, bit for bit)
                 if python_rows[i] or not python_rows_only:
                     task.write_terms(self.wip, data, rows[i])
             else:
@@ -416,32 +416,39 @@ def _norm(x: np.ndarray) -> float:
 class TaskNorms(NamedTuple):
     """One tick's per-task norms, copied out of the QP's buffers (the next build overwrites
     them): ‖J q̈ - b‖ (how far each task is from its reference acceleration) and
-    ‖x_t - x^d‖, of the active tasks. (A named tuple: it is made every tick.)"""
+    ‖x_t - x^d‖, of the active tasks: `names[i]`'s are entry `index[i]` of the two arrays.
+    (A named tuple of two array copies: it is made every tick, its dicts only when read.)"""
 
     names: list[str]
-    residuals: list[float]
-    errors: list[float]
+    index: list[int]
+    residuals: np.ndarray
+    errors: np.ndarray
 
     def residual_dict(self) -> dict[str, float]:
-        return dict(zip(self.names, self.residuals, strict=True))
+        return self._dict(self.residuals)
 
     def error_dict(self) -> dict[str, float]:
-        return dict(zip(self.names, self.errors, strict=True))
+        return self._dict(self.errors)
+
+    def _dict(self, values: np.ndarray) -> dict[str, float]:
+        values = values.tolist()
+        return {name: values[i] for name, i in zip(self.names, self.index, strict=True)}
 
 
 def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:
     """The norms of `problem`'s tasks at `sol` (the fused tick has computed them already when
     it solved)."""
     st, qdd = problem.stack, sol.qdd
-    names, errors = _error_norms(problem)
     if st is None:
-        return TaskNorms(names, [_norm(P @ qdd - b) for _, _, P, b, _ in problem.task_rows],
-                         errors)
+        rows = problem.task_rows
+        return TaskNorms([name for name, *_ in rows], list(range(len(rows))),
+                         np.array([_norm(P @ qdd - b) for _, _, P, b, _ in rows]),
+                         np.array([_norm(terms.error) for *_, terms in rows]))
     if not sol.residuals_computed:
         qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
                                  np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
-    residuals = st.residual_norms.tolist()
-    return TaskNorms(names, [residuals[i] for i in st.active_names()[1]], errors)
+    names, index = st.active_names()
+    return TaskNorms(names, index, st.residual_norms.copy(), st.error_norms.copy())
 
 
 def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
@@ -451,15 +458,9 @@ def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
 
 def task_errors(problem: QpProblem) -> dict[str, float]:
     """‖x_t - x^d‖ per active task (computed by the compiled build when there is a stack)."""
-    return dict(zip(*_error_norms(problem), strict=True))
-
-
-def _error_norms(problem: QpProblem) -> tuple[list[str], list[float]]:
-    """(names, ‖x_t - x^d‖) of the active tasks."""
     st = problem.stack
     if st is None:
-        rows = problem.task_rows
-        return [name for name, *_ in rows], [_norm(terms.error) for *_, terms in rows]
+        return {name: _norm(terms.error) for name, *_, terms in problem.task_rows}
     names, index = st.active_names()
     errors = st.error_norms.tolist()
-    return names, [errors[i] for i in index]
+    return {name: errors[i] for name, i in zip(names, index, strict=True)}
