@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 
 from controllers import ddp
+from controllers.errors import all_finite
 from controllers.hierarchical import HierarchicalController
 from server.runner import FALL_THETA_RAD, ScenarioRig, _apply_pushes, prepare_scenario
 
@@ -79,7 +80,7 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
         _record_qps(ctrl, problems, record_qp_every)
     ctrl.reset(backend.read(), targets)
     n = int(round(duration_s / backend.dt_s))
-    parts = np.empty((5, n))  # tick, read, controller, write, mj_step [s]
+    parts: list[tuple] = []  # per tick: (tick, read, controller, write, mj_step) [s]
     mpc_ms: list[float] = []
     mpc_work = np.zeros(n, dtype=bool)  # the tick started, advanced or applied an MPC solve
     snapshots = []
@@ -101,7 +102,7 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
         t3 = time.perf_counter()
         mujoco.mj_step(m, d)
         t4 = time.perf_counter()
-        parts[:, i] = (t4 - t0, t1 - t0, t2 - t1, t3 - t2, t4 - t3)
+        parts.append((t4 - t0, t1 - t0, t2 - t1, t3 - t2, t4 - t3))  # (a list: ~1 µs less)
         mpc_work[i] = pending or ctrl.t_last_mpc == state.t_s
         pending = getattr(ctrl, "mpc_pending", False)
         if ctrl.t_last_mpc != last_mpc and ctrl.last_mpc is not None:
@@ -111,11 +112,11 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
             t_snap = time.perf_counter()
             snapshots.append(snapshot(m, d))
             snapshot_s += time.perf_counter() - t_snap
-        if abs(ctrl.data.theta) > FALL_THETA_RAD or not np.isfinite(d.qacc).all():
+        if abs(ctrl.data.theta) > FALL_THETA_RAD or not all_finite(d.qacc):
             fell = True
             break
     wall = time.perf_counter() - wall0 - snapshot_s
-    tick_us, read_us, ctrl_us, write_us, step_us = 1e6 * parts[:, : i + 1]
+    tick_us, read_us, ctrl_us, write_us, step_us = 1e6 * np.array(parts).reshape(-1, 5).T
     return LoopRun(rig, float(d.time), wall, tick_us, read_us, ctrl_us, write_us, step_us,
                    bare_mjstep_us(m, snapshots), np.array(mpc_ms), fell, problems,
                    mpc_work[: i + 1])

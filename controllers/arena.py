@@ -20,16 +20,16 @@ MAX_NDIM = 3
 
 
 class Arena:
-    """`views[i]`: a C-contiguous view of `buffer`, shaped and filled like `arrays[i]`;
-    `layout[i]` = (offset, dim 0, dim 1, dim 2) for the kernels' `view*`."""
+    """`views[i]`: a C-contiguous view of `buffer` (float64, or `dtype`), shaped and filled
+    like `arrays[i]`; `layout[i]` = (offset, dim 0, dim 1, dim 2) for the kernels' `view*`."""
 
-    def __init__(self, arrays: Sequence[np.ndarray]):
+    def __init__(self, arrays: Sequence[np.ndarray], dtype: type = np.float64):
         shapes = [np.shape(a) for a in arrays]
         if any(len(s) not in range(1, MAX_NDIM + 1) for s in shapes):
             raise ModelError("arena arrays have 1 to 3 dimensions", shapes=shapes)
         sizes = [int(np.prod(s)) for s in shapes]
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self.buffer = np.zeros(int(offsets[-1]))
+        self.buffer = np.zeros(int(offsets[-1]), dtype=dtype)
         self.layout = np.ones((len(shapes), 1 + MAX_NDIM), dtype=np.int64)
         self.views: list[np.ndarray] = []
         for i, (array, shape) in enumerate(zip(arrays, shapes, strict=True)):

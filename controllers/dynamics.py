@@ -228,8 +228,8 @@ class WipModel:
         """
         (data.psi, data.q1, data.X0_m, data.Y0_m, data.theta, data.theta_dot,
          data.theta_drift) = dynamics_kernel.compute(
-            np.asarray(q, dtype=float), np.asarray(v, dtype=float), data.kernel_consts,
-            self.rbd.arrays, data.arena.buffer, data.arena.layout)
+            np.asarray(q, dtype=float), np.asarray(v, dtype=float), *data.kernel_consts,
+            data.arena.buffer, data.arena.layout)
 
 
 @dataclass
@@ -282,7 +282,7 @@ class WipData:
     com_total: np.ndarray = field(init=False, repr=False)  # c, ċ, J̇q̇ of the whole robot
     Jc_total: np.ndarray = field(init=False, repr=False)
     wheel_origins: np.ndarray = field(init=False, repr=False)
-    kernel_consts: tuple = field(init=False, repr=False)
+    kernel_consts: tuple = field(init=False, repr=False)  # compute's constant arenas
     arena: Arena = field(init=False, repr=False)  # compute's arrays, one buffer
     theta_terms: np.ndarray = field(init=False, repr=False)  # θ, θ̇, J̇_θq̇ (compiled compute)
 
@@ -324,9 +324,13 @@ class WipData:
         self.com_total, self.Jc_total = np.zeros((3, 3)), np.zeros((3, nv))
         self.wheel_origins = np.zeros((len(m.jid_wheels), 3))
         com_scale = (m.mass_body_kg + m.mass_wheels_kg) / m.mass_body_kg
-        self.kernel_consts = (m.planar, self.iq_body.astype(np.int64),
-                              self.iv_body.astype(np.int64), self.jtf_col_ptr, self.jtf_rows,
-                              np.ascontiguousarray(m.damping_v, dtype=float), com_scale)
+        # compute's constants, in two arenas (int64, float64): 4 arrays to unbox, not ~24
+        rbd_ints, rbd_floats = m.rbd.constants()
+        ints = Arena(rbd_ints + [self.iq_body, self.iv_body, self.jtf_col_ptr, self.jtf_rows,
+                                 np.array([int(m.planar)])], dtype=np.int64)
+        floats = Arena(rbd_floats + [np.asarray(m.damping_v, dtype=float),
+                                     np.array([com_scale])])
+        self.kernel_consts = (ints.buffer, ints.layout, floats.buffer, floats.layout)
         self.theta_terms = np.zeros(3)
         self._to_arena()
 

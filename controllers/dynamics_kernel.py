@@ -26,7 +26,7 @@ import numpy as np
 from numba import njit
 
 from controllers import qp_kernel, rbd_kernel
-from controllers.dynamics_layout import BUFFERS, data_views, rbd_work_views
+from controllers.dynamics_layout import BUFFERS, constants, data_views, rbd_work_views
 
 
 @njit(cache=True, error_model="numpy")
@@ -126,14 +126,16 @@ def project_dynamics(M_sym, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q
 
 
 @njit(cache=True, error_model="numpy")
-def compute(q, v, consts, rbd_arrays, buf, layout):
+def compute(q, v, int_consts, int_layout, float_consts, float_layout, buf, layout):
     """`WipModel.compute` in one call: the minimal state (eq 2), M and nle of the
     heading-frame configuration (`rbd_kernel.dynamics`), eq 3's A, h, the kinematics pass at
     the body rates (`rbd_kernel.kinematics_same_q`: CoM, task frames, wheel origins), the axle
-    midpoint and the body CoM's θ (III-B-2). `consts`: `WipData.kernel_consts`; `buf`,
-    `layout`: `WipData.arena` (the BUFFERS, then the rigid-body passes' workspace). Returns
+    midpoint and the body CoM's θ (III-B-2). The constants: `WipData.kernel_ints`,
+    `kernel_floats` (`dynamics_layout.constants`); `buf`, `layout`: `WipData.arena` (the
+    BUFFERS, then the rigid-body passes' workspace). Returns
     (ψ, q1, X0, Y0, θ, θ̇, J̇_θ q̇); the last three are also written into `theta_terms` (the
     fused QP tick reads them there)."""
+    consts, rbd_arrays = constants(int_consts, int_layout, float_consts, float_layout)
     planar, iq_body, iv_body, col_ptr, rows, damping, com_scale = consts
     (J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body, M, nle, MJ, force, A, h,
      wheel_pos, com_total, Jc, frame_jac, frame_vel, frame_acc, frame_pose, axle,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from numba import njit
 
+from controllers import rbd_kernel
 from controllers.arena import view1, view2, view3
 
 # The WipData arrays `compute` reads and writes, in the arena in this order (their number of
@@ -29,6 +30,21 @@ def data_views(b, lay):
             view3(b, lay, 16), view2(b, lay, 17), view2(b, lay, 18), view3(b, lay, 19),
             view1(b, lay, 20), view2(b, lay, 21), view1(b, lay, 22), view1(b, lay, 23),
             view1(b, lay, 24), view1(b, lay, 25), view1(b, lay, 26))
+
+
+# `WipData`'s constant arenas (`kernel_ints`, `kernel_floats`): the rigid-body model's
+# (`RbdModel.constants`), then these; `constants` takes them back.
+INT_CONSTANTS = ("iq_body", "iv_body", "jtf_col_ptr", "jtf_rows", "planar")
+FLOAT_CONSTANTS = ("damping_v", "com_scale")
+
+
+@njit(cache=True, inline="always")
+def constants(ib, il, fb, fl):
+    """(planar, iq_body, iv_body, col_ptr, rows, damping, com_scale), `RbdModel.arrays`."""
+    k, kf = rbd_kernel.N_INT_CONSTANTS, rbd_kernel.N_FLOAT_CONSTANTS
+    return ((view1(ib, il, k + 4)[0] != 0, view1(ib, il, k), view1(ib, il, k + 1),
+             view1(ib, il, k + 2), view1(ib, il, k + 3), view1(fb, fl, kf),
+             view1(fb, fl, kf + 1)[0]), rbd_kernel.unpack(ib, il, fb, fl))
 
 
 @njit(cache=True, inline="always")

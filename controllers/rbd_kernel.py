@@ -38,6 +38,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
+from controllers.arena import view1, view2, view3
 from controllers.errors import ModelError
 
 FREE_FLYER, REVOLUTE, PRISMATIC = 0, 1, 2  # kernel body joint types
@@ -51,6 +52,11 @@ ARRAY_NAMES = (
     "inertia_c", "gravity", "frame_body", "frame_R", "frame_p", "joint_body", "total_mass",
 )
 WORK_NAMES = ("oR", "op", "S", "vel", "acc", "m_sub", "h_sub", "Io_sub", "force", "F6", "R3")
+# `RbdModel.constants`: which of the arrays go to the int64 arena, which to the float64 one
+_INT_ARRAYS = (0, 1, 5, 6, 7, 12, 15)
+_FLOAT_ARRAYS = (2, 3, 4, 8, 9, 10, 11, 13, 14)
+_TOTAL_MASS = 16
+N_INT_CONSTANTS, N_FLOAT_CONSTANTS = len(_INT_ARRAYS), len(_FLOAT_ARRAYS) + 1
 
 
 @dataclass(frozen=True)
@@ -101,6 +107,13 @@ class RbdModel:
         )
         return cls(nq=pm.nq, nv=pm.nv, n_frames=len(frame_ids), n_joints_out=len(joint_ids),
                    n_bodies=len(bodies), arrays=arrays)
+
+    def constants(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """`arrays` split for two arenas (controllers/arena.py): the int64 arrays, then the
+        float64 ones with the total mass last (as a 1-vector); `unpack` takes them back."""
+        a = self.arrays
+        return ([a[i] for i in _INT_ARRAYS],
+                [a[i] for i in _FLOAT_ARRAYS] + [np.array([a[_TOTAL_MASS]])])
 
     def workspace(self) -> tuple:
         """Fresh scratch for one caller of the kernels (see WORK_NAMES)."""
@@ -194,6 +207,16 @@ def _pack_frames(pm: pin.Model, frame_ids: list[int], joint_body: list[int]) -> 
         np.array([fr.placement.rotation for fr in frames], dtype=float).reshape(-1, 3, 3),
         np.array([fr.placement.translation for fr in frames], dtype=float).reshape(-1, 3),
     )
+
+
+@njit(cache=True, inline="always")
+def unpack(ib, il, fb, fl):
+    """`RbdModel.arrays` from the arenas of `RbdModel.constants` (views, no copy)."""
+    return (view1(ib, il, 0), view1(ib, il, 1), view2(fb, fl, 0), view3(fb, fl, 1),
+            view2(fb, fl, 2), view1(ib, il, 2), view1(ib, il, 3), view1(ib, il, 4),
+            view1(fb, fl, 3), view2(fb, fl, 4), view3(fb, fl, 5), view1(fb, fl, 6),
+            view1(ib, il, 5), view3(fb, fl, 7), view2(fb, fl, 8), view1(ib, il, 6),
+            view1(fb, fl, 9)[0])
 
 
 # --- compiled passes ---------------------------------------------------------------------------
