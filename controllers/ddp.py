@@ -575,8 +575,8 @@ class DdpResult:
 
     X: np.ndarray
     U: np.ndarray
-    K: np.ndarray
-    k: np.ndarray
+    K: np.ndarray | None  # None from `finish_ddp(job, gains=False)`
+    k: np.ndarray | None
     cost: float
     iterations: int
     status: str
@@ -705,9 +705,11 @@ class InlineStages:
 
 def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
                 Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, U_ref: np.ndarray | None = None,
-                options: DdpOptions | None = None,
-                workspace: DdpWorkspace | None = None) -> DdpJob:
-    """Validate the problem and load the workspace (see `solve_ddp`; raises on bad inputs)."""
+                options: DdpOptions | None = None, workspace: DdpWorkspace | None = None,
+                weights_checked: bool = False) -> DdpJob:
+    """Validate the problem and load the workspace (see `solve_ddp`; raises on bad inputs).
+    `weights_checked`: Q, R, Q_f are `weight_matrix` results already (an MPC converts its
+    weights once, when they change, not at every re-solve)."""
     t_start = time.perf_counter()
     options = options or DdpOptions()
     nx, nu = dynamics.nx, dynamics.nu
@@ -730,9 +732,11 @@ def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: n
     else:
         U_ref = np.ascontiguousarray(U_ref, dtype=float).reshape(N, nu)
         _check_finite("U_ref", U_ref)
-    Qm = weight_matrix(Q, nx, "Q")
-    Rm = weight_matrix(R, nu, "R")
-    Qfm = weight_matrix(Q_f, nx, "Q_f")
+    if weights_checked:
+        Qm, Rm, Qfm = Q, R, Q_f
+    else:
+        Qm, Rm, Qfm = weight_matrix(Q, nx, "Q"), weight_matrix(R, nu, "R"), weight_matrix(
+            Q_f, nx, "Q_f")
     ws.U[:, :] = U_init
     ws.info[INFO_STAGE] = STAGE_INIT
     ws.info[INFO_STAGES] = 0.0
@@ -745,9 +749,10 @@ def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: n
     return DdpJob(dynamics, x0, ws, cost_log, args, time.perf_counter() - t_start)
 
 
-def finish_ddp(job: DdpJob) -> DdpResult:
+def finish_ddp(job: DdpJob, gains: bool = True) -> DdpResult:
     """The result of a job that has run (raises NonFiniteError / DivergenceError when its
-    initial rollout was not a valid trajectory)."""
+    initial rollout was not a valid trajectory). `gains=False` leaves K, k out (None): an MPC
+    applies its plan's controls, and copying the gains cost it as much as the rest."""
     t0 = time.perf_counter()
     ws, dynamics = job.workspace, job.dynamics
     if not job.done:
@@ -762,7 +767,8 @@ def finish_ddp(job: DdpJob) -> DdpResult:
                               state=ws.X[step_i].tolist(),
                               bounds=dynamics.state_abs_max.tolist())
     iterations = int(ws.info[INFO_ITER])
-    result = DdpResult(X=ws.X.copy(), U=ws.U.copy(), K=ws.K.copy(), k=ws.k.copy(),
+    result = DdpResult(X=ws.X.copy(), U=ws.U.copy(), K=ws.K.copy() if gains else None,
+                       k=ws.k.copy() if gains else None,
                        cost=float(ws.info[INFO_COST]), iterations=iterations,
                        status=STATUS_NAMES[status],
                        cost_log=job.cost_log[: iterations + 1].copy(), solve_ms=0.0,

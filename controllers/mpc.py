@@ -156,7 +156,7 @@ class Mpc:
         options.tol_rel = float(self.params.tol_rel)
         Q, R, Qf = self._weight_matrices()
         job = ddp.prepare_ddp(dynamics, x0, warm_start, ref_X, Q, R, Qf, U_ref=ref_U,
-                              options=options, workspace=ws)
+                              options=options, workspace=ws, weights_checked=True)
         job.busy_s = time.perf_counter() - t_start  # the solve time counts this wrapper too
         return job
 
@@ -175,7 +175,7 @@ class Mpc:
 
     def finish(self, job: ddp.DdpJob) -> MpcResult:
         """The result of a job that has run; it becomes the next warm start."""
-        result = ddp.finish_ddp(job)
+        result = ddp.finish_ddp(job, gains=False)
         self._U_prev = result.U
         return MpcResult(u0=result.U[0].copy(), X_pred=result.X, U=result.U, cost=result.cost,
                          iterations=result.iterations, solve_ms=result.solve_ms,

@@ -129,6 +129,7 @@ class ThreadStages:
         self._bound: tuple | None = None  # (workspace id, shapes) of the buffers
         self._workspace = None  # the workspace of `_bound` (kept alive: its id stays unique)
         self._buffers: tuple = ()
+        self._settings: tuple = ()  # the job scalars last written into the buffers
         self._job: ddp.DdpJob | None = None
         self._closed = [False]
         self._thread: threading.Thread | None = None
@@ -182,8 +183,10 @@ class ThreadStages:
         if self._bound != key:
             self._rebind(key, job)
         scalars, *inputs = self._buffers
-        scalars[:] = (kind, dt, max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max,
-                      n_line_search, accept_ratio)
+        settings = (kind, dt, max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max,
+                    n_line_search, accept_ratio)
+        if settings != self._settings:  # (they rarely change: a tuple compare is cheaper)
+            scalars[:] = self._settings = settings
         for buf, value in zip(inputs, (p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log),
                               strict=True):
             buf[...] = value
@@ -195,6 +198,7 @@ class ThreadStages:
         with self._lock:  # no worker enters the kernel with the old arguments meanwhile
             self._mail[LEAVE] = 1
             self._wait(lambda mail: mail[RUNNING] == 0)
+            self._settings = ()
             self._buffers = (np.zeros(10), *(np.empty_like(a) for a in
                                             (p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log)))
             scalars, p_b, x0_b, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, log_b = self._buffers
