@@ -12,9 +12,10 @@ the inline stages would have.
 The worker lives in one compiled call (`serve_kernel`) that never needs the GIL: a Python
 thread handing jobs over through Events paid ~50 µs per hand-over in GIL switches and idle-core
 wake-ups, more than the solve it moved (docs/performance.md). The kernel polls a mailbox of
-int64s (sleeping `POLL_US` between looks), solves each posted job from the runner's own copies
-of its inputs into the job's workspace, and returns to Python after `IDLE_S` without a job (a
-paused loop costs no CPU); the next submit wakes the thread into it again. Linux only (the
+int64s (`POLL_US` between looks, then asleep on a futex), solves each posted job
+from the runner's own copies of its inputs into the job's workspace, and returns to Python
+after `IDLE_S` without a job (a paused loop costs no CPU); the next submit wakes the thread
+into it again. Linux only (the
 kernel calls libc's usleep and clock_gettime); `runner_for_platform` gives the inline runner
 elsewhere.
 """
@@ -24,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import functools
+import platform
 import sys
 import threading
 import time
@@ -37,13 +39,21 @@ from numba.extending import intrinsic
 
 from controllers import ddp
 
-POLL_US = 20  # the worker's sleep between looks at its mailbox
+POLL_US = 20  # the worker's first sleeps between looks at its mailbox
+# after a job the worker looks at its mailbox every POLL_US (then 2×, 4×) for POLL_WINDOW_NS,
+# then sleeps on it (a futex) until the next post wakes it: a loop at ≥ 5× real time posts
+# within the window and pays nothing for it, a slower one pays the wake-up (~20 µs here)
+# where it has time to spare, and no loop keeps the worker's core busy with looks
+POLL_WINDOW_NS = 2_000_000
+SYS_FUTEX = {"x86_64": 202, "aarch64": 98}.get(platform.machine(), -1)
+FUTEX_WAIT_PRIVATE, FUTEX_WAKE_PRIVATE = 128, 129
 PR_SET_TIMERSLACK = 29  # prctl option (linux/prctl.h)
 IDLE_S = 0.2  # without a job for this long, the worker leaves its kernel (and sleeps)
 WAIT_S = 20e-6  # `ended_within`'s sleep while it waits for the worker (releases the GIL)
 # mailbox slots: jobs posted / solved, a request to leave the kernel, the kernel running,
-# the last solve's start and end (CLOCK_MONOTONIC ns)
-POSTED, SOLVED, LEAVE, RUNNING, T_START_NS, T_END_NS = range(6)
+# the last solve's start and end (CLOCK_MONOTONIC ns), the futex word and the worker sleeping
+# on it
+POSTED, SOLVED, LEAVE, RUNNING, T_START_NS, T_END_NS, WAKE, SLEEPING = range(8)
 # the job's scalars, in the runner's float buffer
 (S_KIND, S_DT, S_MAX_ITER, S_TOL_REL, S_TOL_GRAD, S_MU_INIT, S_MU_MIN, S_MU_MAX,
  S_LINE_SEARCH, S_ACCEPT) = range(10)
@@ -77,12 +87,44 @@ def _monotonic_ns(typingctx):
 
 
 @intrinsic
+def _futex(typingctx, mail, slot, op, val, timeout_ns):
+    """syscall(SYS_futex, &mail[slot] (its low 32 bits), op, val, timeout): the worker sleeps
+    on its mailbox (FUTEX_WAIT) until the loop posts a job and wakes it (FUTEX_WAKE)."""
+    def codegen(context, builder, signature, args):
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        word = builder.bitcast(builder.gep(ary.data, [args[1]]), i32.as_pointer())
+        timespec = ir.LiteralStructType([i64, i64])
+        ts = cgutils.alloca_once(builder, timespec)
+        billion = ir.Constant(i64, 1_000_000_000)
+        builder.store(builder.sdiv(args[4], billion), cgutils.gep_inbounds(builder, ts, 0, 0))
+        builder.store(builder.srem(args[4], billion), cgutils.gep_inbounds(builder, ts, 0, 1))
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(i64, [i64], var_arg=True), "syscall")
+        null = ir.Constant(i32.as_pointer(), None)
+        return builder.call(fn, [ir.Constant(i64, SYS_FUTEX), word, args[2], args[3], ts, null,
+                                 ir.Constant(i64, 0)])
+    return types.int64(mail, types.int64, types.int64, types.int64, types.int64), codegen
+
+
+@intrinsic
 def _fence(typingctx):
     """A full memory fence: the plan is in memory before the mailbox says it is solved."""
     def codegen(context, builder, signature, args):
         builder.fence("seq_cst")
         return context.get_dummy_value()
     return types.void(), codegen
+
+
+@njit(cache=True)
+def _nudge(mail, post):
+    """Post a job (post = 1) or just make the worker look (0: `LEAVE`): its futex word
+    changes, and a worker sleeping on it is woken."""
+    mail[POSTED] += post
+    mail[WAKE] += 1
+    _fence()  # (the worker's SLEEPING is read after the post is visible)
+    if mail[SLEEPING]:
+        _futex(mail, WAKE, FUTEX_WAKE_PRIVATE, 1, 0)
 
 
 @functools.cache
@@ -92,13 +134,24 @@ def serve_kernel(nx: int, nu: int):
 
     @njit(cache=True, nogil=True, error_model="numpy")
     def serve(mail, scalars, p, x0, U, Xref, Uref, Q, R, Qf, bounds, X, K, kff, Xn, Un,
-              cost_log, info, poll_us, idle_polls):
-        idle = 0
-        while mail[LEAVE] == 0 and idle < idle_polls:
+              cost_log, info, poll_us, idle_ns):
+        last_ns = _monotonic_ns()  # of the last job (or of the entry)
+        while mail[LEAVE] == 0:
+            word = mail[WAKE]
+            _fence()  # (read before the post: a post after it changes the word)
             posted = mail[POSTED]
             if posted == mail[SOLVED]:
-                idle += 1
-                _usleep(poll_us)
+                since_ns = _monotonic_ns() - last_ns
+                if since_ns > idle_ns:
+                    break
+                if since_ns < POLL_WINDOW_NS:  # a fast loop posts again within ~1 ms
+                    _usleep(poll_us << min(since_ns // (POLL_WINDOW_NS // 3), 2))
+                    continue
+                mail[SLEEPING] = 1  # the loop's post wakes a sleeping worker
+                _fence()
+                if mail[POSTED] == mail[SOLVED] and mail[LEAVE] == 0:
+                    _futex(mail, WAKE, FUTEX_WAIT_PRIVATE, word, idle_ns - since_ns)
+                mail[SLEEPING] = 0
                 continue
             mail[T_START_NS] = _monotonic_ns()
             settings = (int(scalars[S_MAX_ITER]), scalars[S_TOL_REL], scalars[S_TOL_GRAD],
@@ -110,7 +163,7 @@ def serve_kernel(nx: int, nu: int):
             mail[T_END_NS] = _monotonic_ns()
             _fence()
             mail[SOLVED] = posted
-            idle = 0
+            last_ns = mail[T_END_NS]
         mail[RUNNING] = 0
 
     return serve
@@ -121,11 +174,11 @@ class ThreadStages:
     runner is closed or garbage-collected)."""
 
     def __init__(self, poll_us: int = POLL_US, idle_s: float = IDLE_S) -> None:
-        self._mail = np.zeros(6, dtype=np.int64)
+        self._mail = np.zeros(8, dtype=np.int64)
         self._wake = threading.Event()
         self._lock = threading.Lock()  # the worker's entry vs new buffers (`_rebind`)
         self._box: list = [None]  # the kernel's arguments, read by the worker at entry
-        self._poll = (int(poll_us), max(int(idle_s * 1e6 / max(poll_us, 1)), 1))
+        self._poll = (max(int(poll_us), 1), int(idle_s * 1e9))
         self._bound: tuple | None = None  # (workspace id, shapes) of the buffers
         self._workspace = None  # the workspace of `_bound` (kept alive: its id stays unique)
         self._buffers: tuple = ()
@@ -143,7 +196,7 @@ class ThreadStages:
         self._wait(lambda mail: mail[SOLVED] == mail[POSTED])
         self._load(job)
         self._job = job
-        self._mail[POSTED] += 1
+        _nudge(self._mail, 1)
         if self._thread is None:
             self._thread = threading.Thread(
                 target=_work, args=(self._mail, self._wake, self._lock, self._box,
@@ -197,6 +250,7 @@ class ThreadStages:
          info) = job.args
         with self._lock:  # no worker enters the kernel with the old arguments meanwhile
             self._mail[LEAVE] = 1
+            _nudge(self._mail, 0)
             self._wait(lambda mail: mail[RUNNING] == 0)
             self._settings = ()
             self._buffers = (np.zeros(10), *(np.empty_like(a) for a in
@@ -235,9 +289,13 @@ def _tight_timer_slack() -> None:
 def _close(closed: list, mail: np.ndarray, wake: threading.Event) -> None:
     closed[0] = True
     mail[LEAVE] = 1
+    with contextlib.suppress(Exception):  # (a finalizer may run while the interpreter exits)
+        _nudge(mail, 0)
     wake.set()
 
 
 def runner_for_platform() -> ddp.StageRunner:
-    """The worker thread where its kernel runs (Linux), else the inline stages."""
-    return ThreadStages() if sys.platform.startswith("linux") else ddp.InlineStages()
+    """The worker thread where its kernel runs (Linux on x86-64 or arm64), else the inline
+    stages."""
+    linux = sys.platform.startswith("linux") and SYS_FUTEX > 0
+    return ThreadStages() if linux else ddp.InlineStages()

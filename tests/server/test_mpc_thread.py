@@ -10,7 +10,6 @@ changes, and ends with its runner.
 from __future__ import annotations
 
 import gc
-import sys
 import time
 
 import mujoco
@@ -19,10 +18,11 @@ import pytest
 
 from controllers import ddp, wipm
 from server.loop import make_controller
-from server.mpc_thread import RUNNING, ThreadStages
+from server.mpc_thread import RUNNING, SLEEPING, ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux worker")
+pytestmark = pytest.mark.skipif(not isinstance(runner_for_platform(), ThreadStages),
+                                reason="the worker runs on Linux (x86-64, arm64)")
 
 PARAMS = wipm.WipmParams.krang_like()
 
@@ -78,6 +78,21 @@ def test_leaves_its_kernel_when_idle_and_comes_back():
     assert runner._mail[RUNNING] == 0 and runner._thread.is_alive()  # asleep, not spinning
     _assert_same_plan(_solve_on(runner, _problem()), first)
     runner.close()
+
+
+def test_a_worker_asleep_on_its_mailbox_is_woken_by_the_next_post():
+    runner = ThreadStages(idle_s=30.0)  # it would sleep that long if the post did not wake it
+    first = _solve_on(runner, _problem())
+    deadline = time.monotonic() + 5.0
+    while not runner._mail[SLEEPING] and time.monotonic() < deadline:  # past its polling
+        time.sleep(0.005)
+    assert runner._mail[SLEEPING] == 1 and runner._mail[RUNNING] == 1
+    t0 = time.monotonic()
+    _assert_same_plan(_solve_on(runner, _problem()), first)
+    assert time.monotonic() - t0 < 2.0
+    runner.close()
+    runner._thread.join(timeout=5.0)  # closing wakes it too
+    assert not runner._thread.is_alive()
 
 
 def test_new_horizon_or_workspace_gets_new_buffers():
