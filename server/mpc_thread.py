@@ -184,6 +184,7 @@ class ThreadStages:
         self._buffers: tuple = ()
         self._settings: tuple = ()  # the job scalars last written into the buffers
         self._job: ddp.DdpJob | None = None
+        self._collected = False  # the last job's results taken into it
         self._closed = [False]
         self._thread: threading.Thread | None = None
         weakref.finalize(self, _close, self._closed, self._mail, self._wake)
@@ -195,7 +196,7 @@ class ThreadStages:
             raise RuntimeError("ThreadStages.submit after close")
         self._wait(lambda mail: mail[SOLVED] == mail[POSTED])
         self._load(job)
-        self._job = job
+        self._job, self._collected = job, False
         _nudge(self._mail, 1)
         if self._thread is None:
             self._thread = threading.Thread(
@@ -214,8 +215,10 @@ class ThreadStages:
         self._wait(lambda mail: mail[SOLVED] == mail[POSTED] or job.stages > max_stages)
         if mail[SOLVED] != mail[POSTED]:
             return False
-        job.cost_log[:] = self._buffers[-1]
-        job.busy_s += 1e-9 * float(mail[T_END_NS] - mail[T_START_NS])
+        if not self._collected:  # the job's log and the worker's time, once
+            job.cost_log[:] = self._buffers[-1]
+            job.busy_s += 1e-9 * float(mail[T_END_NS] - mail[T_START_NS])
+            self._collected = True
         return job.done and job.stages <= max_stages
 
     def close(self) -> None:

@@ -63,9 +63,15 @@ def test_answers_as_the_inline_stages_and_gives_their_plan():
     runner.submit(job)
     answers = [runner.ended_within(job, budget) for budget in range(1, needed + 2)]
     assert answers == [False] * (needed - 1) + [True, True]
+    busy_s = job.busy_s
+    for budget in (1, needed, ddp.ALL_STAGES):  # asked again, once the solve has ended
+        runner.ended_within(job, budget)
+    assert job.busy_s == busy_s  # the worker's time counted once
     threaded = ddp.finish_ddp(job)
     _assert_same_plan(threaded, ddp.solve_ddp(*problem))
-    assert threaded.solve_ms > 0.0  # the worker's solve time is counted
+    # the solve time: preparing, the worker's solve, finishing (not the waits between)
+    inline = ddp.prepare_ddp(*problem).run()
+    assert 0.0 < threaded.solve_ms < 1e3 * (20 * inline.busy_s + 0.05)
     runner.close()
 
 
