@@ -91,6 +91,9 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
     out.update(startup(cfg["startup_runs"], cfg["cold"]))
     for robot, scenario in loop_bench.LOOPS:
         log(f"{robot} {scenario} loop, floor, profile ...")
+        # numba's cache loads (~0.1 s in a process's first ticks) out of the loop's figures:
+        # `startup_s` counts them
+        loop_bench.run_loop(robot, scenario, 0.05)
         out[robot] = loop_bench.run_loop(robot, scenario, cfg[f"{robot}_s"]).figures()
         out[robot].update(floor.tick_floor(robot, scenario, cfg["floor_settle_s"],
                                            cfg["floor_calls"]))

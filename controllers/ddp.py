@@ -686,6 +686,10 @@ class StageRunner(Protocol):
     default) runs them in the caller's thread when asked; a server may run them elsewhere
     (server/mpc_thread.py) while the loop goes on."""
 
+    def warm(self, nx: int, nu: int) -> None:
+        """Load what it will run for nx states and nu controls (before a loop starts: a
+        real-time loop should not pay numba's cache load in one of its ticks)."""
+
     def submit(self, job: DdpJob) -> None: ...
 
     def ended_within(self, job: DdpJob, max_stages: int) -> bool: ...
@@ -693,6 +697,9 @@ class StageRunner(Protocol):
 
 class InlineStages:
     """`StageRunner` in the caller's thread: `ended_within` runs the stages not yet run."""
+
+    def warm(self, nx: int, nu: int) -> None:
+        kernels(nx, nu)  # (the dispatcher: its compiled code loads at the first solve)
 
     def submit(self, job: DdpJob) -> None:
         pass

@@ -150,6 +150,7 @@ class HierarchicalController:
         self.tasks["posture"].q_ref = self.data.q_body[1:].copy()
         self.qp.prev_qdd[:] = 0.0
         self._mpc_job = None
+        self.stage_runner.warm(self.mpc.nx, self.mpc.nu)
         self.mpc.reset()
         self.t_last_mpc = -math.inf
         self.hl = HighLevelTargets()

@@ -185,11 +185,25 @@ class ThreadStages:
         self._settings: tuple = ()  # the job scalars last written into the buffers
         self._job: ddp.DdpJob | None = None
         self._collected = False  # the last job's results taken into it
+        self._warm: set = set()  # the (nx, nu) whose kernel is loaded
         self._closed = [False]
         self._thread: threading.Thread | None = None
         weakref.finalize(self, _close, self._closed, self._mail, self._wake)
 
     # --- StageRunner ---------------------------------------------------------------------
+    def warm(self, nx: int, nu: int) -> None:
+        """Load the worker's kernel and the post now (numba's cache: ~45 ms, which the
+        first spread solve's ticks would otherwise wait for): calls that return at once."""
+        if (nx, nu) in self._warm:
+            return
+        mail = np.zeros(8, dtype=np.int64)
+        mail[LEAVE] = 1
+        v, m = np.zeros(1), np.zeros((1, 1))
+        serve_kernel(nx, nu)(mail, np.zeros(10), v, v, m, m, m, m, m, m, v, m,
+                             np.zeros((1, 1, 1)), m, m, m, v, v, *self._poll)
+        _nudge(mail, 0)  # (no worker sleeps on this mailbox: only loaded)
+        self._warm.add((nx, nu))
+
     def submit(self, job: ddp.DdpJob) -> None:
         """Post `job` to the worker (after the previous one: they may share a workspace)."""
         if self._closed[0]:

@@ -18,7 +18,7 @@ import pytest
 
 from controllers import ddp, wipm
 from server.loop import make_controller
-from server.mpc_thread import RUNNING, SLEEPING, ThreadStages, runner_for_platform
+from server.mpc_thread import POSTED, RUNNING, SLEEPING, ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
 
 pytestmark = pytest.mark.skipif(not isinstance(runner_for_platform(), ThreadStages),
@@ -59,6 +59,8 @@ def test_answers_as_the_inline_stages_and_gives_their_plan():
     needed = _stages_needed(problem)
     assert needed >= 4
     runner = ThreadStages()
+    runner.warm(8, 2)  # loads the kernel: no thread, no job yet
+    assert runner._thread is None and runner._mail[POSTED] == 0
     job = ddp.prepare_ddp(*problem)
     runner.submit(job)
     answers = [runner.ended_within(job, budget) for budget in range(1, needed + 2)]
