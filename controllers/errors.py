@@ -38,6 +38,10 @@ class ModelError(ControllerError):
     """A robot description does not fit the controllers' assumptions (missing actuator, ...)."""
 
 
+class StageRunnerError(ControllerError):
+    """A `ddp.StageRunner` could not run a solve it was given (its worker stopped or hung)."""
+
+
 def all_finite(x: np.ndarray) -> bool:
     """np.isfinite(x).all(). A contiguous float64 array (every per-tick caller's: the measured
     state, the torques) goes through one compiled loop (~0.2 µs; numpy's sum or isfinite cost

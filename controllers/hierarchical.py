@@ -304,12 +304,12 @@ class HierarchicalController:
         ref = self._reference(t_s, targets, x0)
         try:
             job = self.mpc.start(x0, self.wipm_params(), ref)
+            if int(self.mpc_params.stages_per_tick) > 0 and self.hl.t_s > -math.inf:
+                self.stage_runner.submit(job)
+                self._mpc_job = [t_s, job, 0]
+                return
         except ControllerError:
             self._mpc_failed()
-            return
-        if int(self.mpc_params.stages_per_tick) > 0 and self.hl.t_s > -math.inf:
-            self._mpc_job = [t_s, job, 0]
-            self.stage_runner.submit(job)
             return
         self._apply_finished(t_s, job.run())  # the paper's timing, or nothing to follow yet
 
@@ -324,7 +324,13 @@ class HierarchicalController:
         pending = self._mpc_job
         pending[2] = ddp.ALL_STAGES if all_stages else (
             pending[2] + int(self.mpc_params.stages_per_tick))
-        if self.stage_runner.ended_within(pending[1], pending[2]):
+        try:
+            ended = self.stage_runner.ended_within(pending[1], pending[2])
+        except ControllerError:  # (StageRunnerError) the low level keeps the last prediction
+            self._mpc_job = None
+            self._mpc_failed()
+            return
+        if ended:
             self._mpc_job = None
             self._apply_finished(pending[0], pending[1])
 

@@ -38,6 +38,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from controllers import ddp
+from controllers.errors import StageRunnerError
 
 POLL_US = 20  # the worker's first sleeps between looks at its mailbox
 # after a job the worker looks at its mailbox every POLL_US (then 2×, 4×) for POLL_WINDOW_NS,
@@ -50,6 +51,7 @@ FUTEX_WAIT_PRIVATE, FUTEX_WAKE_PRIVATE = 128, 129
 PR_SET_TIMERSLACK = 29  # prctl option (linux/prctl.h)
 IDLE_S = 0.2  # without a job for this long, the worker leaves its kernel (and sleeps)
 WAIT_S = 20e-6  # `ended_within`'s sleep while it waits for the worker (releases the GIL)
+WAIT_LIMIT_S = 0.5  # a worker silent this long is reported (a solve takes ~0.3 ms)
 # mailbox slots: jobs posted / solved, a request to leave the kernel, the kernel running,
 # the last solve's start and end (CLOCK_MONOTONIC ns), the futex word and the worker sleeping
 # on it
@@ -184,38 +186,53 @@ class ThreadStages:
         self._buffers: tuple = ()
         self._settings: tuple = ()  # the job scalars last written into the buffers
         self._job: ddp.DdpJob | None = None
+        self._posted: ddp.DdpJob | None = None  # the last job posted to the worker
         self._collected = False  # the last job's results taken into it
         self._warm: set = set()  # the (nx, nu) whose kernel is loaded
         self._closed = [False]
         self._thread: threading.Thread | None = None
+        self._errors: list = []  # what stopped the worker thread
+        # where the worker could not run (its kernel failed to load, its thread stopped):
+        # the stages inline from then on, so the MPC goes on
+        self.fallback: ddp.InlineStages | None = None
         weakref.finalize(self, _close, self._closed, self._mail, self._wake)
 
     # --- StageRunner ---------------------------------------------------------------------
     def warm(self, nx: int, nu: int) -> None:
         """Load the worker's kernel and the post now (numba's cache: ~45 ms, which the
         first spread solve's ticks would otherwise wait for): calls that return at once."""
-        if (nx, nu) in self._warm:
+        if (nx, nu) in self._warm or self.fallback is not None:
             return
         mail = np.zeros(8, dtype=np.int64)
         mail[LEAVE] = 1
         v, m = np.zeros(1), np.zeros((1, 1))
-        serve_kernel(nx, nu)(mail, np.zeros(10), v, v, m, m, m, m, m, m, v, m,
-                             np.zeros((1, 1, 1)), m, m, m, v, v, *self._poll)
-        _nudge(mail, 0)  # (no worker sleeps on this mailbox: only loaded)
+        try:
+            serve_kernel(nx, nu)(mail, np.zeros(10), v, v, m, m, m, m, m, m, v, m,
+                                 np.zeros((1, 1, 1)), m, m, m, v, v, *self._poll)
+            _nudge(mail, 0)  # (no worker sleeps on this mailbox: only loaded)
+        except Exception as exc:  # numba could not build it here: run the stages inline
+            self._errors.append(exc)
+            self.fallback = ddp.InlineStages()
+            return
         self._warm.add((nx, nu))
 
     def submit(self, job: ddp.DdpJob) -> None:
         """Post `job` to the worker (after the previous one: they may share a workspace)."""
         if self._closed[0]:
             raise RuntimeError("ThreadStages.submit after close")
+        self.warm(job.workspace.nx, job.workspace.nu)  # (compiled here, not in the worker)
+        if self.fallback is not None:
+            self._job = job
+            return self.fallback.submit(job)
         self._wait(lambda mail: mail[SOLVED] == mail[POSTED])
         self._load(job)
-        self._job, self._collected = job, False
+        self._job, self._posted, self._collected = job, job, False
         _nudge(self._mail, 1)
         if self._thread is None:
             self._thread = threading.Thread(
                 target=_work, args=(self._mail, self._wake, self._lock, self._box,
-                                    self._closed, self._poll), name="mpc-stages", daemon=True)
+                                    self._closed, self._poll, self._errors),
+                name="mpc-stages", daemon=True)
             self._thread.start()
         self._wake.set()  # after the post: a worker leaving its kernel now comes back for it
 
@@ -224,6 +241,8 @@ class ThreadStages:
         the worker has run fewer stages than that and not ended."""
         if job is not self._job:
             raise ValueError("ended_within: not the job this runner was given last")
+        if self.fallback is not None and job is not self._posted:
+            return self.fallback.ended_within(job, max_stages)
         mail = self._mail
         # the stage count only grows: a stale read waits longer, never answers wrong
         self._wait(lambda mail: mail[SOLVED] == mail[POSTED] or job.stages > max_stages)
@@ -240,8 +259,20 @@ class ThreadStages:
 
     # --- internals -----------------------------------------------------------------------
     def _wait(self, ready) -> None:
-        """Sleep (the GIL released: the worker may need it to enter its kernel) until ready."""
+        """Sleep (the GIL released: the worker may need it to enter its kernel) until ready;
+        StageRunnerError if the worker stopped (the stages run inline from then on: this job
+        is lost, the next ones are solved) or has not answered within WAIT_LIMIT_S."""
+        deadline = None
         while not ready(self._mail):
+            if self._thread is not None and not self._thread.is_alive():
+                self.fallback = ddp.InlineStages()
+                raise StageRunnerError("the MPC worker thread stopped; solving inline now",
+                                       error=repr(self._errors[-1]) if self._errors else None)
+            now = time.monotonic()
+            if deadline is None:
+                deadline = now + WAIT_LIMIT_S
+            elif now > deadline:
+                raise StageRunnerError("the MPC worker did not answer", waited_s=WAIT_LIMIT_S)
             time.sleep(WAIT_S)
 
     def _load(self, job: ddp.DdpJob) -> None:
@@ -281,9 +312,10 @@ class ThreadStages:
 
 
 def _work(mail: np.ndarray, wake: threading.Event, lock: threading.Lock, box: list,
-          closed: list, poll: tuple[int, int]) -> None:
+          closed: list, poll: tuple[int, int], errors: list) -> None:
     """The worker thread: into the kernel when woken, back to sleep when it idles out (it
-    holds no reference to its runner, which may then be collected)."""
+    holds no reference to its runner, which may then be collected). An exception ends it
+    (kept in `errors`; the runner sees the thread stopped)."""
     _tight_timer_slack()
     while True:
         wake.wait()
@@ -293,7 +325,12 @@ def _work(mail: np.ndarray, wake: threading.Event, lock: threading.Lock, box: li
                 return
             mail[RUNNING] = 1  # the kernel clears it when it returns
             serve, *args = box[0]
-        serve(*args, *poll)
+        try:
+            serve(*args, *poll)
+        except Exception as exc:
+            errors.append(exc)
+            mail[RUNNING] = 0
+            return
 
 
 def _tight_timer_slack() -> None:

@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 
 from controllers import ddp, wipm
+from controllers.errors import StageRunnerError
+from server import mpc_thread
 from server.loop import make_controller
 from server.mpc_thread import POSTED, RUNNING, SLEEPING, ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
@@ -129,6 +131,47 @@ def test_a_closed_or_dropped_runner_ends_its_thread():
     gc.collect()
     thread.join(timeout=5.0)
     assert not thread.is_alive()
+
+
+def _broken_worker(monkeypatch) -> ThreadStages:
+    """A runner whose worker thread dies at its first job (its kernel raises)."""
+    runner = ThreadStages()
+    runner.warm(8, 2)
+
+    def failing_kernel(*args):
+        raise RuntimeError("worker broke")
+
+    monkeypatch.setattr(mpc_thread, "serve_kernel", lambda nx, nu: failing_kernel)
+    return runner
+
+
+def test_a_stopped_worker_fails_its_job_and_the_next_ones_run_inline(monkeypatch):
+    runner = _broken_worker(monkeypatch)
+    lost = ddp.prepare_ddp(*_problem())
+    runner.submit(lost)
+    with pytest.raises(StageRunnerError, match="stopped") as info:
+        runner.ended_within(lost, ddp.ALL_STAGES)
+    assert "worker broke" in info.value.evidence["error"]
+    assert isinstance(runner.fallback, ddp.InlineStages)
+    problem = _problem(goal_x=2.0)
+    _assert_same_plan(_solve_on(runner, problem), ddp.solve_ddp(*problem))
+
+
+def test_the_controller_rides_out_a_stopped_worker(monkeypatch):
+    rig = prepare_scenario("krang", "cup-tray")
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+    ctrl.reset(backend.read(), targets)
+    ctrl.stage_runner = _broken_worker(monkeypatch)
+    applied = []
+    for _ in range(300):
+        out = ctrl.step(backend.read(), targets)
+        assert "error" not in out.diagnostics and np.all(np.isfinite(out.tau))
+        applied.append(ctrl.last_mpc)
+        backend.write(out.tau)
+        mujoco.mj_step(backend.model, backend.data)
+    assert ctrl.counters["mpc_failures"] == 1 and ctrl.counters["qp_failures"] == 0
+    assert len({id(r) for r in applied[100:]}) >= 19  # solved (inline) every period since
+    assert abs(ctrl.data.theta) < 0.3
 
 
 def test_another_job_than_the_last_submitted_is_refused():
