@@ -517,13 +517,16 @@ def _rpy_matrix(rpy) -> np.ndarray:
 
 # --- wiring -----------------------------------------------------------------------------------
 def load_controller(spec: str, robot: Robot):
-    """`module:Class` → Class(robot). The default is the hierarchical controller."""
+    """`module:Class` → Class(robot). The default is the hierarchical controller (its MPC's
+    spread solves on a worker thread, as in the app: `server.mpc_thread.give_worker`)."""
     module_name, _, class_name = spec.partition(":")
     try:
         cls = getattr(importlib.import_module(module_name), class_name)
     except (ImportError, AttributeError) as exc:
         raise BridgeError(f"controller {spec!r} not importable: {exc}") from exc
-    return cls(robot)
+    from server.mpc_thread import give_worker
+
+    return give_worker(cls(robot))
 
 
 def build_info(args, robot: Robot, dt_s: float) -> dict[str, Any]:

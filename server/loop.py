@@ -121,12 +121,9 @@ def make_controller(robot: Robot, kind: str) -> Controller:
         cls = getattr(module, class_name)
     except (ImportError, AttributeError) as exc:
         raise ControllerUnavailableError(kind, f"{module_name}.{class_name}: {exc}") from exc
-    controller = cls(robot)
-    if hasattr(controller, "stage_runner"):
-        from server.mpc_thread import runner_for_platform
+    from server.mpc_thread import give_worker
 
-        controller.stage_runner = runner_for_platform()
-    return controller
+    return give_worker(cls(robot))
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import functools
+import os
 import platform
 import sys
 import threading
@@ -191,6 +192,10 @@ class ThreadStages:
         self._warm: set = set()  # the (nx, nu) whose kernel is loaded
         self._closed = [False]
         self._thread: threading.Thread | None = None
+        # the CPUs the worker may use: the creating thread's, less those of a loop thread
+        # pinned to its own core (`wheelie bridge --control-cpus`): the worker would take
+        # turns with the loop on its core otherwise (a thread inherits its creator's CPUs)
+        self._cpus = _affinity()
         self._errors: list = []  # what stopped the worker thread
         # where the worker could not run (its kernel failed to load, its thread stopped):
         # the stages inline from then on, so the MPC goes on
@@ -229,10 +234,11 @@ class ThreadStages:
         self._job, self._posted, self._collected = job, job, False
         _nudge(self._mail, 1)
         if self._thread is None:
+            others = self._cpus - _affinity()
             self._thread = threading.Thread(
                 target=_work, args=(self._mail, self._wake, self._lock, self._box,
-                                    self._closed, self._poll, self._errors),
-                name="mpc-stages", daemon=True)
+                                    self._closed, self._poll, self._errors,
+                                    others or self._cpus), name="mpc-stages", daemon=True)
             self._thread.start()
         self._wake.set()  # after the post: a worker leaving its kernel now comes back for it
 
@@ -312,11 +318,13 @@ class ThreadStages:
 
 
 def _work(mail: np.ndarray, wake: threading.Event, lock: threading.Lock, box: list,
-          closed: list, poll: tuple[int, int], errors: list) -> None:
+          closed: list, poll: tuple[int, int], errors: list, cpus: set) -> None:
     """The worker thread: into the kernel when woken, back to sleep when it idles out (it
     holds no reference to its runner, which may then be collected). An exception ends it
     (kept in `errors`; the runner sees the thread stopped)."""
     _tight_timer_slack()
+    if cpus and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, cpus)  # 0: this thread only (Linux)
     while True:
         wake.wait()
         wake.clear()
@@ -331,6 +339,11 @@ def _work(mail: np.ndarray, wake: threading.Event, lock: threading.Lock, box: li
             errors.append(exc)
             mail[RUNNING] = 0
             return
+
+
+def _affinity() -> set:
+    """The calling thread's CPUs (empty where the platform cannot say)."""
+    return set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set()
 
 
 def _tight_timer_slack() -> None:
@@ -353,3 +366,12 @@ def runner_for_platform() -> ddp.StageRunner:
     stages."""
     linux = sys.platform.startswith("linux") and SYS_FUTEX > 0
     return ThreadStages() if linux else ddp.InlineStages()
+
+
+def give_worker(controller):
+    """A controller that spreads its MPC solves (`stage_runner`) gets them run by
+    `runner_for_platform()`; the controller, for chaining. (The product's factories: the app's
+    and runner's `server.loop.make_controller`, the bridge's `load_controller`.)"""
+    if hasattr(controller, "stage_runner"):
+        controller.stage_runner = runner_for_platform()
+    return controller

@@ -10,6 +10,8 @@ changes, and ends with its runner.
 from __future__ import annotations
 
 import gc
+import os
+import threading
 import time
 
 import mujoco
@@ -19,6 +21,7 @@ import pytest
 from controllers import ddp, wipm
 from controllers.errors import StageRunnerError
 from server import mpc_thread
+from server.bridge import load_controller
 from server.loop import make_controller
 from server.mpc_thread import POSTED, RUNNING, SLEEPING, ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
@@ -174,6 +177,24 @@ def test_the_controller_rides_out_a_stopped_worker(monkeypatch):
     assert abs(ctrl.data.theta) < 0.3
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_the_worker_leaves_a_pinned_loop_its_core():
+    cpus = sorted(os.sched_getaffinity(0))
+    runner = ThreadStages()  # made before the loop thread pins itself (as the bridge does)
+    seen: list = []
+
+    def pinned_loop():
+        os.sched_setaffinity(0, {cpus[0]})
+        _solve_on(runner, _problem())
+        seen.append(os.sched_getaffinity(runner._thread.native_id))
+
+    loop = threading.Thread(target=pinned_loop)
+    loop.start()
+    loop.join(timeout=30.0)
+    assert seen == [set(cpus[1:])]
+    runner.close()
+
+
 def test_another_job_than_the_last_submitted_is_refused():
     runner = ThreadStages()
     runner.submit(ddp.prepare_ddp(*_problem()))
@@ -182,8 +203,11 @@ def test_another_job_than_the_last_submitted_is_refused():
     runner.close()
 
 
-def test_the_product_factory_gives_the_hierarchical_controller_the_worker(robot):
+def test_the_product_factories_give_the_hierarchical_controller_the_worker(robot):
     assert isinstance(make_controller(robot, "hierarchical").stage_runner, ThreadStages)
+    bridge_ctrl = load_controller("controllers.hierarchical:HierarchicalController", robot)
+    assert isinstance(bridge_ctrl.stage_runner, ThreadStages)
+    assert not hasattr(make_controller(robot, "decoupled"), "stage_runner")
 
 
 def _closed_loop(robot: str, scenario: str, inline: bool, ticks: int):
