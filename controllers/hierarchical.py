@@ -41,6 +41,11 @@ from controllers.tasks import (
 from robots import Robot
 
 MPC_PERIOD_S = 0.01
+# A solve that ends within one stage has failed its first rollout (a plan takes a rollout and a
+# backward pass at least), so a spread solve is asked about from two stages on: the same plans
+# at the same ticks, a failure noticed a tick later, and no wait at the tick after the start
+# for a worker thread that has only just begun.
+MIN_STAGES_ASKED = 2
 
 DEFAULT_TASKS = {
     "com_angle": TaskParams(weight=100.0, kp=400.0, kv=40.0),
@@ -324,6 +329,8 @@ class HierarchicalController:
         pending = self._mpc_job
         pending[2] = ddp.ALL_STAGES if all_stages else (
             pending[2] + int(self.mpc_params.stages_per_tick))
+        if pending[2] < MIN_STAGES_ASKED:
+            return
         try:
             ended = self.stage_runner.ended_within(pending[1], pending[2])
         except ControllerError:  # (StageRunnerError) the low level keeps the last prediction

@@ -120,6 +120,21 @@ def _fence(typingctx):
 
 
 @njit(cache=True)
+def _copy_inputs(p_b, x0_b, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, log_b, p, x0, Xref,
+                 Uref, Q, R, Qf, bounds, cost_log):
+    """A job's inputs into the runner's buffers, in one call (nine numpy copies: ~5 µs)."""
+    p_b[:] = p
+    x0_b[:] = x0
+    Xref_b[:, :] = Xref
+    Uref_b[:, :] = Uref
+    Q_b[:, :] = Q
+    R_b[:, :] = R
+    Qf_b[:, :] = Qf
+    bounds_b[:] = bounds
+    log_b[:] = cost_log
+
+
+@njit(cache=True)
 def _nudge(mail, post):
     """Post a job (post = 1) or just make the worker look (0: `LEAVE`): its futex word
     changes, and a worker sleeping on it is woken."""
@@ -229,10 +244,12 @@ class ThreadStages:
         if self.fallback is not None:
             self._job = job
             return self.fallback.submit(job)
-        self._wait(lambda mail: mail[SOLVED] == mail[POSTED])
+        mail = self._mail
+        if mail[SOLVED] != mail[POSTED]:
+            self._wait(lambda mail: mail[SOLVED] == mail[POSTED])
         self._load(job)
         self._job, self._posted, self._collected = job, job, False
-        _nudge(self._mail, 1)
+        _nudge(mail, 1)
         if self._thread is None:
             others = self._cpus - _affinity()
             self._thread = threading.Thread(
@@ -240,7 +257,8 @@ class ThreadStages:
                                     self._closed, self._poll, self._errors,
                                     others or self._cpus), name="mpc-stages", daemon=True)
             self._thread.start()
-        self._wake.set()  # after the post: a worker leaving its kernel now comes back for it
+        if not mail[RUNNING]:  # (a worker in its kernel sees the post; `_wait` covers one
+            self._wake.set()  # that left it just now without seeing it)
 
     def ended_within(self, job: ddp.DdpJob, max_stages: int) -> bool:
         """True when the solve ends within max_stages stages (it has ended then); waits while
@@ -250,10 +268,13 @@ class ThreadStages:
         if self.fallback is not None and job is not self._posted:
             return self.fallback.ended_within(job, max_stages)
         mail = self._mail
-        # the stage count only grows: a stale read waits longer, never answers wrong
-        self._wait(lambda mail: mail[SOLVED] == mail[POSTED] or job.stages > max_stages)
         if mail[SOLVED] != mail[POSTED]:
-            return False
+            # the stage count only grows: a stale read waits longer, never answers wrong
+            if job.stages > max_stages:
+                return False
+            self._wait(lambda mail: mail[SOLVED] == mail[POSTED] or job.stages > max_stages)
+            if mail[SOLVED] != mail[POSTED]:
+                return False
         if not self._collected:  # the job's log and the worker's time, once
             job.cost_log[:] = self._buffers[-1]
             job.busy_s += 1e-9 * float(mail[T_END_NS] - mail[T_START_NS])
@@ -270,6 +291,8 @@ class ThreadStages:
         is lost, the next ones are solved) or has not answered within WAIT_LIMIT_S."""
         deadline = None
         while not ready(self._mail):
+            if self._thread is not None and not self._mail[RUNNING]:
+                self._wake.set()  # (a worker that left its kernel as a job came: back to it)
             if self._thread is not None and not self._thread.is_alive():
                 self.fallback = ddp.InlineStages()
                 raise StageRunnerError("the MPC worker thread stopped; solving inline now",
@@ -294,9 +317,7 @@ class ThreadStages:
                     n_line_search, accept_ratio)
         if settings != self._settings:  # (they rarely change: a tuple compare is cheaper)
             scalars[:] = self._settings = settings
-        for buf, value in zip(inputs, (p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log),
-                              strict=True):
-            buf[...] = value
+        _copy_inputs(*inputs, p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log)
 
     def _rebind(self, key: tuple, job: ddp.DdpJob) -> None:
         """Buffers for this job's shapes, and its workspace as the kernel's outputs."""

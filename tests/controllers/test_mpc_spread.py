@@ -3,7 +3,8 @@
 A spread solve is the same plan (tests/controllers/test_ddp.py checks it bit for bit), applied
 a few ticks later; the low level follows the previous prediction meanwhile. Closed loop on the
 real MuJoCo Krang: the torques stay close to the one-tick solve, and the first solve after a
-reset is not delayed (there is nothing to follow yet).
+reset is not delayed (there is nothing to follow yet). Run by the product's worker thread
+(server/mpc_thread.py) or inline, the spread solves are the same to the last bit.
 """
 
 from __future__ import annotations
@@ -12,19 +13,26 @@ import mujoco
 import numpy as np
 import pytest
 
+from controllers import ddp
+from server.mpc_thread import ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
 
 TICKS = 300
 
 
-def _run(stages: int):
-    rig = prepare_scenario("krang", "cup-tray")
+def _run(stages: int, robot: str = "krang", scenario: str = "cup-tray", ticks: int = TICKS,
+         inline: bool = False):
+    """Torques and MPC apply ticks of a closed loop (the product's worker thread runs the
+    spread solves, or `inline` stages)."""
+    rig = prepare_scenario(robot, scenario)
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     ctrl.mpc_params.stages_per_tick = stages
+    if inline:
+        ctrl.stage_runner = ddp.InlineStages()
     ctrl.reset(backend.read(), targets)
     taus, applied_at = [], []
     last = None
-    for i in range(TICKS):
+    for i in range(ticks):
         tau = ctrl.step(backend.read(), targets).tau
         if ctrl.last_mpc is not last:
             applied_at.append(i)
@@ -57,3 +65,17 @@ def test_spread_solves_apply_later_and_stay_close(at_once):
     peak = np.abs(tau_once).max()
     assert diff.max() < 0.05 * peak, diff.max()
     assert np.median(diff) < 0.02 * peak, np.median(diff)  # ~1 %: the start of the plan
+
+
+@pytest.mark.skipif(not isinstance(runner_for_platform(), ThreadStages),
+                    reason="the worker runs on Linux (x86-64, arm64)")
+@pytest.mark.parametrize("robot, scenario", [("krang", "cup-tray"), ("wip7", "goal")])
+def test_worker_thread_solves_are_bit_identical_to_inline_stages(robot, scenario):
+    """server/mpc_thread.py's worker: the same plans applied at the same ticks."""
+    threaded, applied_threaded, ctrl = _run(1, robot, scenario, 400)
+    assert isinstance(ctrl.stage_runner, ThreadStages)
+    inline, applied_inline, _ = _run(1, robot, scenario, 400, inline=True)
+    assert applied_threaded == applied_inline and len(applied_inline) >= 39
+    assert any(i % 10 for i in applied_inline)  # spread: applied ticks after their start
+    np.testing.assert_array_equal(threaded, inline)
+    assert ctrl.counters["mpc_failures"] == 0

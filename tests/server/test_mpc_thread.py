@@ -208,32 +208,3 @@ def test_the_product_factories_give_the_hierarchical_controller_the_worker(robot
     bridge_ctrl = load_controller("controllers.hierarchical:HierarchicalController", robot)
     assert isinstance(bridge_ctrl.stage_runner, ThreadStages)
     assert not hasattr(make_controller(robot, "decoupled"), "stage_runner")
-
-
-def _closed_loop(robot: str, scenario: str, inline: bool, ticks: int):
-    rig = prepare_scenario(robot, scenario)
-    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
-    if inline:
-        ctrl.stage_runner = ddp.InlineStages()
-    ctrl.reset(backend.read(), targets)
-    taus, applied_at, last = [], [], None
-    for i in range(ticks):
-        tau = ctrl.step(backend.read(), targets).tau
-        if ctrl.last_mpc is not last:
-            applied_at.append(i)
-            last = ctrl.last_mpc
-        taus.append(tau)
-        backend.write(tau)
-        mujoco.mj_step(backend.model, backend.data)
-    return np.array(taus), applied_at, ctrl
-
-
-@pytest.mark.parametrize("robot, scenario", [("krang", "cup-tray"), ("wip7", "goal")])
-def test_closed_loop_is_bit_identical_to_inline_stages(robot, scenario):
-    threaded, applied_threaded, ctrl = _closed_loop(robot, scenario, inline=False, ticks=400)
-    assert isinstance(ctrl.stage_runner, ThreadStages)
-    inline, applied_inline, _ = _closed_loop(robot, scenario, inline=True, ticks=400)
-    assert applied_threaded == applied_inline and len(applied_inline) >= 39
-    assert any(i % 10 for i in applied_inline)  # spread: applied ticks after their start
-    np.testing.assert_array_equal(threaded, inline)
-    assert ctrl.counters["mpc_failures"] == 0
