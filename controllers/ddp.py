@@ -694,6 +694,10 @@ class StageRunner(Protocol):
 
     def ended_within(self, job: DdpJob, max_stages: int) -> bool: ...
 
+    def drain(self) -> None:
+        """Return once no solve it was given is still running (one a reset abandoned runs to
+        its end first: the next job will load the same workspace)."""
+
 
 class InlineStages:
     """`StageRunner` in the caller's thread: `ended_within` runs the stages not yet run."""
@@ -708,6 +712,9 @@ class InlineStages:
         if not job.done and max_stages > job.stages:
             job.advance(max_stages - job.stages)
         return job.done and job.stages <= max_stages
+
+    def drain(self) -> None:
+        pass  # (nothing runs between its calls)
 
 
 def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,

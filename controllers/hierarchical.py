@@ -308,6 +308,7 @@ class HierarchicalController:
         x0 = self.wipm_state()
         ref = self._reference(t_s, targets, x0)
         try:
+            self.stage_runner.drain()  # (a solve a reset abandoned may still use the workspace)
             job = self.mpc.start(x0, self.wipm_params(), ref)
             if int(self.mpc_params.stages_per_tick) > 0 and self.hl.t_s > -math.inf:
                 self.stage_runner.submit(job)

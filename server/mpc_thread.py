@@ -281,6 +281,13 @@ class ThreadStages:
             self._collected = True
         return job.done and job.stages <= max_stages
 
+    def drain(self) -> None:
+        """Wait for the job posted last to end (a reset may have abandoned it: its workspace
+        is the next job's)."""
+        mail = self._mail
+        if self.fallback is None and mail[SOLVED] != mail[POSTED]:  # (a stopped worker
+            self._wait(lambda mail: mail[SOLVED] == mail[POSTED])   # writes nothing more)
+
     def close(self) -> None:
         _close(self._closed, self._mail, self._wake)
 

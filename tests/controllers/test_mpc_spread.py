@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from controllers import ddp
+from controllers.interface import Drive, Targets
 from server.mpc_thread import ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
 
@@ -79,3 +80,30 @@ def test_worker_thread_solves_are_bit_identical_to_inline_stages(robot, scenario
     assert any(i % 10 for i in applied_inline)  # spread: applied ticks after their start
     np.testing.assert_array_equal(threaded, inline)
     assert ctrl.counters["mpc_failures"] == 0
+
+
+@pytest.mark.skipif(not isinstance(runner_for_platform(), ThreadStages),
+                    reason="the worker runs on Linux (x86-64, arm64)")
+def test_a_reset_while_the_worker_solves_changes_nothing():
+    """A reset right after a spread solve starts abandons it while the worker still runs it;
+    the next solve, started at once, must not load the workspace under it."""
+    runs = []
+    for inline in (False, True):
+        rig = prepare_scenario("krang", "cup-tray")
+        backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+        if inline:
+            ctrl.stage_runner = ddp.InlineStages()
+        ctrl.mpc_params.horizon_steps = 1000  # a solve of ~3 ms: still running after the reset
+        ctrl.reset(backend.read(), targets)
+        drive = Targets(drive=Drive(v_mps=0.3, omega_radps=0.2))
+        taus = []
+        for i in range(80):
+            if i in (11, 41):  # the tick after a solve started
+                ctrl.reset(backend.read(), drive)
+            tau = ctrl.step(backend.read(), drive if i >= 11 else targets).tau
+            taus.append(tau)
+            backend.write(tau)
+            mujoco.mj_step(backend.model, backend.data)
+        runs.append((np.array(taus), dict(ctrl.counters)))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1]

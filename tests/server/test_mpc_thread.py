@@ -168,7 +168,8 @@ def test_the_controller_rides_out_a_stopped_worker(monkeypatch):
     applied = []
     for _ in range(300):
         out = ctrl.step(backend.read(), targets)
-        assert "error" not in out.diagnostics and np.all(np.isfinite(out.tau))
+        assert "error" not in out.diagnostics, out.diagnostics["error"]
+        assert np.all(np.isfinite(out.tau))
         applied.append(ctrl.last_mpc)
         backend.write(out.tau)
         mujoco.mj_step(backend.model, backend.data)
