@@ -11,13 +11,14 @@ the inline stages would have.
 
 The worker lives in one compiled call (`serve_kernel`) that never needs the GIL: a Python
 thread handing jobs over through Events paid ~50 µs per hand-over in GIL switches and idle-core
-wake-ups, more than the solve it moved (docs/performance.md). The kernel polls a mailbox of
-int64s (`POLL_US` between looks, then asleep on a futex), solves each posted job
-from the runner's own copies of its inputs into the job's workspace, and returns to Python
-after `IDLE_S` without a job (a paused loop costs no CPU); the next submit wakes the thread
-into it again. Linux only (the
-kernel calls libc's usleep and clock_gettime); `runner_for_platform` gives the inline runner
-elsewhere.
+wake-ups, more than the solve it moved (docs/performance.md). The kernel watches a mailbox of
+int64s (`POLL_US` between looks for `POLL_WINDOW_NS` after a job, then asleep on a futex that
+the next post wakes), solves each posted job from the runner's own copies of its inputs into
+the job's workspace, and returns to Python after `IDLE_S` without a job (a paused loop costs
+no CPU); the next submit wakes the thread into it again. Linux on x86-64 or arm64 only (the
+kernel calls libc's usleep, clock_gettime and the futex syscall); `runner_for_platform` gives
+the inline runner elsewhere. A worker that stops fails its job (`StageRunnerError`) and the
+runner runs the stages inline from then on.
 """
 
 from __future__ import annotations
