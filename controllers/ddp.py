@@ -540,7 +540,7 @@ def kernels(nx: int, nu: int) -> SimpleNamespace:
                     accept_ratio)
         work = (X, K, kff, Xn, Un, cost_log, info)
         solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
-                      max_stages, nx, nu)
+                     max_stages, nx, nu)
 
     return SimpleNamespace(solve=solve)
 
@@ -703,7 +703,7 @@ class InlineStages:
     """`StageRunner` in the caller's thread: `ended_within` runs the stages not yet run."""
 
     def warm(self, nx: int, nu: int) -> None:
-        kernels(nx, nu)  # (the dispatcher: its compiled code loads at the first solve)
+        pass  # (nothing of its own: it runs the DDP kernel that the plan and the first solve use)
 
     def submit(self, job: DdpJob) -> None:
         pass

@@ -324,7 +324,8 @@ class WipData:
         self.com_total, self.Jc_total = np.zeros((3, 3)), np.zeros((3, nv))
         self.wheel_origins = np.zeros((len(m.jid_wheels), 3))
         com_scale = (m.mass_body_kg + m.mass_wheels_kg) / m.mass_body_kg
-        # compute's constants, in two arenas (int64, float64): 4 arrays to unbox, not ~24
+        # compute's constants, in two arenas (int64, float64): 4 arrays to unbox, not ~24;
+        # their order is `dynamics_layout.constants`'
         rbd_ints, rbd_floats = m.rbd.constants()
         ints = Arena(rbd_ints + [self.iq_body, self.iv_body, self.jtf_col_ptr, self.jtf_rows,
                                  np.array([int(m.planar)])], dtype=np.int64)

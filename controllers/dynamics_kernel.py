@@ -130,8 +130,8 @@ def compute(q, v, int_consts, int_layout, float_consts, float_layout, buf, layou
     """`WipModel.compute` in one call: the minimal state (eq 2), M and nle of the
     heading-frame configuration (`rbd_kernel.dynamics`), eq 3's A, h, the kinematics pass at
     the body rates (`rbd_kernel.kinematics_same_q`: CoM, task frames, wheel origins), the axle
-    midpoint and the body CoM's θ (III-B-2). The constants: `WipData.kernel_ints`,
-    `kernel_floats` (`dynamics_layout.constants`); `buf`, `layout`: `WipData.arena` (the
+    midpoint and the body CoM's θ (III-B-2). The constants: `WipData.kernel_consts`, its int64
+    and float64 arenas (`dynamics_layout.constants`); `buf`, `layout`: `WipData.arena` (the
     BUFFERS, then the rigid-body passes' workspace). Returns
     (ψ, q1, X0, Y0, θ, θ̇, J̇_θ q̇); the last three are also written into `theta_terms` (the
     fused QP tick reads them there)."""

@@ -32,10 +32,9 @@ def data_views(b, lay):
             view1(b, lay, 24), view1(b, lay, 25), view1(b, lay, 26))
 
 
-# `WipData`'s constant arenas (`kernel_ints`, `kernel_floats`): the rigid-body model's
-# (`RbdModel.constants`), then these; `constants` takes them back.
-INT_CONSTANTS = ("iq_body", "iv_body", "jtf_col_ptr", "jtf_rows", "planar")
-FLOAT_CONSTANTS = ("damping_v", "com_scale")
+# `WipData.kernel_consts`, two arenas: the rigid-body model's int64 arrays
+# (`RbdModel.constants`), then iq_body, iv_body, the J_tf column pointers and rows, [planar];
+# its float64 arrays, then damping, [com_scale]. `constants` takes them back in that order.
 
 
 @njit(cache=True, inline="always")

@@ -443,7 +443,7 @@ def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:
         rows = problem.task_rows
         return TaskNorms([name for name, *_ in rows], list(range(len(rows))),
                          np.array([_norm(P @ qdd - b) for _, _, P, b, _ in rows]),
-                         np.array([_norm(terms.error) for *_, terms in rows]))
+                         np.array(list(task_errors(problem).values())))
     if not sol.residuals_computed:
         qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
                                  np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
@@ -461,6 +461,4 @@ def task_errors(problem: QpProblem) -> dict[str, float]:
     st = problem.stack
     if st is None:
         return {name: _norm(terms.error) for name, *_, terms in problem.task_rows}
-    names, index = st.active_names()
-    errors = st.error_norms.tolist()
-    return {name: errors[i] for name, i in zip(names, index, strict=True)}
+    return TaskNorms(*st.active_names(), st.residual_norms, st.error_norms).error_dict()

@@ -198,10 +198,9 @@ class ThreadStages:
         self._lock = threading.Lock()  # the worker's entry vs new buffers (`_rebind`)
         self._box: list = [None]  # the kernel's arguments, read by the worker at entry
         self._poll = (max(int(poll_us), 1), int(idle_s * 1e9))
-        self._bound: tuple | None = None  # (workspace id, shapes) of the buffers
-        self._workspace = None  # the workspace of `_bound` (kept alive: its id stays unique)
+        self._workspace: ddp.DdpWorkspace | None = None  # the buffers' job workspace
+        self._shapes: tuple = ()  # and the shapes of their inputs that vary
         self._buffers: tuple = ()
-        self._settings: tuple = ()  # the job scalars last written into the buffers
         self._job: ddp.DdpJob | None = None
         self._posted: ddp.DdpJob | None = None  # the last job posted to the worker
         self._collected = False  # the last job's results taken into it
@@ -317,17 +316,14 @@ class ThreadStages:
         its kernel to take them, when the job's workspace or shapes differ)."""
         (kind, p, dt, x0, _, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
          mu_init, mu_min, mu_max, n_line_search, accept_ratio, *_, cost_log, _) = job.args
-        key = (id(job.workspace), p.shape, cost_log.shape)
-        if self._bound != key:
-            self._rebind(key, job)
+        if job.workspace is not self._workspace or (p.shape, cost_log.shape) != self._shapes:
+            self._rebind(job)
         scalars, *inputs = self._buffers
-        settings = (kind, dt, max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max,
-                    n_line_search, accept_ratio)
-        if settings != self._settings:  # (they rarely change: a tuple compare is cheaper)
-            scalars[:] = self._settings = settings
+        scalars[:] = (kind, dt, max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max,
+                      n_line_search, accept_ratio)
         _copy_inputs(*inputs, p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log)
 
-    def _rebind(self, key: tuple, job: ddp.DdpJob) -> None:
+    def _rebind(self, job: ddp.DdpJob) -> None:
         """Buffers for this job's shapes, and its workspace as the kernel's outputs."""
         (_, p, _, x0, U, Xref, Uref, Q, R, Qf, bounds, *_, X, K, kff, Xn, Un, cost_log,
          info) = job.args
@@ -335,14 +331,13 @@ class ThreadStages:
             self._mail[LEAVE] = 1
             _nudge(self._mail, 0)
             self._wait(lambda mail: mail[RUNNING] == 0)
-            self._settings = ()
             self._buffers = (np.zeros(10), *(np.empty_like(a) for a in
                                             (p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log)))
             scalars, p_b, x0_b, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, log_b = self._buffers
             self._box[0] = (serve_kernel(job.workspace.nx, job.workspace.nu), self._mail,
                             scalars, p_b, x0_b, U, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, X,
                             K, kff, Xn, Un, log_b, info)
-            self._bound, self._workspace = key, job.workspace
+            self._workspace, self._shapes = job.workspace, (p.shape, cost_log.shape)
             self._mail[LEAVE] = 0
 
 
