@@ -99,6 +99,8 @@ class HierarchicalController:
         self.spatial = not self.wip.planar
         self.tasks = self._make_tasks()
         self.task_params = {name: _task_defaults(robot, name) for name in self.tasks}
+        self._task_key: tuple = ()  # `task_params`' entries `_tasks_now` was built from
+        self._tasks_now: list[tuple] = []
         self.mpc_params = _mpc_params(robot, self.spatial)
         self.planner = Planner.from_robot(robot)
         self.mpc = mpc.Mpc(self.spatial, self.mpc_params)
@@ -187,11 +189,19 @@ class HierarchicalController:
         if state.t_s - self.t_last_mpc >= MPC_PERIOD_S - 1e-9:
             self._run_mpc(state.t_s, targets)
         self._set_theta_reference(state.t_s)
-        tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
-        problem, sol = self.qp.build_solve(data, tasks, self.tau0_ref)
+        problem, sol = self.qp.build_solve(data, self._task_list(), self.tau0_ref)
         if sol.fallback:
             self.counters["qp_failures"] += 1
         return ControlOutput(sol.tau, self._diagnostics(problem, sol))
+
+    def _task_list(self) -> list[tuple]:
+        """(task, params) of every task in order: the same list while `task_params` holds the
+        same entries (the QP then knows its gains at once)."""
+        key = tuple(self.task_params.items())
+        if key != self._task_key:
+            self._task_key = key
+            self._tasks_now = [(task, self.task_params[name]) for name, task in self.tasks.items()]
+        return self._tasks_now
 
     def _unwrap_heading(self) -> None:
         delta = (self.data.psi - self.psi_unwrapped + math.pi) % (2 * math.pi) - math.pi

@@ -56,9 +56,11 @@ class Targets:
     gaze_point_world_m: np.ndarray | None = None
 
 
-@dataclass
+@dataclass(frozen=True)
 class TaskParams:
-    """Live-tunable parameters of one task of the low-level QP (eq 8, 16)."""
+    """Live-tunable parameters of one task of the low-level QP (eq 8, 16). Immutable: a change
+    is a new object (`dataclasses.replace`) put in the controller's `task_params`, so that the
+    QP keeps the gains it derived from the last ones until they differ (by value)."""
 
     weight: float
     kp: float = 0.0

@@ -60,8 +60,10 @@ class TaskStack:
         self.meta = np.zeros((len(tasks), 2), dtype=np.intp)  # row offset, dim
         self.meta[:, 0], self.meta[:, 1] = offsets[:-1], dims
         self.active = [False] * len(tasks)
-        self._active_names: dict[tuple, tuple[list[str], list[int]]] = {}
-        self.gains = np.zeros(4 * len(tasks))  # (active, w², kp, kv) per task, set by build
+        self.gains = np.zeros(4 * len(tasks))  # (active, w², kp, kv) per task (`set_params`)
+        self.prepared: list = []  # the (task, params) pairs the gains are of
+        self._active_now: tuple[list[str], list[int]] = ([], [])
+        self.python_active: list[int] = []  # the active tasks that write their rows in Python
         self.error_norms = np.zeros(len(tasks))
         self.residual_norms = np.zeros(len(tasks))
         # the fused tick's task table: each task's compiled kind and frame slot
@@ -82,18 +84,21 @@ class TaskStack:
         ]
 
     def active_names(self) -> tuple[list[str], list[int]]:
-        """The active tasks' names and indices (kept per on/off pattern: asked every tick)."""
-        key = tuple(self.active)
-        found = self._active_names.get(key)
-        if found is None:
-            index = [i for i, on in enumerate(key) if on]
-            found = self._active_names[key] = ([self.names[i] for i in index], index)
-        return found
+        """The active tasks' names and indices."""
+        return self._active_now
 
-    def set_gains(self, gains: list[float]) -> np.ndarray:
-        """This tick's (active, w², kp, kv) per task, flat (kept for the residuals)."""
+    def set_params(self, tasks: list[tuple[Task, TaskParams]]) -> None:
+        """The gains and active tasks of these params (`prepared` until they change)."""
+        gains: list[float] = []  # per task: active, w², kp, kv (one array conversion below)
+        for i, (_, params) in enumerate(tasks):
+            w = params.weight
+            on = self.active[i] = params.enabled and w > 0.0
+            gains += (1.0, w * w, params.kp, params.kv) if on else _INACTIVE  # (w*w == w**2)
         self.gains = np.array(gains)
-        return self.gains
+        index = [i for i, on in enumerate(self.active) if on]
+        self._active_now = ([self.names[i] for i in index], index)
+        self.python_active = [i for i in index if self.python_rows[i]]
+        self.prepared = list(tasks)
 
     def matches(self, tasks: list[tuple[Task, TaskParams]]) -> bool:
         return self.tasks == [task for task, _ in tasks]  # (list == tries `is` first)
@@ -209,20 +214,16 @@ class WeightedTaskQp:
         tau0 = self.clamp_tau0(tau0)
         self._gamma_lim[0] = self.tau1_limit(tau0)
         stack = self._stack
-        if stack is None or not stack.matches(tasks):
-            stack = self._stack = TaskStack(tasks, self.wip.n_body)
-        active, rows, python_rows = stack.active, stack.rows, stack.python_rows
-        gains: list[float] = []  # per task: active, w², kp, kv (one array conversion below)
-        for i, (task, params) in enumerate(tasks):
-            w = params.weight
-            on = active[i] = params.enabled and w > 0.0
-            if on:
-                gains += (1.0, w * w, params.kp, params.kv)  # (w * w == w**2, bit for bit)
-                if python_rows[i] or not python_rows_only:
-                    task.write_terms(self.wip, data, rows[i])
-            else:
-                gains += _INACTIVE
-        return tau0, stack, stack.set_gains(gains)
+        # the pairs compare by identity first, then by value (TaskParams is frozen): gains
+        # are computed again only when some params changed
+        if stack is None or tasks != stack.prepared:
+            if stack is None or not stack.matches(tasks):
+                stack = self._stack = TaskStack(tasks, self.wip.n_body)
+            stack.set_params(tasks)
+        rows = stack.rows
+        for i in stack.python_active if python_rows_only else stack.active_names()[1]:
+            tasks[i][0].write_terms(self.wip, data, rows[i])
+        return tau0, stack, stack.gains
 
     def _problem(self, tau0: float, stack: TaskStack) -> QpProblem:
         """The compiled builds' problem: views of the QP's buffers."""

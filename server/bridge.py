@@ -25,6 +25,7 @@ with pause/speed does not have. Commands reuse `server.commands` validation (in 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import math
 import os
@@ -397,9 +398,10 @@ class ControlLoop:
                 self.safety.on_reject("unknown_task")
                 continue
             values = rec.floats[4 * i: 4 * i + 4]
-            for attr, value in zip(("weight", "kp", "kv", "enabled"), values, strict=True):
-                if not math.isnan(value):
-                    setattr(params[name], attr, bool(value) if attr == "enabled" else value)
+            changed = {attr: bool(value) if attr == "enabled" else value
+                       for attr, value in zip(("weight", "kp", "kv", "enabled"), values,
+                                              strict=True) if not math.isnan(value)}
+            params[name] = dataclasses.replace(params[name], **changed)
 
     # --- outputs: the shared telemetry frame --------------------------------------------------
     def _write_telemetry(self, now_s: float, state: RobotState, tau: np.ndarray,

@@ -5,16 +5,19 @@ and the balanced-stop targets built once per halt."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
+from controllers.hierarchical import HierarchicalController
 from controllers.interface import ControlOutput, Drive, RobotState
 from robots import load_robot, quat_wxyz_to_matrix
 from server import protocol as proto
 from server.backends import make_backend
 from server.bridge import BodyMetrics, ControlLoop
+from server.bridge_io import CommandRecord
 from server.safety import SafetyParams, SafetySupervisor, apply_drive
 
 
@@ -115,3 +118,26 @@ def test_controller_errors_hold_the_previous_torque_then_zero_it():
     summary = loop.profile.summary()
     assert set(summary) >= {"read", "io", "safety", "control", "step", "tick"}
     assert summary["tick"]["max"] >= summary["control"]["p50"] >= 0.0
+
+
+def test_a_tasks_command_replaces_the_params_and_the_next_tick_uses_them():
+    """TaskParams are immutable: the bridge puts a new object (NaN fields unchanged), and the
+    QP's gains follow from the next tick on."""
+    robot = load_robot("wip7")
+    ctrl = HierarchicalController(robot)
+    loop = ControlLoop(robot, make_backend("sim", robot), ctrl, SafetySupervisor())
+    loop._reset()
+    loop.tick()
+    before = ctrl.task_params["posture"]
+    nan = math.nan
+    loop._apply_tasks(CommandRecord("tasks", "op", 1, 0.0, 0.0,
+                                    floats=(nan, 12.0, nan, nan, nan, nan, nan, 0.0),
+                                    names=("posture", "regularization")))
+    after = ctrl.task_params["posture"]
+    assert after is not before and after == replace(before, kp=12.0)
+    assert not ctrl.task_params["regularization"].enabled
+    loop.tick()
+    stack = ctrl.qp._stack
+    i, j = stack.names.index("posture"), stack.names.index("regularization")
+    assert stack.gains[4 * i + 2] == 12.0 and not stack.gains[4 * j : 4 * j + 4].any()
+    assert "regularization" not in loop.latest.diagnostics["task_residuals"]

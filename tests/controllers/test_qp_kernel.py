@@ -4,6 +4,8 @@ terms, and the kernels alone (eq 7, Cholesky, bounds) against numpy."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -257,7 +259,7 @@ def test_fused_tick_equals_build_then_solve_to_the_last_bit(robot_name, scenario
     rig = prepare_scenario(robot_name, scenario)
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     if "gaze" in ctrl.task_params:
-        ctrl.task_params["gaze"].enabled = True
+        ctrl.task_params["gaze"] = replace(ctrl.task_params["gaze"], enabled=True)
         assert ctrl.tasks["gaze"].kind == qp_kernel.TASK_PYTHON
     twin = WeightedTaskQp(ctrl.wip, ctrl.qp.joint_lo, ctrl.qp.joint_hi)
     ctrl.reset(backend.read(), targets)

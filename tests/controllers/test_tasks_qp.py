@@ -3,6 +3,8 @@ hierarchical controller's step."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -131,7 +133,7 @@ def test_weights_change_between_ticks_without_rebuilding(robot):
     out1 = ctrl.step(state, Targets())
     solver_before = ctrl.qp.solver
     ctrl.task_params["posture"] = TaskParams(weight=0.0)
-    ctrl.task_params["com_angle"].enabled = False
+    ctrl.task_params["com_angle"] = replace(ctrl.task_params["com_angle"], enabled=False)
     out2 = ctrl.step(RobotState(0.001, state.q, state.v), Targets())
     assert ctrl.qp.solver is solver_before
     assert "posture" not in out2.diagnostics["task_residuals"]
