@@ -52,7 +52,7 @@ SYS_FUTEX = {"x86_64": 202, "aarch64": 98}.get(platform.machine(), -1)
 FUTEX_WAIT_PRIVATE, FUTEX_WAKE_PRIVATE = 128, 129
 PR_SET_TIMERSLACK = 29  # prctl option (linux/prctl.h)
 IDLE_S = 0.2  # without a job for this long, the worker leaves its kernel (and sleeps)
-WAIT_S = 20e-6  # `ended_within`'s sleep while it waits for the worker (releases the GIL)
+WAIT_S = 20e-6  # the waits' sleep while the worker is out of its kernel (releases the GIL)
 WAIT_LIMIT_S = 0.5  # a worker silent this long is reported (a solve takes ~0.3 ms)
 # mailbox slots: jobs posted / solved, a request to leave the kernel, the kernel running,
 # the last solve's start and end (CLOCK_MONOTONIC ns), the futex word and the worker sleeping
@@ -296,9 +296,10 @@ class ThreadStages:
         """Sleep (the GIL released: the worker may need it to enter its kernel) until ready;
         StageRunnerError if the worker stopped (the stages run inline from then on: this job
         is lost, the next ones are solved) or has not answered within WAIT_LIMIT_S."""
-        deadline = None
-        while not ready(self._mail):
-            if self._thread is not None and not self._mail[RUNNING]:
+        deadline, mail = None, self._mail
+        while not ready(mail):
+            running = mail[RUNNING]
+            if self._thread is not None and not running:
                 self._wake.set()  # (a worker that left its kernel as a job came: back to it)
             if self._thread is not None and not self._thread.is_alive():
                 self.fallback = ddp.InlineStages()
@@ -309,7 +310,8 @@ class ThreadStages:
                 deadline = now + WAIT_LIMIT_S
             elif now > deadline:
                 raise StageRunnerError("the MPC worker did not answer", waited_s=WAIT_LIMIT_S)
-            time.sleep(WAIT_S)
+            if not running:  # a worker in its kernel needs no GIL: look again at once (a
+                time.sleep(WAIT_S)  # sleep lasts ~70 µs here, the rest of a solve far less)
 
     def _load(self, job: ddp.DdpJob) -> None:
         """Copy the job's inputs into the runner's buffers (new buffers, and the worker out of
