@@ -111,6 +111,7 @@ class HierarchicalController:
         self.hl = HighLevelTargets()
         self.t_last_mpc = -math.inf  # when the last MPC solve was started
         self.tau0_ref = 0.0  # the MPC's τ0 for this tick (eq 5)
+        self._theta_refs = (0.0, 0.0, 0.0, 0.0)  # this tick's (θ^d, θ̇^d, θ̈^d, τ0)
         self._mpc_job: list | None = None  # [t_s, DdpJob, stage budget] of a spread solve
         # who runs a spread solve's stages (inline; a server may give it a thread): the plan
         # and the tick it is applied at are the same with any runner
@@ -376,17 +377,17 @@ class HierarchicalController:
         spread over ticks is advanced, and applied when it ends, first)."""
         if self._mpc_job is not None and self._mpc_job[0] < t_s:
             self._advance_mpc()
-        theta, theta_dot, theta_ddot, self.tau0_ref = self.hl.at(t_s)
+        theta, theta_dot, theta_ddot, self.tau0_ref = refs = self.hl.at(t_s)
         self.tasks["com_angle"].set_reference(theta, theta_dot, theta_ddot)
+        self._theta_refs = refs  # (the diagnostics' θ^d, θ̈^d: the task's, as floats)
 
     def _diagnostics(self, problem, sol) -> LazyDiagnostics:
         """This tick's diagnostics, built when read (`_diagnostics_dict`); the snapshot copies
         what the next tick overwrites (the task norms in the QP's buffers, the counters)."""
-        theta_task = self.tasks["com_angle"]
+        theta_ref, _, theta_ddot_ref, _ = self._theta_refs
         return LazyDiagnostics(self._diagnostics_dict, sol, problem.tau0,
                                task_norms(problem, sol), self.last_mpc, self.data.theta,
-                               theta_task.theta_ref, theta_task.theta_ddot_ref,
-                               dict(self.counters))
+                               theta_ref, theta_ddot_ref, dict(self.counters))
 
     def _diagnostics_dict(self, sol, tau0, norms, res, theta, theta_ref, theta_ddot_ref,
                           counters) -> dict:

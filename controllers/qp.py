@@ -64,8 +64,8 @@ class TaskStack:
         self.prepared: list = []  # the (task, params) pairs the gains are of
         self._active_now: tuple[list[str], list[int]] = ([], [])
         self.python_active: list[int] = []  # the active tasks that write their rows in Python
-        self.error_norms = np.zeros(len(tasks))
-        self.residual_norms = np.zeros(len(tasks))
+        self.norms = np.zeros((2, len(tasks)))  # per task: ‖error‖, ‖residual‖ (one copy)
+        self.error_norms, self.residual_norms = self.norms
         # the fused tick's task table: each task's compiled kind and frame slot
         self.kinds = np.array([int(task.kind) for task, _ in tasks], dtype=np.int64)
         self.slots = np.array([int(getattr(task, "slot", -1)) for task, _ in tasks],
@@ -449,7 +449,8 @@ def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:
         qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
                                  np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
     names, index = st.active_names()
-    return TaskNorms(names, index, st.residual_norms.copy(), st.error_norms.copy())
+    errors, residuals = st.norms.copy()
+    return TaskNorms(names, index, residuals, errors)
 
 
 def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
