@@ -55,24 +55,25 @@ class TaskStack:
         self.tasks = [task for task, _ in tasks]  # (a task's dim is fixed at its construction)
         self.names = [task.name for task, _ in tasks]
         dims = [int(task.dim) for task, _ in tasks]
-        offsets = np.concatenate([[0], np.cumsum(dims)]).astype(np.intp)
-        self.J, self.terms = qp_kernel.empty_rows(int(offsets[-1]), n)
-        self.meta = np.zeros((len(tasks), 2), dtype=np.intp)  # row offset, dim
-        self.meta[:, 0], self.meta[:, 1] = offsets[:-1], dims
-        self.active = [False] * len(tasks)
-        self.gains = np.zeros(4 * len(tasks))  # (active, w², kp, kv) per task (`set_params`)
-        self.prepared: list = []  # the (task, params) pairs the gains are of
+        offsets = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
+        m, k = int(offsets[-1]), len(tasks)
+        meta = np.zeros((k, 2), dtype=np.int64)  # row offset, dim
+        meta[:, 0], meta[:, 1] = offsets[:-1], dims
+        # the fused tick's task table in two arenas (`qp_kernel.low_level_tick` reads them):
+        # each task's compiled kind, frame slot and rows; the rows, norms and gains
+        ints = Arena([np.array([int(task.kind) for task, _ in tasks]),
+                      np.array([int(getattr(task, "slot", -1)) for task, _ in tasks]), meta],
+                     np.int64)
+        floats = Arena([*qp_kernel.empty_rows(m, n), np.zeros((2, k)), np.zeros(4 * k)])
+        self.kinds, self.slots, self.meta = ints.views
+        self.J, self.terms, self.norms, self.gains = floats.views
+        self.table = (ints.buffer, ints.layout, floats.buffer, floats.layout)
+        self.active = [False] * k
+        self.prepared: list = []  # the (task, params) pairs the gains are of (`set_params`)
         self._active_now: tuple[list[str], list[int]] = ([], [])
         self.python_active: list[int] = []  # the active tasks that write their rows in Python
-        self.norms = np.zeros((2, len(tasks)))  # per task: ‖error‖, ‖residual‖ (one copy)
-        self.error_norms, self.residual_norms = self.norms
-        # the fused tick's task table: each task's compiled kind and frame slot
-        self.kinds = np.array([int(task.kind) for task, _ in tasks], dtype=np.int64)
-        self.slots = np.array([int(getattr(task, "slot", -1)) for task, _ in tasks],
-                              dtype=np.int64)
+        self.error_norms, self.residual_norms = self.norms  # per task (one copy: `norms`)
         self.python_rows = [task.kind == qp_kernel.TASK_PYTHON for task, _ in tasks]
-        self.table = (self.kinds, self.slots, self.meta, self.J, self.terms, self.error_norms,
-                      self.residual_norms)
         # each task's targets, flat: its setters write them in place, so the tuple holds
         self.targets = tuple([task.target_vector for task, _ in tasks])
         t = self.terms
@@ -94,7 +95,7 @@ class TaskStack:
             w = params.weight
             on = self.active[i] = params.enabled and w > 0.0
             gains += (1.0, w * w, params.kp, params.kv) if on else _INACTIVE  # (w*w == w**2)
-        self.gains = np.array(gains)
+        self.gains[:] = gains
         index = [i for i, on in enumerate(self.active) if on]
         self._active_now = ([self.names[i] for i in index], index)
         self.python_active = [i for i in index if self.python_rows[i]]
@@ -178,9 +179,9 @@ class WeightedTaskQp:
         self._bounds = self._vec[2:]
         self._stack: TaskStack | None = None
         # the fused tick's other arguments (`qp_kernel.low_level_tick`)
-        self._fused = (arena.buffer, arena.layout,
-                       np.array([wip.n_wheel_coords, int(wip.planar)], dtype=np.int64),
-                       self.act_body.astype(np.int64), self.act_wheels.astype(np.int64))
+        ints = Arena([np.array([wip.n_wheel_coords, int(wip.planar)]), self.act_body,
+                      self.act_wheels], np.int64)
+        self._fused = (arena.buffer, arena.layout, ints.buffer, ints.layout)
 
     # --- the fused tick ------------------------------------------------------------------
     def build_solve(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
@@ -197,7 +198,7 @@ class WeightedTaskQp:
         tau0, stack, gains = self._prepare(data, tasks, tau0, python_rows_only=True)
         n, wip = self.wip.n_body, self.wip
         out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
-        code = qp_kernel.low_level_tick(stack.table, stack.targets, gains, data.arena.buffer,
+        code = qp_kernel.low_level_tick(*stack.table, stack.targets, data.arena.buffer,
                                         data.arena.layout, *self._fused, tau0, out)
         problem = self._problem(tau0, stack)
         if code == qp_kernel.SOLVED:

@@ -457,15 +457,24 @@ QP_BUFFERS = ("H", "vec", "calA", "Gw", "L", "scratch", "gamma_lim", "joint_lo",
 
 
 @njit(cache=True, error_model="numpy")
-def low_level_tick(task_tab, targets, gains, data_buf, data_layout, qp_buf, qp_layout, ints,
-                   act_body, act_wheels, tau0, out):
+def low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout, targets,
+                   data_buf, data_layout, qp_buf, qp_layout, qp_ints, qp_ints_layout, tau0, out):
     """The low-level QP of one tick in one call (the fused tick): the compiled tasks' rows
     (`task_rows`), eq 7 + the eq 8/16 cost + bounds (`build_qp`), the cost's minimizer checked
     against the bounds (`solve_unconstrained`) and, when it is the optimum, the residuals.
     Returns SOLVED / CONSTRAINED / NOT_POSITIVE_DEFINITE (then the caller solves the built
-    problem with PIQP). `data_buf`, `data_layout`: `WipData.arena`; `qp_buf`, `qp_layout`:
-    `WeightedTaskQp`'s arena (QP_BUFFERS); `ints`: (n wheel coordinates, planar)."""
-    kinds, slots, meta, J, terms, error_norms, residual_norms = task_tab
+    problem with PIQP). Arenas (buffer, layout), as `qp.TaskStack` and `WeightedTaskQp` build
+    them: the task table (ints: kinds, frame slots, meta; floats: J, terms, norms, gains),
+    `WipData.arena`, the QP's buffers (QP_BUFFERS) and its ints ((n wheel coordinates,
+    planar), the body and wheel actuators); `targets`: each task's target vector."""
+    kinds, slots = view1(task_ints, task_ints_layout, 0), view1(task_ints, task_ints_layout, 1)
+    meta = view2(task_ints, task_ints_layout, 2)
+    J, terms = view2(task_floats, task_floats_layout, 0), view2(task_floats, task_floats_layout, 1)
+    norms, gains = view2(task_floats, task_floats_layout, 2), view1(task_floats,
+                                                                   task_floats_layout, 3)
+    error_norms, residual_norms = norms[0], norms[1]
+    ints, act_body = view1(qp_ints, qp_ints_layout, 0), view1(qp_ints, qp_ints_layout, 1)
+    act_wheels = view1(qp_ints, qp_ints_layout, 2)
     kin, (A, h, q_body, qd_min) = dynamics_layout.qp_inputs(data_buf, data_layout)
     H, vec, calA, Gw, L, scratch = (view2(qp_buf, qp_layout, 0), view2(qp_buf, qp_layout, 1),
                                     view2(qp_buf, qp_layout, 2), view2(qp_buf, qp_layout, 3),
