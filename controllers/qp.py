@@ -417,23 +417,22 @@ def _norm(x: np.ndarray) -> float:
 
 class TaskNorms(NamedTuple):
     """One tick's per-task norms, copied out of the QP's buffers (the next build overwrites
-    them): ‖J q̈ - b‖ (how far each task is from its reference acceleration) and
-    ‖x_t - x^d‖, of the active tasks: `names[i]`'s are entry `index[i]` of the two arrays.
-    (A named tuple of two array copies: it is made every tick, its dicts only when read.)"""
+    them): `norms[0]` ‖x_t - x^d‖ and `norms[1]` ‖J q̈ - b‖ (how far each task is from its
+    reference acceleration), of the active tasks: `names[i]`'s are column `index[i]`.
+    (A named tuple of one array copy: it is made every tick, its dicts only when read.)"""
 
     names: list[str]
     index: list[int]
-    residuals: np.ndarray
-    errors: np.ndarray
+    norms: np.ndarray  # (2, tasks)
 
     def residual_dict(self) -> dict[str, float]:
-        return self._dict(self.residuals)
+        return self._dict(1)
 
     def error_dict(self) -> dict[str, float]:
-        return self._dict(self.errors)
+        return self._dict(0)
 
-    def _dict(self, values: np.ndarray) -> dict[str, float]:
-        values = values.tolist()
+    def _dict(self, row: int) -> dict[str, float]:
+        values = self.norms[row].tolist()
         return {name: values[i] for name, i in zip(self.names, self.index, strict=True)}
 
 
@@ -444,14 +443,12 @@ def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:
     if st is None:
         rows = problem.task_rows
         return TaskNorms([name for name, *_ in rows], list(range(len(rows))),
-                         np.array([_norm(P @ qdd - b) for _, _, P, b, _ in rows]),
-                         np.array(list(task_errors(problem).values())))
+                         np.array([list(task_errors(problem).values()),
+                                   [_norm(P @ qdd - b) for _, _, P, b, _ in rows]]))
     if not sol.residuals_computed:
         qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
                                  np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
-    names, index = st.active_names()
-    errors, residuals = st.norms.copy()
-    return TaskNorms(names, index, residuals, errors)
+    return TaskNorms(*st.active_names(), st.norms.copy())
 
 
 def task_residuals(problem: QpProblem, sol: QpSolution) -> dict[str, float]:
@@ -464,4 +461,4 @@ def task_errors(problem: QpProblem) -> dict[str, float]:
     st = problem.stack
     if st is None:
         return {name: _norm(terms.error) for name, *_, terms in problem.task_rows}
-    return TaskNorms(*st.active_names(), st.residual_norms, st.error_norms).error_dict()
+    return TaskNorms(*st.active_names(), st.norms).error_dict()
