@@ -293,9 +293,10 @@ class ThreadStages:
 
     # --- internals -----------------------------------------------------------------------
     def _wait(self, ready) -> None:
-        """Sleep (the GIL released: the worker may need it to enter its kernel) until ready;
-        StageRunnerError if the worker stopped (the stages run inline from then on: this job
-        is lost, the next ones are solved) or has not answered within WAIT_LIMIT_S."""
+        """Until ready: look again at once while the worker is in its kernel, sleep (the GIL
+        released: the worker needs it to enter its kernel) while it is not. StageRunnerError
+        if the worker stopped (the stages run inline from then on: this job is lost, the next
+        ones are solved) or has not answered within WAIT_LIMIT_S."""
         deadline, mail = None, self._mail
         while not ready(mail):
             running = mail[RUNNING]
