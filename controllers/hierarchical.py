@@ -99,8 +99,6 @@ class HierarchicalController:
         self.spatial = not self.wip.planar
         self.tasks = self._make_tasks()
         self.task_params = {name: _task_defaults(robot, name) for name in self.tasks}
-        self._task_key: tuple = ()  # `task_params`' entries `_tasks_now` was built from
-        self._tasks_now: list[tuple] = []
         self.mpc_params = _mpc_params(robot, self.spatial)
         self.planner = Planner.from_robot(robot)
         self.mpc = mpc.Mpc(self.spatial, self.mpc_params)
@@ -110,8 +108,7 @@ class HierarchicalController:
         self.plan_t0 = 0.0
         self.hl = HighLevelTargets()
         self.t_last_mpc = -math.inf  # when the last MPC solve was started
-        self.tau0_ref = 0.0  # the MPC's τ0 for this tick (eq 5)
-        self._theta_refs = (0.0, 0.0, 0.0, 0.0)  # this tick's (θ^d, θ̇^d, θ̈^d, τ0)
+        self.refs_now = (0.0, 0.0, 0.0, 0.0)  # this tick's θ^d, θ̇^d, θ̈^d and τ0 (`hl.at`)
         self._mpc_job: list | None = None  # [t_s, DdpJob, stage budget] of a spread solve
         # who runs a spread solve's stages (inline; a server may give it a thread): the plan
         # and the tick it is applied at are the same with any runner
@@ -190,19 +187,11 @@ class HierarchicalController:
         if state.t_s - self.t_last_mpc >= MPC_PERIOD_S - 1e-9:
             self._run_mpc(state.t_s, targets)
         self._set_theta_reference(state.t_s)
-        problem, sol = self.qp.build_solve(data, self._task_list(), self.tau0_ref)
+        tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
+        problem, sol = self.qp.build_solve(data, tasks, self.tau0_ref)
         if sol.fallback:
             self.counters["qp_failures"] += 1
         return ControlOutput(sol.tau, self._diagnostics(problem, sol))
-
-    def _task_list(self) -> list[tuple]:
-        """(task, params) of every task in order: the same list while `task_params` holds the
-        same entries (the QP then knows its gains at once)."""
-        key = tuple(self.task_params.items())
-        if key != self._task_key:
-            self._task_key = key
-            self._tasks_now = [(task, self.task_params[name]) for name, task in self.tasks.items()]
-        return self._tasks_now
 
     def _unwrap_heading(self) -> None:
         delta = (self.data.psi - self.psi_unwrapped + math.pi) % (2 * math.pi) - math.pi
@@ -377,14 +366,18 @@ class HierarchicalController:
         spread over ticks is advanced, and applied when it ends, first)."""
         if self._mpc_job is not None and self._mpc_job[0] < t_s:
             self._advance_mpc()
-        theta, theta_dot, theta_ddot, self.tau0_ref = refs = self.hl.at(t_s)
+        self.refs_now = theta, theta_dot, theta_ddot, _ = self.hl.at(t_s)
         self.tasks["com_angle"].set_reference(theta, theta_dot, theta_ddot)
-        self._theta_refs = refs  # (the diagnostics' θ^d, θ̈^d: the task's, as floats)
+
+    @property
+    def tau0_ref(self) -> float:
+        """The MPC's τ0 for this tick (eq 5)."""
+        return self.refs_now[3]
 
     def _diagnostics(self, problem, sol) -> LazyDiagnostics:
         """This tick's diagnostics, built when read (`_diagnostics_dict`); the snapshot copies
         what the next tick overwrites (the task norms in the QP's buffers, the counters)."""
-        theta_ref, _, theta_ddot_ref, _ = self._theta_refs
+        theta_ref, _, theta_ddot_ref, _ = self.refs_now  # (the task's references, as floats)
         return LazyDiagnostics(self._diagnostics_dict, sol, problem.tau0,
                                task_norms(problem, sol), self.last_mpc, self.data.theta,
                                theta_ref, theta_ddot_ref, dict(self.counters))

@@ -90,7 +90,7 @@ class TaskStack:
 
     def set_params(self, tasks: list[tuple[Task, TaskParams]]) -> None:
         """The gains and active tasks of these params (`prepared` until they change)."""
-        gains: list[float] = []  # per task: active, w², kp, kv (one array conversion below)
+        gains: list[float] = []  # per task: active, w², kp, kv (written into the arena below)
         for i, (_, params) in enumerate(tasks):
             w = params.weight
             on = self.active[i] = params.enabled and w > 0.0
@@ -195,7 +195,7 @@ class WeightedTaskQp:
             problem = self.build_reference(data, tasks, tau0)
             return problem, self.solve(problem)
         t0 = time.perf_counter()
-        tau0, stack, gains = self._prepare(data, tasks, tau0, python_rows_only=True)
+        tau0, stack, _ = self._prepare(data, tasks, tau0, python_rows_only=True)
         n, wip = self.wip.n_body, self.wip
         out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
         code = qp_kernel.low_level_tick(*stack.table, stack.targets, data.arena.buffer,
