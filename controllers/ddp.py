@@ -90,10 +90,15 @@ class Dynamics:
 
     @classmethod
     def wipm(cls, params: wipm.WipmParams, spatial: bool, dt: float) -> Dynamics:
+        return cls.wipm_packed(params.packed_for(spatial), spatial, dt)
+
+    @classmethod
+    def wipm_packed(cls, packed: np.ndarray, spatial: bool, dt: float) -> Dynamics:
+        """The WIPM of a `WipmParams.packed_for` vector (an MPC keeps one, refilled per solve)."""
         nx, nu = ((wipm.SPATIAL_NX, wipm.SPATIAL_NU) if spatial
                   else (wipm.PLANAR_NX, wipm.PLANAR_NU))
-        return cls(MODEL_SPATIAL if spatial else MODEL_PLANAR, nx, nu,
-                   params.packed_for(spatial), float(dt), _wipm_state_bounds(spatial))
+        return cls(MODEL_SPATIAL if spatial else MODEL_PLANAR, nx, nu, packed, float(dt),
+                   _wipm_state_bounds(spatial))
 
     @classmethod
     def linear(cls, A_d: np.ndarray, B_d: np.ndarray) -> Dynamics:
@@ -606,6 +611,10 @@ class DdpWorkspace:
     Un: np.ndarray = field(init=False)
     Uref_zero: np.ndarray = field(init=False)
     info: np.ndarray = field(init=False)
+    # a prepared problem's inputs, copied here (`load_inputs`): a job reads no caller array
+    x0: np.ndarray = field(init=False)
+    Xref: np.ndarray = field(init=False)
+    Uref: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         N, nx, nu = self.N, self.nx, self.nu
@@ -617,6 +626,9 @@ class DdpWorkspace:
         self.Un = np.zeros((N, nu))
         self.Uref_zero = np.zeros((N, nu))
         self.info = np.zeros(N_INFO)
+        self.x0 = np.zeros(nx)
+        self.Xref = np.zeros((N + 1, nx))
+        self.Uref = np.zeros((N, nu))
 
 
 def weight_matrix(W: np.ndarray, n: int, name: str) -> np.ndarray:
@@ -717,50 +729,113 @@ class InlineStages:
         pass  # (nothing runs between its calls)
 
 
+LOADED_INPUTS = ("x0", "U_init", "X_ref", "params", "U_ref")  # `load_inputs`' codes 1..5
+
+
+@njit(cache=True, inline="always")
+def _finite(a) -> bool:
+    for v in a.ravel():  # noqa: SIM110 (a loop: numba compiles no generators)
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Uref, cost_log,
+                info) -> int:
+    """A problem's inputs into its workspace in one call: x0, the initial controls (U_init, or
+    with `shift` U_init one step on, its last control repeated: an MPC's warm start; U_init may
+    be ws_U itself), X_ref, U_ref; cost_log NaN and the solve at its first stage. Returns 0, or
+    1 + the index in LOADED_INPUTS of the first one (p: the dynamics' parameters) that is not
+    finite."""
+    ws_x0[:] = x0
+    n, nu = ws_U.shape
+    if shift:
+        for i in range(n - 1):  # (forward: an entry is read before it is written)
+            for k in range(nu):
+                ws_U[i, k] = U_init[i + 1, k]
+        for k in range(nu):
+            ws_U[n - 1, k] = U_init[n - 1, k]
+    else:
+        ws_U[:, :] = U_init
+    ws_Xref[:, :] = X_ref
+    ws_Uref[:, :] = U_ref
+    cost_log[:] = np.nan
+    info[INFO_STAGE] = STAGE_INIT
+    info[INFO_STAGES] = 0.0
+    if not _finite(ws_x0):
+        return 1
+    if not _finite(ws_U):
+        return 2
+    if not _finite(ws_Xref):
+        return 3
+    if not _finite(p):
+        return 4
+    return 0 if _finite(ws_Uref) else 5
+
+
+def load(ws: DdpWorkspace, p: np.ndarray, x0: np.ndarray, U_init: np.ndarray, shift: bool,
+         X_ref: np.ndarray, U_ref: np.ndarray, cost_log: np.ndarray) -> None:
+    """`load_inputs`, raising NonFiniteError (with the first bad entry) on a non-finite input."""
+    code = load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws.x0, ws.U, ws.Xref, ws.Uref,
+                       cost_log, ws.info)
+    if code:
+        _check_finite(LOADED_INPUTS[code - 1], (ws.x0, ws.U, ws.Xref, p, ws.Uref)[code - 1])
+
+
+def state_inputs(ws: DdpWorkspace, x0: np.ndarray, X_ref: np.ndarray) -> tuple[np.ndarray,
+                                                                               np.ndarray]:
+    """x0 and X_ref as float arrays of the workspace's shapes (InvalidParameterError if not)."""
+    x0, X_ref = np.asarray(x0, dtype=float), np.asarray(X_ref, dtype=float)
+    if X_ref.shape != ws.Xref.shape or x0.shape != ws.x0.shape:
+        raise InvalidParameterError("shape mismatch", x0=x0.shape, X_ref=X_ref.shape,
+                                    expected_X_ref=ws.Xref.shape)
+    return x0, X_ref
+
+
+def control_input(ws: DdpWorkspace, U: np.ndarray, name: str) -> np.ndarray:
+    """Controls as a float array of the workspace's (N, nu) (InvalidParameterError if not)."""
+    U = np.asarray(U, dtype=float).reshape(-1, ws.nu)
+    if U.shape != ws.U.shape:
+        raise InvalidParameterError("controls have the wrong shape", name=name, shape=U.shape,
+                                    expected=ws.U.shape)
+    return U
+
+
+def job_args(dynamics: Dynamics, ws: DdpWorkspace, weights: tuple, options: DdpOptions,
+             cost_log: np.ndarray) -> tuple:
+    """The kernel's arguments for a problem loaded into `ws` (`_solve_kernel`'s order)."""
+    Qm, Rm, Qfm = weights
+    return (dynamics.kind, dynamics.packed, dynamics.dt, ws.x0, ws.U, ws.Xref, ws.Uref, Qm, Rm,
+            Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,
+            options.tol_grad, options.mu_init, options.mu_min, options.mu_max,
+            int(options.line_search_steps), options.accept_ratio, ws.X, ws.K, ws.k, ws.Xn,
+            ws.Un, cost_log, ws.info)
+
+
 def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
                 Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, U_ref: np.ndarray | None = None,
-                options: DdpOptions | None = None, workspace: DdpWorkspace | None = None,
-                weights_checked: bool = False) -> DdpJob:
-    """Validate the problem and load the workspace (see `solve_ddp`; raises on bad inputs).
-    `weights_checked`: Q, R, Q_f are `weight_matrix` results already (an MPC converts its
-    weights once, when they change, not at every re-solve)."""
+                options: DdpOptions | None = None,
+                workspace: DdpWorkspace | None = None) -> DdpJob:
+    """Validate the problem and load it into the workspace (see `solve_ddp`; raises on bad
+    inputs): the job reads the workspace's copies of x0, U_init, X_ref and U_ref."""
     t_start = time.perf_counter()
     options = options or DdpOptions()
     nx, nu = dynamics.nx, dynamics.nu
     U_init = np.asarray(U_init, dtype=float).reshape(-1, nu)
     N = U_init.shape[0]
-    X_ref = np.asarray(X_ref, dtype=float)
-    x0 = np.asarray(x0, dtype=float)
-    if X_ref.shape != (N + 1, nx) or x0.shape != (nx,):
-        raise InvalidParameterError("shape mismatch", x0=x0.shape, X_ref=X_ref.shape,
-                                    expected_X_ref=(N + 1, nx))
-    for name, value in (("x0", x0), ("U_init", U_init), ("X_ref", X_ref),
-                        ("params", dynamics.packed)):
-        _check_finite(name, value)
     ws = workspace if workspace is not None else DdpWorkspace(N, nx, nu)
     if (ws.N, ws.nx, ws.nu) != (N, nx, nu):
         raise InvalidParameterError("workspace does not match", workspace=(ws.N, ws.nx, ws.nu),
                                     problem=(N, nx, nu))
-    if U_ref is None:
-        U_ref = ws.Uref_zero
-    else:
-        U_ref = np.ascontiguousarray(U_ref, dtype=float).reshape(N, nu)
-        _check_finite("U_ref", U_ref)
-    if weights_checked:
-        Qm, Rm, Qfm = Q, R, Q_f
-    else:
-        Qm, Rm, Qfm = weight_matrix(Q, nx, "Q"), weight_matrix(R, nu, "R"), weight_matrix(
-            Q_f, nx, "Q_f")
-    ws.U[:, :] = U_init
-    ws.info[INFO_STAGE] = STAGE_INIT
-    ws.info[INFO_STAGES] = 0.0
-    cost_log = np.full(options.max_iter + 1, np.nan)
-    args = (dynamics.kind, dynamics.packed, dynamics.dt, x0, ws.U, np.ascontiguousarray(X_ref),
-            U_ref, Qm, Rm, Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,
-            options.tol_grad, options.mu_init, options.mu_min, options.mu_max,
-            int(options.line_search_steps), options.accept_ratio, ws.X, ws.K, ws.k, ws.Xn,
-            ws.Un, cost_log, ws.info)
-    return DdpJob(dynamics, x0, ws, cost_log, args, time.perf_counter() - t_start)
+    x0, X_ref = state_inputs(ws, x0, X_ref)
+    U_ref = ws.Uref_zero if U_ref is None else control_input(ws, U_ref, "U_ref")
+    weights = (weight_matrix(Q, nx, "Q"), weight_matrix(R, nu, "R"), weight_matrix(Q_f, nx, "Q_f"))
+    cost_log = np.empty(options.max_iter + 1)
+    load(ws, dynamics.packed, x0, U_init, False, X_ref, U_ref, cost_log)
+    return DdpJob(dynamics, ws.x0, ws, cost_log, job_args(dynamics, ws, weights, options,
+                                                          cost_log),
+                  time.perf_counter() - t_start)
 
 
 def finish_ddp(job: DdpJob, gains: bool = True) -> DdpResult:

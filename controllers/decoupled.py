@@ -81,6 +81,7 @@ class DecoupledController:
     zero_odometry = HierarchicalController.zero_odometry
     x_path_offset_m = 0.0
     wipm_params = HierarchicalController.wipm_params
+    _wipm_fields = HierarchicalController._wipm_fields
     world_to_heading = HierarchicalController.world_to_heading
     plan_xy = HierarchicalController.plan_xy
     plan_state_at = HierarchicalController.plan_state_at

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from controllers import ddp, mpc, wipm
 from controllers.dynamics import WipData, WipModel
@@ -57,33 +58,59 @@ DEFAULT_TASKS = {
 }
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class HighLevelTargets:
     """What the MPC hands the low level (§IV): its prediction of θ, θ̇ (N+1) and its controls
-    θ̈_ref, τ0 (N) from t_s on, steps of dt_s. `at(t)` samples them: θ, θ̇ linear between the
-    predicted states, θ̈_ref and τ0 those of the step. Until the next solve is applied (every
-    T_s = one step, or a few ticks later when a solve is spread over ticks) the low level keeps
-    following this prediction. Python floats (`at` runs every tick: numpy scalars cost ~3 µs
-    there for the same IEEE arithmetic)."""
+    θ̈_ref, τ0 (N) from t_s on, steps of dt_s, as the rows of one (4, N+1) array (`rows`; the
+    controls' last entry unused). `at(t)` samples them: θ, θ̇ linear between the predicted
+    states, θ̈_ref and τ0 those of the step. Until the next solve is applied (every T_s = one
+    step, or a few ticks later when a solve is spread over ticks) the low level keeps following
+    this prediction."""
 
     t_s: float = -math.inf
     dt_s: float = 0.01
-    theta: list[float] = field(default_factory=lambda: [0.0, 0.0])
-    theta_dot: list[float] = field(default_factory=lambda: [0.0, 0.0])
-    theta_ddot: list[float] = field(default_factory=lambda: [0.0])
-    tau0: list[float] = field(default_factory=lambda: [0.0])
+    rows: np.ndarray = field(default_factory=lambda: np.zeros((4, 2)))
+
+    @classmethod
+    def of(cls, t_s: float, dt_s: float, X_pred: np.ndarray, U: np.ndarray, theta_col: int,
+           theta_dot_col: int) -> HighLevelTargets:
+        """From an MPC result (X_pred (N+1, nx), U (N, nu); τ0 = U[:, 1] in 3D, else 0)."""
+        rows = np.empty((4, X_pred.shape[0]))
+        _prediction_rows(X_pred, U, theta_col, theta_dot_col, rows)
+        return cls(t_s, dt_s, rows)
 
     def at(self, t_s: float) -> tuple[float, float, float, float]:
-        """(θ, θ̇, θ̈_ref, τ0) at t_s (clamped to the prediction; zeros before any solve)."""
+        """(θ, θ̇, θ̈_ref, τ0) at t_s (clamped to the prediction; zeros before any solve), as
+        Python floats (a compiled call: it runs every tick)."""
         if self.t_s == -math.inf:
             return 0.0, 0.0, 0.0, 0.0
-        s = max((t_s - self.t_s) / self.dt_s, 0.0)
-        last = len(self.theta_ddot) - 1
-        j = min(int(s), last)
-        frac = min(s - j, 1.0)
-        th, thd = self.theta, self.theta_dot
-        return (th[j] + frac * (th[j + 1] - th[j]), thd[j] + frac * (thd[j + 1] - thd[j]),
-                self.theta_ddot[j], self.tau0[j])
+        return _sample_rows(self.rows, (t_s - self.t_s) / self.dt_s)
+
+
+@njit(cache=True)
+def _prediction_rows(X, U, theta_col, theta_dot_col, rows) -> None:
+    n = U.shape[0]
+    for j in range(n + 1):
+        rows[0, j] = X[j, theta_col]
+        rows[1, j] = X[j, theta_dot_col]
+    for j in range(n):
+        rows[2, j] = U[j, 0]
+        rows[3, j] = U[j, 1] if U.shape[1] > 1 else 0.0
+    rows[2, n] = 0.0  # (no control at the last state)
+    rows[3, n] = 0.0
+
+
+@njit(cache=True)
+def _sample_rows(rows, steps) -> tuple[float, float, float, float]:
+    """`HighLevelTargets.at` `steps` = (t - t_s) / dt_s after its start."""
+    if not math.isfinite(steps):
+        raise ValueError("HighLevelTargets.at: the time is not finite")
+    last = rows.shape[1] - 2  # the last control
+    s = min(max(steps, 0.0), last + 1.0)  # (past the end: the last step's end, as unclamped)
+    j = min(int(s), last)
+    frac = min(s - j, 1.0)
+    return (rows[0, j] + frac * (rows[0, j + 1] - rows[0, j]),
+            rows[1, j] + frac * (rows[1, j + 1] - rows[1, j]), rows[2, j], rows[3, j])
 
 
 class HierarchicalController:
@@ -251,6 +278,11 @@ class HierarchicalController:
 
     def wipm_params(self) -> wipm.WipmParams:
         """λ(q) of the current state on the WIPM (III-B-2)."""
+        return wipm.WipmParams(*self._wipm_fields())
+
+    def _wipm_fields(self) -> tuple[float, ...]:
+        """`wipm_params()`'s fields, in WipmParams' order (an MPC re-solve packs them as they
+        are: `wipm.packed_checked`)."""
         lam = self.data.wipm
         wheel_yaw = (
             lam["m_w"] * (0.5 * lam["L"]) ** 2
@@ -262,18 +294,8 @@ class HierarchicalController:
             if self.spatial
             else 0.0
         )
-        return wipm.WipmParams(
-            R=lam["R"],
-            m_w=lam["m_w"],
-            I_w=lam["I_w"],
-            M=lam["M"],
-            X_com=lam["X_com"],
-            Z_com=lam["Z_com"],
-            I=lam["I"],
-            c_wheel=self.wip.wheel_damping_nm_s,
-            L_track=lam["L"],
-            I_yaw=i_yaw,
-        )
+        return (lam["R"], lam["m_w"], lam["I_w"], lam["M"], lam["X_com"], lam["Z_com"],
+                lam["I"], wipm.GRAVITY_MPS2, self.wip.wheel_damping_nm_s, lam["L"], i_yaw)
 
     def _plan(self, t_s: float, goal: Goal) -> None:
         x0 = self.wipm_state()
@@ -309,7 +331,8 @@ class HierarchicalController:
         ref = self._reference(t_s, targets, x0)
         try:
             self.stage_runner.drain()  # (a solve a reset abandoned may still use the workspace)
-            job = self.mpc.start(x0, self.wipm_params(), ref)
+            job = self.mpc.start_packed(
+                x0, wipm.packed_checked(self._wipm_fields(), self.spatial), ref)
             if int(self.mpc_params.stages_per_tick) > 0 and self.hl.t_s > -math.inf:
                 self.stage_runner.submit(job)
                 self._mpc_job = [t_s, job, 0]
@@ -351,11 +374,8 @@ class HierarchicalController:
         self.last_mpc = result
         th = wipm.SP_THETA if self.spatial else wipm.PL_THETA
         thd = wipm.SP_THETA_DOT if self.spatial else wipm.PL_THETA_DOT
-        U = result.U
-        self.hl = HighLevelTargets(
-            t_s=t_s, dt_s=float(self.mpc_params.dt), theta=result.X_pred[:, th].tolist(),
-            theta_dot=result.X_pred[:, thd].tolist(), theta_ddot=U[:, 0].tolist(),
-            tau0=U[:, 1].tolist() if self.spatial else [0.0] * len(U))
+        self.hl = HighLevelTargets.of(t_s, float(self.mpc_params.dt), result.X_pred, result.U,
+                                      th, thd)
 
     def _mpc_failed(self) -> None:
         self.counters["mpc_failures"] += 1

@@ -107,6 +107,7 @@ class Mpc:
         self._U_prev: np.ndarray | None = None
         self._weights_key: tuple | None = None  # the weights `_weights` last converted
         self._weights: tuple = ()
+        self._parts: tuple | None = None  # (workspace, weights, settings) → `_job_parts`
         self._ensure_workspace()
 
     def _ensure_workspace(self) -> ddp.DdpWorkspace:
@@ -143,22 +144,53 @@ class Mpc:
               warm_start: np.ndarray | None = None) -> ddp.DdpJob:
         """`solve` in three steps: start (validate, load the workspace; raises on bad inputs),
         `job.run()` or `job.advance(n)` (the compiled solve, whole or a few stages at a time),
-        `finish(job)`. One job at a time: the workspace is the Mpc's."""
+        `finish(job)`. One job at a time: the workspace (inputs included) is the Mpc's."""
+        return self.start_packed(x0, params.packed_for(self.spatial), ref_X, ref_U, warm_start)
+
+    def start_packed(self, x0: np.ndarray, packed, ref_X: np.ndarray,
+                     ref_U: np.ndarray | None = None,
+                     warm_start: np.ndarray | None = None) -> ddp.DdpJob:
+        """`start` from the WIPM's kernel vector (`WipmParams.packed_for`, or
+        `wipm.packed_checked` of λ(q)'s values: a controller's re-solve builds no WipmParams).
+        The job's arguments are built once per workspace, weights and settings; each start
+        loads its inputs into them in one compiled call (`ddp.load`)."""
         t_start = time.perf_counter()
         ws = self._ensure_workspace()
-        if warm_start is None:
-            warm_start = self.shifted_warm_start()
-        if warm_start is None:
-            warm_start = ref_U if ref_U is not None else ws.Uref_zero
-        dynamics = ddp.Dynamics.wipm(params, self.spatial, self.params.dt)
-        options = self._options
-        options.max_iter = int(self.params.max_iter)
-        options.tol_rel = float(self.params.tol_rel)
-        Q, R, Qf = self._weight_matrices()
-        job = ddp.prepare_ddp(dynamics, x0, warm_start, ref_X, Q, R, Qf, U_ref=ref_U,
-                              options=options, workspace=ws, weights_checked=True)
-        job.busy_s = time.perf_counter() - t_start  # the solve time counts this wrapper too
-        return job
+        dynamics, args, cost_log = self._job_parts(ws)
+        x0, ref_X = ddp.state_inputs(ws, x0, ref_X)
+        if ref_U is not None:
+            ref_U = ddp.control_input(ws, ref_U, "U_ref")
+        shift = warm_start is None and self._U_prev is not None
+        if warm_start is not None:
+            U_init = ddp.control_input(ws, warm_start, "U_init")
+        elif shift:
+            U_init = self._U_prev  # shifted one step in the load (`shifted_warm_start`)
+        else:
+            U_init = ws.Uref_zero if ref_U is None else ref_U
+        dynamics.packed[:] = packed
+        ddp.load(ws, dynamics.packed, x0, U_init, shift, ref_X,
+                 ws.Uref_zero if ref_U is None else ref_U, cost_log)
+        # the solve time counts this wrapper too
+        return ddp.DdpJob(dynamics, ws.x0, ws, cost_log, args, time.perf_counter() - t_start)
+
+    def _job_parts(self, ws: ddp.DdpWorkspace) -> tuple:
+        """(dynamics, kernel arguments, cost log) of this workspace, weights and settings,
+        built again only when one of them changes (the dynamics' parameter vector is a buffer
+        that each start refills)."""
+        weights = self._weight_matrices()
+        p, options = self.params, self._options
+        options.max_iter, options.tol_rel = int(p.max_iter), float(p.tol_rel)
+        key = (float(p.dt), options.max_iter, options.tol_rel, options.tol_grad,
+               options.mu_init, options.mu_min, options.mu_max, options.line_search_steps,
+               options.accept_ratio)
+        parts = self._parts
+        if parts is None or parts[0] is not ws or parts[1] is not weights or parts[2] != key:
+            dynamics = ddp.Dynamics.wipm_packed(np.zeros(wipm.N_PACKED), self.spatial, key[0])
+            cost_log = np.empty(options.max_iter + 1)
+            parts = (ws, weights, key, dynamics,
+                     ddp.job_args(dynamics, ws, weights, options, cost_log), cost_log)
+            self._parts = parts
+        return parts[3:]
 
     def _weight_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Q, R, Qf as the kernel's matrices, converted again only when their values change

@@ -49,6 +49,7 @@ notice edits of kernels called from other modules: delete `__pycache__` after ed
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, fields, replace
 
@@ -73,6 +74,7 @@ N_PACKED = 8
 
 # A pendulum past 90° has fallen: rollouts beyond it are divergence, not a plan.
 THETA_FALLEN_RAD = 0.5 * math.pi
+GRAVITY_MPS2 = 9.81
 
 
 @dataclass(frozen=True)
@@ -94,7 +96,7 @@ class WipmParams:
     X_com: float
     Z_com: float
     I: float
-    g: float = 9.81
+    g: float = GRAVITY_MPS2
     c_wheel: float = 0.5
     L_track: float = 0.0
     I_yaw: float = 0.0
@@ -156,21 +158,19 @@ class WipmParams:
 
     def packed(self) -> np.ndarray:
         """The parameter vector of the numba kernels (derived constants precomputed)."""
-        half_track_over_r = 0.5 * self.L_track / self.R
-        p = np.empty(N_PACKED)
-        p[P_R] = self.R
-        p[P_G] = self.g
-        p[P_ALPHA] = self.alpha
-        p[P_BETA] = self.beta
-        p[P_L] = self.L
-        p[P_ML2] = self.M * self.L**2
-        p[P_IPSI0] = (self.I_yaw + self.m_w * (0.5 * self.L_track) ** 2 + 0.5 * self.I_w
-                      + self.I_w * half_track_over_r**2)
-        p[P_SPIN_DAMP] = 2.0 * self.c_wheel * half_track_over_r**2
+        try:
+            p = np.array(packed_values(*self.field_values()))
+        except ArithmeticError as exc:  # (Python floats raise on overflow, not give inf)
+            raise NonFiniteError("derived WIPM constants overflow", error=str(exc),
+                                 params=self) from exc
         if not all_finite(p):
             raise NonFiniteError("derived WIPM constants overflow", packed=p.tolist(),
                                  params=self)
         return p
+
+    def field_values(self) -> tuple[float, ...]:
+        """The fields in declaration order (`WipmParams(*p.field_values()) == p`)."""
+        return tuple(getattr(self, name) for name in _WIPM_FIELDS)
 
     def packed_for(self, spatial: bool) -> np.ndarray:
         """`packed()`, checking the 3D model's yaw inertia is not zero."""
@@ -182,6 +182,35 @@ class WipmParams:
 
 
 _WIPM_FIELDS = tuple(f.name for f in fields(WipmParams))  # dataclasses.fields per call is slow
+
+
+def packed_values(R: float, m_w: float, I_w: float, M: float, X_com: float, Z_com: float,
+                  I: float, g: float, c_wheel: float, L_track: float,
+                  I_yaw: float) -> tuple[float, ...]:
+    """The kernels' parameter vector of these WipmParams fields, in P_* order: eq 14's α, β,
+    L, M L², the yaw inertia without the body's pitch term and the wheels' spin damping
+    (Python floats: the one formula, `packed` and `packed_checked` both use it)."""
+    L = math.hypot(X_com, Z_com)
+    half_track_over_r = 0.5 * L_track / R
+    return (R, g, R / (M * L) * (M + m_w + I_w / R**2), I / (M * L), L, M * L**2,
+            I_yaw + m_w * (0.5 * L_track) ** 2 + 0.5 * I_w + I_w * half_track_over_r**2,
+            2.0 * c_wheel * half_track_over_r**2)
+
+
+def packed_checked(values: tuple[float, ...], spatial: bool) -> tuple[float, ...]:
+    """`WipmParams(*values).packed_for(spatial)` as a tuple, without building the object when
+    the values pass its checks (an MPC re-solve's λ(q), every 10 ms); where one fails, the
+    object is built and raises its own error (with the field and value)."""
+    R, m_w, I_w, M, X_com, Z_com, I, g, c_wheel, L_track, I_yaw = values
+    p = None
+    if (min(R, M, I) > 0.0 and min(m_w, I_w, g, c_wheel, L_track, I_yaw) >= 0.0
+            and (X_com != 0.0 or Z_com != 0.0) and math.isfinite(sum(values))):
+        with contextlib.suppress(ArithmeticError):
+            p = packed_values(*values)
+    # (every entry is >= 0 here: a finite sum is all of them finite)
+    if p is not None and math.isfinite(sum(p)) and (not spatial or p[P_IPSI0] > 0.0):
+        return p
+    return tuple(WipmParams(*values).packed_for(spatial).tolist())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -103,3 +103,30 @@ def test_non_finite_state_raises():
     ref = mpc.drive_reference(np.zeros(4), 0.0, 0.0, 100, 0.01)
     with pytest.raises(NonFiniteError):
         controller.solve(np.array([np.nan, 0, 0, 0]), PARAMS, ref)
+
+
+def test_start_loads_the_shifted_warm_start_and_copies_its_inputs():
+    """A re-solve starts from the last plan shifted one step (last control repeated), loaded in
+    one compiled call; the job reads the MPC's copies of x0 and the reference, not the caller's."""
+    controller = mpc.Mpc(True)
+    x = np.zeros(8)
+    x[wipm.SP_THETA] = 0.05
+    ref = mpc.drive_reference(x, 0.3, 0.1, controller.params.horizon_steps, 0.01)
+    controller.solve(x, PARAMS, ref)
+    shifted = controller.shifted_warm_start()
+    job = controller.start(x, PARAMS, ref)
+    np.testing.assert_array_equal(job.workspace.U, shifted)
+    x_before, ref_before = x.copy(), ref.copy()
+    x[:], ref[:] = np.nan, np.nan  # the caller's arrays change after the start
+    result = controller.finish(job.run())
+    np.testing.assert_array_equal(job.workspace.x0, x_before)
+    fresh = mpc.Mpc(True)
+    fresh.solve(x_before, PARAMS, ref_before)
+    same = fresh.finish(fresh.start(x_before, PARAMS, ref_before).run())
+    np.testing.assert_array_equal(result.U, same.U)
+    with pytest.raises(NonFiniteError) as err:  # a bad reference entry is named
+        bad = ref_before.copy()
+        bad[7, 2] = np.inf
+        controller.start(x_before, PARAMS, bad)
+    assert err.value.evidence["name"] == "X_ref"
+    assert err.value.evidence["first_bad_index"] == [7, 2]

@@ -13,7 +13,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from controllers import ddp
+from controllers import ddp, wipm
+from controllers.hierarchical import HighLevelTargets
 from controllers.interface import Drive, Targets
 from server.mpc_thread import ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
@@ -107,3 +108,24 @@ def test_a_reset_while_the_worker_solves_changes_nothing():
         runs.append((np.array(taus), dict(ctrl.counters)))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     assert runs[0][1] == runs[1][1]
+
+
+def test_high_level_targets_sample_the_prediction_as_the_formula_says():
+    """θ, θ̇ linear between the predicted states, θ̈_ref and τ0 those of the step, clamped to
+    the prediction (the compiled sampler against the formula in Python floats)."""
+    rng = np.random.default_rng(3)
+    N, t0, dt = 100, 2.5, 0.01
+    X, U = rng.normal(size=(N + 1, 8)), rng.normal(size=(N, 2))
+    th, thd = wipm.SP_THETA, wipm.SP_THETA_DOT
+    hl = HighLevelTargets.of(t0, dt, X, U, th, thd)
+    for t in [t0 - 1.0, t0, t0 + 0.0031, t0 + 0.01, t0 + 0.4999, t0 + 0.995, t0 + 1.0, t0 + 7.0]:
+        s = max((t - t0) / dt, 0.0)
+        j = min(int(s), N - 1)
+        frac = min(s - j, 1.0)
+        assert hl.at(t) == (X[j, th] + frac * (X[j + 1, th] - X[j, th]),
+                            X[j, thd] + frac * (X[j + 1, thd] - X[j, thd]), U[j, 0], U[j, 1])
+    planar = HighLevelTargets.of(t0, dt, X[:, :4], U[:, :1], wipm.PL_THETA, wipm.PL_THETA_DOT)
+    assert planar.at(t0 + 0.02)[2:] == (U[2, 0], 0.0)  # no τ0 in the plane
+    assert HighLevelTargets().at(1.0) == (0.0, 0.0, 0.0, 0.0)  # before any solve
+    with pytest.raises(ValueError, match="not finite"):
+        hl.at(float("nan"))

@@ -119,3 +119,27 @@ def test_bad_parameters_raise_with_evidence():
         wipm.WipmParams(R=0.25, m_w=1, I_w=0.1, M=float("nan"), X_com=0, Z_com=0.5, I=3)
     with pytest.raises(ControllerError):
         wipm.step(PARAMS, np.zeros(5), [0.0], 0.01)
+
+
+def test_packed_checked_is_packed_for_bit_for_bit_and_raises_its_errors():
+    """The MPC's re-solves pack λ(q) without a WipmParams: the same vector, the same errors."""
+    for _ in range(200):
+        values = list(PARAMS.field_values())
+        values[4], values[5] = RNG.normal(0.0, 0.05), RNG.uniform(0.3, 0.9)  # X_com, Z_com
+        values[6], values[10] = RNG.uniform(20.0, 80.0), RNG.uniform(1.0, 10.0)  # I, I_yaw
+        for spatial in (False, True):
+            packed = wipm.packed_checked(tuple(values), spatial)
+            assert packed == tuple(wipm.WipmParams(*values).packed_for(spatial).tolist())
+    bad = {"R": -0.25, "M": float("nan"), "I_yaw": float("inf"), "c_wheel": -1.0}
+    for name, value in bad.items():
+        values = dict(zip(wipm._WIPM_FIELDS, PARAMS.field_values(), strict=True), **{name: value})
+        with pytest.raises(ControllerError) as err:
+            wipm.packed_checked(tuple(values.values()), True)
+        assert err.value.evidence["field"] == name
+    no_yaw = list(PARAMS.field_values())
+    no_yaw[2] = no_yaw[9] = no_yaw[10] = 0.0  # no wheel inertia, no track, no body yaw inertia
+    assert wipm.packed_checked(tuple(no_yaw), False)[wipm.P_IPSI0] == 0.0
+    with pytest.raises(InvalidParameterError, match="yaw inertia"):  # 3D needs I_ψ0 > 0
+        wipm.packed_checked(tuple(no_yaw), True)
+    with pytest.raises(NonFiniteError, match="overflow"):
+        wipm.packed_checked((*PARAMS.field_values()[:4], 1e200, *PARAMS.field_values()[5:]), True)
