@@ -13,6 +13,7 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
+from controllers.errors import all_finite
 from controllers.interface import RobotState
 from robots import Robot
 
@@ -64,7 +65,7 @@ class SimBackend:
     def step(self) -> None:
         mujoco.mj_step(self.model, self.data)
         if (
-            not np.isfinite(self.data.qacc).all()
+            not all_finite(self.data.qacc)
             or self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         ):
             raise SimDivergedError(

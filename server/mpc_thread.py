@@ -13,12 +13,14 @@ The worker lives in one compiled call (`serve_kernel`) that never needs the GIL:
 thread handing jobs over through Events paid ~50 µs per hand-over in GIL switches and idle-core
 wake-ups, more than the solve it moved (docs/performance.md). The kernel watches a mailbox of
 int64s (`POLL_US` between looks for `POLL_WINDOW_NS` after a job, then asleep on a futex that
-the next post wakes), solves each posted job from the runner's own copies of its inputs into
-the job's workspace, and returns to Python after `IDLE_S` without a job (a paused loop costs
-no CPU); the next submit wakes the thread into it again. Linux on x86-64 or arm64 only (the
-kernel calls libc's usleep, clock_gettime and the futex syscall); `runner_for_platform` gives
-the inline runner elsewhere. A worker that stops fails its job (`StageRunnerError`) and the
-runner runs the stages inline from then on.
+the next post wakes), solves each posted job in place, bound to its arguments (the job's
+workspace, weights and parameter vector: an MPC's re-solves share them, so a post copies
+nothing; a job's inputs must not change until it has ended, as its workspace's), and returns
+to Python after `IDLE_S` without a job (a paused loop costs no CPU); the next submit wakes the
+thread into it again. Linux on x86-64 or arm64 only (the kernel calls libc's usleep,
+clock_gettime and the futex syscall); `runner_for_platform` gives the inline runner elsewhere.
+A worker that stops fails its job (`StageRunnerError`) and the runner runs the stages inline
+from then on.
 """
 
 from __future__ import annotations
@@ -121,21 +123,6 @@ def _fence(typingctx):
 
 
 @njit(cache=True)
-def _copy_inputs(p_b, x0_b, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, log_b, p, x0, Xref,
-                 Uref, Q, R, Qf, bounds, cost_log):
-    """A job's inputs into the runner's buffers, in one call (nine numpy copies: ~5 µs)."""
-    p_b[:] = p
-    x0_b[:] = x0
-    Xref_b[:, :] = Xref
-    Uref_b[:, :] = Uref
-    Q_b[:, :] = Q
-    R_b[:, :] = R
-    Qf_b[:, :] = Qf
-    bounds_b[:] = bounds
-    log_b[:] = cost_log
-
-
-@njit(cache=True)
 def _nudge(mail, post):
     """Post a job (post = 1) or just make the worker look (0: `LEAVE`): its futex word
     changes, and a worker sleeping on it is woken."""
@@ -198,9 +185,7 @@ class ThreadStages:
         self._lock = threading.Lock()  # the worker's entry vs new buffers (`_rebind`)
         self._box: list = [None]  # the kernel's arguments, read by the worker at entry
         self._poll = (max(int(poll_us), 1), int(idle_s * 1e9))
-        self._workspace: ddp.DdpWorkspace | None = None  # the buffers' job workspace
-        self._shapes: tuple = ()  # and the shapes of their inputs that vary
-        self._buffers: tuple = ()
+        self._args: tuple | None = None  # the job arguments the worker's kernel is bound to
         self._job: ddp.DdpJob | None = None
         self._posted: ddp.DdpJob | None = None  # the last job posted to the worker
         self._collected = False  # the last job's results taken into it
@@ -275,8 +260,7 @@ class ThreadStages:
             self._wait(lambda mail: mail[SOLVED] == mail[POSTED] or job.stages > max_stages)
             if mail[SOLVED] != mail[POSTED]:
                 return False
-        if not self._collected:  # the job's log and the worker's time, once
-            job.cost_log[:] = self._buffers[-1]
+        if not self._collected:  # the worker's time, once
             job.busy_s += 1e-9 * float(mail[T_END_NS] - mail[T_START_NS])
             self._collected = True
         return job.done and job.stages <= max_stages
@@ -315,32 +299,27 @@ class ThreadStages:
                 time.sleep(WAIT_S)  # sleep lasts ~70 µs here, the rest of a solve far less)
 
     def _load(self, job: ddp.DdpJob) -> None:
-        """Copy the job's inputs into the runner's buffers (new buffers, and the worker out of
-        its kernel to take them, when the job's workspace or shapes differ)."""
-        (kind, p, dt, x0, _, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
-         mu_init, mu_min, mu_max, n_line_search, accept_ratio, *_, cost_log, _) = job.args
-        if job.workspace is not self._workspace or (p.shape, cost_log.shape) != self._shapes:
-            self._rebind(job)
-        scalars, *inputs = self._buffers
-        scalars[:] = (kind, dt, max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max,
-                      n_line_search, accept_ratio)
-        _copy_inputs(*inputs, p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log)
-
-    def _rebind(self, job: ddp.DdpJob) -> None:
-        """Buffers for this job's shapes, and its workspace as the kernel's outputs."""
-        (_, p, _, x0, U, Xref, Uref, Q, R, Qf, bounds, *_, X, K, kff, Xn, Un, cost_log,
+        """Bind the worker's kernel to the job's own arrays and scalars, unless it is bound to
+        them already: an MPC's re-solves share one argument tuple (their inputs are loaded
+        into it in place, `Mpc.start_packed`), so a post hands nothing over; a job with other
+        arguments takes the worker out of its kernel to rebind it (~0.1 ms)."""
+        if job.args is self._args:
+            return
+        (kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
+         mu_init, mu_min, mu_max, n_line_search, accept_ratio, X, K, kff, Xn, Un, cost_log,
          info) = job.args
         with self._lock:  # no worker enters the kernel with the old arguments meanwhile
             self._mail[LEAVE] = 1
             _nudge(self._mail, 0)
             self._wait(lambda mail: mail[RUNNING] == 0)
-            self._buffers = (np.zeros(10), *(np.empty_like(a) for a in
-                                            (p, x0, Xref, Uref, Q, R, Qf, bounds, cost_log)))
-            scalars, p_b, x0_b, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, log_b = self._buffers
+            scalars = np.array([kind, dt, max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max,
+                                n_line_search, accept_ratio], dtype=float)
+            # (the state bounds are a read-only constant: a writable copy is the type `warm`
+            # loaded the kernel for, not a second specialization compiled in the worker)
             self._box[0] = (serve_kernel(job.workspace.nx, job.workspace.nu), self._mail,
-                            scalars, p_b, x0_b, U, Xref_b, Uref_b, Q_b, R_b, Qf_b, bounds_b, X,
-                            K, kff, Xn, Un, log_b, info)
-            self._workspace, self._shapes = job.workspace, (p.shape, cost_log.shape)
+                            scalars, p, x0, U, Xref, Uref, Q, R, Qf, np.array(bounds), X, K,
+                            kff, Xn, Un, cost_log, info)
+            self._args = job.args
             self._mail[LEAVE] = 0
 
 

@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from controllers import ddp, wipm
+from controllers import ddp, mpc, wipm
 from controllers.errors import StageRunnerError
 from server import mpc_thread
 from server.bridge import load_controller
@@ -209,3 +209,30 @@ def test_the_product_factories_give_the_hierarchical_controller_the_worker(robot
     bridge_ctrl = load_controller("controllers.hierarchical:HierarchicalController", robot)
     assert isinstance(bridge_ctrl.stage_runner, ThreadStages)
     assert not hasattr(make_controller(robot, "decoupled"), "stage_runner")
+
+
+def test_an_mpcs_resolves_are_posted_without_a_handover_and_match_inline():
+    """Re-solves of one Mpc share their kernel arguments (inputs loaded in place): the worker
+    stays bound to them, a post copies nothing, and every plan is the inline plan; new weights
+    are new arguments, and the worker is bound to those."""
+    threaded_mpc, inline_mpc = mpc.Mpc(True), mpc.Mpc(True)
+    runner = ThreadStages()
+    x = np.zeros(8)
+    x[wipm.SP_THETA] = 0.05
+    bound = None
+    for i in range(4):
+        if i == 3:  # live-tuned weights: both MPCs
+            for m in (threaded_mpc, inline_mpc):
+                m.params.Q = m.params.Q * 2.0
+        ref = mpc.drive_reference(x, 0.3, 0.2, threaded_mpc.params.horizon_steps, 0.01)
+        job = threaded_mpc.start(x, PARAMS, ref)
+        runner.submit(job)
+        assert runner.ended_within(job, ddp.ALL_STAGES)
+        threaded = threaded_mpc.finish(job)
+        inline = inline_mpc.finish(inline_mpc.start(x, PARAMS, ref).run())
+        np.testing.assert_array_equal(threaded.U, inline.U)
+        assert threaded.cost == inline.cost
+        assert (runner._box[0] is bound) == (0 < i < 3)  # rebound only for new arguments
+        bound = runner._box[0]
+        x = wipm.step(PARAMS, x, threaded.u0, 0.01)
+    runner.close()
