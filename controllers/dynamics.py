@@ -28,7 +28,7 @@ import pinocchio as pin
 
 from controllers import dynamics_kernel, dynamics_layout
 from controllers.arena import Arena
-from controllers.errors import ModelError
+from controllers.errors import ModelError, NonFiniteError
 from controllers.rbd_kernel import RbdModel
 from robots import Robot
 
@@ -224,12 +224,17 @@ class WipModel:
 
         One compiled call (`dynamics_kernel.compute`, its rigid-body passes in
         `controllers.rbd_kernel`); `compute_reference` is the same computation with
-        Pinocchio and numpy, the oracle of the tests.
+        Pinocchio and numpy, the oracle of the tests. Raises NonFiniteError (and writes
+        nothing) when q or v is not finite.
         """
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        out = dynamics_kernel.compute(q, v, *data.kernel_consts, data.arena.buffer,
+                                      data.arena.layout)
+        if out[0] != out[0]:  # NaN: q or v is not finite (the kernel's check: nothing written)
+            raise NonFiniteError("non-finite state", q_bad=np.flatnonzero(~np.isfinite(q)).tolist(),
+                                 v_bad=np.flatnonzero(~np.isfinite(v)).tolist())
         (data.psi, data.q1, data.X0_m, data.Y0_m, data.theta, data.theta_dot,
-         data.theta_drift) = dynamics_kernel.compute(
-            np.asarray(q, dtype=float), np.asarray(v, dtype=float), *data.kernel_consts,
-            data.arena.buffer, data.arena.layout)
+         data.theta_drift) = out
 
 
 @dataclass

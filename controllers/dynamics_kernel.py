@@ -27,6 +27,7 @@ from numba import njit
 
 from controllers import qp_kernel, rbd_kernel
 from controllers.dynamics_layout import BUFFERS, constants, data_views, rbd_work_views
+from controllers.errors import all_finite_flat
 
 
 @njit(cache=True, error_model="numpy")
@@ -134,7 +135,11 @@ def compute(q, v, int_consts, int_layout, float_consts, float_layout, buf, layou
     and float64 arenas (`dynamics_layout.constants`); `buf`, `layout`: `WipData.arena` (the
     BUFFERS, then the rigid-body passes' workspace). Returns
     (ψ, q1, X0, Y0, θ, θ̇, J̇_θ q̇); the last three are also written into `theta_terms` (the
-    fused QP tick reads them there)."""
+    fused QP tick reads them there). A q or v that is not finite: (nan,) * 7 and nothing
+    written (`WipModel.compute` raises)."""
+    if not (all_finite_flat(q) and all_finite_flat(v)):
+        nan = math.nan
+        return nan, nan, nan, nan, nan, nan, nan
     consts, rbd_arrays = constants(int_consts, int_layout, float_consts, float_layout)
     planar, iq_body, iv_body, col_ptr, rows, damping, com_scale = consts
     (J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body, M, nle, MJ, force, A, h,

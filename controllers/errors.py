@@ -47,12 +47,12 @@ def all_finite(x: np.ndarray) -> bool:
     state, the torques) goes through one compiled loop (~0.2 µs; numpy's sum or isfinite cost
     ~0.8 µs from Python); anything else through numpy."""
     if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
-        return _all_finite_flat(x if x.ndim == 1 else x.reshape(-1))
+        return all_finite_flat(x if x.ndim == 1 else x.reshape(-1))
     return bool(np.isfinite(x).all())
 
 
 @njit(cache=True)
-def _all_finite_flat(x: np.ndarray) -> bool:
+def all_finite_flat(x: np.ndarray) -> bool:
     for i in range(x.shape[0]):  # noqa: SIM110 (a loop: numba compiles no generators)
         if not math.isfinite(x[i]):
             return False

@@ -194,9 +194,7 @@ class HierarchicalController:
         """One tick. Never raises: a non-finite measurement or any failure holds the previous
         tick's torques (a WIP cannot just cut torque) and is counted in the diagnostics."""
         try:
-            if not (all_finite(state.q) and all_finite(state.v)):
-                raise NonFiniteError("non-finite measurement", t_s=state.t_s)
-            out = self._step(state, targets)
+            out = self._step(state, targets)  # (a non-finite q or v: compute raises)
             if not all_finite(out.tau):
                 raise NonFiniteError("non-finite torques", tau=out.tau.tolist())
         except (ControllerError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:

@@ -178,6 +178,7 @@ class WeightedTaskQp:
         self._c, self._p, self._g_lo, self._g_hi, self._x_lo, self._x_hi = self._vec
         self._bounds = self._vec[2:]
         self._stack: TaskStack | None = None
+        self._problem_of_stack: QpProblem | None = None  # `_problem`'s
         # the fused tick's other arguments (`qp_kernel.low_level_tick`)
         ints = Arena([np.array([wip.n_wheel_coords, int(wip.planar)]), self.act_body,
                       self.act_wheels], np.int64)
@@ -227,9 +228,15 @@ class WeightedTaskQp:
         return tau0, stack, stack.gains
 
     def _problem(self, tau0: float, stack: TaskStack) -> QpProblem:
-        """The compiled builds' problem: views of the QP's buffers."""
-        return QpProblem(self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo,
-                         self._x_hi, self._p, tau0, [], stack)
+        """The compiled builds' problem: views of the QP's buffers, in one object per task
+        stack whose τ0 each build sets (a problem is valid until the next build anyway)."""
+        problem = self._problem_of_stack
+        if problem is None or problem.stack is not stack:
+            problem = self._problem_of_stack = QpProblem(
+                self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo, self._x_hi,
+                self._p, tau0, [], stack)
+        problem.tau0 = tau0
+        return problem
 
     # --- build ---------------------------------------------------------------------------
     def build(self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float) -> QpProblem:
