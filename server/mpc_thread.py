@@ -182,7 +182,7 @@ class ThreadStages:
     def __init__(self, poll_us: int = POLL_US, idle_s: float = IDLE_S) -> None:
         self._mail = np.zeros(8, dtype=np.int64)
         self._wake = threading.Event()
-        self._lock = threading.Lock()  # the worker's entry vs new buffers (`_rebind`)
+        self._lock = threading.Lock()  # the worker's entry vs new arguments (`_load`)
         self._box: list = [None]  # the kernel's arguments, read by the worker at entry
         self._poll = (max(int(poll_us), 1), int(idle_s * 1e9))
         self._args: tuple | None = None  # the job arguments the worker's kernel is bound to
@@ -302,7 +302,7 @@ class ThreadStages:
         """Bind the worker's kernel to the job's own arrays and scalars, unless it is bound to
         them already: an MPC's re-solves share one argument tuple (their inputs are loaded
         into it in place, `Mpc.start_packed`), so a post hands nothing over; a job with other
-        arguments takes the worker out of its kernel to rebind it (~0.1 ms)."""
+        arguments takes the worker out of its kernel to rebind it (and back in at the post)."""
         if job.args is self._args:
             return
         (kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
