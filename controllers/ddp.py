@@ -36,7 +36,13 @@ import numpy as np
 from numba import njit
 
 from controllers import lqr, wipm
-from controllers.errors import DivergenceError, InvalidParameterError, NonFiniteError, all_finite
+from controllers.errors import (
+    DivergenceError,
+    InvalidParameterError,
+    NonFiniteError,
+    all_finite,
+    all_finite_flat,
+)
 from controllers.interface import Goal
 
 MODEL_PLANAR = 0
@@ -732,14 +738,6 @@ class InlineStages:
 LOADED_INPUTS = ("x0", "U_init", "X_ref", "params", "U_ref")  # `load_inputs`' codes 1..5
 
 
-@njit(cache=True, inline="always")
-def _finite(a) -> bool:
-    for v in a.ravel():  # noqa: SIM110 (a loop: numba compiles no generators)
-        if not math.isfinite(v):
-            return False
-    return True
-
-
 @njit(cache=True)
 def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Uref, cost_log,
                 info) -> int:
@@ -763,15 +761,15 @@ def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Ure
     cost_log[:] = np.nan
     info[INFO_STAGE] = STAGE_INIT
     info[INFO_STAGES] = 0.0
-    if not _finite(ws_x0):
+    if not all_finite_flat(ws_x0):
         return 1
-    if not _finite(ws_U):
+    if not all_finite_flat(ws_U.ravel()):
         return 2
-    if not _finite(ws_Xref):
+    if not all_finite_flat(ws_Xref.ravel()):
         return 3
-    if not _finite(p):
+    if not all_finite_flat(p):
         return 4
-    return 0 if _finite(ws_Uref) else 5
+    return 0 if all_finite_flat(ws_Uref.ravel()) else 5
 
 
 def load(ws: DdpWorkspace, p: np.ndarray, x0: np.ndarray, U_init: np.ndarray, shift: bool,

@@ -158,18 +158,14 @@ class Mpc:
         ws = self._ensure_workspace()
         dynamics, args, cost_log = self._job_parts(ws)
         x0, ref_X = ddp.state_inputs(ws, x0, ref_X)
-        if ref_U is not None:
-            ref_U = ddp.control_input(ws, ref_U, "U_ref")
+        U_ref = ws.Uref_zero if ref_U is None else ddp.control_input(ws, ref_U, "U_ref")
         shift = warm_start is None and self._U_prev is not None
         if warm_start is not None:
             U_init = ddp.control_input(ws, warm_start, "U_init")
-        elif shift:
-            U_init = self._U_prev  # shifted one step in the load (`shifted_warm_start`)
-        else:
-            U_init = ws.Uref_zero if ref_U is None else ref_U
+        else:  # the previous plan, shifted one step in the load (`shifted_warm_start`)
+            U_init = self._U_prev if shift else U_ref
         dynamics.packed[:] = packed
-        ddp.load(ws, dynamics.packed, x0, U_init, shift, ref_X,
-                 ws.Uref_zero if ref_U is None else ref_U, cost_log)
+        ddp.load(ws, dynamics.packed, x0, U_init, shift, ref_X, U_ref, cost_log)
         # the solve time counts this wrapper too
         return ddp.DdpJob(dynamics, ws.x0, ws, cost_log, args, time.perf_counter() - t_start)
 
