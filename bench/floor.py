@@ -4,12 +4,13 @@ From a closed-loop state (after `settle_s` of a scenario: Krang cup-tray, wip7 g
 times the calls one tick makes into compiled code: mj_step in a tight loop (median of many
 calls from the last state, restored before each), and, inside the closed loop (median per
 call), the compiled dynamics (`dynamics_kernel.compute`: minimal state, the rigid-body passes,
-eq 3, CoM and θ), the low-level QP (`qp_kernel.low_level_tick`: task rows, build, the cost's
-minimizer, residuals) and the MPC's numba solve amortized over its 10 ms period. What a tick
-costs above their sum is Python and numpy glue. Outside the sum: PIQP's update + solve of
-that tick's QP (it runs only on ticks where a limit binds; none in cup-tray), and the
-Pinocchio calls that `dynamics_kernel.compute` replaces (crba, nle, forward kinematics, joint
-Jacobians, frame placements, CoM, CoM Jacobian, the frame queries), timed from Python.
+eq 3, CoM and θ), the low-level QP (`qp_kernel.low_level_tick_following`: the θ reference,
+task rows, build, the cost's minimizer, residuals) and the MPC's numba solve amortized over
+its 10 ms period. What a tick costs above their sum is Python and numpy glue. Outside the
+sum: PIQP's update + solve of that tick's QP (it runs only on ticks where a limit binds; none
+in cup-tray), and the Pinocchio calls that `dynamics_kernel.compute` replaces (crba, nle,
+forward kinematics, joint Jacobians, frame placements, CoM, CoM Jacobian, the frame queries),
+timed from Python.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def _spread(prefix: str, samples_us: np.ndarray) -> dict:
 def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
                n: int = 2000) -> dict:
     kernels = [(ddp, "_solve_kernel"), (dynamics_kernel, "compute"),
-               (qp_kernel, "low_level_tick")]
+               (qp_kernel, "low_level_tick_following")]
     with timed_calls(kernels) as calls:  # the controller calls them as module attributes
         run = run_loop(robot_name, scenario_name, settle_s, mpc_stages_per_tick=0)
     missing = [name for name, v in calls.items() if not v]
@@ -88,7 +89,7 @@ def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
     figures = {
         "mj_step": float(np.median(bare_mjstep_us(m, [snapshot(m, d)], passes=n))),
         "dynamics": kernel_us["compute"],
-        "low_level_qp": kernel_us["low_level_tick"],
+        "low_level_qp": kernel_us["low_level_tick_following"],
         # the MPC runs once per period (T_s = 10 ms)
         "mpc_kernel_amortized": kernel_us["_solve_kernel"] * backend.dt_s / MPC_PERIOD_S,
     }

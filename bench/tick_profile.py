@@ -6,9 +6,11 @@ controller's stages, each one call wrapped with a perf_counter pair (`bench.timi
 - `dynamics`: `WipModel.compute` (one compiled call: eq 2-3, the rigid-body passes, θ);
 - `mpc_start`: `HierarchicalController._run_mpc` (every 10 ms: WIPM state, λ(q), the
   reference window, the DDP problem; the solve itself too on its first tick or in one-tick mode);
-- `mpc_stages`: `HierarchicalController._set_theta_reference` (the spread solve's stage of this
-  tick, applying a finished one, the θ reference of this tick);
-- `qp`: `WeightedTaskQp.build_solve` (one compiled call: task rows, eq 7/8/16, the solve);
+- `mpc_stages`: `HierarchicalController._mpc_stage` (the spread solve's stage of this tick,
+  applying a finished one);
+- `qp`: `WeightedTaskQp.build_solve_following` (one compiled call: the θ reference of this
+  tick, task rows, eq 7/8/16, the solve; the first tick and those whose task params changed
+  run `build_solve` instead, counted in `other`);
 - `diagnostics`: `HierarchicalController._diagnostics`;
 - `other`: the rest of the tick (the controller's other Python: targets, heading, the finite
   checks; the loop's own bookkeeping).
@@ -29,8 +31,8 @@ from controllers.qp import WeightedTaskQp
 
 CONTROLLER_STAGES = (("dynamics", WipModel, "compute"),
                      ("mpc_start", HierarchicalController, "_run_mpc"),
-                     ("mpc_stages", HierarchicalController, "_set_theta_reference"),
-                     ("qp", WeightedTaskQp, "build_solve"),
+                     ("mpc_stages", HierarchicalController, "_mpc_stage"),
+                     ("qp", WeightedTaskQp, "build_solve_following"),
                      ("diagnostics", HierarchicalController, "_diagnostics"))
 STAGES = ("read", *(stage for stage, _, _ in CONTROLLER_STAGES), "write", "mj_step")
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from controllers import ddp, mpc, wipm
+from controllers import ddp, mpc, qp_kernel, wipm
 from controllers.dynamics import WipData, WipModel
 from controllers.errors import ControllerError, NonFiniteError, all_finite
 from controllers.interface import (
@@ -84,7 +84,11 @@ class HighLevelTargets:
         Python floats (a compiled call: it runs every tick)."""
         if self.t_s == -math.inf:
             return 0.0, 0.0, 0.0, 0.0
-        return _sample_rows(self.rows, (t_s - self.t_s) / self.dt_s)
+        return qp_kernel.sample_rows(self.rows, self.steps_after(t_s))
+
+    def steps_after(self, t_s: float) -> float:
+        """t_s in steps of dt_s after the prediction's start (`qp_kernel.sample_rows`' time)."""
+        return (t_s - self.t_s) / self.dt_s
 
 
 @njit(cache=True)
@@ -100,19 +104,6 @@ def _prediction_rows(X, U, theta_col, theta_dot_col, rows) -> None:
     rows[3, n] = 0.0
 
 
-@njit(cache=True)
-def _sample_rows(rows, steps) -> tuple[float, float, float, float]:
-    """`HighLevelTargets.at` `steps` = (t - t_s) / dt_s after its start."""
-    if not math.isfinite(steps):
-        raise ValueError("HighLevelTargets.at: the time is not finite")
-    last = rows.shape[1] - 2  # the last control
-    s = min(max(steps, 0.0), last + 1.0)  # (past the end: the last step's end, as unclamped)
-    j = min(int(s), last)
-    frac = min(s - j, 1.0)
-    return (rows[0, j] + frac * (rows[0, j + 1] - rows[0, j]),
-            rows[1, j] + frac * (rows[1, j + 1] - rows[1, j]), rows[2, j], rows[3, j])
-
-
 class HierarchicalController:
     """Controller protocol of controllers/interface.py for one robot."""
 
@@ -126,6 +117,8 @@ class HierarchicalController:
         self.spatial = not self.wip.planar
         self.tasks = self._make_tasks()
         self.task_params = {name: _task_defaults(robot, name) for name in self.tasks}
+        self._task_names = tuple(self.tasks)  # (the task set is fixed: only params change)
+        self._com_index = self._task_names.index("com_angle")
         self.mpc_params = _mpc_params(robot, self.spatial)
         self.planner = Planner.from_robot(robot)
         self.mpc = mpc.Mpc(self.spatial, self.mpc_params)
@@ -209,11 +202,19 @@ class HierarchicalController:
         wip.compute(data, state.q, state.v)
         self._unwrap_heading()
         self._apply_targets(targets)
-        if state.t_s - self.t_last_mpc >= MPC_PERIOD_S - 1e-9:
-            self._run_mpc(state.t_s, targets)
-        self._set_theta_reference(state.t_s)
-        tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
-        problem, sol = self.qp.build_solve(data, tasks, self.tau0_ref)
+        t_s = state.t_s
+        if t_s - self.t_last_mpc >= MPC_PERIOD_S - 1e-9:
+            self._run_mpc(t_s, targets)
+        self._mpc_stage(t_s)
+        stack = self.qp.prepared_stack(tuple(map(self.task_params.__getitem__,
+                                                 self._task_names)))
+        if stack is not None and self.hl.t_s > -math.inf:  # (the params of the last tick)
+            problem, sol, self.refs_now = self.qp.build_solve_following(
+                data, stack, self.hl.rows, self.hl.steps_after(t_s), self._com_index)
+        else:
+            self._set_theta_reference(t_s)
+            tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
+            problem, sol = self.qp.build_solve(data, tasks, self.tau0_ref)
         if sol.fallback:
             self.counters["qp_failures"] += 1
         return ControlOutput(sol.tau, self._diagnostics(problem, sol))
@@ -379,11 +380,15 @@ class HierarchicalController:
         self.counters["mpc_failures"] += 1
         self.mpc.reset()
 
-    def _set_theta_reference(self, t_s: float) -> None:
-        """θ^d, θ̇^d along the MPC prediction, θ̈^d and τ0 its control of the step (a solve
-        spread over ticks is advanced, and applied when it ends, first)."""
+    def _mpc_stage(self, t_s: float) -> None:
+        """This tick's part of a spread solve started at an earlier tick: advanced, and
+        applied when it ends (before the low level samples the prediction)."""
         if self._mpc_job is not None and self._mpc_job[0] < t_s:
             self._advance_mpc()
+
+    def _set_theta_reference(self, t_s: float) -> None:
+        """θ^d, θ̇^d along the MPC prediction, θ̈^d and τ0 its control of the step, into the
+        CoM-angle task (`build_solve_following` samples them in its compiled call instead)."""
         self.refs_now = theta, theta_dot, theta_ddot, _ = self.hl.at(t_s)
         self.tasks["com_angle"].set_reference(theta, theta_dot, theta_ddot)
 

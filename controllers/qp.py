@@ -70,6 +70,7 @@ class TaskStack:
         self.table = (ints.buffer, ints.layout, floats.buffer, floats.layout)
         self.active = [False] * k
         self.prepared: list = []  # the (task, params) pairs the gains are of (`set_params`)
+        self.params: tuple = ()  # their params alone, in task order
         self._active_now: tuple[list[str], list[int]] = ([], [])
         self.python_active: list[int] = []  # the active tasks that write their rows in Python
         self.error_norms, self.residual_norms = self.norms  # per task (one copy: `norms`)
@@ -100,6 +101,7 @@ class TaskStack:
         self._active_now = ([self.names[i] for i in index], index)
         self.python_active = [i for i in index if self.python_rows[i]]
         self.prepared = list(tasks)
+        self.params = tuple([params for _, params in tasks])
 
     def matches(self, tasks: list[tuple[Task, TaskParams]]) -> bool:
         return self.tasks == [task for task, _ in tasks]  # (list == tries `is` first)
@@ -169,7 +171,7 @@ class WeightedTaskQp:
         wip, n = self.wip, self.wip.n_body
         self._T2 = LIMIT_LOOKAHEAD_S**2
         consts = [wip.wheel_radius_m, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG, TIKHONOV,
-                  self._r_over_l]
+                  self._r_over_l, self._tau0_cap, self._wheel_lim_min]
         arena = Arena([np.zeros((n, n)), np.zeros((6, n)), np.zeros((n, n)), np.zeros((n, 2)),
                        np.zeros((n, n)), np.zeros(12), self._gamma_lim, self.joint_lo,
                        self.joint_hi, wip.torque_limits_nm, np.array(consts)])
@@ -201,6 +203,38 @@ class WeightedTaskQp:
         out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
         code = qp_kernel.low_level_tick(*stack.table, stack.targets, data.arena.buffer,
                                         data.arena.layout, *self._fused, tau0, out)
+        return self._tick_result(code, out, tau0, stack, t0)
+
+    def prepared_stack(self, params: tuple[TaskParams, ...]) -> TaskStack | None:
+        """The task stack of the last build when its gains are of these params (in its task
+        order) and `qp_kernel` writes every active task's rows: what `build_solve_following`
+        takes. None otherwise (`build_solve` prepares the stack first)."""
+        stack = self._stack
+        if stack is None or self.reference or stack.python_active or params != stack.params:
+            return None
+        return stack
+
+    def build_solve_following(self, data: WipData, stack: TaskStack, rows: np.ndarray,
+                              steps: float, com_index: int) -> tuple[QpProblem, QpSolution,
+                                                                     tuple]:
+        """`build_solve` with the CoM-angle task's references and τ0 sampled from the MPC's
+        prediction `rows` at `steps` after its start, in the same compiled call
+        (`qp_kernel.low_level_tick_following`; `stack` from `prepared_stack`, `com_index` the
+        CoM-angle task's place in it). The same problem and solution as sampling with
+        `HighLevelTargets.at`, setting the task's references and `build_solve`, to the last
+        bit. Also returns the sample (θ^d, θ̇^d, θ̈^d, τ0)."""
+        t0 = time.perf_counter()
+        n, wip = self.wip.n_body, self.wip
+        out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
+        code, *refs, tau0 = qp_kernel.low_level_tick_following(
+            rows, steps, stack.targets[com_index], *stack.table, stack.targets,
+            data.arena.buffer, data.arena.layout, *self._fused, out)
+        return (*self._tick_result(code, out, tau0, stack, t0), tuple(refs))
+
+    def _tick_result(self, code: int, out: tuple, tau0: float, stack: TaskStack,
+                     t0: float) -> tuple[QpProblem, QpSolution]:
+        """The fused tick's problem and solution: `out` (q̈, Γ, τ) when the kernel solved it,
+        else PIQP's turn (`_solve_after`)."""
         problem = self._problem(tau0, stack)
         if code == qp_kernel.SOLVED:
             sol = QpSolution(*out, "solved", 0, 1e6 * (time.perf_counter() - t0), False, True)

@@ -496,3 +496,48 @@ def low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout,
     if code == SOLVED:
         task_residuals(J, terms, meta, gains, qdd, residual_norms)
     return code
+
+
+@njit(cache=True, error_model="numpy")
+def sample_rows(rows, steps) -> tuple[float, float, float, float]:
+    """The MPC's prediction (`hierarchical.HighLevelTargets.rows`: θ, θ̇ of its N+1 states,
+    θ̈_ref, τ0 of its N steps) `steps` = (t - t_s) / dt_s after its start (§IV): θ, θ̇ linear
+    between the predicted states, θ̈_ref and τ0 those of the step, clamped to the prediction.
+    Raises ValueError on a non-finite time."""
+    if not math.isfinite(steps):
+        raise ValueError("HighLevelTargets.at: the time is not finite")
+    last = rows.shape[1] - 2  # the last control
+    s = min(max(steps, 0.0), last + 1.0)  # (past the end: the last step's end, as unclamped)
+    j = min(int(s), last)
+    frac = min(s - j, 1.0)
+    return (rows[0, j] + frac * (rows[0, j + 1] - rows[0, j]),
+            rows[1, j] + frac * (rows[1, j + 1] - rows[1, j]), rows[2, j], rows[3, j])
+
+
+@njit(cache=True, error_model="numpy")
+def low_level_tick_following(rows, steps, com_target, task_ints, task_ints_layout, task_floats,
+                             task_floats_layout, targets, data_buf, data_layout, qp_buf,
+                             qp_layout, qp_ints, qp_ints_layout, out):
+    """`low_level_tick` following the MPC's prediction, in one call: θ^d, θ̇^d, θ̈^d sampled
+    from `rows` (`sample_rows`) into the CoM-angle task's targets (`com_target`, one of
+    `targets`), the MPC's τ0 clamped so that τ1 keeps room within the wheel limits and |τ1|'s
+    limit set from it (eq 5; `WeightedTaskQp.clamp_tau0`, `tau1_limit`, the same operations),
+    then the QP tick. Returns (code, θ^d, θ̇^d, θ̈^d, τ0 of the MPC, τ0 clamped)."""
+    theta, theta_dot, theta_ddot, tau0_ref = sample_rows(rows, steps)
+    com_target[0], com_target[1], com_target[2] = theta, theta_dot, theta_ddot
+    ints, consts = view1(qp_ints, qp_ints_layout, 0), view1(qp_buf, qp_layout, 10)
+    r_over_l, tau0_cap, wheel_lim_min = consts[5], consts[6], consts[7]
+    tau0 = 0.0
+    tau1_lim = wheel_lim_min
+    if ints[1] == 0:  # 3D: |τ0| ≤ cap as Python's min(max(τ0, -cap), cap) picks it
+        tau0 = tau0_ref
+        if -tau0_cap > tau0:
+            tau0 = -tau0_cap
+        if tau0_cap < tau0:
+            tau0 = tau0_cap
+        tau1_lim = 2.0 * (wheel_lim_min - abs(r_over_l * tau0))
+    view1(qp_buf, qp_layout, 6)[0] = tau1_lim  # gamma_lim[0]: |τ1|'s limit
+    code = low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout, targets,
+                          data_buf, data_layout, qp_buf, qp_layout, qp_ints, qp_ints_layout,
+                          tau0, out)
+    return code, theta, theta_dot, theta_ddot, tau0_ref, tau0

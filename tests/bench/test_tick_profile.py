@@ -11,7 +11,7 @@ from controllers.qp import WeightedTaskQp
 
 def test_profile_covers_every_stage_and_restores_the_methods():
     before = (WipModel.compute, HierarchicalController._run_mpc,
-              HierarchicalController._set_theta_reference, WeightedTaskQp.build_solve,
+              HierarchicalController._mpc_stage, WeightedTaskQp.build_solve_following,
               HierarchicalController._diagnostics)
     prof = tick_profile("wip7", "goal", 0.2)
     for stage in STAGES:
@@ -20,6 +20,6 @@ def test_profile_covers_every_stage_and_restores_the_methods():
     assert stages <= prof["profile_tick_us"]
     assert abs(stages + prof["profile_other_us"] - prof["profile_tick_us"]) < 1e-6
     after = (WipModel.compute, HierarchicalController._run_mpc,
-             HierarchicalController._set_theta_reference, WeightedTaskQp.build_solve,
+             HierarchicalController._mpc_stage, WeightedTaskQp.build_solve_following,
              HierarchicalController._diagnostics)
     assert after == before

@@ -289,3 +289,68 @@ def test_fused_tick_equals_build_then_solve_to_the_last_bit(robot_name, scenario
     assert robot_name != "wip7" or piqp_ticks > 20
     stack = ctrl.qp._stack
     assert "gaze" not in stack.names or stack.active[stack.names.index("gaze")]
+
+
+@pytest.mark.parametrize("robot_name, scenario", [("krang", "cup-tray"), ("wip7", "goal")])
+def test_tick_following_the_prediction_equals_sampling_then_build_solve(robot_name, scenario):
+    """The controller's tick (`build_solve_following`: the θ references and τ0 sampled from the
+    MPC's prediction inside the compiled call) against `HighLevelTargets.at` + the CoM-angle
+    task's `set_reference` + `build_solve` on a twin QP, tick by tick of a closed loop: the
+    same references, τ0 (clamped as `clamp_tau0`), problem and torques, bit for bit. A change
+    of the task params makes the next tick prepare the stack again (`build_solve`)."""
+    rig = prepare_scenario(robot_name, scenario)
+    backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+    twin = WeightedTaskQp(ctrl.wip, ctrl.qp.joint_lo, ctrl.qp.joint_hi)
+    calls = {"build_solve": 0, "build_solve_following": 0}
+
+    def counting(name):
+        fn = getattr(ctrl.qp, name)
+
+        def counted(*args):
+            calls[name] += 1
+            return fn(*args)
+        return counted
+
+    for name in calls:
+        setattr(ctrl.qp, name, counting(name))
+    ctrl.reset(backend.read(), targets)
+    for tick in range(150):
+        if tick == 100:  # a live-tuned weight: the gains are derived again
+            ctrl.task_params["posture"] = replace(ctrl.task_params["posture"], weight=2.0)
+        twin.prev_qdd = ctrl.qp.prev_qdd.copy()
+        state = backend.read()
+        out = ctrl.step(state, targets)
+        assert "error" not in out.diagnostics
+        refs = ctrl.hl.at(state.t_s)
+        assert ctrl.refs_now == refs
+        np.testing.assert_array_equal(ctrl.tasks["com_angle"].target_vector, refs[:3])
+        tasks = [(t, ctrl.task_params[n]) for n, t in ctrl.tasks.items()]
+        problem, sol = twin.build_solve(ctrl.data, tasks, refs[3])
+        assert problem.tau0 == ctrl.qp.clamp_tau0(refs[3]) == ctrl.qp._problem_of_stack.tau0
+        q = ctrl.qp
+        for name, buf in (("H", q._H), ("c", q._c), ("G", q._calA), ("p", q._p),
+                          ("g_lo", q._g_lo), ("g_hi", q._g_hi), ("x_lo", q._x_lo),
+                          ("x_hi", q._x_hi)):
+            np.testing.assert_array_equal(buf, getattr(problem, name), err_msg=name)
+        np.testing.assert_array_equal(out.tau, sol.tau)
+        backend.write(out.tau)
+        backend.step()
+    # the first tick and the one after the change prepared the stack; the others followed
+    assert calls == {"build_solve": 2, "build_solve_following": 148}
+
+
+def test_tick_following_clamps_tau0_as_clamp_tau0(krang_rig):
+    """A τ0 beyond what leaves τ1 room within the wheel limits (eq 5) is clamped, and |τ1|'s
+    limit set from the clamped τ0, as `clamp_tau0` and `tau1_limit` do."""
+    ctrl = krang_rig.controller
+    qp, hl = ctrl.qp, ctrl.hl
+    stack = qp.prepared_stack(tuple(ctrl.task_params[n] for n in ctrl.tasks))
+    assert stack is not None
+    for tau0 in (1e6, -1e6, 0.3 * qp._tau0_cap, -0.0):
+        rows = hl.rows.copy()
+        rows[3] = tau0
+        problem, _, refs = qp.build_solve_following(ctrl.data, stack, rows, 0.5,
+                                                    list(ctrl.tasks).index("com_angle"))
+        assert refs[3] == tau0
+        assert problem.tau0 == qp.clamp_tau0(tau0)
+        assert qp._gamma_lim[0] == qp.tau1_limit(qp.clamp_tau0(tau0))
