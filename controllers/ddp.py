@@ -842,25 +842,26 @@ def finish_ddp(job: DdpJob, gains: bool = True) -> DdpResult:
     applies its plan's controls, and copying the gains cost it as much as the rest."""
     t0 = time.perf_counter()
     ws, dynamics = job.workspace, job.dynamics
-    if not job.done:
-        raise InvalidParameterError("the DDP job has not finished", stage=ws.info[INFO_STAGE])
-    status = int(ws.info[INFO_STATUS])
+    info = ws.info.tolist()  # (Python floats: one call, not one numpy scalar per entry)
+    if info[INFO_STAGE] != STAGE_DONE:
+        raise InvalidParameterError("the DDP job has not finished", stage=info[INFO_STAGE])
+    status = int(info[INFO_STATUS])
     if status == STATUS_NONFINITE:
-        raise NonFiniteError("initial rollout is not finite", step=int(ws.info[INFO_FAIL_STEP]),
+        raise NonFiniteError("initial rollout is not finite", step=int(info[INFO_FAIL_STEP]),
                              x0=job.x0.tolist())
     if status == STATUS_DIVERGED:
-        step_i = int(ws.info[INFO_FAIL_STEP])
+        step_i = int(info[INFO_FAIL_STEP])
         raise DivergenceError("initial rollout left the state bounds", step=step_i,
                               state=ws.X[step_i].tolist(),
                               bounds=dynamics.state_abs_max.tolist())
-    iterations = int(ws.info[INFO_ITER])
+    iterations = int(info[INFO_ITER])
     result = DdpResult(X=ws.X.copy(), U=ws.U.copy(), K=ws.K.copy() if gains else None,
                        k=ws.k.copy() if gains else None,
-                       cost=float(ws.info[INFO_COST]), iterations=iterations,
+                       cost=info[INFO_COST], iterations=iterations,
                        status=STATUS_NAMES[status],
                        cost_log=job.cost_log[: iterations + 1].copy(), solve_ms=0.0,
-                       mu=float(ws.info[INFO_MU]),
-                       rejected_candidates=int(ws.info[INFO_REJECTED]), dt=dynamics.dt)
+                       mu=info[INFO_MU], rejected_candidates=int(info[INFO_REJECTED]),
+                       dt=dynamics.dt)
     result.solve_ms = 1e3 * (job.busy_s + time.perf_counter() - t0)
     return result
 

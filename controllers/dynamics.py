@@ -68,6 +68,14 @@ class WipModel:
         """Mean viscous friction coefficient of the wheel joints (the WIPM's c_wheel)."""
         return float(self.damping_v[list(self.iv_wheels)].mean())
 
+    @functools.cached_property
+    def wheels_yaw_inertia(self) -> float:
+        """The wheels' yaw inertia about the axle midpoint, m_w (L/2)² + I_w/2 + I_w (L/2R)²
+        (what λ(q)'s whole-robot a_ψψ holds beside the body's: `HierarchicalController`)."""
+        m_w, I_w = self.mass_wheels_kg, self.wheel_axial_inertia
+        half_track = 0.5 * self.track_width_m
+        return m_w * half_track**2 + 0.5 * I_w + I_w * (half_track / self.wheel_radius_m) ** 2
+
     @property
     def n_wheel_coords(self) -> int:
         """Wheel-driven coordinates: x (planar) or x, psi (3D)."""

@@ -281,20 +281,17 @@ class HierarchicalController:
 
     def _wipm_fields(self) -> tuple[float, ...]:
         """`wipm_params()`'s fields, in WipmParams' order (an MPC re-solve packs them as they
-        are: `wipm.packed_checked`)."""
-        lam = self.data.wipm
-        wheel_yaw = (
-            lam["m_w"] * (0.5 * lam["L"]) ** 2
-            + 0.5 * lam["I_w"]
-            + lam["I_w"] * (0.5 * lam["L"] / lam["R"]) ** 2
-        )
-        i_yaw = (
-            max(lam["I_yaw"] - wheel_yaw - lam["M"] * lam["X_com"] ** 2, 1.0)
-            if self.spatial
-            else 0.0
-        )
-        return (lam["R"], lam["m_w"], lam["I_w"], lam["M"], lam["X_com"], lam["Z_com"],
-                lam["I"], wipm.GRAVITY_MPS2, self.wip.wheel_damping_nm_s, lam["L"], i_yaw)
+        are: `wipm.packed_checked`): λ(q) of the last compute (`dynamics.wipm_lambda`'s
+        values, read without its dict), the body's yaw inertia the whole robot's a_ψψ less the
+        wheels' and the body CoM's offset term (at least 1 kg m²)."""
+        wip, d = self.wip, self.data
+        x_com, z_com = float(d.com_body_in_heading_m[0]), float(d.com_body_in_heading_m[2])
+        k, M = wip.n_wheel_coords, wip.mass_body_kg
+        i_yaw = (max(float(d.A[1, 1]) - wip.wheels_yaw_inertia - M * x_com**2, 1.0)
+                 if self.spatial else 0.0)
+        return (wip.wheel_radius_m, wip.mass_wheels_kg, wip.wheel_axial_inertia, M, x_com, z_com,
+                float(d.A[k, k]), wipm.GRAVITY_MPS2, wip.wheel_damping_nm_s, wip.track_width_m,
+                i_yaw)
 
     def _plan(self, t_s: float, goal: Goal) -> None:
         x0 = self.wipm_state()
@@ -310,7 +307,8 @@ class HierarchicalController:
         if targets.drive is not None or targets.goal is None:
             drive = targets.drive or _HOLD
             return mpc.drive_reference(x0, drive.v_mps, drive.omega_radps, N, self.mpc_params.dt)
-        if self.plan is None or targets.goal != self.plan_goal:
+        if self.plan is None or (targets.goal is not self.plan_goal
+                                 and targets.goal != self.plan_goal):  # (by value)
             self._plan(t_s, targets.goal)
         if self.plan is None:
             return mpc.drive_reference(x0, 0.0, 0.0, N, self.mpc_params.dt)

@@ -192,8 +192,7 @@ class Mpc:
         """Q, R, Qf as the kernel's matrices, converted again only when their values change
         (they are live-tunable: compared by value, so in-place edits count too)."""
         p = self.params
-        key = tuple((np.shape(w), np.asarray(w, dtype=float).tobytes())
-                    for w in (p.Q, p.R, p.Qf))
+        key = (_value_key(p.Q), _value_key(p.R), _value_key(p.Qf))
         if key != self._weights_key:
             self._weights = (ddp.weight_matrix(p.Q, self.nx, "Q"),
                              ddp.weight_matrix(p.R, self.nu, "R"),
@@ -208,6 +207,17 @@ class Mpc:
         return MpcResult(u0=result.U[0].copy(), X_pred=result.X, U=result.U, cost=result.cost,
                          iterations=result.iterations, solve_ms=result.solve_ms,
                          status=result.status, spatial=self.spatial)
+
+
+_FLOAT64 = np.dtype(np.float64)
+
+
+def _value_key(w) -> tuple:
+    """A weight's shape and values as float64 bytes (what `_weight_matrices` compares; a
+    float64 array's own bytes, without a conversion)."""
+    if type(w) is np.ndarray and w.dtype is _FLOAT64:
+        return w.shape, w.tobytes()
+    return np.shape(w), np.asarray(w, dtype=float).tobytes()
 
 
 def plan_window(X_traj: np.ndarray, start: int, N: int) -> np.ndarray:
