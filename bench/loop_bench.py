@@ -152,16 +152,20 @@ def bare_mjstep_us(m: mujoco.MjModel, snapshots: list, passes: int = 3) -> np.nd
 
 
 def _record_qps(ctrl: HierarchicalController, store: list, every: int) -> None:
-    """Wrap the controller's QP tick to keep a copy of every `every`-th problem."""
-    build_solve = ctrl.qp.build_solve
+    """Wrap the controller's QP tick (both entry points: `build_solve_following`, and
+    `build_solve` on the ticks that prepare the task stack) to keep a copy of every `every`-th
+    problem."""
     count = [0]
 
-    def recording_build_solve(data, tasks, tau0):
-        problem, sol = build_solve(data, tasks, tau0)
-        if count[0] % every == 0:
-            store.append({k: np.array(getattr(problem, k), dtype=float)
-                          for k in ("H", "c", "G", "g_lo", "g_hi", "x_lo", "x_hi")})
-        count[0] += 1
-        return problem, sol
+    def recording(build):
+        def recorded(*args):
+            result = build(*args)
+            if count[0] % every == 0:
+                store.append({k: np.array(getattr(result[0], k), dtype=float)
+                              for k in ("H", "c", "G", "g_lo", "g_hi", "x_lo", "x_hi")})
+            count[0] += 1
+            return result
+        return recorded
 
-    ctrl.qp.build_solve = recording_build_solve
+    ctrl.qp.build_solve = recording(ctrl.qp.build_solve)
+    ctrl.qp.build_solve_following = recording(ctrl.qp.build_solve_following)

@@ -31,6 +31,8 @@ def test_quick_bench_reports_every_figure(capsys):
         assert results[key] is not None and math.isfinite(results[key]), key
     # the peers solved the same problems: optima agree (correctness, not speed)
     assert results["qp_max_abs_diff"] < 1e-4
+    # every 10th tick of the quick run's 0.2 s of cup-tray (all of the controller's QP ticks)
+    assert results["qp_problems"] == 20
     assert results["ddp_cost_rel_diff"] < 1e-2
     assert results["ocp_casadi_model_check_max_abs"] < 1e-12
     assert set(results["targets"]) >= {"krang.realtime_factor", "ddp_full_ms"}
