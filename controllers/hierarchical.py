@@ -81,7 +81,7 @@ class HighLevelTargets:
 
     def at(self, t_s: float) -> tuple[float, float, float, float]:
         """(θ, θ̇, θ̈_ref, τ0) at t_s (clamped to the prediction; zeros before any solve), as
-        Python floats (a compiled call: it runs every tick)."""
+        Python floats (`qp_kernel.sample_rows`, which the controller's QP tick calls itself)."""
         if self.t_s == -math.inf:
             return 0.0, 0.0, 0.0, 0.0
         return qp_kernel.sample_rows(self.rows, self.steps_after(t_s))
@@ -206,18 +206,26 @@ class HierarchicalController:
         if t_s - self.t_last_mpc >= MPC_PERIOD_S - 1e-9:
             self._run_mpc(t_s, targets)
         self._mpc_stage(t_s)
-        stack = self.qp.prepared_stack(tuple(map(self.task_params.__getitem__,
-                                                 self._task_names)))
-        if stack is not None and self.hl.t_s > -math.inf:  # (the params of the last tick)
-            problem, sol, self.refs_now = self.qp.build_solve_following(
-                data, stack, self.hl.rows, self.hl.steps_after(t_s), self._com_index)
-        else:
-            self._set_theta_reference(t_s)
-            tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
-            problem, sol = self.qp.build_solve(data, tasks, self.tau0_ref)
+        problem, sol = self._low_level(t_s)
         if sol.fallback:
             self.counters["qp_failures"] += 1
         return ControlOutput(sol.tau, self._diagnostics(problem, sol))
+
+    def _low_level(self, t_s: float):
+        """The QP of this tick (eq 7, 8, 16) following the MPC's prediction at t_s. While the
+        task stack holds the gains of the current params, one compiled call samples θ^d, θ̇^d,
+        θ̈^d and τ0 and solves (`build_solve_following`); otherwise (the first tick, new
+        params, a task writing its rows in Python) the sample is set first and `build_solve`
+        prepares the stack. The same problem either way, to the last bit."""
+        stack = self.qp.prepared_stack(tuple(map(self.task_params.__getitem__,
+                                                 self._task_names)))
+        if stack is not None and self.hl.t_s > -math.inf:
+            problem, sol, self.refs_now = self.qp.build_solve_following(
+                self.data, stack, self.hl.rows, self.hl.steps_after(t_s), self._com_index)
+            return problem, sol
+        self._set_theta_reference(t_s)
+        tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
+        return self.qp.build_solve(self.data, tasks, self.tau0_ref)
 
     def _unwrap_heading(self) -> None:
         delta = (self.data.psi - self.psi_unwrapped + math.pi) % (2 * math.pi) - math.pi
