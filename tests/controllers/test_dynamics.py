@@ -314,3 +314,27 @@ def test_compiled_compute_equals_numpy_reference(robot, wip):
     # rounding: worst 6e-12 (θ's drift, a difference of products) on these states
     bad = {k: v for k, v in worst.items() if not v <= 1e-10}
     assert not bad, f"compiled vs reference relative differences {bad}"
+
+
+@pytest.mark.parametrize("robot_name", ROBOTS)
+def test_controller_lambda_is_the_dynamics_lambda(robot_name):
+    """The MPC's λ(q) (`HierarchicalController.wipm_params`, read from the compiled compute's
+    buffers) is `dynamics.wipm_lambda` of the same state, the body's yaw inertia being the
+    whole robot's a_ψψ less the wheels' m_w (L/2)² + I_w/2 + I_w (L/2R)² and M X_com² (III-B-2)."""
+    from controllers.dynamics import wipm_lambda
+    from controllers.hierarchical import HierarchicalController
+
+    robot = load_robot(robot_name, cup=False)
+    ctrl = HierarchicalController(robot)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        q, v, _ = random_state(robot, ctrl.wip, rng)
+        ctrl.wip.compute(ctrl.data, q, v)
+        lam, p = wipm_lambda(ctrl.wip, ctrl.data), ctrl.wipm_params()
+        assert (p.R, p.m_w, p.I_w, p.M, p.X_com, p.Z_com, p.I, p.L_track) == (
+            lam["R"], lam["m_w"], lam["I_w"], lam["M"], lam["X_com"], lam["Z_com"], lam["I"],
+            lam["L"])
+        half = lam["L"] / 2
+        wheels = lam["m_w"] * half**2 + lam["I_w"] / 2 + lam["I_w"] * (half / lam["R"]) ** 2
+        want = max(lam["I_yaw"] - wheels - lam["M"] * lam["X_com"] ** 2, 1.0)
+        assert p.I_yaw == (pytest.approx(want, rel=1e-14) if not ctrl.wip.planar else 0.0)

@@ -130,3 +130,26 @@ def test_start_loads_the_shifted_warm_start_and_copies_its_inputs():
         controller.start(x_before, PARAMS, bad)
     assert err.value.evidence["name"] == "X_ref"
     assert err.value.evidence["first_bad_index"] == [7, 2]
+
+
+def test_live_weights_are_compared_by_value_in_place_edits_included():
+    """The MPC's weights are live-tunable: a re-solve converts them again when their values
+    change, whether the arrays are replaced, edited in place or given as lists, and keeps its
+    kernel arguments while they do not change."""
+    controller = mpc.Mpc(True)
+    x0, ref = np.zeros(8), np.zeros((controller.params.horizon_steps + 1, 8))
+
+    def weights_of_a_start():
+        job = controller.start(x0, PARAMS, ref)
+        return job.args, job.args[7], job.args[9]  # (all of them, Q, Q_f as the kernel has them)
+
+    args0, Q0, _ = weights_of_a_start()
+    assert weights_of_a_start()[0] is args0  # unchanged values: the same arguments
+    controller.params.Q[1] *= 10.0  # in place
+    args1, Q1, _ = weights_of_a_start()
+    assert args1 is not args0 and Q1[1, 1] == 10.0 * Q0[1, 1]
+    controller.params.Qf = list(controller.params.Qf)  # the same values as a list
+    assert weights_of_a_start()[0] is args1
+    controller.params.Qf[2] = 7.0
+    _, _, Qf2 = weights_of_a_start()
+    assert Qf2[2, 2] == 7.0
