@@ -474,22 +474,30 @@ def _axle_midpoint(pd: pin.Data, jid_wheels: tuple[int, ...]) -> np.ndarray:
     return np.mean([pd.oMi[j].translation for j in jid_wheels], axis=0)
 
 
+def lambda_values(wip: WipModel, data: WipData) -> tuple[float, float, float, float]:
+    """λ(q)'s state-dependent values of the last `compute` on `data` (III-B-2): the body CoM's
+    X_com, Z_com in the heading frame, I = a_(q1)(q1) and the whole robot's a_ψψ (0 planar)."""
+    k, com, A = wip.n_wheel_coords, data.com_body_in_heading_m, data.A
+    return (float(com[0]), float(com[2]), float(A[k, k]),
+            0.0 if wip.planar else float(A[1, 1]))
+
+
 def wipm_lambda(wip: WipModel, data: WipData) -> dict[str, float]:
     """λ(q) = (X_com, Z_com, θ, θ̇, I) of III-B-2 plus the constants of the WIPM (eq 11-15),
     from the last `compute` on `data`."""
-    k = wip.n_wheel_coords
+    x_com, z_com, inertia, inertia_yaw = lambda_values(wip, data)
     return {
         "R": wip.wheel_radius_m,
         "L": wip.track_width_m,
         "M": wip.mass_body_kg,
         "m_w": wip.mass_wheels_kg,
         "I_w": wip.wheel_axial_inertia,
-        "X_com": float(data.com_body_in_heading_m[0]),
-        "Z_com": float(data.com_body_in_heading_m[2]),
+        "X_com": x_com,
+        "Z_com": z_com,
         "theta": data.theta,
         "theta_dot": data.theta_dot,
-        "I": float(data.A[k, k]),  # a_(q1)(q1)
-        "I_yaw": 0.0 if wip.planar else float(data.A[1, 1]),  # a_psi_psi (whole robot)
+        "I": inertia,
+        "I_yaw": inertia_yaw,
     }
 
 

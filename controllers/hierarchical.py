@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from controllers import ddp, mpc, qp_kernel, wipm
-from controllers.dynamics import WipData, WipModel
+from controllers.dynamics import WipData, WipModel, lambda_values
 from controllers.errors import ControllerError, NonFiniteError, all_finite
 from controllers.interface import (
     ControlOutput,
@@ -289,17 +289,16 @@ class HierarchicalController:
 
     def _wipm_fields(self) -> tuple[float, ...]:
         """`wipm_params()`'s fields, in WipmParams' order (an MPC re-solve packs them as they
-        are: `wipm.packed_checked`): λ(q) of the last compute (`dynamics.wipm_lambda`'s
-        values, read without its dict), the body's yaw inertia the whole robot's a_ψψ less the
-        wheels' and the body CoM's offset term (at least 1 kg m²)."""
-        wip, d = self.wip, self.data
-        x_com, z_com = float(d.com_body_in_heading_m[0]), float(d.com_body_in_heading_m[2])
-        k, M = wip.n_wheel_coords, wip.mass_body_kg
-        i_yaw = (max(float(d.A[1, 1]) - wip.wheels_yaw_inertia - M * x_com**2, 1.0)
+        are: `wipm.packed_checked`): λ(q) of the last compute (`dynamics.lambda_values`), the
+        body's yaw inertia the whole robot's a_ψψ less the wheels' and the body CoM's offset
+        term (at least 1 kg m²)."""
+        wip = self.wip
+        x_com, z_com, inertia, inertia_yaw = lambda_values(wip, self.data)
+        M = wip.mass_body_kg
+        i_yaw = (max(inertia_yaw - wip.wheels_yaw_inertia - M * x_com**2, 1.0)
                  if self.spatial else 0.0)
         return (wip.wheel_radius_m, wip.mass_wheels_kg, wip.wheel_axial_inertia, M, x_com, z_com,
-                float(d.A[k, k]), wipm.GRAVITY_MPS2, wip.wheel_damping_nm_s, wip.track_width_m,
-                i_yaw)
+                inertia, wipm.GRAVITY_MPS2, wip.wheel_damping_nm_s, wip.track_width_m, i_yaw)
 
     def _plan(self, t_s: float, goal: Goal) -> None:
         x0 = self.wipm_state()
