@@ -188,6 +188,11 @@ class WipModel:
             J[iv, iq1 + 1 + k] = 1.0
         return J
 
+    def transform_jacobian_pattern(self) -> tuple[np.ndarray, np.ndarray]:
+        """(col_ptr, rows): J_tf's structural nonzeros column by column, rows ascending (at
+        q1 = 0.3 every q1-dependent entry is nonzero)."""
+        return dynamics_kernel.csc_pattern(self.transform_jacobian(0.3) != 0.0)
+
     def transform_jacobian_dot_v(self, q1: float, qd_min: np.ndarray) -> np.ndarray:
         """J̇_tf @ qd_min (J_tf depends on q1 only, so this is ∂(J_tf qd)/∂q1 · q1d)."""
         out = np.zeros(self.pin_model.nv)
@@ -319,10 +324,9 @@ class WipData:
         self.frame_jac, self.frame_vel = np.zeros((nf, 6, nv)), np.zeros((nf, 6))
         self.frame_acc, self.frame_pose = np.zeros((nf, 6)), np.zeros((nf, 4, 4))
         self.v_full, self.v_body, self.force_nv = np.zeros(nv), np.zeros(nv), np.zeros(nv)
-        # q1 = 0.3 makes every q1-dependent entry structurally nonzero
-        self.jtf_col_ptr, self.jtf_rows = dynamics_kernel.csc_pattern(
-            m.transform_jacobian(0.3) != 0.0
-        )
+        self.jtf_col_ptr, self.jtf_rows = m.transform_jacobian_pattern()
+        # what the compiled task rows take to map a Jacobian onto the body rates
+        self.jtf_pattern = (self.jtf_col_ptr, self.jtf_rows, k)
         self.MJ = np.zeros((nv, m.n_min))
         self.A = np.zeros((m.n_min, m.n_min))
         self.h = np.zeros(m.n_min)

@@ -108,22 +108,28 @@ def project_dynamics(M_sym, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q
             f[i] = M_sym[i, 0] * j0 + M_sym[i, 2] * j2 + M_sym[i, 3] * j3 + M_sym[i, 5] * j5
     for i in range(nv):
         f[i] = f[i] + nle[i] + damping[i] * v_full[i]
+    # Each entry is the sum over J_tf's nonzeros of its column in order; the loops are ordered
+    # so that the innermost runs along contiguous memory (M_sym's row rows[p] is its column,
+    # bit for bit: the rigid-body pass writes both triangles with one value), which leaves
+    # every entry's operations as they were.
+    for i in range(nv):
+        for j in range(n_min):
+            MJ[i, j] = 0.0
     for j in range(n_min):
-        for i in range(nv):
-            s_mj = 0.0
-            for p in range(col_ptr[j], col_ptr[j + 1]):
-                s_mj += M_sym[i, rows[p]] * J_tf[rows[p], j]
-            MJ[i, j] = s_mj
+        for p in range(col_ptr[j], col_ptr[j + 1]):
+            r, b = rows[p], J_tf[rows[p], j]
+            for i in range(nv):
+                MJ[i, j] += M_sym[r, i] * b
     for i in range(n_min):
         s_h = 0.0
-        for p in range(col_ptr[i], col_ptr[i + 1]):
-            s_h += J_tf[rows[p], i] * f[rows[p]]
-        h[i] = s_h
         for j in range(n_min):
-            s_a = 0.0
-            for p in range(col_ptr[i], col_ptr[i + 1]):
-                s_a += J_tf[rows[p], i] * MJ[rows[p], j]
-            A[i, j] = s_a
+            A[i, j] = 0.0
+        for p in range(col_ptr[i], col_ptr[i + 1]):
+            r, a = rows[p], J_tf[rows[p], i]
+            s_h += a * f[r]
+            for j in range(n_min):
+                A[i, j] += a * MJ[r, j]
+        h[i] = s_h
 
 
 @njit(cache=True, error_model="numpy")
@@ -164,8 +170,8 @@ def compute(q, v, int_consts, int_layout, float_consts, float_layout, buf, layou
                 total += wheel_pos[w, r]
             axle[r] = total / n_wheels
     theta, theta_dot, theta_drift = qp_kernel.body_com_theta(
-        Jc, J_tf_body, com, vcom, acom, axle, com_scale, J_com_body, com_body, com_vel,
-        com_drift, J_theta)
+        Jc, J_tf_body, (col_ptr, rows, 1 if planar else 2), com, vcom, acom, axle, com_scale,
+        J_com_body, com_body, com_vel, com_drift, J_theta)
     theta_terms[0], theta_terms[1], theta_terms[2] = theta, theta_dot, theta_drift
     return psi, q1, X0, Y0, theta, theta_dot, theta_drift
 

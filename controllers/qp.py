@@ -183,7 +183,7 @@ class WeightedTaskQp:
         self._problem_of_stack: QpProblem | None = None  # `_problem`'s
         # the fused tick's other arguments (`qp_kernel.low_level_tick`)
         ints = Arena([np.array([wip.n_wheel_coords, int(wip.planar)]), self.act_body,
-                      self.act_wheels], np.int64)
+                      self.act_wheels, *wip.transform_jacobian_pattern()], np.int64)
         self._fused = (arena.buffer, arena.layout, ints.buffer, ints.layout)
 
     # --- the fused tick ------------------------------------------------------------------

@@ -275,35 +275,49 @@ def active_limits(tau, active_lim):
 
 
 @njit(cache=True, error_model="numpy")
-def _frame_rows(J_frame, J_tf_body, first, v6, a6, J, drift, velocity):
+def rows_times_body(J_full, first, J_tf_body, pattern, out):
+    """out[r] = J_full[first + r] J_tf_body for each row r of out: a Jacobian w.r.t. the full
+    velocity → w.r.t. the body rates (eq 2). `pattern` = (col_ptr, rows, k): J_tf's nonzeros
+    column by column, rows ascending (`WipModel.transform_jacobian_pattern`), and J_tf_body =
+    J_tf's columns k... Each entry is the dense dot product's sum, in its order, over the
+    nonzeros of its column only (20 of Krang's 450 entries): a zero term would leave the sum,
+    which starts at +0.0, as it is (J_full finite), so the result is the dense one, bit for
+    bit."""
+    col_ptr, rows, k = pattern
+    for j in range(J_tf_body.shape[1]):
+        for r in range(out.shape[0]):
+            s = 0.0
+            for p in range(col_ptr[k + j], col_ptr[k + j + 1]):
+                m = rows[p]
+                s += J_full[first + r, m] * J_tf_body[m, j]
+            out[r, j] = s
+
+
+@njit(cache=True, error_model="numpy")
+def _frame_rows(J_frame, J_tf_body, pattern, first, v6, a6, J, drift, velocity):
     """Rows first..first+2 (0: linear, 3: angular) of J_frame J_tf_body (the frame Jacobian
     w.r.t. the body rates), of the classical acceleration (J̇q̇) and of the velocity."""
-    nv, n = J_tf_body.shape
+    rows_times_body(J_frame, first, J_tf_body, pattern, J[:3])
     for r in range(3):
-        for j in range(n):
-            s = 0.0
-            for m in range(nv):
-                s += J_frame[first + r, m] * J_tf_body[m, j]
-            J[r, j] = s
         drift[r] = a6[first + r]
         velocity[r] = v6[first + r]
 
 
 @njit(cache=True, error_model="numpy")
-def position_task_rows(J_frame, J_tf_body, v6, a6, oMf, axle, target, J, drift, error,
-                       velocity):
+def position_task_rows(J_frame, J_tf_body, pattern, v6, a6, oMf, axle, target, J, drift,
+                       error, velocity):
     """EePositionTask.terms in place: error = (p_frame - axle) - target (heading frame)."""
-    _frame_rows(J_frame, J_tf_body, 0, v6, a6, J, drift, velocity)
+    _frame_rows(J_frame, J_tf_body, pattern, 0, v6, a6, J, drift, velocity)
     for i in range(3):
         error[i] = (oMf[i, 3] - axle[i]) - target[i]
 
 
 @njit(cache=True, error_model="numpy")
-def orientation_task_rows(J_frame, J_tf_body, v6, a6, oMf, R_d, J, drift, error, velocity,
-                          scratch):
+def orientation_task_rows(J_frame, J_tf_body, pattern, v6, a6, oMf, R_d, J, drift, error,
+                          velocity, scratch):
     """EeOrientationTask.terms in place: error = R_d log3(R_dᵀ R) (world), with `log3` (the
     same map as pin.log3). `scratch` (3 × 3 + 3 = 12 floats) holds R_dᵀ R and the log."""
-    _frame_rows(J_frame, J_tf_body, 3, v6, a6, J, drift, velocity)
+    _frame_rows(J_frame, J_tf_body, pattern, 3, v6, a6, J, drift, velocity)
     rel = scratch[:9].reshape((3, 3))
     for i in range(3):
         for j in range(3):
@@ -372,18 +386,16 @@ def log3(R, out):
 
 
 @njit(cache=True, error_model="numpy")
-def body_com_theta(Jc, J_tf_body, com, vcom, acom, axle, scale, J_com_body, com_body,
-                   com_vel, com_drift, J_theta):
+def body_com_theta(Jc, J_tf_body, pattern, com, vcom, acom, axle, scale, J_com_body,
+                   com_body, com_vel, com_drift, J_theta):
     """The body CoM in the heading frame (scale = M_total / M_body), its velocity, drift and
     Jacobian w.r.t. the body rates, and θ = atan2(X, Z) with θ̇ = (Z Ẋ - X Ż) / L², J_θ and
     J̇_θq̇ (III-B-2), in place; returns (θ, θ̇, J̇_θq̇). `dynamics_kernel.compute`'s tail."""
-    nv, n = J_tf_body.shape
+    n = J_tf_body.shape[1]
+    rows_times_body(Jc, 0, J_tf_body, pattern, J_com_body)
     for r in range(3):
         for j in range(n):
-            s = 0.0
-            for m in range(nv):
-                s += Jc[r, m] * J_tf_body[m, j]
-            J_com_body[r, j] = scale * s
+            J_com_body[r, j] = scale * J_com_body[r, j]
         com_body[r] = scale * (com[r] - axle[r])
         com_vel[r] = scale * vcom[r]
         com_drift[r] = scale * acom[r]
@@ -405,11 +417,12 @@ def empty_rows(m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, error_model="numpy")
-def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, k, scratch):
+def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scratch):
     """The rows of every active task of a compiled kind, as its `Task.write_terms` writes them
     (the same operations: tests/controllers/test_qp_kernel.py checks them bit-equal).
     `targets[t]`: task t's `target_vector`; `slots[t]`: its frame in the `kin` arrays
-    (`dynamics_layout.qp_inputs`); rows that are never written stay zero."""
+    (`dynamics_layout.qp_inputs`); `pattern`: J_tf's (`rows_times_body`); rows that are never
+    written stay zero."""
     (frame_jac, frame_vel, frame_acc, frame_pose, J_tf_body, axle, J_theta, theta_terms,
      q_body, qd_min) = kin
     for t in range(kinds.shape[0]):
@@ -429,11 +442,11 @@ def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, k, scratch):
             terms[FEEDFORWARD, off] = tg[2]
         elif kind == TASK_EE_POSITION:
             f = slots[t]
-            position_task_rows(frame_jac[f], J_tf_body, frame_vel[f], frame_acc[f],
+            position_task_rows(frame_jac[f], J_tf_body, pattern, frame_vel[f], frame_acc[f],
                                frame_pose[f], axle, tg, rows, drift, error, velocity)
         elif kind == TASK_EE_ORIENTATION:
             f = slots[t]
-            orientation_task_rows(frame_jac[f], J_tf_body, frame_vel[f], frame_acc[f],
+            orientation_task_rows(frame_jac[f], J_tf_body, pattern, frame_vel[f], frame_acc[f],
                                   frame_pose[f], tg.reshape((3, 3)), rows, drift, error,
                                   velocity, scratch)
         elif kind == TASK_POSTURE:  # J = diag(w) [0 | I], e = w (q - q_ref), ė = w q̇
@@ -466,7 +479,8 @@ def low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout,
     problem with PIQP). Arenas (buffer, layout), as `qp.TaskStack` and `WeightedTaskQp` build
     them: the task table (ints: kinds, frame slots, meta; floats: J, terms, norms, gains),
     `WipData.arena`, the QP's buffers (QP_BUFFERS) and its ints ((n wheel coordinates,
-    planar), the body and wheel actuators); `targets`: each task's target vector."""
+    planar), the body and wheel actuators, J_tf's column pointers and rows); `targets`: each
+    task's target vector."""
     kinds, slots = view1(task_ints, task_ints_layout, 0), view1(task_ints, task_ints_layout, 1)
     meta = view2(task_ints, task_ints_layout, 2)
     J, terms = view2(task_floats, task_floats_layout, 0), view2(task_floats, task_floats_layout, 1)
@@ -487,7 +501,8 @@ def low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout,
     k, planar = ints[0], ints[1] != 0
     c, p, bounds = vec[0], vec[1], vec[2:]
     qdd, gamma, tau = out
-    task_rows(kinds, slots, targets, gains, meta, J, terms, kin, k, scratch)
+    pattern = (view1(qp_ints, qp_ints_layout, 3), view1(qp_ints, qp_ints_layout, 4), k)
+    task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scratch)
     build_qp(A, h, k, R, tau0, gamma_lim, q_body, qd_min[k:], joint_lo, joint_hi, T, T2, big,
              J, terms, meta, gains, tikhonov, H, c, calA, p, bounds, Gw, error_norms)
     code = solve_unconstrained(H, c, calA, p, bounds[0], bounds[1], bounds[2], bounds[3], tau0,

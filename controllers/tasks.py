@@ -182,7 +182,7 @@ class EePositionTask(_FrameTask):
     def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
         J_frame, v6, a6, oMf = self._frame_raw(wip, data)
         qp_kernel.position_task_rows(
-            J_frame, data.J_tf_body, v6, a6, oMf, data.axle_in_world_m,
+            J_frame, data.J_tf_body, data.jtf_pattern, v6, a6, oMf, data.axle_in_world_m,
             np.asarray(self.target_in_heading_m, dtype=float),
             out.J, out.drift, out.error, out.velocity,
         )
@@ -215,8 +215,8 @@ class EeOrientationTask(_FrameTask):
     def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
         J_frame, v6, a6, oMf = self._frame_raw(wip, data)
         qp_kernel.orientation_task_rows(
-            J_frame, data.J_tf_body, v6, a6, oMf, self.target_rotation, out.J, out.drift,
-            out.error, out.velocity, self._scratch)
+            J_frame, data.J_tf_body, data.jtf_pattern, v6, a6, oMf, self.target_rotation,
+            out.J, out.drift, out.error, out.velocity, self._scratch)
 
 
 class GazeTask(_FrameTask):

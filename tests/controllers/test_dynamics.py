@@ -338,3 +338,41 @@ def test_controller_lambda_is_the_dynamics_lambda(robot_name):
         wheels = lam["m_w"] * half**2 + lam["I_w"] / 2 + lam["I_w"] * (half / lam["R"]) ** 2
         want = max(lam["I_yaw"] - wheels - lam["M"] * lam["X_com"] ** 2, 1.0)
         assert p.I_yaw == (pytest.approx(want, rel=1e-14) if not ctrl.wip.planar else 0.0)
+
+
+def _dense_sum(terms) -> float:
+    """Σ of the terms in order, from +0.0 (the compiled loops' sums)."""
+    total = 0.0
+    for term in terms:
+        total += term
+    return total
+
+
+def test_projection_loop_order_gives_the_column_sums_bit_for_bit(wip):
+    """`dynamics_kernel.project_dynamics` (eq 3) runs its loops along contiguous memory; every
+    entry of M J_tf, A = J_tfᵀ M J_tf and h = J_tfᵀ f must still be the sum over J_tf's
+    nonzeros of its column in order, to the last bit, on random inputs."""
+    from controllers import dynamics_kernel
+
+    rng = np.random.default_rng(5)
+    data = wip.create_data()
+    nv, n_min = data.J_tf.shape
+    col_ptr, rows = data.jtf_col_ptr, data.jtf_rows
+    for _ in range(3):
+        M = rng.normal(size=(nv, nv))
+        M = M + M.T  # symmetric to the bit, as the rigid-body pass writes it
+        nle, damping, v = rng.normal(size=nv), rng.uniform(0, 2, nv), rng.normal(size=nv)
+        q1, qd_min = rng.uniform(-0.4, 0.4), rng.normal(size=n_min)
+        J = wip.transform_jacobian(q1)
+        MJ, f, A, h = np.zeros((nv, n_min)), np.zeros(nv), np.zeros((n_min, n_min)), np.zeros(n_min)
+        dynamics_kernel.project_dynamics(M, nle, J, col_ptr, rows, damping, v, qd_min, q1,
+                                         wip.planar, MJ, f, A, h)
+        col = [rows[col_ptr[j]:col_ptr[j + 1]] for j in range(n_min)]
+        MJ_ref = np.array([[_dense_sum(M[i, r] * J[r, j] for r in col[j]) for j in range(n_min)]
+                           for i in range(nv)])
+        A_ref = np.array([[_dense_sum(J[r, i] * MJ_ref[r, j] for r in col[i])
+                           for j in range(n_min)] for i in range(n_min)])
+        h_ref = np.array([_dense_sum(J[r, i] * f[r] for r in col[i]) for i in range(n_min)])
+        assert MJ.tobytes() == MJ_ref.tobytes()
+        assert A.tobytes() == A_ref.tobytes()
+        assert h.tobytes() == h_ref.tobytes()

@@ -227,6 +227,27 @@ def test_body_com_theta_kernel_is_bit_identical_to_numpy(robot_name):
             np.testing.assert_array_equal(getattr(data, name), getattr(ref, name), err_msg=name)
 
 
+@pytest.mark.parametrize("robot_name", ["krang", "wip7"])
+def test_body_rate_rows_are_the_dense_products_bit_for_bit(robot_name):
+    """`rows_times_body` sums only over J_tf's nonzeros: each entry must be the dense dot
+    product J_full[r] · J_tf_body[:, j] summed in order over every velocity index, to the
+    last bit, on random finite rows (and zeros where J_tf_body has none)."""
+    wip = WipModel.from_robot(load_robot(robot_name, cup=False))
+    data = wip.create_data()
+    B = data.J_tf_body
+    rng = np.random.default_rng(3)
+    for first in (0, 3):
+        J_full = rng.normal(size=(6, B.shape[0])) * rng.choice([0.0, 1e-300, 1.0, 1e12], (6, 1))
+        out = np.full((3, B.shape[1]), np.nan)
+        qp_kernel.rows_times_body(J_full, first, B, data.jtf_pattern, out)
+        dense = np.zeros_like(out)
+        for r in range(3):
+            for j in range(B.shape[1]):
+                for m in range(B.shape[0]):
+                    dense[r, j] += J_full[first + r, m] * B[m, j]
+        assert out.tobytes() == dense.tobytes()
+
+
 def test_log3_is_pinocchios_log3_and_exact_near_pi():
     """The compiled log3 (used by the orientation rows): == pin.log3 to 1e-11 up to π - 1e-2
     (pin switches to its less precise near-π formula there), exp3(log3(R)) == R to 1e-14 at
