@@ -151,24 +151,3 @@ def fixed_work_jitter(target_us: float, n: int = 5000) -> dict:
     reps = max(1, int(reps * target_us / _median_us(lambda r=reps: _fixed_work(x, r), 200)))
     return _spread("fixed_work", _samples_us(lambda: _fixed_work(x, reps), n))
 
-
-def _python_work() -> float:
-    """A fixed piece of interpreter work (~20 µs here): calls, attribute reads, small tuples
-    and float arithmetic, the kinds of operation of a tick's Python glue."""
-    total, point = 0.0, np.float64(0.5).item
-    for i in range(40):
-        a, b = divmod(i, 7)
-        total += a * point() + b
-    return total
-
-
-def host_gauge(n: int = 200) -> dict:
-    """The host's speed now, on two fixed workloads (medians of n calls, µs): `python_us`
-    (`_python_work`) and `compiled_us` (`_fixed_work` on 256 values, 40 passes: a numba loop
-    with no memory traffic). Both are the same work every run, so their ratio between runs is
-    the host's: this VM's slow phases stretch interpreter-bound work (Python glue, MuJoCo's
-    branchy collision code) far more than arithmetic (docs/performance.md)."""
-    x = np.linspace(0.0, 1.0, 256)
-    return {"python_us": _median_us(_python_work, n),
-            "compiled_us": _median_us(lambda: _fixed_work(x, 40), n)}
-

@@ -21,8 +21,6 @@ Figures (docs/performance.md explains each and records dated runs):
 - krang.same_tick_* / krang.fixed_work_*: the floor of the tick's p99/p50 (bench/floor.py:
   the same tick repeated on the same inputs; a compiled loop of its length), and
   mjstep_p99_over_p50: the bare mj_step's own spread.
-- krang.host_* / wip7.host_*: two fixed workloads timed just before and after that loop
-  (bench/floor.py: host_gauge): the host's speed while it ran.
 - startup_s: process start to the first control tick (numba cache warm); startup_cold_cache_s:
   the same with an empty numba cache (JIT compilation included).
 `--quick` shrinks every count (CI smoke test of the harness, < ~60 s); its figures are not the
@@ -96,9 +94,7 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
         # numba's cache loads (~0.1 s in a process's first ticks) out of the loop's figures:
         # `startup_s` counts them
         loop_bench.run_loop(robot, scenario, 0.05)
-        before = floor.host_gauge()
         out[robot] = loop_bench.run_loop(robot, scenario, cfg[f"{robot}_s"]).figures()
-        out[robot].update(_host_speed(before, floor.host_gauge()))
         out[robot].update(floor.tick_floor(robot, scenario, cfg["floor_settle_s"],
                                            cfg["floor_calls"]))
         out[robot].update(tick_profile.tick_profile(robot, scenario, cfg["profile_s"]))
@@ -128,13 +124,6 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
     out["targets"] = check_targets(out)
     out["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
     return out
-
-
-def _host_speed(before: dict, after: dict) -> dict:
-    """`floor.host_gauge` just before and just after a loop: the host's speed while it ran
-    (`host_python_us`, `host_compiled_us`, the means of the two), so that runs in its
-    different phases can be told apart."""
-    return {f"host_{k}": (before[k] + after[k]) / 2 for k in before}
 
 
 def _krang_controller() -> tuple[HierarchicalController, object]:
