@@ -14,6 +14,8 @@ differ from it only by the summation order inside matrix products (relative ~1e-
 - `task_residuals`: ‖P_t q̈ - b_t‖ per task.
 - `position_task_rows`, `orientation_task_rows`: an end-effector task's J, J̇q̇, velocity
   (and the position error) from the frame's raw Pinocchio terms (eq 16's r_ee, φ_ee).
+- `rows_times_body`: a full-velocity Jacobian's rows times J_tf's body columns (eq 2), summed
+  over J_tf's nonzeros only (the frame and CoM Jacobians w.r.t. the body rates).
 - `body_com_theta`: the body CoM and θ = atan2(X, Z) with its rate, Jacobian and drift
   (III-B-2), the tail of `dynamics_kernel.compute` (its numpy reference:
   `controllers.dynamics.body_com_theta_reference`).
