@@ -139,11 +139,17 @@ def task_cost(J, terms, meta, gains, tikhonov, H, c, error_norms, row):
             terms[TARGET, r] = a_ref - terms[DRIFT, r]
             e2 += terms[ERROR, r] * terms[ERROR, r]
         error_norms[t] = math.sqrt(e2)
+        # c_i -= Σ_r (w² J[r, i]) b_r, each i's sum over the rows in order, the rows outer
+        # so that the inner loop runs along J's row (`row` holds the sums)
         for i in range(n):
-            s_c = 0.0
-            for r in range(off, off + dim):
-                s_c += (w2 * J[r, i]) * terms[TARGET, r]
-            c[i] -= s_c
+            row[i] = 0.0
+        for r in range(off, off + dim):
+            b_r = terms[TARGET, r]
+            for i in range(n):
+                row[i] += (w2 * J[r, i]) * b_r
+        for i in range(n):
+            c[i] -= row[i]
+        for i in range(n):
             # row i of w² P_tᵀ P_t, summed over the task's rows in order (as a dot product
             # does), with the inner loop along contiguous memory; a zero J[r, i] adds only
             # zeros (posture and regularization rows are mostly zero), so it is skipped
