@@ -314,18 +314,15 @@ class WeightedTaskQp:
         return QpProblem(H, c, calA, g_lo, g_hi, x_lo, x_hi, p, tau0, rows)
 
     def clamp_tau0(self, tau0: float) -> float:
-        """|τ0| must leave room for τ1 within the wheel limits (eq 5)."""
-        if self.wip.planar:
-            return 0.0
-        cap = self._tau0_cap
-        return float(min(max(tau0, -cap), cap))  # == np.clip, NaN passes through alike
+        """|τ0| must leave room for τ1 within the wheel limits (eq 5: `qp_kernel.clamp_tau0`,
+        which the compiled tick calls too)."""
+        return qp_kernel.clamp_tau0(float(tau0), self.wip.planar, self._tau0_cap)
 
     def tau1_limit(self, tau0: float) -> float:
-        """Largest |τ1| with both wheel torques -τ1/2 ∓ (R/L)τ0 within their limits (eq 5)."""
-        lim = self._wheel_lim_min
-        if self.wip.planar:
-            return lim
-        return 2.0 * (lim - abs(self._r_over_l * tau0))
+        """Largest |τ1| with both wheel torques -τ1/2 ∓ (R/L)τ0 within their limits (eq 5:
+        `qp_kernel.tau1_limit`)."""
+        return qp_kernel.tau1_limit(float(tau0), self.wip.planar, self._r_over_l,
+                                    self._wheel_lim_min)
 
     def acceleration_bounds(self, data: WipData) -> tuple[np.ndarray, np.ndarray]:
         """q̈ that stops each limited joint before its range ends within LIMIT_LOOKAHEAD_S."""

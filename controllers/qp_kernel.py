@@ -538,28 +538,42 @@ def sample_rows(rows, steps) -> tuple[float, float, float, float]:
 
 
 @njit(cache=True, error_model="numpy")
+def clamp_tau0(tau0, planar, cap):
+    """The MPC's τ0 with |τ0| <= cap, so that τ1 keeps room within the wheel limits (eq 5); 0
+    on a planar robot. As Python's min(max(τ0, -cap), cap) picks it: NaN passes through."""
+    if planar:
+        return 0.0
+    if -cap > tau0:
+        return -cap
+    if cap < tau0:
+        return cap
+    return tau0
+
+
+@njit(cache=True, error_model="numpy")
+def tau1_limit(tau0, planar, r_over_l, wheel_lim_min):
+    """Largest |τ1| with both wheel torques -τ1/2 ∓ (R/L)τ0 within their limits (eq 5)."""
+    if planar:
+        return wheel_lim_min
+    return 2.0 * (wheel_lim_min - abs(r_over_l * tau0))
+
+
+@njit(cache=True, error_model="numpy")
 def low_level_tick_following(rows, steps, com_target, task_ints, task_ints_layout, task_floats,
                              task_floats_layout, targets, data_buf, data_layout, qp_buf,
                              qp_layout, qp_ints, qp_ints_layout, out):
     """`low_level_tick` following the MPC's prediction, in one call: θ^d, θ̇^d, θ̈^d sampled
     from `rows` (`sample_rows`) into the CoM-angle task's targets (`com_target`, one of
     `targets`), the MPC's τ0 clamped so that τ1 keeps room within the wheel limits and |τ1|'s
-    limit set from it (eq 5; `WeightedTaskQp.clamp_tau0`, `tau1_limit`, the same operations),
-    then the QP tick. Returns (code, θ^d, θ̇^d, θ̈^d, τ0 of the MPC, τ0 clamped)."""
+    limit set from it (eq 5: `clamp_tau0`, `tau1_limit`), then the QP tick. Returns (code, θ^d,
+    θ̇^d, θ̈^d, τ0 of the MPC, τ0 clamped)."""
     theta, theta_dot, theta_ddot, tau0_ref = sample_rows(rows, steps)
     com_target[0], com_target[1], com_target[2] = theta, theta_dot, theta_ddot
-    ints, consts = view1(qp_ints, qp_ints_layout, 0), view1(qp_buf, qp_layout, 10)
+    planar, consts = view1(qp_ints, qp_ints_layout, 0)[1] != 0, view1(qp_buf, qp_layout, 10)
     r_over_l, tau0_cap, wheel_lim_min = consts[5], consts[6], consts[7]
-    tau0 = 0.0
-    tau1_lim = wheel_lim_min
-    if ints[1] == 0:  # 3D: |τ0| ≤ cap as Python's min(max(τ0, -cap), cap) picks it
-        tau0 = tau0_ref
-        if -tau0_cap > tau0:
-            tau0 = -tau0_cap
-        if tau0_cap < tau0:
-            tau0 = tau0_cap
-        tau1_lim = 2.0 * (wheel_lim_min - abs(r_over_l * tau0))
-    view1(qp_buf, qp_layout, 6)[0] = tau1_lim  # gamma_lim[0]: |τ1|'s limit
+    tau0 = clamp_tau0(tau0_ref, planar, tau0_cap)
+    # gamma_lim[0]: |τ1|'s limit
+    view1(qp_buf, qp_layout, 6)[0] = tau1_limit(tau0, planar, r_over_l, wheel_lim_min)
     code = low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout, targets,
                           data_buf, data_layout, qp_buf, qp_layout, qp_ints, qp_ints_layout,
                           tau0, out)
