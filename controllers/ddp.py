@@ -58,9 +58,10 @@ STATUS_NAMES = ("converged", "max_iter", "stalled", "nonfinite", "diverged")
 
 # info vector: the kernel's results and, between stages, its loop state
 # (INFO_STAGES: the stages run so far, rollout | backward pass | line search)
+# (INFO_WARM: 1 when X and K hold the previous solve shifted one step, `load_inputs`)
 (INFO_STATUS, INFO_ITER, INFO_MU, INFO_REJECTED, INFO_FAIL_STEP, INFO_COST, INFO_STAGE, INFO_DMU,
- INFO_DV1, INFO_DV2, INFO_STAGES) = range(11)
-N_INFO = 11
+ INFO_DV1, INFO_DV2, INFO_STAGES, INFO_WARM) = range(12)
+N_INFO = 12
 # stages of a solve (`_solve_kernel`)
 STAGE_INIT, STAGE_BACKWARD, STAGE_FORWARD, STAGE_DONE = 0.0, 1.0, 2.0, 3.0
 ALL_STAGES = 1 << 30  # max_stages of an uninterrupted solve
@@ -68,17 +69,95 @@ ALL_STAGES = 1 << 30  # max_stages of an uninterrupted solve
 _MU_FACTOR = 1.6  # Tassa's regularization schedule factor
 
 
+def _source_key() -> int:
+    """A number that changes with the source of the code the solve kernels compile in
+    (this module, the WIPM and the LQR helpers). numba's disk cache looks only at the file of
+    the function it caches: a closure that inlines this module's stages from another file
+    (server/mpc_thread.py) would keep a stale build after an edit here. Kernels put this number
+    in their closure, which is part of numba's cache key."""
+    import hashlib
+    import inspect
+
+    digest = hashlib.sha256()
+    for module in (inspect.getmodule(_source_key), wipm, lqr):
+        digest.update(inspect.getsource(module).encode())
+    return int(digest.hexdigest()[:15], 16)
+
+
+SOURCE_KEY = _source_key()
+
+
 # ---------------------------------------------------------------------------------------------
 # Dynamics description
 # ---------------------------------------------------------------------------------------------
 
 
-@functools.cache
-def _wipm_state_bounds(spatial: bool) -> np.ndarray:
-    """|x| bounds of a WIPM rollout: θ below the fallen angle, the rest 1e6 (read-only)."""
+# rows of a Dynamics' `bounds` (7, max(nx, nu)): the hard |x| bound of a rollout; the soft
+# limits lo <= x <= hi with the weight w of their exterior penalty w·(distance beyond them)² per
+# step; the same for the controls (their first nu columns)
+BOUND_HARD, BOUND_LO, BOUND_HI, BOUND_WEIGHT, BOUND_U_LO, BOUND_U_HI, BOUND_U_WEIGHT = range(7)
+N_BOUND_ROWS = 7
+
+
+def _no_bounds(nx: int, nu: int) -> np.ndarray:
+    bounds = np.zeros((N_BOUND_ROWS, max(nx, nu)))
+    bounds[[BOUND_HARD, BOUND_HI, BOUND_U_HI]] = np.inf
+    bounds[[BOUND_LO, BOUND_U_LO]] = -np.inf
+    return bounds
+
+
+@dataclass(frozen=True)
+class LeanLimits:
+    """Bounds on the CoM lean θ and its rate in a WIPM optimal-control problem, enforced as an
+    exterior quadratic penalty added to the cost of §III-B3 at every step:
+        w·dist(θ, [θ_lo + m, θ_hi - m])² + w·dist(θ̇, [-θ̇_max, θ̇_max])²,
+    and the same on the control θ̈_ref, |θ̈_ref| <= θ̈_max (the WIPM lets θ̈ change ẍ at once
+    through eq 14; the wheels' torque limit bounds it on the robot). The penalty is
+    exact in value, gradient and (Gauss-Newton) Hessian, so the backward pass treats it like
+    the tracking cost. With w far above the tracking weights the optimum sits on the limit
+    within a small violation (≈ the rest's gradient / 2w); the margin m starts the penalty that
+    much inside the bounds so the plan stays within them."""
+
+    theta_lo_rad: float
+    theta_hi_rad: float
+    theta_dot_max_radps: float = math.inf
+    theta_ddot_max_radps2: float = math.inf
+    weight: float = 1e6
+    margin_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        values = (self.theta_lo_rad, self.theta_hi_rad, self.theta_dot_max_radps,
+                  self.theta_ddot_max_radps2, self.weight, self.margin_rad)
+        if (any(math.isnan(v) for v in values) or self.weight < 0.0 or self.margin_rad < 0.0
+                or not self.theta_lo_rad + self.margin_rad < 0.0 < self.theta_hi_rad
+                - self.margin_rad or self.theta_dot_max_radps <= 0.0
+                or self.theta_ddot_max_radps2 <= 0.0):
+            raise InvalidParameterError(
+                "lean limits need θ_lo + margin < 0 < θ_hi - margin, θ̇_max > 0, θ̈_max > 0, "
+                "weight >= 0", theta_lo_rad=self.theta_lo_rad, theta_hi_rad=self.theta_hi_rad,
+                theta_dot_max_radps=self.theta_dot_max_radps,
+                theta_ddot_max_radps2=self.theta_ddot_max_radps2, weight=self.weight,
+                margin_rad=self.margin_rad)
+
+
+def _wipm_state_bounds(spatial: bool, limits: LeanLimits | None) -> np.ndarray:
+    """`Dynamics.bounds` of a WIPM: θ below the fallen angle (the rest 1e6), and the lean
+    limits' penalty on θ and θ̇ (read-only)."""
     nx = wipm.SPATIAL_NX if spatial else wipm.PLANAR_NX
-    bounds = np.full(nx, 1e6)
-    bounds[wipm.SP_THETA if spatial else wipm.PL_THETA] = wipm.THETA_FALLEN_RAD
+    th = wipm.SP_THETA if spatial else wipm.PL_THETA
+    thd = wipm.SP_THETA_DOT if spatial else wipm.PL_THETA_DOT
+    bounds = _no_bounds(nx, wipm.SPATIAL_NU if spatial else wipm.PLANAR_NU)
+    bounds[BOUND_HARD] = 1e6
+    bounds[BOUND_HARD, th] = wipm.THETA_FALLEN_RAD
+    if limits is not None:
+        bounds[BOUND_U_LO, 0] = -limits.theta_ddot_max_radps2
+        bounds[BOUND_U_HI, 0] = limits.theta_ddot_max_radps2
+        bounds[BOUND_U_WEIGHT, 0] = limits.weight
+        bounds[BOUND_LO, th] = limits.theta_lo_rad + limits.margin_rad
+        bounds[BOUND_HI, th] = limits.theta_hi_rad - limits.margin_rad
+        bounds[BOUND_LO, thd] = -limits.theta_dot_max_radps
+        bounds[BOUND_HI, thd] = limits.theta_dot_max_radps
+        bounds[BOUND_WEIGHT, [th, thd]] = limits.weight
     bounds.flags.writeable = False
     return bounds
 
@@ -92,19 +171,27 @@ class Dynamics:
     nu: int
     packed: np.ndarray
     dt: float
-    state_abs_max: np.ndarray
+    bounds: np.ndarray  # (N_BOUND_ROWS, max(nx, nu)): rows BOUND_HARD ... BOUND_U_WEIGHT
+
+    @property
+    def state_abs_max(self) -> np.ndarray:
+        """|x| bounds of a rollout (a candidate beyond them is rejected)."""
+        return self.bounds[BOUND_HARD, : self.nx]
 
     @classmethod
-    def wipm(cls, params: wipm.WipmParams, spatial: bool, dt: float) -> Dynamics:
-        return cls.wipm_packed(params.packed_for(spatial), spatial, dt)
+    def wipm(cls, params: wipm.WipmParams, spatial: bool, dt: float,
+             limits: LeanLimits | None = None) -> Dynamics:
+        return cls.wipm_packed(params.packed_for(spatial), spatial, dt, limits)
 
     @classmethod
-    def wipm_packed(cls, packed: np.ndarray, spatial: bool, dt: float) -> Dynamics:
-        """The WIPM of a `WipmParams.packed_for` vector (an MPC keeps one, refilled per solve)."""
+    def wipm_packed(cls, packed: np.ndarray, spatial: bool, dt: float,
+                    limits: LeanLimits | None = None) -> Dynamics:
+        """The WIPM of a `WipmParams.packed_for` vector (an MPC keeps one, refilled per solve),
+        with the lean limits' penalty in its cost."""
         nx, nu = ((wipm.SPATIAL_NX, wipm.SPATIAL_NU) if spatial
                   else (wipm.PLANAR_NX, wipm.PLANAR_NU))
         return cls(MODEL_SPATIAL if spatial else MODEL_PLANAR, nx, nu, packed, float(dt),
-                   _wipm_state_bounds(spatial))
+                   _wipm_state_bounds(spatial, limits))
 
     @classmethod
     def linear(cls, A_d: np.ndarray, B_d: np.ndarray) -> Dynamics:
@@ -112,7 +199,7 @@ class Dynamics:
         B_d = np.asarray(B_d, dtype=float)
         nx, nu = B_d.shape
         packed = np.concatenate([A_d.ravel(), B_d.ravel()])
-        return cls(MODEL_LINEAR, nx, nu, packed, 1.0, np.full(nx, np.inf))
+        return cls(MODEL_LINEAR, nx, nu, packed, 1.0, _no_bounds(nx, nu))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -166,7 +253,7 @@ def _state_code(x, bounds):
         v = x[j]
         if not math.isfinite(v):
             return 1
-        if abs(v) > bounds[j]:
+        if abs(v) > bounds[BOUND_HARD, j]:
             return 2
     return 0
 
@@ -213,6 +300,36 @@ def _lqr_rollout(kind, p, dt, x0, Xref, K, U, X, bounds):
     return 0, -1
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _initial_rollout(kind, p, dt, x0, U, X, K, Xn, Un, bounds, info, nx, nu):
+    """The controls rolled out open loop; when that leaves the bounds and the workspace holds
+    the previous solve (an MPC's warm start, INFO_WARM), closed loop around it instead,
+    u = U + K (x - X_prev) (the forward pass of Tassa eq 12 with α = 0): the WIPM is unstable,
+    and the shifted controls alone diverge within a 1 s horizon from a state the last
+    prediction missed (a push). (code, bad step) as `_rollout`."""
+    if info[INFO_WARM] == 0.0:
+        return _rollout(kind, p, dt, x0, U, X, bounds)
+    code, bad = _rollout(kind, p, dt, x0, U, Xn, bounds)  # (Xn[0] = x0)
+    if code == 0:
+        X[:, :] = Xn
+        return 0, -1
+    for i in range(U.shape[0]):
+        for a in range(nu):
+            acc = U[i, a]
+            for b in range(nx):
+                acc += K[i, a, b] * (Xn[i, b] - X[i, b])
+            Un[i, a] = acc
+        if _controls_code(Un[i]) != 0:
+            return 1, i
+        _dyn_step(kind, Xn[i], Un[i], p, dt, Xn[i + 1])
+        code = _state_code(Xn[i + 1], bounds)
+        if code != 0:
+            return code, i + 1
+    X[:, :] = Xn
+    U[:, :] = Un
+    return 0, -1
+
+
 @njit(cache=True, error_model="numpy")
 def _done(info, status):
     info[INFO_STATUS] = status
@@ -249,18 +366,54 @@ def _quad(v, W, n):
     return acc
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _cost(X, U, Xref, Uref, Q, R, Qf, dx, du, nx, nu):
+def _excess(v, bounds, lo, j):
+    """How far v lies beyond the soft limits of entry j (rows lo, lo + 1), signed (0 inside
+    them)."""
+    if v > bounds[lo + 1, j]:
+        return v - bounds[lo + 1, j]
+    if v < bounds[lo, j]:
+        return v - bounds[lo, j]
+    return 0.0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _limit_cost(x, bounds, lo, n):
+    """The limits' penalty at x (states: lo = BOUND_LO, controls: lo = BOUND_U_LO)."""
+    acc = 0.0
+    for j in range(n):
+        w = bounds[lo + 2, j]
+        if w > 0.0:
+            e = _excess(x[j], bounds, lo, j)
+            acc += w * e * e
+    return acc
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _limit_derivatives(x, bounds, lo, Vx, Vxx, n):
+    """Add the limits' penalty gradient and Hessian at x to Vx, Vxx."""
+    for j in range(n):
+        w = bounds[lo + 2, j]
+        if w > 0.0:
+            e = _excess(x[j], bounds, lo, j)
+            if e != 0.0:
+                Vx[j] += 2.0 * w * e
+                Vxx[j, j] += 2.0 * w
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _cost(X, U, Xref, Uref, Q, R, Qf, bounds, dx, du, nx, nu):
     N = U.shape[0]
     total = 0.0
     for i in range(N):
         dx[:] = X[i] - Xref[i]
         du[:] = U[i] - Uref[i]
-        total += _quad(dx, Q, nx) + _quad(du, R, nu)
+        total += (_quad(dx, Q, nx) + _quad(du, R, nu) + _limit_cost(X[i], bounds, BOUND_LO, nx)
+                  + _limit_cost(U[i], bounds, BOUND_U_LO, nu))
     dx[:] = X[N] - Xref[N]
-    return total + _quad(dx, Qf, nx)
+    return total + _quad(dx, Qf, nx) + _limit_cost(X[N], bounds, BOUND_LO, nx)
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, mu, K, kff, nx, nu):
+def _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, mu, K, kff, nx, nu):
     """Riccati-like backward pass (Tassa eq 5-11). Returns (ok, dV1, dV2).
 
     Each step's Jacobians (fx, fu) are evaluated where the pass needs them, into 8 × 8 and
@@ -296,6 +449,7 @@ def _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, mu, K, kff, nx, nu):
             acc += Qf[a, b] * dx[b]
             Vxx[a, b] = 2.0 * Qf[a, b]
         Vx[a] = 2.0 * acc
+    _limit_derivatives(X[N], bounds, BOUND_LO, Vx, Vxx, nx)
     dV1 = 0.0
     dV2 = 0.0
     for i in range(N - 1, -1, -1):
@@ -317,6 +471,7 @@ def _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, mu, K, kff, nx, nu):
                     acc += A[c, a] * VF[c, b]
                 Qxx[a, b] = acc
                 Qxx[b, a] = acc
+        _limit_derivatives(X[i], bounds, BOUND_LO, Qx, Qxx, nx)
         for a in range(nu):
             acc = 0.0
             for c in range(nu):
@@ -334,6 +489,7 @@ def _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, mu, K, kff, nx, nu):
                 for c in range(nx):
                     acc += B[c, a] * VF[c, b]
                 Qux[a, b] = acc
+        _limit_derivatives(U[i], bounds, BOUND_U_LO, Qu, Quu, nu)
         for a in range(nu):
             for b in range(nu):
                 Quu_reg[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
@@ -397,9 +553,10 @@ def _gradient_norm(kff, U):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, cost_log,
-                info, dx, du, nx, nu):
-    """Check the controls, roll out, cost; the next stage is a backward pass."""
+def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, K, Xn, Un,
+                cost_log, info, dx, du, nx, nu):
+    """Check the controls, roll out (`_initial_rollout`), cost; the next stage is a backward
+    pass."""
     info[INFO_ITER] = 0.0
     info[INFO_REJECTED] = 0.0
     info[INFO_FAIL_STEP] = -1.0
@@ -407,11 +564,11 @@ def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, co
         if _controls_code(U[i]) != 0:
             info[INFO_FAIL_STEP] = i
             return _done(info, STATUS_NONFINITE)
-    code, bad = _rollout(kind, p, dt, x0, U, X, bounds)
+    code, bad = _initial_rollout(kind, p, dt, x0, U, X, K, Xn, Un, bounds, info, nx, nu)
     if code != 0:
         info[INFO_FAIL_STEP] = bad
         return _done(info, STATUS_NONFINITE if code == 1 else STATUS_DIVERGED)
-    J = _cost(X, U, Xref, Uref, Q, R, Qf, dx, du, nx, nu)
+    J = _cost(X, U, Xref, Uref, Q, R, Qf, bounds, dx, du, nx, nu)
     if not math.isfinite(J):
         return _done(info, STATUS_NONFINITE)
     cost_log[0] = J
@@ -421,15 +578,16 @@ def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, co
     info[INFO_STAGE] = STAGE_BACKWARD
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad, mu_min,
-                    mu_max, K, kff, info, nx, nu):
+def _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_grad,
+                    mu_min, mu_max, K, kff, info, nx, nu):
     """The backward pass, linearizing as it goes (raising μ until Quu is PD)."""
     if info[INFO_ITER] >= max_iter:
         return _done(info, STATUS_MAX_ITER)
     mu = info[INFO_MU]
     dmu = info[INFO_DMU]
     while True:
-        ok, dV1, dV2 = _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, mu, K, kff, nx, nu)
+        ok, dV1, dV2 = _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, mu, K, kff,
+                                 nx, nu)
         if ok:
             break
         dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
@@ -462,7 +620,7 @@ def _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel, mu_
     for _ in range(n_line_search):
         code, bad = _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds, nx, nu)
         if code == 0:
-            J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, dx, du, nx, nu)
+            J_new = _cost(Xn, Un, Xref, Uref, Q, R, Qf, bounds, dx, du, nx, nu)
             expected = -alpha * (dV1 + alpha * dV2)
             if math.isfinite(J_new):
                 # a non-positive expected reduction (numerically flat) accepts any decrease
@@ -519,11 +677,11 @@ def solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, wor
         if stage != STAGE_DONE:
             info[INFO_STAGES] += 1.0
         if stage == STAGE_INIT:
-            _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X,
-                        cost_log, info, dx, du, nx, nu)
+            _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, K,
+                        Xn, Un, cost_log, info, dx, du, nx, nu)
         elif stage == STAGE_BACKWARD:
-            _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, max_iter, tol_grad,
-                            mu_min, mu_max, K, kff, info, nx, nu)
+            _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, max_iter,
+                            tol_grad, mu_min, mu_max, K, kff, info, nx, nu)
         elif stage == STAGE_FORWARD:
             _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel,
                            mu_min, mu_max, n_line_search, accept_ratio, K, kff, Xn, Un,
@@ -539,14 +697,18 @@ def kernels(nx: int, nu: int) -> SimpleNamespace:
     The sizes are closure constants of this one kernel; the stage functions below are inlined
     into it (`inline="always"`), so numba unrolls their small loops (×2-3 faster than with
     run-time sizes) with the arithmetic and its order unchanged: bit-identical results. The
-    closure holds only the two ints, so numba's on-disk cache finds it again in every process.
-    It releases the GIL: a server may run an MPC's solve on another thread (`StageRunner`).
+    closure holds only the two ints and SOURCE_KEY, so numba's on-disk cache finds it again in
+    every process until the code changes. It releases the GIL: a server may run an MPC's solve
+    on another thread (`StageRunner`).
     """
+    source_key = SOURCE_KEY
 
     @njit(cache=True, nogil=True, error_model="numpy")
     def solve(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
               mu_init, mu_min, mu_max, n_line_search, accept_ratio, X, K, kff, Xn, Un,
               cost_log, info, max_stages):
+        if source_key < 0:  # (never: the key is in the closure for numba's cache)
+            return
         settings = (max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max, n_line_search,
                     accept_ratio)
         work = (X, K, kff, Xn, Un, cost_log, info)
@@ -739,11 +901,13 @@ LOADED_INPUTS = ("x0", "U_init", "X_ref", "params", "U_ref")  # `load_inputs`' c
 
 
 @njit(cache=True)
-def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Uref, cost_log,
-                info) -> int:
+def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Uref, ws_X, ws_K,
+                cost_log, info) -> int:
     """A problem's inputs into its workspace in one call: x0, the initial controls (U_init, or
     with `shift` U_init one step on, its last control repeated: an MPC's warm start; U_init may
-    be ws_U itself), X_ref, U_ref; cost_log NaN and the solve at its first stage. Returns 0, or
+    be ws_U itself), X_ref, U_ref; cost_log NaN and the solve at its first stage. A shifted
+    warm start shifts the previous solve's trajectory and gains (ws_X, ws_K) with it, for the
+    closed-loop initial rollout (`_initial_rollout`; INFO_WARM). Returns 0, or
     1 + the index in LOADED_INPUTS of the first one (p: the dynamics' parameters) that is not
     finite."""
     ws_x0[:] = x0
@@ -754,8 +918,13 @@ def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Ure
                 ws_U[i, k] = U_init[i + 1, k]
         for k in range(nu):
             ws_U[n - 1, k] = U_init[n - 1, k]
+        for i in range(n):
+            ws_X[i, :] = ws_X[i + 1]
+            ws_K[i, :, :] = ws_K[min(i + 1, n - 1)]
+        info[INFO_WARM] = 1.0 if info[INFO_STATUS] <= STATUS_STALLED else 0.0
     else:
         ws_U[:, :] = U_init
+        info[INFO_WARM] = 0.0
     ws_Xref[:, :] = X_ref
     ws_Uref[:, :] = U_ref
     cost_log[:] = np.nan
@@ -775,8 +944,8 @@ def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Ure
 def load(ws: DdpWorkspace, p: np.ndarray, x0: np.ndarray, U_init: np.ndarray, shift: bool,
          X_ref: np.ndarray, U_ref: np.ndarray, cost_log: np.ndarray) -> None:
     """`load_inputs`, raising NonFiniteError (with the first bad entry) on a non-finite input."""
-    code = load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws.x0, ws.U, ws.Xref, ws.Uref,
-                       cost_log, ws.info)
+    code = load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws.x0, ws.U, ws.Xref, ws.Uref, ws.X,
+                       ws.K, cost_log, ws.info)
     if code:
         _check_finite(LOADED_INPUTS[code - 1], (ws.x0, ws.U, ws.Xref, p, ws.Uref)[code - 1])
 
@@ -805,7 +974,7 @@ def job_args(dynamics: Dynamics, ws: DdpWorkspace, weights: tuple, options: DdpO
     """The kernel's arguments for a problem loaded into `ws` (`_solve_kernel`'s order)."""
     Qm, Rm, Qfm = weights
     return (dynamics.kind, dynamics.packed, dynamics.dt, ws.x0, ws.U, ws.Xref, ws.Uref, Qm, Rm,
-            Qfm, dynamics.state_abs_max, int(options.max_iter), options.tol_rel,
+            Qfm, dynamics.bounds, int(options.max_iter), options.tol_rel,
             options.tol_grad, options.mu_init, options.mu_min, options.mu_max,
             int(options.line_search_steps), options.accept_ratio, ws.X, ws.K, ws.k, ws.Xn,
             ws.Un, cost_log, ws.info)
@@ -965,7 +1134,7 @@ def lqr_initial_controls(dynamics: Dynamics, x0: np.ndarray, X_ref: np.ndarray, 
     U = np.zeros((N, dynamics.nu))
     X = np.zeros((N + 1, dynamics.nx))
     code, _ = _lqr_rollout(dynamics.kind, dynamics.packed, dynamics.dt, x0, X_ref, K, U, X,
-                           dynamics.state_abs_max)
+                           dynamics.bounds)
     return (U, X) if code == 0 else None
 
 
@@ -1021,7 +1190,7 @@ class PlanProblem:
 
 def plan_problem(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = 20.0,
                  dt: float = 0.01, weights: PlanWeights | None = None,
-                 ramp_s: float | None = None) -> PlanProblem:
+                 ramp_s: float | None = None, limits: LeanLimits | None = None) -> PlanProblem:
     """The problem `plan_trajectory` solves (see there; raises on bad inputs)."""
     x0 = np.asarray(x0, dtype=float)
     _check_finite("x0", x0)
@@ -1035,7 +1204,7 @@ def plan_problem(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float
                                                                               ramp_s)
     Q, R, Q_f = (np.diag(np.asarray(w, dtype=float))
                  for w in (weights.state, weights.control, weights.terminal))
-    return PlanProblem(params, Dynamics.wipm(params, spatial, dt), x0, X_ref, Q, R, Q_f)
+    return PlanProblem(params, Dynamics.wipm(params, spatial, dt, limits), x0, X_ref, Q, R, Q_f)
 
 
 def initial_guess(pb: PlanProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -1048,7 +1217,7 @@ def initial_guess(pb: PlanProblem) -> tuple[np.ndarray, np.ndarray]:
         return start
     dyn = pb.dynamics
     U, X = np.zeros((pb.N, dyn.nu)), np.zeros((pb.N + 1, dyn.nx))
-    _rollout(dyn.kind, dyn.packed, dyn.dt, pb.x0, U, X, dyn.state_abs_max)
+    _rollout(dyn.kind, dyn.packed, dyn.dt, pb.x0, U, X, dyn.bounds)
     return U, X
 
 

@@ -25,7 +25,14 @@ from controllers.errors import InvalidParameterError
 # The authors' MPC weights, order [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0].
 MPC_STATE_8 = (0.0, 10.0, 10.0, 0.1, 0.1, 0.1, 10.0, 10.0)
 MPC_CONTROL_8 = (0.01, 0.01)
-MPC_TERMINAL_8 = (0.0, 1e5, 1e5, 1e4, 1e4, 1e4, 1e5, 1e5)
+AUTHORS_MPC_TERMINAL_8 = (0.0, 1e5, 1e5, 1e4, 1e4, 1e4, 1e5, 1e5)
+# The authors' terminal weights on the path (ẋ, X0, Y0) ask the robot to be back on the plan
+# within the 1 s horizon: after a push that cannot be done within the lean limits, and the
+# solve trades the limits for it (the robot fell from ~1000 N on Krang). 100x lower on X0, Y0
+# and 10x on ẋ, the MPC rolls with a push and comes back over several horizons, as the
+# decoupled LQR does; the lean, heading and rates keep the authors' weights. The nominal
+# scenarios still meet their criteria (docs/reproduction.md).
+MPC_TERMINAL_8 = (0.0, 1e5, 1e5, 1e3, 1e4, 1e4, 1e3, 1e3)
 
 
 def _pick(values: tuple[float, ...], spatial: bool) -> np.ndarray:
@@ -53,6 +60,9 @@ class MpcParams:
     # (docs/performance.md: p99 tick ~2.5× the median instead of ~4.5×); 0: the whole solve in
     # the tick that starts it (the paper's timing).
     stages_per_tick: int = 1
+    # Bounds on the lean θ, θ̇ in the horizon (a penalty in the DDP cost: `ddp.LeanLimits`);
+    # None: unbounded (the paper's MPC).
+    lean: ddp.LeanLimits | None = None
 
     @classmethod
     def default(cls, spatial: bool, **overrides) -> MpcParams:
@@ -178,10 +188,11 @@ class Mpc:
         options.max_iter, options.tol_rel = int(p.max_iter), float(p.tol_rel)
         key = (float(p.dt), options.max_iter, options.tol_rel, options.tol_grad,
                options.mu_init, options.mu_min, options.mu_max, options.line_search_steps,
-               options.accept_ratio)
+               options.accept_ratio, p.lean)
         parts = self._parts
         if parts is None or parts[0] is not ws or parts[1] is not weights or parts[2] != key:
-            dynamics = ddp.Dynamics.wipm_packed(np.zeros(wipm.N_PACKED), self.spatial, key[0])
+            dynamics = ddp.Dynamics.wipm_packed(np.zeros(wipm.N_PACKED), self.spatial, key[0],
+                                                p.lean)
             cost_log = np.empty(options.max_iter + 1)
             parts = (ws, weights, key, dynamics,
                      ddp.job_args(dynamics, ws, weights, options, cost_log), cost_log)

@@ -136,11 +136,15 @@ def _nudge(mail, post):
 @functools.cache
 def serve_kernel(nx: int, nu: int):
     """The worker's compiled loop for nx states and nu controls (`ddp.solve_stages` inlined,
-    as in `ddp.kernels`: the same arithmetic, so the same plan)."""
+    as in `ddp.kernels`: the same arithmetic, so the same plan; `ddp.SOURCE_KEY` in the
+    closure makes an edit of the inlined code a new build, not a stale cached one)."""
+    source_key = ddp.SOURCE_KEY
 
     @njit(cache=True, nogil=True, error_model="numpy")
     def serve(mail, scalars, p, x0, U, Xref, Uref, Q, R, Qf, bounds, X, K, kff, Xn, Un,
               cost_log, info, poll_us, idle_ns):
+        if source_key < 0:  # (never: the key is in the closure for numba's cache)
+            return
         last_ns = _monotonic_ns()  # of the last job (or of the entry)
         while mail[LEAVE] == 0:
             word = mail[WAKE]
@@ -212,7 +216,7 @@ class ThreadStages:
         mail[LEAVE] = 1
         v, m = np.zeros(1), np.zeros((1, 1))
         try:
-            serve_kernel(nx, nu)(mail, np.zeros(10), v, v, m, m, m, m, m, m, v, m,
+            serve_kernel(nx, nu)(mail, np.zeros(10), v, v, m, m, m, m, m, m, m, m,
                                  np.zeros((1, 1, 1)), m, m, m, v, v, *self._poll)
             _nudge(mail, 0)  # (no worker sleeps on this mailbox: only loaded)
         except Exception as exc:  # numba could not build it here: run the stages inline
