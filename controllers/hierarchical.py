@@ -12,6 +12,7 @@ the MPC) and are counted in the diagnostics.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -29,8 +30,9 @@ from controllers.interface import (
     Targets,
     TaskParams,
 )
+from controllers.limits import PhysicalLimits, physical_limits
 from controllers.planning import PLAN_DT_S, Planner
-from controllers.qp import WeightedTaskQp, task_norms
+from controllers.qp import ACC_BOUND_BIG, WeightedTaskQp, task_norms
 from controllers.tasks import (
     ComAngleTask,
     EeOrientationTask,
@@ -38,6 +40,7 @@ from controllers.tasks import (
     GazeTask,
     PostureTask,
     RegularizationTask,
+    WaiterTask,
 )
 from robots import Robot
 
@@ -55,7 +58,17 @@ DEFAULT_TASKS = {
     "gaze": TaskParams(weight=0.5, kp=50.0, kv=14.0, enabled=False),
     "posture": TaskParams(weight=1.0, kp=25.0, kv=10.0),
     "regularization": TaskParams(weight=0.1, kp=0.0, kv=10.0),
+    # (off unless robot.toml or a scenario turns it on, in place of the tray frame's level
+    # orientation task)
+    "waiter": TaskParams(weight=30.0, kp=900.0, kv=60.0, enabled=False),
 }
+# The waiter's feed-forward looks this far along the MPC's plan (about the orientation task's
+# lag, 2/√kp = 50 ms at its default gains); its measured ẍ is low-passed over WAITER_FILTER_S.
+WAITER_LOOKAHEAD_S = 0.05
+WAITER_FILTER_S = 0.03
+# Half the plan's change: the WIPM's predicted ẍ bends away from the robot's in a fast start
+# (eq 14 ties it to the θ̈ controls), and the full change over-tilted the tray there.
+WAITER_FEEDFORWARD_GAIN = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,6 +104,26 @@ class HighLevelTargets:
         return (t_s - self.t_s) / self.dt_s
 
 
+@dataclass
+class AxleAcceleration:
+    """ẍ of the axle from its speed at successive ticks, low-passed (first order, time
+    constant WAITER_FILTER_S): the controller's one measured acceleration (the state holds
+    positions and velocities)."""
+
+    t_s: float = -math.inf
+    v_mps: float = 0.0
+    a_mps2: float = 0.0
+
+    def update(self, t_s: float, v_mps: float) -> float:
+        if self.t_s < t_s:
+            if self.t_s > -math.inf:
+                step = t_s - self.t_s
+                a_raw = (v_mps - self.v_mps) / step
+                self.a_mps2 += (a_raw - self.a_mps2) * min(1.0, step / WAITER_FILTER_S)
+            self.t_s, self.v_mps = t_s, v_mps
+        return self.a_mps2
+
+
 @njit(cache=True)
 def _prediction_rows(X, U, theta_col, theta_dot_col, rows) -> None:
     n = U.shape[0]
@@ -119,10 +152,12 @@ class HierarchicalController:
         self.task_params = {name: _task_defaults(robot, name) for name in self.tasks}
         self._task_names = tuple(self.tasks)  # (the task set is fixed: only params change)
         self._com_index = self._task_names.index("com_angle")
+        self.limits = self._physical_limits()
         self.mpc_params = _mpc_params(robot, self.spatial)
-        self.planner = Planner.from_robot(robot)
+        self.mpc_params.lean = self.limits.lean
+        self.planner = dataclasses.replace(Planner.from_robot(robot), lean=self.limits.lean)
         self.mpc = mpc.Mpc(self.spatial, self.mpc_params)
-        self.qp = WeightedTaskQp(self.wip, *self._joint_limits())
+        self.qp = WeightedTaskQp(self.wip, *self._coordinate_limits())
         self.plan: ddp.DdpResult | None = None
         self.plan_goal: Goal | None = None
         self.plan_t0 = 0.0
@@ -137,6 +172,7 @@ class HierarchicalController:
         self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
         self.last_mpc: mpc.MpcResult | None = None
         self.last_tau = np.zeros(self.wip.n_act)  # held when a tick fails
+        self.axle_accel = AxleAcceleration()
 
     # --- setup ---------------------------------------------------------------------------
     def _make_tasks(self) -> dict:
@@ -147,14 +183,34 @@ class HierarchicalController:
             tasks[f"ee_{key}_orientation"] = EeOrientationTask(wip, site, f"ee_{key}_orientation")
         if frames.get("gaze_site"):
             tasks["gaze"] = GazeTask(wip, frames["gaze_site"])
+        tray_site = self._tray_site()
+        if tray_site is not None:
+            tasks["waiter"] = WaiterTask(wip, tray_site)
         tasks["posture"] = PostureTask(wip)
         tasks["regularization"] = RegularizationTask(wip)
         return tasks
 
-    def _joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+    def _tray_site(self) -> str | None:
+        """The end-effector site holding the tray (robot.toml [frames] tray_ee), if any."""
+        frames = self.robot.frames
+        key = frames.get("tray_ee")
+        return None if key is None else frames["end_effectors"][key]
+
+    def _physical_limits(self) -> PhysicalLimits:
+        """The base-pitch and lean limits of this robot (controllers/limits.py), about its
+        initial pose's q1 and θ."""
+        robot = self.robot
+        qpos = robot.initial_qpos()
+        q, v = robot.mj_to_pin(qpos, np.zeros(robot.mj_model.nv))
+        self.wip.compute(self.data, q, v)
+        return physical_limits(robot, float(self.data.q_body[0]), float(self.data.theta))
+
+    def _coordinate_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Position limits of the QP's coordinates: the base pitch q1, then the joints."""
         m, names = self.robot.mj_model, self.robot.body_joints
-        lo, hi = np.full(len(names), -np.inf), np.full(len(names), np.inf)
-        for i, name in enumerate(names):
+        lo, hi = np.full(len(names) + 1, -np.inf), np.full(len(names) + 1, np.inf)
+        lo[0], hi[0] = self.limits.base_pitch_rad
+        for i, name in enumerate(names, start=1):
             jid = self.robot._mj_joint_id(name)
             if m.jnt_limited[jid]:
                 lo[i], hi[i] = m.jnt_range[jid]
@@ -172,8 +228,11 @@ class HierarchicalController:
                 task.initial = (position, rotation)
                 task.target_in_heading_m = position
                 task.target_rotation = rotation
+        if "waiter" in self.tasks:
+            self.tasks["waiter"].level_rotation = self.tasks["waiter"].target_rotation.copy()
         self.tasks["posture"].q_ref = self.data.q_body[1:].copy()
         self.qp.prev_qdd[:] = 0.0
+        self.axle_accel = AxleAcceleration()
         self._mpc_job = None
         self.stage_runner.warm(self.mpc.nx, self.mpc.nu)
         self.mpc.reset()
@@ -206,6 +265,7 @@ class HierarchicalController:
         if t_s - self.t_last_mpc >= MPC_PERIOD_S - 1e-9:
             self._run_mpc(t_s, targets)
         self._mpc_stage(t_s)
+        self._follow_specific_force(t_s)
         problem, sol = self._low_level(t_s)
         if sol.fallback:
             self.counters["qp_failures"] += 1
@@ -227,6 +287,27 @@ class HierarchicalController:
         tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
         return self.qp.build_solve(self.data, tasks, self.tau0_ref)
 
+    def _follow_specific_force(self, t_s: float) -> None:
+        """The waiter task's target from the tray's acceleration (heading frame): along the
+        heading the axle's measured ẍ (`AxleAcceleration`) plus part of the change from the
+        MPC's planned ẍ at its next step to its mean over the following WAITER_LOOKAHEAD_S
+        (feed-forward: the tilt leads the acceleration it answers), across it the centripetal
+        ẋ ψ̇ (3D). The EE position task holds the tray still in the heading frame, so the
+        axle's acceleration is the tray's."""
+        waiter, res = self.tasks.get("waiter"), self.last_mpc
+        a_meas = self.axle_accel.update(t_s, float(self.data.qd_min[0]))
+        if (waiter is None or res is None or self.hl.t_s == -math.inf
+                or not self.task_params["waiter"].enabled):
+            return
+        X, dt = res.X_pred, self.hl.dt_s
+        xd = wipm.SP_X_DOT if self.spatial else wipm.PL_X_DOT
+        k = min(max(int(self.hl.steps_after(t_s)), 0) + 1, X.shape[0] - 2)
+        j = min(k + max(int(round(WAITER_LOOKAHEAD_S / dt)), 1), X.shape[0] - 1)
+        a_now = float(X[k + 1, xd] - X[k, xd]) / dt
+        a_ahead = float(X[j, xd] - X[k, xd]) / ((j - k) * dt)  # (the mean over the look-ahead)
+        a_y = float(self.data.qd_min[0] * self.data.qd_min[1]) if self.spatial else 0.0
+        waiter.follow((a_meas + WAITER_FEEDFORWARD_GAIN * (a_ahead - a_now), a_y))
+
     def _unwrap_heading(self) -> None:
         delta = (self.data.psi - self.psi_unwrapped + math.pi) % (2 * math.pi) - math.pi
         self.psi_unwrapped += delta
@@ -239,6 +320,9 @@ class HierarchicalController:
                 pos_task.target_in_heading_m = np.asarray(pose.position_m, dtype=float)
             if ori_task is not None:
                 ori_task.target_rotation = np.asarray(pose.rotation, dtype=float)
+            waiter = self.tasks.get("waiter")
+            if waiter is not None and waiter.site == self.robot.frames["end_effectors"][key]:
+                waiter.level_rotation = np.asarray(pose.rotation, dtype=float)
         gaze = self.tasks.get("gaze")
         if gaze is not None and targets.gaze_point_world_m is not None:
             gaze.target_in_heading_m = self.world_to_heading(targets.gaze_point_world_m)
@@ -408,16 +492,38 @@ class HierarchicalController:
         theta_ref, _, theta_ddot_ref, _ = self.refs_now  # (the task's references, as floats)
         return LazyDiagnostics(self._diagnostics_dict, sol, problem.tau0,
                                task_norms(problem, sol), self.last_mpc, self.data.theta,
-                               theta_ref, theta_ddot_ref, dict(self.counters))
+                               theta_ref, theta_ddot_ref, dict(self.counters),
+                               self._bound_coordinates(problem, sol))
+
+    def _bound_coordinates(self, problem, sol) -> tuple[int, ...]:
+        """The QP coordinates (0: base pitch, then the joints) whose position-limit
+        acceleration bound is active in this tick's solution. The compiled fast path solves
+        only problems where none is (0 iterations); PIQP's solutions are checked."""
+        if sol.iterations == 0:
+            return ()
+        tol = 1e-6 * (1.0 + np.abs(sol.qdd))
+        hit = (sol.qdd <= problem.x_lo + tol) | (sol.qdd >= problem.x_hi - tol)
+        return tuple(np.flatnonzero(hit & (np.abs(problem.x_lo) < ACC_BOUND_BIG)).tolist())
+
+    def limits_binding(self, res, bound_coordinates) -> list[str]:
+        """Which physical limits bind: "lean", "lean_rate", "lean_accel" where the MPC's
+        prediction reaches them, "base_pitch" and joint names where the QP holds a coordinate
+        at its position limit (controllers/limits.py)."""
+        names = []
+        if res is not None:
+            names += _lean_binding(res, self.mpc_params.lean, self.spatial)
+        labels = ["base_pitch", *self.robot.body_joints]
+        return names + [labels[i] for i in bound_coordinates]
 
     def _diagnostics_dict(self, sol, tau0, norms, res, theta, theta_ref, theta_ddot_ref,
-                          counters) -> dict:
+                          counters, bound_coordinates) -> dict:
         return {
             "qp_status": sol.status,
             "qp_iter": sol.iterations,
             "qp_solve_us": sol.solve_us,
             "qp_fallback": sol.fallback,
             "active_limits": self.qp.active_limits(sol.tau, self.robot.actuator_names),
+            "limits_binding": self.limits_binding(res, bound_coordinates),
             "task_residuals": norms.residual_dict(),
             "task_errors": norms.error_dict(),
             "mpc_cost": None if res is None else res.cost,
@@ -448,6 +554,23 @@ class HierarchicalController:
 
 
 _HOLD = type("Hold", (), {"v_mps": 0.0, "omega_radps": 0.0})()
+
+
+def _lean_binding(res: mpc.MpcResult, lean: ddp.LeanLimits | None, spatial: bool) -> list[str]:
+    """The lean limits that the MPC's prediction `res` reaches (their penalty is active)."""
+    if lean is None:
+        return []
+    th = res.X_pred[:, wipm.SP_THETA if spatial else wipm.PL_THETA]
+    thd = res.X_pred[:, wipm.SP_THETA_DOT if spatial else wipm.PL_THETA_DOT]
+    m = lean.margin_rad
+    out = []
+    if th.min() < lean.theta_lo_rad + m or th.max() > lean.theta_hi_rad - m:
+        out.append("lean")
+    if np.abs(thd).max() > lean.theta_dot_max_radps:
+        out.append("lean_rate")
+    if np.abs(res.U[:, 0]).max() > lean.theta_ddot_max_radps2:
+        out.append("lean_accel")
+    return out
 
 
 def _mpc_params(robot: Robot, spatial: bool) -> mpc.MpcParams:

@@ -23,11 +23,13 @@ class RobotState:
 
 @dataclass
 class Goal:
-    """Ground goal in the world frame. `heading_rad` None: keep the heading (planar planning)."""
+    """Ground goal in the world frame. `heading_rad` None: keep the heading (planar planning).
+    `mean_speed_mps` None: the planner's own mean speed along its reference ramp."""
 
     x_m: float
     y_m: float = 0.0
     heading_rad: float | None = None
+    mean_speed_mps: float | None = None
 
 
 @dataclass

@@ -24,13 +24,16 @@ RAMPED_STATE_8 = (0.0, 50.0, 500.0, 30.0, 0.1, 0.1, 100.0, 100.0)
 
 @dataclass(frozen=True)
 class Planner:
-    """DDP weights and the ramp: ramp_s = max(min, distance / v_mean, |Δψ| / ω_mean)."""
+    """DDP weights and the ramp: ramp_s = max(min, distance / v_mean, |Δψ| / ω_mean).
+    `weights_8` None: RAMPED_STATE_8 with the ramp, the step reference's `ddp.DEFAULT_STATE_8`
+    without it (the paper's reference: the goal from t = 0)."""
 
-    weights_8: tuple[float, ...] = RAMPED_STATE_8
+    weights_8: tuple[float, ...] | None = None
     ramp: bool = True
     ramp_mean_speed_mps: float = 0.8
     ramp_mean_turn_radps: float = 0.25
     ramp_min_s: float = 2.0
+    lean: ddp.LeanLimits | None = None  # the plan's lean limits (`ddp.LeanLimits`)
 
     @classmethod
     def from_robot(cls, robot) -> Planner:
@@ -38,7 +41,8 @@ class Planner:
         cfg = robot.config.get("controller", {}).get("plan", {})
         base = cls()
         return cls(
-            weights_8=tuple(float(v) for v in cfg.get("state_weights", base.weights_8)),
+            weights_8=(tuple(float(v) for v in cfg["state_weights"]) if "state_weights" in cfg
+                       else None),
             ramp=bool(cfg.get("ramp", base.ramp)),
             ramp_mean_speed_mps=float(cfg.get("ramp_mean_speed_mps", base.ramp_mean_speed_mps)),
             ramp_mean_turn_radps=float(cfg.get("ramp_mean_turn_radps",
@@ -48,7 +52,7 @@ class Planner:
 
     def weights(self, spatial: bool) -> ddp.PlanWeights:
         default = ddp.PlanWeights.default(spatial)
-        w8 = self.weights_8
+        w8 = self.weights_8 or (RAMPED_STATE_8 if self.ramp else ddp.DEFAULT_STATE_8)
         state = tuple(w8) if spatial else tuple(w8[i] for i in ddp.PLANAR_FROM_SPATIAL)
         return ddp.PlanWeights(state, default.control, default.terminal)
 
@@ -60,8 +64,8 @@ class Planner:
             turn = 0.0 if goal.heading_rad is None else abs(goal.heading_rad - x0[wipm.SP_PSI])
         else:
             dist, turn = abs(goal.x_m - x0[wipm.PL_X]), 0.0
-        return max(self.ramp_min_s, dist / self.ramp_mean_speed_mps,
-                   turn / self.ramp_mean_turn_radps)
+        speed = goal.mean_speed_mps or self.ramp_mean_speed_mps
+        return max(self.ramp_min_s, dist / speed, turn / self.ramp_mean_turn_radps)
 
     def plan(self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal) -> ddp.DdpResult:
         """The DDP reference trajectory from x0 to the goal (raises ControllerError)."""
@@ -71,4 +75,5 @@ class Planner:
                 t_f: float = PLAN_HORIZON_S) -> ddp.PlanProblem:
         """The optimal-control problem `plan` solves (over t_f: benchmarks shorten it)."""
         return ddp.plan_problem(params, x0, goal, t_f, PLAN_DT_S,
-                                self.weights(wipm.is_spatial(x0)), self.ramp_s(x0, goal))
+                                self.weights(wipm.is_spatial(x0)), self.ramp_s(x0, goal),
+                                self.lean)

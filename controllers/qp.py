@@ -144,7 +144,7 @@ class WeightedTaskQp:
                  reference: bool = False):
         self.wip = wip
         self.reference = reference  # the numpy code path (the tests' oracle)
-        # body joints q2..qn (±inf if none)
+        # the base pitch q1 and the body joints q2..qn (±inf if none)
         self.joint_lo = np.asarray(joint_lo, dtype=float)
         self.joint_hi = np.asarray(joint_hi, dtype=float)
         self.solver: piqp.DenseSolver | None = None
@@ -325,20 +325,20 @@ class WeightedTaskQp:
                                     self._wheel_lim_min)
 
     def acceleration_bounds(self, data: WipData) -> tuple[np.ndarray, np.ndarray]:
-        """q̈ that stops each limited joint before its range ends within LIMIT_LOOKAHEAD_S."""
+        """q̈ that stops the base pitch and each limited joint before its range ends within
+        LIMIT_LOOKAHEAD_S."""
         n, k = self.wip.n_body, self.wip.n_wheel_coords
-        q, qd = data.q_body[1:], data.qd_min[k + 1 :]
+        q, qd = data.q_body, data.qd_min[k:]
         T = LIMIT_LOOKAHEAD_S
         qd_T = qd * T
         lo_b = 2.0 * (self.joint_lo - q - qd_T) / T**2
         hi_b = 2.0 * (self.joint_hi - q - qd_T) / T**2
         big = ACC_BOUND_BIG
         lo, hi = np.empty(n), np.empty(n)
-        lo[0], hi[0] = -big, big  # q1 is not limited (np.clip of ∓inf)
         # Already past a limit (or nearly): allow at least braking, never an empty box.
         # np.clip(x, -big, big) as its two ufuncs (np.clip's wrapper costs more than both)
-        np.minimum(np.maximum(np.minimum(lo_b, np.maximum(hi_b, 0.0)), -big), big, out=lo[1:])
-        np.minimum(np.maximum(np.maximum(hi_b, lo_b), -big), big, out=hi[1:])
+        np.minimum(np.maximum(np.minimum(lo_b, np.maximum(hi_b, 0.0)), -big), big, out=lo)
+        np.minimum(np.maximum(np.maximum(hi_b, lo_b), -big), big, out=hi)
         return lo, hi
 
     # --- solve ---------------------------------------------------------------------------

@@ -105,13 +105,13 @@ def isolated_manipulator(A, h, k, R, tau0, calA, p, Gw):
 
 @njit(cache=True, error_model="numpy")
 def acceleration_bounds(q_body, qd_body, joint_lo, joint_hi, T, T2, big, x_lo, x_hi):
-    """q̈ that stops each limited joint (q2..qn) within T; never an empty box; q1 free.
-    The operations of `WeightedTaskQp.acceleration_bounds` (joint limits may be ±inf)."""
-    x_lo[0], x_hi[0] = -big, big
-    for j in range(1, x_lo.shape[0]):
+    """q̈ that stops each limited coordinate (the base pitch q1 and the joints q2..qn) within
+    T; never an empty box. The operations of `WeightedTaskQp.acceleration_bounds` (limits may
+    be ±inf)."""
+    for j in range(x_lo.shape[0]):
         qd_T = qd_body[j] * T
-        lo_b = 2.0 * (joint_lo[j - 1] - q_body[j] - qd_T) / T2
-        hi_b = 2.0 * (joint_hi[j - 1] - q_body[j] - qd_T) / T2
+        lo_b = 2.0 * (joint_lo[j] - q_body[j] - qd_T) / T2
+        hi_b = 2.0 * (joint_hi[j] - q_body[j] - qd_T) / T2
         x_lo[j] = _nan_min(_nan_max(_nan_min(lo_b, _nan_max(hi_b, 0.0)), -big), big)
         x_hi[j] = _nan_min(_nan_max(_nan_max(hi_b, lo_b), -big), big)
 

@@ -9,6 +9,7 @@ them scaled by the task weights (eq 8). Kinematics come from the heading-frame c
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +18,7 @@ import pinocchio as pin
 from controllers import qp_kernel
 from controllers.dynamics import WipData, WipModel
 from controllers.interface import TaskParams
+from controllers.wipm import GRAVITY_MPS2
 
 
 @dataclass
@@ -217,6 +219,48 @@ class EeOrientationTask(_FrameTask):
         qp_kernel.orientation_task_rows(
             J_frame, data.J_tf_body, data.jtf_pattern, v6, a6, oMf, self.target_rotation,
             out.J, out.drift, out.error, out.velocity, self._scratch)
+
+
+WAITER_TILT_MAX_RAD = 0.3
+
+
+class WaiterTask(EeOrientationTask):
+    """A non-slip tray: the tray frame's orientation task (eq 16's φ_ee rows, the compiled
+    EE-orientation kind) whose target tilts the held ("level") orientation so that the tray
+    normal follows the specific force a cup on it feels, f = a_tray - g (heading frame). With
+    the normal along f the cup feels no shear in the tray's plane, whatever the robot's
+    acceleration: a waiter's tilt. a_tray comes feed-forward from the MPC's plan
+    (`follow`); the level task on the same frame is the other choice (one of them enabled)."""
+
+    def __init__(self, wip, site):
+        super().__init__(wip, site, "waiter")
+        self.level_rotation = np.eye(3)
+        self.tilt_rad = 0.0  # the last target's tilt from the level orientation
+
+    def follow(self, accel_in_heading_mps2: tuple[float, float]) -> None:
+        """Target = the rotation taking the vertical onto f = (a_x, a_y, g), times the level
+        orientation; the tilt saturates at WAITER_TILT_MAX_RAD (a cup that needs more is lost
+        anyway, and a tray swung further takes the arm's torque from the balance)."""
+        a_x, a_y = accel_in_heading_mps2
+        a_max = GRAVITY_MPS2 * math.tan(WAITER_TILT_MAX_RAD)
+        scale = min(1.0, a_max / max(math.hypot(a_x, a_y), 1e-12))
+        tilt = tilt_to_specific_force(scale * a_x, scale * a_y)
+        self.target_rotation = tilt @ self.level_rotation
+        self.tilt_rad = math.atan2(scale * math.hypot(a_x, a_y), GRAVITY_MPS2)
+
+
+def tilt_to_specific_force(a_x: float, a_y: float) -> np.ndarray:
+    """The smallest rotation taking e_z onto the unit vector of (a_x, a_y, g) (Rodrigues)."""
+    norm = math.sqrt(a_x * a_x + a_y * a_y + GRAVITY_MPS2 * GRAVITY_MPS2)
+    nx, ny, nz = a_x / norm, a_y / norm, GRAVITY_MPS2 / norm
+    s = math.hypot(nx, ny)  # sin of the angle; the axis is e_z × n / s = (-ny, nx, 0) / s
+    if s < 1e-12:
+        return np.eye(3)
+    kx, ky, c = -ny / s, nx / s, nz
+    v = 1.0 - c
+    return np.array([[c + kx * kx * v, kx * ky * v, ky * s],
+                     [kx * ky * v, c + ky * ky * v, -kx * s],
+                     [-ky * s, kx * s, c]])
 
 
 class GazeTask(_FrameTask):

@@ -9,6 +9,8 @@ reset is not delayed (there is nothing to follow yet). Run by the product's work
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import mujoco
 import numpy as np
 import pytest
@@ -28,6 +30,7 @@ def _run(stages: int, robot: str = "krang", scenario: str = "cup-tray", ticks: i
     spread solves, or `inline` stages)."""
     rig = prepare_scenario(robot, scenario)
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
+    _level_tray(ctrl)
     ctrl.mpc_params.stages_per_tick = stages
     if inline:
         ctrl.stage_runner = ddp.InlineStages()
@@ -43,6 +46,16 @@ def _run(stages: int, robot: str = "krang", scenario: str = "cup-tray", ticks: i
         backend.write(tau)
         mujoco.mj_step(backend.model, backend.data)
     return np.array(taus), applied_at, ctrl
+
+
+def _level_tray(ctrl) -> None:
+    """The paper's level tray instead of the waiter task: the waiter's tilt follows the
+    measured acceleration, whose own closed-loop sensitivity would add to the difference
+    these tests bound (the timing of the MPC's solves)."""
+    params = ctrl.task_params
+    for name, enabled in (("waiter", False), ("ee_left_orientation", True)):
+        if name in params:
+            params[name] = replace(params[name], enabled=enabled)
 
 
 @pytest.fixture(scope="module")

@@ -185,10 +185,10 @@ def test_acceleration_bounds_kernel_equals_numpy_with_infinite_and_crossed_limit
     wip, data = ctrl.wip, ctrl.data
     k, n = wip.n_wheel_coords, wip.n_body
     joint_lo, joint_hi = ctrl.qp.joint_lo.copy(), ctrl.qp.joint_hi.copy()
-    joint_lo[2], joint_hi[3] = -np.inf, np.inf  # unlimited directions, as on other robots
+    joint_lo[3], joint_hi[4] = -np.inf, np.inf  # unlimited directions, as on other robots
     qp = WeightedTaskQp(wip, joint_lo, joint_hi, reference=True)
     saved = data.q_body.copy(), data.qd_min.copy()
-    data.q_body[1 + 5] = joint_hi[5] + 0.1  # past its upper limit
+    data.q_body[6] = joint_hi[6] + 0.1  # past its upper limit
     data.qd_min[k + 1 + 7] = 50.0  # racing toward one
     try:
         lo_ref, hi_ref = qp.acceleration_bounds(data)
