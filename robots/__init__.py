@@ -2,7 +2,8 @@
 
 `load_robot(name)` reads `robots/<name>/robot.toml`, loads the MJCF it names into MuJoCo, builds
 the Pinocchio model from the same MJCF text (`pinocchio.buildModelFromMJCF`), and returns a
-`Robot` holding both with the mapping between their conventions (docs/architecture.md):
+`Robot` holding both with the mapping between their conventions (docs/architecture.md).
+robot.toml is checked against `robots/schema.py` first: a key no code reads is an error.
 
 - MuJoCo free joint: qpos = [p, quat wxyz], qvel = [v_world, ω_local].
 - Pinocchio free-flyer: q = [p, quat xyzw], v = [v_local, ω_local].
@@ -26,6 +27,8 @@ import mujoco
 import numba
 import numpy as np
 import pinocchio as pin
+
+from robots import schema
 
 ROBOTS_DIR = Path(__file__).resolve().parent
 
@@ -234,7 +237,7 @@ def load_robot(name: str, tray: bool | None = None, cup: bool | None = None) -> 
     folder = ROBOTS_DIR / name
     if not (folder / "robot.toml").is_file():
         raise UnknownRobotError(name, list_robots())
-    config = tomllib.loads((folder / "robot.toml").read_text())
+    config = read_config(folder / "robot.toml")
     defaults = config.get("scene", {})
     tray = bool(defaults.get("tray", False)) if tray is None else tray
     cup = tray and (bool(defaults.get("cup", False)) if cup is None else cup)  # a cup needs a tray
@@ -255,6 +258,16 @@ def load_robot(name: str, tray: bool | None = None, cup: bool | None = None) -> 
     )
     _check_consistency(robot)
     return robot
+
+
+def read_config(path: Path) -> dict[str, Any]:
+    """robot.toml parsed and checked against `robots.schema` (RobotConfigError if not)."""
+    try:
+        config = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise RobotConfigError(f"{path}: not valid TOML: {exc}") from exc
+    schema.validate(config, path)
+    return config
 
 
 def _pop_keyframes(root: ET.Element) -> dict[str, np.ndarray]:
@@ -292,6 +305,12 @@ def _load_with(loader, text: str, folder: Path):
 
 def _check_consistency(robot: Robot) -> None:
     cfg_limits = robot.config.get("actuators", {}).get("torque_limit_nm", {})
+    unknown = sorted(set(cfg_limits) - set(robot.actuator_names))
+    if unknown:
+        raise RobotConfigError(
+            f"{robot.folder / 'robot.toml'}: [actuators] torque_limit_nm names "
+            f"{', '.join(unknown)}, not MJCF actuators; valid: {', '.join(robot.actuator_names)}"
+        )
     for name, limit in zip(robot.actuator_names, robot.torque_limits_nm, strict=True):
         if name in cfg_limits and abs(float(cfg_limits[name]) - limit) > 1e-9:
             raise RobotConfigError(

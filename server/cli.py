@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "replay": ("server.replay", "open a recording in the UI with a timeline"),
     "bridge": ("server.bridge", "run the robot bridge (controller + backend) on Zenoh"),
     "bench": ("bench.harness", "benchmark the control loop and its parts"),
+    "stress": ("server.stress", "bisect a controller's push, friction or payload margin"),
     "warmup": ("server.warmup", "compile the controllers' numba kernels into the cache"),
 }
 

@@ -462,7 +462,8 @@ class SimLoop:
         self._wake = threading.Condition()
 
         backend = make_backend(backend_kind, robot)
-        self._main = _SimRig(backend, controller_factory(robot, controller_kind), controller_kind)
+        self._main = _SimRig(backend, self._scenario_controller(robot, controller_kind),
+                             controller_kind)
         self._ghost: _SimRig | None = None
         self._fall = FallDetector(robot)
         self._cup = CupWatch(robot.mj_model)
@@ -795,6 +796,8 @@ class SimLoop:
         robot, scenario = _load_robot_scenario(cmd.robot, cmd.scenario)
         try:
             controller = self._factory(robot, self._main.kind)
+            if scenario is not None:
+                scenario.apply_tasks(controller)
             backend = make_backend(self._backend_kind, robot)
         except (ControllerUnavailableError, BackendError) as exc:
             raise CommandRejectedError(f"load_scenario {cmd.robot}/{cmd.scenario}: {exc}") from exc
@@ -831,9 +834,16 @@ class SimLoop:
 
     def _new_controller(self, kind: str) -> Controller:
         try:
-            return self._factory(self._robot, kind)
+            return self._scenario_controller(self._robot, kind)
         except ControllerUnavailableError as exc:
             raise CommandRejectedError(str(exc)) from exc
+
+    def _scenario_controller(self, robot: Robot, kind: str) -> Controller:
+        """A controller of the factory with the scenario's task settings."""
+        controller = self._factory(robot, kind)
+        if self._scenario is not None:
+            self._scenario.apply_tasks(controller)
+        return controller
 
     def _set_paused(self, paused: bool) -> None:
         if not paused:
@@ -871,7 +881,7 @@ class SimLoop:
         if self._scenario is None:
             return Targets(drive=Drive())  # no scenario: hold position
         goal = self._scenario.goal
-        return Targets(goal=Goal(goal.x_m, goal.y_m, goal.heading_rad))
+        return Targets(goal=Goal(goal.x_m, goal.y_m, goal.heading_rad, goal.mean_speed_mps))
 
     # --- snapshots, publishing, recording --------------------------------------------
     def _publish_snapshot(self) -> None:

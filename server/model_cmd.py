@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 
 from controllers.dynamics import WipModel
+from controllers.errors import ModelError
 from robots import RobotError, engine_agreement, list_robots, load_robot
 
 
@@ -43,7 +44,7 @@ def robot_figures(name: str) -> dict:
 def main(args) -> int:
     try:
         figures = robot_figures(args.robot)
-    except RobotError as exc:
+    except (RobotError, ModelError) as exc:  # robot.toml / MJCF invalid: message, no traceback
         print(f"wheelie model: {exc}", file=sys.stderr)
         return 2
     if args.json:

@@ -12,7 +12,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
@@ -23,7 +23,7 @@ from robots import RobotError, list_robots, load_robot
 from server.backends import SimBackend, SimDivergedError
 from server.loop import ControllerUnavailableError, FallDetector, jsonable, make_controller
 from server.monitors import CupWatch, cup_in_tray_m
-from server.scenarios import Scenario, ScenarioError, load_scenario
+from server.scenarios import Push, Scenario, ScenarioError, load_scenario
 
 FALL_THETA_RAD = 1.0
 GOAL_TOL_M = 0.05
@@ -59,6 +59,7 @@ def prepare_scenario(robot_name: str, scenario_name: str,
     scenario = load_scenario(robot_name, scenario_name)
     robot = load_robot(robot_name, tray=scenario.tray, cup=scenario.cup)
     ctrl = make_controller(robot, controller)
+    scenario.apply_tasks(ctrl)
     return ScenarioRig(scenario, robot, SimBackend(robot), ctrl, Targets(goal=scenario.goal))
 
 
@@ -102,8 +103,7 @@ def run_scenario(
 ) -> dict:
     """Run one scenario; returns the metrics (also written to out_dir/metrics.json)."""
     rig = prepare_scenario(robot_name, scenario_name, controller)
-    scenario, robot, backend, ctrl, targets = (rig.scenario, rig.robot, rig.backend,
-                                               rig.controller, rig.targets)
+    scenario, robot, backend, ctrl = rig.scenario, rig.robot, rig.backend, rig.controller
     out = (
         Path(out_dir)
         if out_dir
@@ -119,8 +119,6 @@ def run_scenario(
         out / "run.mcap",
         meta={"robot": robot_name, "scenario": scenario_name, "controller": controller},
     ) as rec:
-        wall0 = time.perf_counter()
-        ctrl.reset(backend.read(), targets)
         rec.record_command(
             0.0,
             {
@@ -131,28 +129,12 @@ def run_scenario(
             },
             None,
         )
-        n_ticks = int(round(duration / backend.dt_s))
-        for i in range(n_ticks):
-            _apply_pushes(backend, scenario, backend.t_s)
-            state = backend.read()
-            t_tick = time.perf_counter()
-            output = ctrl.step(state, targets)
-            monitor.tick_us.append(1e6 * (time.perf_counter() - t_tick))
-            backend.write(output.tau)
-            try:
-                backend.step()
-            except SimDivergedError:
-                monitor.fell = True
-                break
-            if i % RECORD_EVERY == 0:  # metrics at 100 Hz: per-tick checks cost as much as
-                monitor.observe(ctrl, output)  # the controller itself
-                rec.record_state(backend.t_s, backend.data.qpos, backend.data.qvel)
-                rec.record_diagnostics(backend.t_s, jsonable(output.diagnostics))
-            if progress is not None and i % 100 == 0:
-                progress(i / n_ticks)
-            if monitor.fell:
-                break
-        wall = time.perf_counter() - wall0
+
+        def record(output) -> None:
+            rec.record_state(backend.t_s, backend.data.qpos, backend.data.qvel)
+            rec.record_diagnostics(backend.t_s, jsonable(output.diagnostics))
+
+        wall = _run_loop(rig, monitor, duration, on_sample=record, progress=progress)
     metrics = monitor.metrics(controller, wall)
     metrics["success"] = success(metrics, scenario.success)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -160,6 +142,93 @@ def run_scenario(
 
     write_plots(out / "plots", monitor, robot, ctrl)
     return {**metrics, "out_dir": str(out)}
+
+
+def _run_loop(
+    rig: ScenarioRig,
+    monitor: RunMonitor,
+    duration_s: float,
+    on_sample: Callable[[object], None] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> float:
+    """Reset the controller and step the closed loop for duration_s (or until a fall); every
+    RECORD_EVERY ticks the monitor observes and `on_sample(output)` runs. Returns wall time [s]."""
+    backend, ctrl, scenario, targets = rig.backend, rig.controller, rig.scenario, rig.targets
+    wall0 = time.perf_counter()
+    ctrl.reset(backend.read(), targets)
+    n_ticks = int(round(duration_s / backend.dt_s))
+    for i in range(n_ticks):
+        _apply_pushes(backend, scenario, backend.t_s)
+        state = backend.read()
+        t_tick = time.perf_counter()
+        output = ctrl.step(state, targets)
+        monitor.tick_us.append(1e6 * (time.perf_counter() - t_tick))
+        backend.write(output.tau)
+        try:
+            backend.step()
+        except SimDivergedError:
+            monitor.fell = True
+            break
+        if i % RECORD_EVERY == 0:  # metrics at 100 Hz: per-tick checks cost as much as
+            monitor.observe(ctrl, output)  # the controller itself
+            if on_sample is not None:
+                on_sample(output)
+        if progress is not None and i % 100 == 0:
+            progress(i / n_ticks)
+        if monitor.fell:
+            break
+    return time.perf_counter() - wall0
+
+
+@dataclass(frozen=True)
+class Overrides:
+    """Changes to one scenario run (`simulate`), e.g. a stress trial's (server/stress.py).
+
+    pushes replaces the scenario's pushes when not None; sliding_friction sets column 0 of
+    `geom_friction` of every geom of each named body; body_mass_kg sets each named body's mass,
+    its inertia scaled by the same factor (a body's shape, so its inertia ellipsoid, is kept)."""
+
+    pushes: tuple[Push, ...] | None = None
+    sliding_friction: dict[str, float] = field(default_factory=dict)
+    body_mass_kg: dict[str, float] = field(default_factory=dict)
+
+
+def apply_overrides(rig: ScenarioRig, overrides: Overrides) -> ScenarioRig:
+    """The rig with the overrides applied to its scenario and MjModel (each `prepare_scenario`
+    loads its own MjModel), its MjData back at the initial keyframe."""
+    m = rig.backend.model
+    for body, mu in overrides.sliding_friction.items():
+        m.geom_friction[m.geom_bodyid == _body_id(m, body), 0] = mu
+    for body, mass_kg in overrides.body_mass_kg.items():
+        bid = _body_id(m, body)
+        m.body_inertia[bid] *= mass_kg / m.body_mass[bid]
+        m.body_mass[bid] = mass_kg
+    if overrides.body_mass_kg:
+        mujoco.mj_setConst(m, rig.backend.data)  # subtree masses, constraint inverse weights
+    rig.backend.reset()
+    if overrides.pushes is None:
+        return rig
+    return replace(rig, scenario=replace(rig.scenario, pushes=tuple(overrides.pushes)))
+
+
+def simulate(
+    robot_name: str,
+    scenario_name: str,
+    controller: str = "hierarchical",
+    overrides: Overrides | None = None,
+    duration_s: float | None = None,
+) -> dict:
+    """One headless run as `wheelie run` makes it, without recording or plots: the metrics
+    (`success` per the scenario's criteria). duration_s overrides the scenario's."""
+    rig = prepare_scenario(robot_name, scenario_name, controller)
+    if overrides is not None:
+        rig = apply_overrides(rig, overrides)
+    duration = rig.scenario.duration_s if duration_s is None else float(duration_s)
+    monitor = RunMonitor(rig.robot, rig.scenario, rig.backend)
+    wall = _run_loop(rig, monitor, duration)
+    metrics = monitor.metrics(controller, wall)
+    metrics["success"] = success(metrics, rig.scenario.success)
+    return metrics
 
 
 def _apply_pushes(backend: SimBackend, scenario: Scenario, t_s: float) -> None:
@@ -358,6 +427,13 @@ def _robot_body_ids(robot) -> set[int]:
     m = robot.mj_model
     base = _id(m, mujoco.mjtObj.mjOBJ_BODY, robot.frames["base_body"])
     return {b for b in range(m.nbody) if m.body_rootid[b] == m.body_rootid[base]}
+
+
+def _body_id(m, name: str) -> int:
+    bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+    if bid < 0:
+        raise ValueError(f"no body {name!r} in the model")
+    return bid
 
 
 def _id(m, kind, name: str) -> int:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from controllers.interface import Goal
 from robots import ROBOTS_DIR, list_scenarios
 
-KNOWN_KEYS = {"name", "description", "duration_s", "scene", "goal", "push", "success"}
+KNOWN_KEYS = {"name", "description", "duration_s", "scene", "goal", "push", "success", "tasks"}
+TASK_KEYS = {"weight": float, "kp": float, "kv": float, "enabled": bool}
 
 
 class ScenarioError(Exception):
@@ -35,6 +36,52 @@ class Scenario:
     plan_spin: bool
     pushes: tuple[Push, ...] = ()
     success: dict = field(default_factory=dict)
+    tasks: dict = field(default_factory=dict)  # task name -> {weight, kp, kv, enabled}
+
+    def apply_tasks(self, controller) -> None:
+        """The scenario's `[tasks.<name>]` settings over the controller's task parameters
+        (robot.toml's), e.g. cup-tray's waiter task; the same path as the API's task edits.
+        A controller without task parameters of those names (the decoupled baseline) is
+        left as it is; ScenarioError for a name no task of the robot has."""
+        params = getattr(controller, "task_params", None)
+        if params is None or controller.kind != "hierarchical":
+            return
+        for name, cfg in self.tasks.items():
+            if name not in params:
+                raise ScenarioError(f"scenario {self.robot}/{self.name}: no task {name!r}; "
+                                    f"tasks: {', '.join(params)}")
+            params[name] = replace(params[name], **cfg)
+
+
+def _tasks(table: dict, path) -> dict:
+    """`[tasks.<name>]` tables: known keys of the right type (no coercion: a bool is no
+    number, a number no bool)."""
+    out = {}
+    for name, cfg in table.items():
+        if not isinstance(cfg, dict):
+            raise ScenarioError(f"{path}: [tasks.{name}] must be a table")
+        for key, value in cfg.items():
+            kind = TASK_KEYS.get(key)
+            if kind is None:
+                raise ScenarioError(f"{path}: [tasks.{name}] unknown key {key!r}; valid: "
+                                    f"{', '.join(TASK_KEYS)}")
+            ok = (isinstance(value, bool) if kind is bool
+                  else isinstance(value, int | float) and not isinstance(value, bool))
+            if not ok:
+                raise ScenarioError(f"{path}: [tasks.{name}] {key} must be {kind.__name__}, "
+                                    f"not {value!r}")
+        out[name] = {k: (float(v) if TASK_KEYS[k] is float else v) for k, v in cfg.items()}
+    return out
+
+
+def _positive(table: dict, key: str, path) -> float | None:
+    """An optional positive number of `table` (no coercion of strings or booleans)."""
+    if key not in table:
+        return None
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+        raise ScenarioError(f"{path}: [goal] {key} must be a positive number, not {value!r}")
+    return float(value)
 
 
 def load_scenario(robot: str, name: str) -> Scenario:
@@ -62,6 +109,7 @@ def load_scenario(robot: str, name: str) -> Scenario:
                 float(goal["x_m"]),
                 float(goal.get("y_m", 0.0)),
                 None if "heading_rad" not in goal else float(goal["heading_rad"]),
+                _positive(goal, "mean_speed_mps", path),
             ),
             plan_spin=bool(goal.get("plan_spin", False)),
             pushes=tuple(
@@ -74,6 +122,7 @@ def load_scenario(robot: str, name: str) -> Scenario:
                 for p in raw.get("push", [])
             ),
             success=dict(raw.get("success", {})),
+            tasks=_tasks(raw.get("tasks", {}), path),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ScenarioError(f"{path}: {exc!r}") from exc
