@@ -309,25 +309,15 @@ def _initial_rollout(kind, p, dt, x0, U, X, K, Xn, Un, bounds, info, nx, nu):
     prediction missed (a push). (code, bad step) as `_rollout`."""
     if info[INFO_WARM] == 0.0:
         return _rollout(kind, p, dt, x0, U, X, bounds)
-    code, bad = _rollout(kind, p, dt, x0, U, Xn, bounds)  # (Xn[0] = x0)
+    code, bad = _rollout(kind, p, dt, x0, U, Xn, bounds)
     if code == 0:
         X[:, :] = Xn
         return 0, -1
-    for i in range(U.shape[0]):
-        for a in range(nu):
-            acc = U[i, a]
-            for b in range(nx):
-                acc += K[i, a, b] * (Xn[i, b] - X[i, b])
-            Un[i, a] = acc
-        if _controls_code(Un[i]) != 0:
-            return 1, i
-        _dyn_step(kind, Xn[i], Un[i], p, dt, Xn[i + 1])
-        code = _state_code(Xn[i + 1], bounds)
-        if code != 0:
-            return code, i + 1
-    X[:, :] = Xn
-    U[:, :] = Un
-    return 0, -1
+    code, bad = _closed_loop(kind, p, dt, x0, X, U, K, K[:, :, 0], 0.0, Xn, Un, bounds, nx, nu)
+    if code == 0:
+        X[:, :] = Xn
+        U[:, :] = Un
+    return code, bad
 
 
 @njit(cache=True, error_model="numpy")
@@ -339,7 +329,13 @@ def _done(info, status):
 @njit(cache=True, inline="always", error_model="numpy")
 def _forward(kind, p, dt, X, U, K, kff, alpha, Xn, Un, bounds, nx, nu):
     """Closed-loop forward pass u = U + αk + K (x̂ - X) (Tassa eq 12)."""
-    Xn[0, :] = X[0]
+    return _closed_loop(kind, p, dt, X[0], X, U, K, kff, alpha, Xn, Un, bounds, nx, nu)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _closed_loop(kind, p, dt, x_start, X, U, K, kff, alpha, Xn, Un, bounds, nx, nu):
+    """u = U + αk + K (x̂ - X) rolled out from x_start into Xn, Un; (code, bad step)."""
+    Xn[0, :] = x_start
     for i in range(U.shape[0]):
         for a in range(nu):
             acc = U[i, a] + alpha * kff[i, a]
