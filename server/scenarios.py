@@ -41,23 +41,23 @@ class Scenario:
     def apply_tasks(self, controller) -> None:
         """The scenario's `[tasks.<name>]` settings over the controller's task parameters
         (robot.toml's), e.g. cup-tray's waiter task; the same path as the API's task edits.
-        A controller without task parameters of those names (the decoupled baseline) is
-        left as it is; ScenarioError for a name no task of the robot has."""
+        The names are the hierarchical controller's tasks (checked when the scenario is
+        loaded); a controller without them (the decoupled baseline) keeps its own."""
         params = getattr(controller, "task_params", None)
-        if params is None or controller.kind != "hierarchical":
-            return
         for name, cfg in self.tasks.items():
-            if name not in params:
-                raise ScenarioError(f"scenario {self.robot}/{self.name}: no task {name!r}; "
-                                    f"tasks: {', '.join(params)}")
-            params[name] = replace(params[name], **cfg)
+            if params is not None and name in params:
+                params[name] = replace(params[name], **cfg)
 
 
-def _tasks(table: dict, path) -> dict:
-    """`[tasks.<name>]` tables: known keys of the right type (no coercion: a bool is no
-    number, a number no bool)."""
+def _tasks(table: dict, path, robot: str) -> dict:
+    """`[tasks.<name>]` tables: tasks of the robot's hierarchical controller, known keys of the
+    right type (no coercion: a bool is no number, a number no bool)."""
     out = {}
+    names = _task_names(robot) if table else []
     for name, cfg in table.items():
+        if name not in names:
+            raise ScenarioError(f"{path}: [tasks.{name}]: no such task of {robot}; tasks: "
+                                f"{', '.join(names)}")
         if not isinstance(cfg, dict):
             raise ScenarioError(f"{path}: [tasks.{name}] must be a table")
         for key, value in cfg.items():
@@ -72,6 +72,12 @@ def _tasks(table: dict, path) -> dict:
                                     f"not {value!r}")
         out[name] = {k: (float(v) if TASK_KEYS[k] is float else v) for k, v in cfg.items()}
     return out
+
+
+def _task_names(robot: str) -> list[str]:
+    from robots import read_config, schema
+
+    return schema.task_names(read_config(ROBOTS_DIR / robot / "robot.toml")["frames"])
 
 
 def _positive(table: dict, key: str, path) -> float | None:
@@ -122,7 +128,7 @@ def load_scenario(robot: str, name: str) -> Scenario:
                 for p in raw.get("push", [])
             ),
             success=dict(raw.get("success", {})),
-            tasks=_tasks(raw.get("tasks", {}), path),
+            tasks=_tasks(raw.get("tasks", {}), path, robot),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ScenarioError(f"{path}: {exc!r}") from exc

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from server.runner import run_scenario
+from server.runner import prepare_scenario, run_scenario
 from server.scenarios import load_scenario
 
 CASES = [  # robot, scenario, duration [s] (criteria must already hold by then)
@@ -31,3 +31,23 @@ def _holds(value, key: str, bound) -> bool:
     if key.endswith("_max"):
         return value is not None and value <= bound
     return value == bound
+
+
+def test_scenario_task_tables_are_checked_and_applied():
+    from server.scenarios import ScenarioError, _tasks
+
+    assert _tasks({"waiter": {"enabled": True, "kp": 900}}, "s.toml", "krang") == {
+        "waiter": {"enabled": True, "kp": 900.0}}
+    for bad, match in (({"waitr": {"enabled": True}}, "no such task of krang; tasks: com_angle"),
+                       ({"waiter": {"enabled": 1}}, "enabled must be bool"),
+                       ({"waiter": {"kp": True}}, "kp must be float"),
+                       ({"waiter": {"gain": 1.0}}, "unknown key 'gain'"),
+                       ({"waiter": {"enabled": True}}, "no such task of wip7")):
+        robot = "wip7" if "wip7" in match else "krang"
+        with pytest.raises(ScenarioError, match=match):
+            _tasks(bad, "s.toml", robot)
+    rig = prepare_scenario("krang", "cup-tray")
+    params = rig.controller.task_params
+    assert params["waiter"].enabled and not params["ee_left_orientation"].enabled
+    assert rig.scenario.goal.mean_speed_mps is None
+    assert load_scenario("krang", "cup-tray-fast").goal.mean_speed_mps == 1.6
