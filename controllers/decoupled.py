@@ -22,7 +22,7 @@ Upper body and wheels are controlled separately, as in the paper's baseline:
 from __future__ import annotations
 
 import math
-from dataclasses import astuple, dataclass
+from dataclasses import astuple, dataclass, replace
 
 import numpy as np
 
@@ -86,13 +86,16 @@ class DecoupledController:
     plan_xy = HierarchicalController.plan_xy
     plan_state_at = HierarchicalController.plan_state_at
     _unwrap_heading = HierarchicalController._unwrap_heading
+    _physical_limits = HierarchicalController._physical_limits
 
     def __init__(self, robot: Robot):
         self.robot = robot
         self.wip = WipModel.from_robot(robot)
         self.data: WipData = self.wip.create_data()
         self.spatial = not self.wip.planar
-        self.planner = Planner.from_robot(robot)  # the hierarchical controller's plan settings
+        # the hierarchical controller's plan settings, its lean limits included: both
+        # controllers track the same plan
+        self.planner = replace(Planner.from_robot(robot), lean=self._physical_limits().lean)
         self.task_params = {name: _params_default(robot, name) for name in DEFAULT_PARAMS}
         if not self.spatial:
             del self.task_params["spin_pd"]

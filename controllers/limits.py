@@ -7,7 +7,7 @@ robot's geometry (`robots.geometry.pitch_room_rad`: how far the initial pose can
 the axle before a non-wheel body comes within `floor_clearance_m` of the floor):
 
 - the high level (MPC and plan) bounds the CoM lean θ to θ_init + that range, capped at
-  ±lean_max_rad, with its rate and the control θ̈_ref bounded too (`ddp.LeanLimits`, an exterior
+  ±lean_max_rad (forward: lean_forward_max_rad, when lower), with its rate and the control θ̈_ref bounded too (`ddp.LeanLimits`, an exterior
   penalty in the DDP cost);
 - the low level bounds the base pitch q1 to q1_init + that range, as the joints' position
   limits are bounded (acceleration bounds of the QP, eq 8's constraints, so they take priority
@@ -25,6 +25,7 @@ from controllers import ddp
 DEFAULTS = {
     "floor_clearance_m": 0.02,
     "lean_max_rad": 0.6,
+    "lean_forward_max_rad": 0.6,
     "lean_rate_max_radps": 30.0,
     "lean_accel_max_radps2": 200.0,
     "limit_weight": 1e7,
@@ -55,7 +56,7 @@ def physical_limits(robot, q1_init_rad: float, theta_init_rad: float) -> Physica
     cap = cfg["lean_max_rad"]
     lean = ddp.LeanLimits(
         theta_lo_rad=max(theta_init_rad + lo, -cap),
-        theta_hi_rad=min(theta_init_rad + hi, cap),
+        theta_hi_rad=min(theta_init_rad + hi, cap, cfg["lean_forward_max_rad"]),
         theta_dot_max_radps=cfg["lean_rate_max_radps"],
         theta_ddot_max_radps2=cfg["lean_accel_max_radps2"],
         weight=cfg["limit_weight"],

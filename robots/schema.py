@@ -103,6 +103,7 @@ LIMITS = {
         "no body but the wheels comes closer to the floor: sizes the base-pitch and lean bounds",
     ),
     "lean_max_rad": Key("float", "cap on |CoM lean θ| in the MPC and the plan"),
+    "lean_forward_max_rad": Key("float", "a lower cap on the forward lean (θ > 0), if any"),
     "lean_rate_max_radps": Key("float", "cap on |θ̇|"),
     "lean_accel_max_radps2": Key("float", "cap on |θ̈|"),
     "limit_weight": Key("float", "weight of the limits' exterior penalty"),

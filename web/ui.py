@@ -158,6 +158,7 @@ def diagnostics_markdown(snap: Any) -> str:
     residuals = d.get("task_residuals") or {}
     res_lines = "".join(f"| {k} | {_fmt(v)} |\n" for k, v in sorted(residuals.items()))
     active = d.get("active_limits") or []
+    binding = d.get("limits_binding") or []
     lines = [
         f"**t** {snap.t_s:.3f} s · **RTF** {snap.realtime_factor:.2f} · "
         f"**tick** {snap.tick_us_p50:.0f} µs · {'**paused**' if snap.paused else 'running'}",
@@ -169,6 +170,7 @@ def diagnostics_markdown(snap: Any) -> str:
         f"{_fmt(d.get('qp_solve_us'), '.0f')} µs",
         f"**MPC** cost {_fmt(d.get('mpc_cost'))} · {_fmt(d.get('mpc_solve_ms'), '.2f')} ms",
         f"**torque limits active** {', '.join(map(str, active)) if active else 'none'}",
+        f"**physical limits binding** {', '.join(map(str, binding)) if binding else 'none'}",
         f"**fallen** {'**YES**' if snap.fallen else 'no'} · "
         f"**cup on tray** {_fmt(cup)}",
         f"**drive timeouts** {timeouts}" + (" (teleop not refreshed: braked to a stop)"

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from controllers import ddp, mpc, wipm
+from controllers.decoupled import DecoupledController
 from controllers.errors import InvalidParameterError
 from controllers.hierarchical import AxleAcceleration, HierarchicalController
 from controllers.interface import Goal, Targets
@@ -116,6 +117,8 @@ def test_controller_bounds_the_base_pitch_and_the_lean_from_the_geometry(name):
     assert lim.base_pitch_rad[1] - lim.base_pitch_rad[0] == pytest.approx(hi - lo)
     assert ctrl.mpc_params.lean == lim.lean and ctrl.planner.lean == lim.lean
     assert -0.6 <= lim.lean.theta_lo_rad < 0.0 < lim.lean.theta_hi_rad <= 0.6
+    baseline = DecoupledController(load_robot(name))
+    assert baseline.planner == ctrl.planner  # both track the same, lean-limited plan
 
 
 # --- the waiter ------------------------------------------------------------------------------

@@ -165,6 +165,13 @@ def test_diagnostics_markdown_survives_missing_fields(sim_loop):
     assert "QP" in text and "fallen" in text
 
 
+def test_diagnostics_markdown_says_which_physical_limits_bind(sim_loop):
+    snap = sim_loop.snapshot()
+    snap = type("Snap", (), {**{k: getattr(snap, k) for k in dir(snap) if not k.startswith("_")},
+                             "diagnostics": {"limits_binding": ["lean", "base_pitch"]}})()
+    assert "**physical limits binding** lean, base_pitch" in diagnostics_markdown(snap)
+
+
 def test_mpc_weights_nested_or_flat():
     assert mpc_weights({"horizon_steps": 10, "weights": {"a": 1}}) == {"a": 1.0}
     assert mpc_weights({"horizon_steps": 10, "w_x": 2.0, "flag": True}) == {"w_x": 2.0}
