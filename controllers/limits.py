@@ -7,8 +7,8 @@ robot's geometry (`robots.geometry.pitch_room_rad`: how far the initial pose can
 the axle before a non-wheel body comes within `floor_clearance_m` of the floor):
 
 - the high level (MPC and plan) bounds the CoM lean θ to θ_init + that range, capped at
-  ±lean_max_rad (forward: lean_forward_max_rad, when lower), with its rate and the control θ̈_ref bounded too (`ddp.LeanLimits`, an exterior
-  penalty in the DDP cost);
+  ±lean_max_rad (forward: lean_forward_max_rad, when lower), with its rate and the control
+  θ̈_ref bounded too (`ddp.LeanLimits`, an exterior penalty in the DDP cost);
 - the low level bounds the base pitch q1 to q1_init + that range, as the joints' position
   limits are bounded (acceleration bounds of the QP, eq 8's constraints, so they take priority
   over every task).
