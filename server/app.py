@@ -134,11 +134,13 @@ def _make_loop(args: argparse.Namespace, robot: Any, scenario: Any, recorder: An
                               connect=args.zenoh_connect, recorder=recorder)
         except proto.ProtocolError as exc:  # a robot id or operator name that is not a key chunk
             raise _UsageError(str(exc)) from exc
+    from controllers.errors import ModelError
+    from robots import RobotError
     from server.loop import ControllerUnavailableError, SimLoop, make_controller
 
     try:
         return SimLoop(robot, make_controller, scenario=scenario, recorder=recorder)
-    except ControllerUnavailableError as exc:
+    except (ControllerUnavailableError, RobotError, ModelError) as exc:  # (robot.toml [limits])
         raise _UsageError(str(exc)) from exc
 
 

@@ -42,8 +42,9 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from controllers.errors import ControllerError
 from controllers.interface import PoseTarget, RobotState, Targets
-from robots import Robot, load_robot, quat_wxyz_to_matrix
+from robots import Robot, RobotError, load_robot, quat_wxyz_to_matrix
 from server import commands as sc
 from server import protocol as proto
 from server.backends import SimDivergedError, make_backend
@@ -598,9 +599,13 @@ def main(args: argparse.Namespace) -> int:
     if args.router:
         return _run_router(args)
     tray = False if args.no_tray else None
-    robot = load_robot(args.robot, tray=tray)
-    backend = make_backend(args.backend, robot)
-    controller = load_controller(args.controller, robot)
+    try:
+        robot = load_robot(args.robot, tray=tray)
+        backend = make_backend(args.backend, robot)
+        controller = load_controller(args.controller, robot)
+    except (RobotError, ControllerError) as exc:  # a robot.toml the loader or limits reject
+        print(f"wheelie bridge: {exc}", file=sys.stderr)
+        return 2
     params = SafetyParams(watchdog_s=args.watchdog_ms / 1e3, max_delay_s=args.max_delay_ms / 1e3)
     overrun_stop = args.overrun_stop == "on" or (args.overrun_stop == "auto"
                                                   and args.backend != "sim")

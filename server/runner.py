@@ -18,6 +18,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from controllers.errors import ModelError
 from controllers.interface import Targets
 from robots import RobotError, list_robots, load_robot
 from server.backends import SimBackend, SimDivergedError
@@ -73,7 +74,7 @@ def main(args) -> int:
             args.out,
             progress=None if args.no_progress else _bar(),
         )
-    except (RobotError, ScenarioError, ControllerUnavailableError, ValueError) as exc:
+    except (RobotError, ScenarioError, ControllerUnavailableError, ModelError, ValueError) as exc:
         print(f"wheelie run: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(metrics, indent=2))
