@@ -125,6 +125,15 @@ class AxleAcceleration:
 
 
 @njit(cache=True)
+def _planned_accel_change(X, steps, col, dt, lookahead) -> float:
+    """The predicted ẍ (column `col` of X is ẋ) from the step after `steps` on: its mean over
+    the next `lookahead` steps less its value at that step."""
+    k = min(max(int(steps), 0) + 1, X.shape[0] - 2)
+    j = min(k + lookahead, X.shape[0] - 1)
+    return (X[j, col] - X[k, col]) / ((j - k) * dt) - (X[k + 1, col] - X[k, col]) / dt
+
+
+@njit(cache=True)
 def _prediction_rows(X, U, theta_col, theta_dot_col, rows) -> None:
     n = U.shape[0]
     for j in range(n + 1):
@@ -294,19 +303,19 @@ class HierarchicalController:
         (feed-forward: the tilt leads the acceleration it answers), across it the centripetal
         ẋ ψ̇ (3D). The EE position task holds the tray still in the heading frame, so the
         axle's acceleration is the tray's."""
-        waiter, res = self.tasks.get("waiter"), self.last_mpc
-        a_meas = self.axle_accel.update(t_s, float(self.data.qd_min[0]))
-        if (waiter is None or res is None or self.hl.t_s == -math.inf
-                or not self.task_params["waiter"].enabled):
+        waiter = self.tasks.get("waiter")
+        if waiter is None:
             return
-        X, dt = res.X_pred, self.hl.dt_s
+        a_meas = self.axle_accel.update(t_s, float(self.data.qd_min[0]))
+        res = self.last_mpc
+        if res is None or self.hl.t_s == -math.inf or not self.task_params["waiter"].enabled:
+            return
         xd = wipm.SP_X_DOT if self.spatial else wipm.PL_X_DOT
-        k = min(max(int(self.hl.steps_after(t_s)), 0) + 1, X.shape[0] - 2)
-        j = min(k + max(int(round(WAITER_LOOKAHEAD_S / dt)), 1), X.shape[0] - 1)
-        a_now = float(X[k + 1, xd] - X[k, xd]) / dt
-        a_ahead = float(X[j, xd] - X[k, xd]) / ((j - k) * dt)  # (the mean over the look-ahead)
+        lookahead = max(int(round(WAITER_LOOKAHEAD_S / self.hl.dt_s)), 1)
+        change = _planned_accel_change(res.X_pred, self.hl.steps_after(t_s), xd, self.hl.dt_s,
+                                       lookahead)
         a_y = float(self.data.qd_min[0] * self.data.qd_min[1]) if self.spatial else 0.0
-        waiter.follow((a_meas + WAITER_FEEDFORWARD_GAIN * (a_ahead - a_now), a_y))
+        waiter.follow((a_meas + WAITER_FEEDFORWARD_GAIN * change, a_y))
 
     def _unwrap_heading(self) -> None:
         delta = (self.data.psi - self.psi_unwrapped + math.pi) % (2 * math.pi) - math.pi
@@ -322,7 +331,7 @@ class HierarchicalController:
                 ori_task.target_rotation = np.asarray(pose.rotation, dtype=float)
             waiter = self.tasks.get("waiter")
             if waiter is not None and waiter.site == self.robot.frames["end_effectors"][key]:
-                waiter.level_rotation = np.asarray(pose.rotation, dtype=float)
+                waiter.level_rotation = np.ascontiguousarray(pose.rotation, dtype=float)
         gaze = self.tasks.get("gaze")
         if gaze is not None and targets.gaze_point_world_m is not None:
             gaze.target_in_heading_m = self.world_to_heading(targets.gaze_point_world_m)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from controllers import qp_kernel
 from controllers.dynamics import WipData, WipModel
@@ -240,27 +241,41 @@ class WaiterTask(EeOrientationTask):
     def follow(self, accel_in_heading_mps2: tuple[float, float]) -> None:
         """Target = the rotation taking the vertical onto f = (a_x, a_y, g), times the level
         orientation; the tilt saturates at WAITER_TILT_MAX_RAD (a cup that needs more is lost
-        anyway, and a tray swung further takes the arm's torque from the balance)."""
+        anyway, and a tray swung further takes the arm's torque from the balance). One
+        compiled call writes the target in place (`tilted_target`)."""
         a_x, a_y = accel_in_heading_mps2
-        a_max = GRAVITY_MPS2 * math.tan(WAITER_TILT_MAX_RAD)
-        scale = min(1.0, a_max / max(math.hypot(a_x, a_y), 1e-12))
-        tilt = tilt_to_specific_force(scale * a_x, scale * a_y)
-        self.target_rotation = tilt @ self.level_rotation
-        self.tilt_rad = math.atan2(scale * math.hypot(a_x, a_y), GRAVITY_MPS2)
+        self.tilt_rad = tilted_target(float(a_x), float(a_y), WAITER_TILT_MAX_RAD,
+                                      self.level_rotation, self.target_vector)
 
 
-def tilt_to_specific_force(a_x: float, a_y: float) -> np.ndarray:
+@njit(cache=True)
+def tilted_target(a_x, a_y, tilt_max_rad, level, out) -> float:
+    """out (R_d, 9 entries row-major) = `tilt_to_specific_force` of the acceleration, scaled
+    down to tilt_max_rad, times `level`; returns the tilt [rad]."""
+    a = math.hypot(a_x, a_y)
+    scale = min(1.0, GRAVITY_MPS2 * math.tan(tilt_max_rad) / max(a, 1e-12))
+    R = tilt_to_specific_force(scale * a_x, scale * a_y)
+    for i in range(3):
+        for j in range(3):
+            out[3 * i + j] = R[i, 0] * level[0, j] + R[i, 1] * level[1, j] + R[i, 2] * level[2, j]
+    return math.atan2(scale * a, GRAVITY_MPS2)
+
+
+@njit(cache=True)
+def tilt_to_specific_force(a_x, a_y):
     """The smallest rotation taking e_z onto the unit vector of (a_x, a_y, g) (Rodrigues)."""
     norm = math.sqrt(a_x * a_x + a_y * a_y + GRAVITY_MPS2 * GRAVITY_MPS2)
     nx, ny, nz = a_x / norm, a_y / norm, GRAVITY_MPS2 / norm
     s = math.hypot(nx, ny)  # sin of the angle; the axis is e_z × n / s = (-ny, nx, 0) / s
+    R = np.eye(3)
     if s < 1e-12:
-        return np.eye(3)
+        return R
     kx, ky, c = -ny / s, nx / s, nz
     v = 1.0 - c
-    return np.array([[c + kx * kx * v, kx * ky * v, ky * s],
-                     [kx * ky * v, c + ky * ky * v, -kx * s],
-                     [-ky * s, kx * s, c]])
+    R[0, 0], R[0, 1], R[0, 2] = c + kx * kx * v, kx * ky * v, ky * s
+    R[1, 0], R[1, 1], R[1, 2] = kx * ky * v, c + ky * ky * v, -kx * s
+    R[2, 0], R[2, 1], R[2, 2] = -ky * s, kx * s, c
+    return R
 
 
 class GazeTask(_FrameTask):

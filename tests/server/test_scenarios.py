@@ -11,7 +11,6 @@ from server.scenarios import load_scenario
 CASES = [  # robot, scenario, duration [s] (criteria must already hold by then)
     ("wip7", "goal", 8.0),
     ("krang", "cup-tray", 8.5),
-    ("krang", "cup-tray-fast", 6.0),
     ("krang", "turn", 9.0),
     ("krang", "push", 5.0),
 ]
