@@ -25,13 +25,12 @@ from controllers.errors import InvalidParameterError
 # The authors' MPC weights, order [x, ψ, θ, ẋ, ψ̇, θ̇, X0, Y0].
 MPC_STATE_8 = (0.0, 10.0, 10.0, 0.1, 0.1, 0.1, 10.0, 10.0)
 MPC_CONTROL_8 = (0.01, 0.01)
-AUTHORS_MPC_TERMINAL_8 = (0.0, 1e5, 1e5, 1e4, 1e4, 1e4, 1e5, 1e5)
-# The authors' terminal weights on the path (ẋ, X0, Y0) ask the robot to be back on the plan
-# within the 1 s horizon: after a push that cannot be done within the lean limits, and the
-# solve trades the limits for it (the robot fell from ~1000 N on Krang). 100x lower on X0, Y0
-# and 10x on ẋ, the MPC rolls with a push and comes back over several horizons, as the
-# decoupled LQR does; the lean, heading and rates keep the authors' weights. The nominal
-# scenarios still meet their criteria (docs/reproduction.md).
+# The authors' terminal weights (0, 1e5, 1e5, 1e4, 1e4, 1e4, 1e5, 1e5) on the path (ẋ, X0,
+# Y0) ask the robot to be back on the plan within the 1 s horizon: after a push that cannot be
+# done within the lean limits, and the solve trades the limits for it (the robot fell from
+# ~1000 N on Krang). 100x lower on X0, Y0 and 10x on ẋ, the MPC rolls with a push and comes
+# back over several horizons, as the decoupled LQR does; the lean, heading and rates keep the
+# authors' weights. The nominal scenarios still meet their criteria (docs/reproduction.md).
 MPC_TERMINAL_8 = (0.0, 1e5, 1e5, 1e3, 1e4, 1e4, 1e3, 1e3)
 
 

@@ -79,21 +79,23 @@ def _floor_geoms(m) -> list[int]:
     return [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0]
 
 
-def _robot_geoms(robot) -> list[int]:
-    """Collidable geoms of the robot's tree, wheels excluded."""
+def robot_nonwheel_geoms(robot) -> np.ndarray:
+    """Mask over the MjModel's geoms: those of the robot's tree but not of its wheels (the
+    bodies whose floor contact is a fall: the fall detector's set too)."""
     m = robot.mj_model
     base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, robot.frames["base_body"])
-    wheels = {
-        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]
-    }
+    wheels = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b)
+              for b in robot.frames["wheel_bodies"]]
+    body = m.geom_bodyid
+    return (m.body_rootid[body] == m.body_rootid[base]) & ~np.isin(body, wheels)
+
+
+def _robot_geoms(robot) -> list[int]:
+    """`robot_nonwheel_geoms` that can collide with the floor (not visual geoms)."""
+    m = robot.mj_model
     floors = _floor_geoms(m)
-    return [
-        g
-        for g in range(m.ngeom)
-        if m.body_rootid[m.geom_bodyid[g]] == m.body_rootid[base]
-        and m.geom_bodyid[g] not in wheels
-        and _collides(m, g, floors)
-    ]
+    return [int(g) for g in np.flatnonzero(robot_nonwheel_geoms(robot))
+            if _collides(m, g, floors)]
 
 
 def _collides(m, g: int, floors: list[int]) -> bool:

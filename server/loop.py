@@ -71,6 +71,7 @@ from controllers.interface import (
     TaskParams,
 )
 from robots import Robot, RobotError, list_robots, list_scenarios, load_robot
+from robots.geometry import robot_nonwheel_geoms
 from server import commands as cmds
 from server.backends import BackendError, SimBackend, make_backend
 from server.monitors import CupWatch
@@ -235,12 +236,8 @@ class FallDetector:
         self._wheel_ids = [
             mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]
         ]
-        robot_root = int(m.body_rootid[self._base_id])
-        geom_body = m.geom_bodyid
-        self._is_world_geom = geom_body == 0
-        is_robot = m.body_rootid[geom_body] == robot_root
-        is_wheel = np.isin(geom_body, self._wheel_ids)
-        self._is_robot_nonwheel = is_robot & ~is_wheel
+        self._is_world_geom = m.geom_bodyid == 0
+        self._is_robot_nonwheel = robot_nonwheel_geoms(robot)
 
     def com_world_m(self, data: mujoco.MjData) -> np.ndarray:
         """Whole-robot CoM: the base body's subtree (the free cup is not in it)."""
@@ -462,8 +459,8 @@ class SimLoop:
         self._wake = threading.Condition()
 
         backend = make_backend(backend_kind, robot)
-        self._main = _SimRig(backend, self._scenario_controller(robot, controller_kind),
-                             controller_kind)
+        self._main = _SimRig(backend, self._scenario_controller(robot, controller_kind,
+                                                                scenario), controller_kind)
         self._ghost: _SimRig | None = None
         self._fall = FallDetector(robot)
         self._cup = CupWatch(robot.mj_model)
@@ -795,9 +792,7 @@ class SimLoop:
         pause state and the speed stay, compare mode is rebuilt on the new robot."""
         robot, scenario = _load_robot_scenario(cmd.robot, cmd.scenario)
         try:
-            controller = self._factory(robot, self._main.kind)
-            if scenario is not None:
-                scenario.apply_tasks(controller)
+            controller = self._scenario_controller(robot, self._main.kind, scenario)
             backend = make_backend(self._backend_kind, robot)
         except (ControllerUnavailableError, BackendError) as exc:
             raise CommandRejectedError(f"load_scenario {cmd.robot}/{cmd.scenario}: {exc}") from exc
@@ -834,15 +829,16 @@ class SimLoop:
 
     def _new_controller(self, kind: str) -> Controller:
         try:
-            return self._scenario_controller(self._robot, kind)
+            return self._scenario_controller(self._robot, kind, self._scenario)
         except ControllerUnavailableError as exc:
             raise CommandRejectedError(str(exc)) from exc
 
-    def _scenario_controller(self, robot: Robot, kind: str) -> Controller:
+    def _scenario_controller(self, robot: Robot, kind: str,
+                             scenario: Scenario | None) -> Controller:
         """A controller of the factory with the scenario's task settings."""
         controller = self._factory(robot, kind)
-        if self._scenario is not None:
-            self._scenario.apply_tasks(controller)
+        if scenario is not None:
+            scenario.apply_tasks(controller)
         return controller
 
     def _set_paused(self, paused: bool) -> None:

@@ -40,9 +40,10 @@ class Scenario:
 
     def apply_tasks(self, controller) -> None:
         """The scenario's `[tasks.<name>]` settings over the controller's task parameters
-        (robot.toml's), e.g. cup-tray's waiter task; the same path as the API's task edits.
-        The names are the hierarchical controller's tasks (checked when the scenario is
-        loaded); a controller without them (the decoupled baseline) keeps its own."""
+        (robot.toml's), e.g. cup-tray's waiter task, set as the API's task edits set them
+        (new TaskParams in `controller.task_params`). The names are the hierarchical
+        controller's tasks (checked when the scenario is loaded); a controller without them
+        (the decoupled baseline) keeps its own."""
         params = getattr(controller, "task_params", None)
         for name, cfg in self.tasks.items():
             if params is not None and name in params:
