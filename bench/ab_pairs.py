@@ -39,15 +39,29 @@ def child(root: str) -> None:
         robot, scenario, seconds = line.split()
         run = run_loop(robot, scenario, float(seconds))
         f = run.figures()
-        print(json.dumps({"mean": 1e6 * run.wall_s / len(run.tick_us), "p50": f["tick_us_p50"],
-                          "p99": f["tick_us_p99"], "rtf": f["realtime_factor"]}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "mean": 1e6 * run.wall_s / len(run.tick_us),
+                    "p50": f["tick_us_p50"],
+                    "p99": f["tick_us_p99"],
+                    "rtf": f["realtime_factor"],
+                }
+            ),
+            flush=True,
+        )
 
 
 def _spawn(root: str) -> subprocess.Popen:
     # (this file by its path: the base checkout may predate it; the same interpreter and
     # packages for both sides)
-    proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--child", root],
-                            cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, os.path.abspath(__file__), "--child", root],
+        cwd=root,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     if proc.stdout.readline().strip() != "ready":
         raise RuntimeError(f"the child for {root} did not start (exit {proc.poll()})")
     return proc
@@ -70,20 +84,34 @@ def pairs(base: str, new: str, n_pairs: int, segment_s: float) -> dict:
         for proc in kids.values():
             proc.stdin.close()
             proc.wait(timeout=30)
-    return {robot: {key: _ratios([s[key] for s in got[("base", robot)]],
-                                 [s[key] for s in got[("new", robot)]]) for key in FIGURES}
-            for robot, _ in LOOPS}
+    return {
+        robot: {
+            key: _ratios(
+                [s[key] for s in got[("base", robot)]], [s[key] for s in got[("new", robot)]]
+            )
+            for key in FIGURES
+        }
+        for robot, _ in LOOPS
+    }
 
 
 def _ratios(base: list, new: list) -> tuple[float, ...]:
     r = np.array(new) / np.array(base)
-    return (float(np.median(r)), float(np.percentile(r, 25)), float(np.percentile(r, 75)),
-            float(np.median(base)), float(np.median(new)))
+    return (
+        float(np.median(r)),
+        float(np.percentile(r, 25)),
+        float(np.percentile(r, 75)),
+        float(np.median(base)),
+        float(np.median(new)),
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.ab_pairs", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.ab_pairs",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("base", help="checkout of the base commit")
     parser.add_argument("new", nargs="?", default=os.getcwd(), help="default: this folder")
     parser.add_argument("--pairs", type=int, default=200)
@@ -94,15 +122,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         child(args.base)
         return 0
-    result = pairs(os.path.abspath(args.base), os.path.abspath(args.new), args.pairs,
-                   args.segment_s)
+    result = pairs(
+        os.path.abspath(args.base), os.path.abspath(args.new), args.pairs, args.segment_s
+    )
     if args.json:
         print(json.dumps(result))
         return 0
     for robot, figures in result.items():
         for key, (ratio, q25, q75, base, new) in figures.items():
-            print(f"{robot:6s} {key:5s} base {base:8.2f} new {new:8.2f}   new/base median "
-                  f"{ratio:.3f} [{q25:.3f}, {q75:.3f}]")
+            print(
+                f"{robot:6s} {key:5s} base {base:8.2f} new {new:8.2f}   new/base median "
+                f"{ratio:.3f} [{q25:.3f}, {q75:.3f}]"
+            )
     return 0
 
 

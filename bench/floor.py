@@ -48,14 +48,19 @@ def _median_us(fn, n: int) -> float:
 
 def _spread(prefix: str, samples_us: np.ndarray) -> dict:
     p50, p99 = np.percentile(samples_us, [50, 99])
-    return {f"{prefix}_us_p50": float(p50), f"{prefix}_us_p99": float(p99),
-            f"{prefix}_p99_over_p50": float(p99 / p50)}
+    return {
+        f"{prefix}_us_p50": float(p50),
+        f"{prefix}_us_p99": float(p99),
+        f"{prefix}_p99_over_p50": float(p99 / p50),
+    }
 
 
-def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
-               n: int = 2000) -> dict:
-    kernels = [(ddp, "_solve_kernel"), (dynamics_kernel, "compute"),
-               (qp_kernel, "low_level_tick_following")]
+def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0, n: int = 2000) -> dict:
+    kernels = [
+        (ddp, "_solve_kernel"),
+        (dynamics_kernel, "compute"),
+        (qp_kernel, "low_level_tick_following"),
+    ]
     with timed_calls(kernels) as calls:  # the controller calls them as module attributes
         run = run_loop(robot_name, scenario_name, settle_s, mpc_stages_per_tick=0)
     missing = [name for name, v in calls.items() if not v]
@@ -99,13 +104,13 @@ def tick_floor(robot_name: str, scenario_name: str, settle_s: float = 1.0,
     out = {f"floor_{k}_us": v for k, v in figures.items()}
     out["floor_over_mjstep"] = figures["sum"] / figures["mj_step"]
     out["floor_piqp_update_solve_us"] = _median_us(lambda: ctrl.qp._piqp(problem), n)
-    out["floor_pinocchio_equivalent_us"] = (_median_us(pinocchio_passes, n)
-                                            + _median_us(frame_queries, n))
+    out["floor_pinocchio_equivalent_us"] = _median_us(pinocchio_passes, n) + _median_us(
+        frame_queries, n
+    )
     return out
 
 
-def tick_jitter(robot_name: str, scenario_name: str, settle_s: float = 1.0,
-                n: int = 5000) -> dict:
+def tick_jitter(robot_name: str, scenario_name: str, settle_s: float = 1.0, n: int = 5000) -> dict:
     """The floor of the tick's p99/p50 on this machine: after `settle_s` of the scenario, one
     tick (read, controller.step, write, mj_step) repeated `n` times on the same inputs (the
     MuJoCo state restored before each, the clock advanced by 0.1 µs so that no MPC solve
@@ -150,4 +155,3 @@ def fixed_work_jitter(target_us: float, n: int = 5000) -> dict:
         reps *= 2
     reps = max(1, int(reps * target_us / _median_us(lambda r=reps: _fixed_work(x, r), 200)))
     return _spread("fixed_work", _samples_us(lambda: _fixed_work(x, reps), n))
-

@@ -48,12 +48,34 @@ from server.runner import prepare_scenario
 
 REPO = Path(__file__).resolve().parent.parent
 
-FULL = {"krang_s": 15.0, "wip7_s": 12.0, "qp_record_s": 3.0, "qp_every": 10,
-        "ddp_repeats": 5, "ocp_t_f": 20.0, "startup_runs": 3, "cold": True, "profile_s": 4.0,
-        "floor_settle_s": 1.0, "floor_calls": 2000, "jitter_calls": 5000}
-QUICK = {"krang_s": 0.5, "wip7_s": 0.5, "qp_record_s": 0.2, "qp_every": 10,
-         "ddp_repeats": 1, "ocp_t_f": 0.5, "startup_runs": 1, "cold": False, "profile_s": 0.2,
-         "floor_settle_s": 0.2, "floor_calls": 200, "jitter_calls": 200}
+FULL = {
+    "krang_s": 15.0,
+    "wip7_s": 12.0,
+    "qp_record_s": 3.0,
+    "qp_every": 10,
+    "ddp_repeats": 5,
+    "ocp_t_f": 20.0,
+    "startup_runs": 3,
+    "cold": True,
+    "profile_s": 4.0,
+    "floor_settle_s": 1.0,
+    "floor_calls": 2000,
+    "jitter_calls": 5000,
+}
+QUICK = {
+    "krang_s": 0.5,
+    "wip7_s": 0.5,
+    "qp_record_s": 0.2,
+    "qp_every": 10,
+    "ddp_repeats": 1,
+    "ocp_t_f": 0.5,
+    "startup_runs": 1,
+    "cold": False,
+    "profile_s": 0.2,
+    "floor_settle_s": 0.2,
+    "floor_calls": 200,
+    "jitter_calls": 200,
+}
 
 # (key, target, "min" | "max") of the table; ratios are checked against their figure.
 TARGETS = [
@@ -85,8 +107,11 @@ def main(args) -> int:
 
 def run_all(quick: bool = False, log=lambda msg: None) -> dict:
     cfg = QUICK if quick else FULL
-    out: dict = {"quick": quick, "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-                 "machine": machine()}
+    out: dict = {
+        "quick": quick,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "machine": machine(),
+    }
     log("startup ...")
     out.update(startup(cfg["startup_runs"], cfg["cold"]))
     for robot, scenario in loop_bench.LOOPS:
@@ -95,25 +120,34 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
         # `startup_s` counts them
         loop_bench.run_loop(robot, scenario, 0.05)
         out[robot] = loop_bench.run_loop(robot, scenario, cfg[f"{robot}_s"]).figures()
-        out[robot].update(floor.tick_floor(robot, scenario, cfg["floor_settle_s"],
-                                           cfg["floor_calls"]))
+        out[robot].update(
+            floor.tick_floor(robot, scenario, cfg["floor_settle_s"], cfg["floor_calls"])
+        )
         out[robot].update(tick_profile.tick_profile(robot, scenario, cfg["profile_s"]))
-    out["krang"].update(floor.tick_jitter("krang", "cup-tray", cfg["floor_settle_s"],
-                                          cfg["jitter_calls"]))
+    out["krang"].update(
+        floor.tick_jitter("krang", "cup-tray", cfg["floor_settle_s"], cfg["jitter_calls"])
+    )
     log("krang cup-tray loop with the MPC's stages in the ticks ...")
     staged = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], inline_stages=True)
-    out["krang_inline_stages"] = {k: v for k, v in staged.figures().items()
-                                  if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")}
+    out["krang_inline_stages"] = {
+        k: v
+        for k, v in staged.figures().items()
+        if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")
+    }
     log("krang cup-tray loop with each MPC solve in one tick ...")
     inline = loop_bench.run_loop("krang", "cup-tray", cfg["krang_s"], mpc_stages_per_tick=0)
-    out["krang_mpc_one_tick"] = {k: v for k, v in inline.figures().items()
-                                 if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")}
+    out["krang_mpc_one_tick"] = {
+        k: v
+        for k, v in inline.figures().items()
+        if k in ("realtime_factor", "tick_us_p50", "tick_us_p99")
+    }
     out["mpc_resolve_ms_p50"] = loop_bench.pct(inline.mpc_ms, 50)  # each solve in one piece
     out["mpc_resolve_ms_p99"] = loop_bench.pct(inline.mpc_ms, 99)
     out["mpc_solves"] = int(len(inline.mpc_ms))
     log("QPs: record, PIQP, SLSQP ...")
-    rec = loop_bench.run_loop("krang", "cup-tray", cfg["qp_record_s"],
-                              record_qp_every=cfg["qp_every"])
+    rec = loop_bench.run_loop(
+        "krang", "cup-tray", cfg["qp_record_s"], record_qp_every=cfg["qp_every"]
+    )
     ctrl, goal = _krang_controller()
     out.update(qp_bench.compare(ctrl.qp, rec.qp_problems))
     log("DDP full plan, DDP vs IPOPT ...")
@@ -147,8 +181,15 @@ def startup(runs: int, cold: bool) -> dict:
 def _startup_once(extra_env: dict) -> float:
     env = {**os.environ, **extra_env}
     t0 = time.time()
-    done = subprocess.run([sys.executable, "-m", "bench.startup_probe"], cwd=REPO, env=env,
-                          capture_output=True, text=True, check=True, timeout=600)
+    done = subprocess.run(
+        [sys.executable, "-m", "bench.startup_probe"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=600,
+    )
     return float(done.stdout.strip().splitlines()[-1]) - t0
 
 
@@ -162,8 +203,13 @@ def machine() -> dict:
     except OSError:
         pass
     # other work on the machine shows up in every wall-clock figure: keep the load with them
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "platform": platform.platform(), "load_avg_1m_start": os.getloadavg()[0]}
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "load_avg_1m_start": os.getloadavg()[0],
+    }
 
 
 def check_targets(results: dict) -> dict:
@@ -173,23 +219,35 @@ def check_targets(results: dict) -> dict:
         ok = None if value is None else (value >= target if kind == "min" else value <= target)
         out[key] = {"value": value, "target": target, "kind": kind, "met": ok}
     p50, p99 = _get(results, "krang.tick_us_p50"), _get(results, "krang.tick_us_p99")
-    out["krang.tick_us_p99"] = {"value": p99, "target": 2.0 * p50, "kind": "max",
-                                "met": p99 <= 2.0 * p50}
+    out["krang.tick_us_p99"] = {
+        "value": p99,
+        "target": 2.0 * p50,
+        "kind": "max",
+        "met": p99 <= 2.0 * p50,
+    }
     return out
 
 
 def table(results: dict) -> str:
-    rows = [f"wheelie bench ({'quick' if results['quick'] else 'full'}) {results['date']}",
-            f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, load "
-            f"{results['machine']['load_avg_1m_start']:.2f} → "
-            f"{results['machine'].get('load_avg_1m_end', float('nan')):.2f}",
-            f"{'figure':32s} {'value':>14s}  target"]
+    rows = [
+        f"wheelie bench ({'quick' if results['quick'] else 'full'}) {results['date']}",
+        f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, load "
+        f"{results['machine']['load_avg_1m_start']:.2f} → "
+        f"{results['machine'].get('load_avg_1m_end', float('nan')):.2f}",
+        f"{'figure':32s} {'value':>14s}  target",
+    ]
     targets = results["targets"]
     for key in _flat_keys(results):
         value = _get(results, key)
         t = targets.get(key)
-        mark = "" if t is None else (f"{'>=' if t['kind'] == 'min' else '<='} {t['target']:.3g}"
-                                     f"  {'ok' if t['met'] else 'MISSED'}")
+        mark = (
+            ""
+            if t is None
+            else (
+                f"{'>=' if t['kind'] == 'min' else '<='} {t['target']:.3g}"
+                f"  {'ok' if t['met'] else 'MISSED'}"
+            )
+        )
         rows.append(f"{key:32s} {_fmt(value):>14s}  {mark}")
     return "\n".join(rows)
 

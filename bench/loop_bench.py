@@ -62,9 +62,14 @@ class LoopRun:
         }
 
 
-def run_loop(robot_name: str, scenario_name: str, duration_s: float,
-             record_qp_every: int = 0, mpc_stages_per_tick: int | None = None,
-             inline_stages: bool = False) -> LoopRun:
+def run_loop(
+    robot_name: str,
+    scenario_name: str,
+    duration_s: float,
+    record_qp_every: int = 0,
+    mpc_stages_per_tick: int | None = None,
+    inline_stages: bool = False,
+) -> LoopRun:
     """Run the scenario for duration_s of sim time; optionally keep copies of the QPs.
     `mpc_stages_per_tick`: overrides the robot's `[controller.mpc] stages_per_tick`;
     `inline_stages`: the spread solves' stages in the ticks (`ddp.InlineStages`) instead of the
@@ -117,9 +122,21 @@ def run_loop(robot_name: str, scenario_name: str, duration_s: float,
             break
     wall = time.perf_counter() - wall0 - snapshot_s
     tick_us, read_us, ctrl_us, write_us, step_us = 1e6 * np.array(parts).reshape(-1, 5).T
-    return LoopRun(rig, float(d.time), wall, tick_us, read_us, ctrl_us, write_us, step_us,
-                   bare_mjstep_us(m, snapshots), np.array(mpc_ms), fell, problems,
-                   mpc_work[: i + 1])
+    return LoopRun(
+        rig,
+        float(d.time),
+        wall,
+        tick_us,
+        read_us,
+        ctrl_us,
+        write_us,
+        step_us,
+        bare_mjstep_us(m, snapshots),
+        np.array(mpc_ms),
+        fell,
+        problems,
+        mpc_work[: i + 1],
+    )
 
 
 def pct(values: np.ndarray, q: float) -> float | None:
@@ -161,10 +178,15 @@ def _record_qps(ctrl: HierarchicalController, store: list, every: int) -> None:
         def recorded(*args):
             result = build(*args)
             if count[0] % every == 0:
-                store.append({k: np.array(getattr(result[0], k), dtype=float)
-                              for k in ("H", "c", "G", "g_lo", "g_hi", "x_lo", "x_hi")})
+                store.append(
+                    {
+                        k: np.array(getattr(result[0], k), dtype=float)
+                        for k in ("H", "c", "G", "g_lo", "g_hi", "x_lo", "x_hi")
+                    }
+                )
             count[0] += 1
             return result
+
         return recorded
 
     ctrl.qp.build_solve = recording(ctrl.qp.build_solve)

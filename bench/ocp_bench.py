@@ -41,16 +41,28 @@ def casadi_step(p: np.ndarray, dt: float) -> ca.Function:
     theta, theta_dot, psi_dot = x[2], x[5], x[4]
     s, c = ca.sin(theta), ca.cos(theta)
     r = p[wipm.P_R]
-    xdd = (p[wipm.P_G] * s + r * s * theta_dot**2 + (r + p[wipm.P_L] * c) * s * psi_dot**2
-           - (p[wipm.P_BETA] + r * c) * u[0]) / (p[wipm.P_ALPHA] + c)
+    xdd = (
+        p[wipm.P_G] * s
+        + r * s * theta_dot**2
+        + (r + p[wipm.P_L] * c) * s * psi_dot**2
+        - (p[wipm.P_BETA] + r * c) * u[0]
+    ) / (p[wipm.P_ALPHA] + c)
     ml2 = p[wipm.P_ML2]
     inertia = p[wipm.P_IPSI0] + ml2 * s * s
-    pdd = (u[1] - p[wipm.P_SPIN_DAMP] * psi_dot
-           - ml2 * ca.sin(2.0 * theta) * theta_dot * psi_dot) / inertia
+    pdd = (
+        u[1] - p[wipm.P_SPIN_DAMP] * psi_dot - ml2 * ca.sin(2.0 * theta) * theta_dot * psi_dot
+    ) / inertia
     psi = x[1]
-    xn = ca.vertcat(x[0] + dt * x[3], x[1] + dt * x[4], x[2] + dt * x[5], x[3] + dt * xdd,
-                    x[4] + dt * pdd, x[5] + dt * u[0], x[6] + dt * x[3] * ca.cos(psi),
-                    x[7] + dt * x[3] * ca.sin(psi))
+    xn = ca.vertcat(
+        x[0] + dt * x[3],
+        x[1] + dt * x[4],
+        x[2] + dt * x[5],
+        x[3] + dt * xdd,
+        x[4] + dt * pdd,
+        x[5] + dt * u[0],
+        x[6] + dt * x[3] * ca.cos(psi),
+        x[7] + dt * x[3] * ca.sin(psi),
+    )
     return ca.Function("wipm_step", [x, u], [xn])
 
 
@@ -74,16 +86,27 @@ def solve_with_ipopt(ocp: ddp.PlanProblem, U0: np.ndarray, X0: np.ndarray) -> di
     t_build = time.perf_counter()
     w = ca.SX.sym("w", nx * (N + 1) + nu * N)
     X = ca.reshape(w[: nx * (N + 1)], nx, N + 1)
-    U = ca.reshape(w[nx * (N + 1):], nu, N)
+    U = ca.reshape(w[nx * (N + 1) :], nu, N)
     Xn = F.map(N)(X[:, :N], U)
     g = ca.vertcat(X[:, 0] - ocp.x0, ca.reshape(Xn - X[:, 1:], -1, 1))
     dX = X - ca.DM(ocp.X_ref.T)
-    f = (ca.sum1(ca.sum2(dX[:, :N] * ca.mtimes(ca.DM(ocp.Q), dX[:, :N])))
-         + ca.sum1(ca.sum2(U * ca.mtimes(ca.DM(ocp.R), U)))
-         + ca.dot(dX[:, N], ca.mtimes(ca.DM(ocp.Q_f), dX[:, N])))
-    solver = ca.nlpsol("wipm", "ipopt", {"x": w, "f": f, "g": g},
-                       {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                        "ipopt.tol": 1e-10, "ipopt.max_iter": 500})
+    f = (
+        ca.sum1(ca.sum2(dX[:, :N] * ca.mtimes(ca.DM(ocp.Q), dX[:, :N])))
+        + ca.sum1(ca.sum2(U * ca.mtimes(ca.DM(ocp.R), U)))
+        + ca.dot(dX[:, N], ca.mtimes(ca.DM(ocp.Q_f), dX[:, N]))
+    )
+    solver = ca.nlpsol(
+        "wipm",
+        "ipopt",
+        {"x": w, "f": f, "g": g},
+        {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "ipopt.tol": 1e-10,
+            "ipopt.max_iter": 500,
+        },
+    )
     lbx = np.full(w.shape[0], -np.inf)
     ubx = np.full(w.shape[0], np.inf)
     theta_idx = np.arange(N + 1) * nx + wipm.SP_THETA
@@ -94,9 +117,14 @@ def solve_with_ipopt(ocp: ddp.PlanProblem, U0: np.ndarray, X0: np.ndarray) -> di
     sol = solver(x0=w0, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
     solve_ms = 1e3 * (time.perf_counter() - t0)
     stats = solver.stats()
-    return {"cost": float(sol["f"]), "solve_ms": solve_ms, "build_s": build_s,
-            "status": stats.get("return_status"), "iterations": stats.get("iter_count"),
-            "model_check_max_abs": model_check(ocp, F)}
+    return {
+        "cost": float(sol["f"]),
+        "solve_ms": solve_ms,
+        "build_s": build_s,
+        "status": stats.get("return_status"),
+        "iterations": stats.get("iter_count"),
+        "model_check_max_abs": model_check(ocp, F),
+    }
 
 
 def compare(ocp: ddp.PlanProblem) -> dict:

@@ -25,8 +25,18 @@ SLSQP_FTOL_LOOSE = 1e-6  # a tolerance of the authors' order (NLopt xtol_rel 1e-
 
 
 def _problem(rec: dict) -> QpProblem:
-    return QpProblem(rec["H"], rec["c"], rec["G"], rec["g_lo"], rec["g_hi"], rec["x_lo"],
-                     rec["x_hi"], np.zeros(len(rec["g_lo"])), 0.0, [])
+    return QpProblem(
+        rec["H"],
+        rec["c"],
+        rec["G"],
+        rec["g_lo"],
+        rec["g_hi"],
+        rec["x_lo"],
+        rec["x_hi"],
+        np.zeros(len(rec["g_lo"])),
+        0.0,
+        [],
+    )
 
 
 def piqp_solutions(qp: WeightedTaskQp, records: list[dict]) -> tuple[np.ndarray, np.ndarray]:
@@ -42,8 +52,7 @@ def piqp_solutions(qp: WeightedTaskQp, records: list[dict]) -> tuple[np.ndarray,
     return np.array(xs), np.array(us)
 
 
-def slsqp_solutions(records: list[dict],
-                    ftol: float = SLSQP_FTOL) -> tuple[np.ndarray, np.ndarray]:
+def slsqp_solutions(records: list[dict], ftol: float = SLSQP_FTOL) -> tuple[np.ndarray, np.ndarray]:
     """(x per problem, µs per solve) with SLSQP, analytic gradients, warm-started."""
     xs, us = [], []
     x_prev = np.zeros(len(records[0]["c"]))
@@ -60,9 +69,12 @@ def slsqp_solutions(records: list[dict],
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = minimize(
-                lambda x, H=H, g0=g0, x0=x0: _centered_cost(H, g0, x - x0), x0,
-                jac=lambda x, H=H, c=c: H @ x + c, method="SLSQP",
-                bounds=list(zip(rec["x_lo"], rec["x_hi"], strict=True)), constraints=cons,
+                lambda x, H=H, g0=g0, x0=x0: _centered_cost(H, g0, x - x0),
+                x0,
+                jac=lambda x, H=H, c=c: H @ x + c,
+                method="SLSQP",
+                bounds=list(zip(rec["x_lo"], rec["x_hi"], strict=True)),
+                constraints=cons,
                 options={"ftol": ftol, "maxiter": 500},
             )
         us.append(1e6 * (time.perf_counter() - t0))
@@ -87,9 +99,17 @@ def reference_solutions(records: list[dict]) -> np.ndarray:
         solver = piqp.DenseSolver()
         solver.settings.eps_abs, solver.settings.eps_rel = 1e-12, 1e-13
         solver.settings.max_iter = 500
-        solver.setup(np.asfortranarray(rec["H"]), rec["c"], None, None,
-                     np.asfortranarray(rec["G"]), rec["g_lo"], rec["g_hi"], rec["x_lo"],
-                     rec["x_hi"])
+        solver.setup(
+            np.asfortranarray(rec["H"]),
+            rec["c"],
+            None,
+            None,
+            np.asfortranarray(rec["G"]),
+            rec["g_lo"],
+            rec["g_hi"],
+            rec["x_lo"],
+            rec["x_hi"],
+        )
         solver.solve()
         xs.append(np.array(solver.result.x))
     return np.array(xs)

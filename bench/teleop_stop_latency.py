@@ -101,8 +101,20 @@ def run(args: argparse.Namespace) -> dict:
     port, robot_id = _free_port(), "bench-01"
     endpoint = f"tcp/127.0.0.1:{port}"
     controller = args.controller or STAND_IN
-    cmd = [sys.executable, "-m", "server.cli", "bridge", "--robot", args.robot, "--robot-id",
-           robot_id, "--controller", controller, "--listen", endpoint]
+    cmd = [
+        sys.executable,
+        "-m",
+        "server.cli",
+        "bridge",
+        "--robot",
+        args.robot,
+        "--robot-id",
+        robot_id,
+        "--controller",
+        controller,
+        "--listen",
+        endpoint,
+    ]
     if controller == STAND_IN:
         cmd += ["--fall-pitch-rad", "100"]  # the stand-in does not balance
     cmd += shlex.split(args.bridge_args)
@@ -126,9 +138,22 @@ def run(args: argparse.Namespace) -> dict:
 
 def _armed_operator(args, endpoint: str, robot_id: str, status: _Status) -> subprocess.Popen:
     """An operator process (this module with --operator) that has armed the bridge."""
-    op = subprocess.Popen([sys.executable, "-m", "bench.teleop_stop_latency", "--operator",
-                           endpoint, "--robot-id", robot_id, "--hz", str(args.hz)], cwd=REPO,
-                          stdout=subprocess.PIPE, text=True)
+    op = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bench.teleop_stop_latency",
+            "--operator",
+            endpoint,
+            "--robot-id",
+            robot_id,
+            "--hz",
+            str(args.hz),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         _wait_line(op, "armed")
         status.wait(lambda s: s["mode"] == "armed")
@@ -155,21 +180,35 @@ def _soak(args, endpoint, robot_id, status: _Status) -> dict:
         op.kill()
         op.wait()
     status.wait(lambda s: s["mode"] != "armed")
-    delta = {k: after.get(k, 0) - before.get(k, 0) for k in (
-        "ticks", "deadline_misses", "deadline_misses_mpc", "mpc_ticks", "overruns", "resyncs",
-        "accepted", "rejected_total")}
+    delta = {
+        k: after.get(k, 0) - before.get(k, 0)
+        for k in (
+            "ticks",
+            "deadline_misses",
+            "deadline_misses_mpc",
+            "mpc_ticks",
+            "overruns",
+            "resyncs",
+            "accepted",
+            "rejected_total",
+        )
+    }
     wall_s = after["t"] - before["t"]
     ticks = max(delta["ticks"], 1)
-    return {"seconds": wall_s, **delta, "tick_rate_hz": delta["ticks"] / wall_s,
-            "mode": after["mode"], "v": after["v"],
-            "miss_fraction": delta["deadline_misses"] / ticks,
-            # late ticks in a late streak begun by an MPC tick vs the others
-            "miss_fraction_mpc": delta["deadline_misses_mpc"] / ticks,
-            "miss_fraction_other": (delta["deadline_misses"] - delta["deadline_misses_mpc"])
-            / ticks,
-            "overrun_fraction": delta["overruns"] / ticks,
-            "tick_us_max": after["tick_us_max"],
-            "tick_profile_us": after["tick_profile_us"]}
+    return {
+        "seconds": wall_s,
+        **delta,
+        "tick_rate_hz": delta["ticks"] / wall_s,
+        "mode": after["mode"],
+        "v": after["v"],
+        "miss_fraction": delta["deadline_misses"] / ticks,
+        # late ticks in a late streak begun by an MPC tick vs the others
+        "miss_fraction_mpc": delta["deadline_misses_mpc"] / ticks,
+        "miss_fraction_other": (delta["deadline_misses"] - delta["deadline_misses_mpc"]) / ticks,
+        "overrun_fraction": delta["overruns"] / ticks,
+        "tick_us_max": after["tick_us_max"],
+        "tick_profile_us": after["tick_profile_us"],
+    }
 
 
 def _trial(args, endpoint, robot_id, status: _Status, figures: dict) -> None:
@@ -178,8 +217,12 @@ def _trial(args, endpoint, robot_id, status: _Status, figures: dict) -> None:
         time.sleep(args.drive_s)
         t_fault = time.monotonic()
         op.send_signal(signal.SIGKILL if args.fault == "kill" else signal.SIGSTOP)
-        s = status.wait(lambda s: s["mode"] in ("stopping", "stopped", "fallen")
-                        and (s["stop_since"] or 0) > t_fault - 1.0)
+        s = status.wait(
+            lambda s: (
+                s["mode"] in ("stopping", "stopped", "fallen")
+                and (s["stop_since"] or 0) > t_fault - 1.0
+            )
+        )
         figures["fault_to_stop_ms"].append((s["stop_since"] - t_fault) * 1e3)
         figures["cmd_to_stop_ms"].append((s["stop_since"] - s["last_cmd_rx"]) * 1e3)
         figures["reasons"].append(s["stop_reason"])
@@ -192,22 +235,44 @@ def _trial(args, endpoint, robot_id, status: _Status, figures: dict) -> None:
 
 
 def _summary(args, figures: dict, misses) -> dict:
-    out = {"trials": args.trials, "fault": args.fault, "robot": args.robot,
-           "controller": args.controller or STAND_IN, "operator_hz": args.hz,
-           "reasons": {r: figures["reasons"].count(r) for r in set(figures["reasons"])},
-           "final_modes": {m: figures.get("final_modes", []).count(m)
-                           for m in set(figures.get("final_modes", []))},
-           "rejected": misses.get("rejected"),
-           **{k: misses.get(k) for k in ("ticks", "deadline_misses", "deadline_misses_mpc",
-                                         "mpc_ticks", "overruns", "resyncs", "io_losses",
-                                         "overrun_streak_max", "max_late_us", "tick_us_max",
-                                         "controller_errors", "tick_profile_us")}}
+    out = {
+        "trials": args.trials,
+        "fault": args.fault,
+        "robot": args.robot,
+        "controller": args.controller or STAND_IN,
+        "operator_hz": args.hz,
+        "reasons": {r: figures["reasons"].count(r) for r in set(figures["reasons"])},
+        "final_modes": {
+            m: figures.get("final_modes", []).count(m) for m in set(figures.get("final_modes", []))
+        },
+        "rejected": misses.get("rejected"),
+        **{
+            k: misses.get(k)
+            for k in (
+                "ticks",
+                "deadline_misses",
+                "deadline_misses_mpc",
+                "mpc_ticks",
+                "overruns",
+                "resyncs",
+                "io_losses",
+                "overrun_streak_max",
+                "max_late_us",
+                "tick_us_max",
+                "controller_errors",
+                "tick_profile_us",
+            )
+        },
+    }
     for name in ("fault_to_stop_ms", "cmd_to_stop_ms"):
         values = np.array(figures[name])
         if values.size == 0:
             continue
-        out[name] = {"p50": float(np.percentile(values, 50)),
-                     "p99": float(np.percentile(values, 99)), "max": float(values.max())}
+        out[name] = {
+            "p50": float(np.percentile(values, 50)),
+            "p99": float(np.percentile(values, 99)),
+            "max": float(values.max()),
+        }
     return out
 
 
@@ -219,10 +284,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--controller", default=None, help="module:Class (default: stand-in)")
     parser.add_argument("--hz", type=float, default=50.0, help="operator command rate")
     parser.add_argument("--drive-s", type=float, default=0.25, help="driving before the fault")
-    parser.add_argument("--soak-s", type=float, default=0.0,
-                        help="first drive this long and report the loop's deadline figures")
-    parser.add_argument("--bridge-args", default="",
-                        help="extra `wheelie bridge` arguments, e.g. \"--control-cpus 1\"")
+    parser.add_argument(
+        "--soak-s",
+        type=float,
+        default=0.0,
+        help="first drive this long and report the loop's deadline figures",
+    )
+    parser.add_argument(
+        "--bridge-args",
+        default="",
+        help='extra `wheelie bridge` arguments, e.g. "--control-cpus 1"',
+    )
     parser.add_argument("--operator", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--robot-id", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)

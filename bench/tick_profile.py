@@ -29,11 +29,13 @@ from controllers.dynamics import WipModel
 from controllers.hierarchical import HierarchicalController
 from controllers.qp import WeightedTaskQp
 
-CONTROLLER_STAGES = (("dynamics", WipModel, "compute"),
-                     ("mpc_start", HierarchicalController, "_run_mpc"),
-                     ("mpc_stages", HierarchicalController, "_mpc_stage"),
-                     ("qp", WeightedTaskQp, "build_solve_following"),
-                     ("diagnostics", HierarchicalController, "_diagnostics"))
+CONTROLLER_STAGES = (
+    ("dynamics", WipModel, "compute"),
+    ("mpc_start", HierarchicalController, "_run_mpc"),
+    ("mpc_stages", HierarchicalController, "_mpc_stage"),
+    ("qp", WeightedTaskQp, "build_solve_following"),
+    ("diagnostics", HierarchicalController, "_diagnostics"),
+)
 STAGES = ("read", *(stage for stage, _, _ in CONTROLLER_STAGES), "write", "mj_step")
 
 
@@ -43,8 +45,11 @@ def tick_profile(robot_name: str, scenario_name: str, duration_s: float = 2.0) -
     with timed_calls([(owner, name) for _, owner, name in CONTROLLER_STAGES]) as calls:
         run = run_loop(robot_name, scenario_name, duration_s)
     n = len(run.tick_us)
-    us = {"read": float(run.read_us.mean()), "write": float(run.write_us.mean()),
-          "mj_step": float(run.step_us.mean())}
+    us = {
+        "read": float(run.read_us.mean()),
+        "write": float(run.write_us.mean()),
+        "mj_step": float(run.step_us.mean()),
+    }
     for stage, _, name in CONTROLLER_STAGES:
         us[stage] = 1e6 * float(np.sum(calls[name])) / n
     out = {f"profile_{stage}_us": us[stage] for stage in STAGES}
@@ -57,8 +62,11 @@ def main() -> None:
     """`python -m bench.tick_profile`: the Krang cup-tray and wip7 goal profiles (4 s each)."""
     for robot, scenario in LOOPS:
         prof = tick_profile(robot, scenario, 4.0)
-        print(f"{robot} {scenario}: " + ", ".join(
-            f"{k[len('profile_'):-3]} {v:.1f}" for k, v in prof.items()) + " (µs per tick)")
+        print(
+            f"{robot} {scenario}: "
+            + ", ".join(f"{k[len('profile_') : -3]} {v:.1f}" for k, v in prof.items())
+            + " (µs per tick)"
+        )
 
 
 if __name__ == "__main__":

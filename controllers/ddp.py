@@ -59,8 +59,20 @@ STATUS_NAMES = ("converged", "max_iter", "stalled", "nonfinite", "diverged")
 # info vector: the kernel's results and, between stages, its loop state
 # (INFO_STAGES: the stages run so far, rollout | backward pass | line search)
 # (INFO_WARM: 1 when X and K hold the previous solve shifted one step, `load_inputs`)
-(INFO_STATUS, INFO_ITER, INFO_MU, INFO_REJECTED, INFO_FAIL_STEP, INFO_COST, INFO_STAGE, INFO_DMU,
- INFO_DV1, INFO_DV2, INFO_STAGES, INFO_WARM) = range(12)
+(
+    INFO_STATUS,
+    INFO_ITER,
+    INFO_MU,
+    INFO_REJECTED,
+    INFO_FAIL_STEP,
+    INFO_COST,
+    INFO_STAGE,
+    INFO_DMU,
+    INFO_DV1,
+    INFO_DV2,
+    INFO_STAGES,
+    INFO_WARM,
+) = range(12)
 N_INFO = 12
 # stages of a solve (`_solve_kernel`)
 STAGE_INIT, STAGE_BACKWARD, STAGE_FORWARD, STAGE_DONE = 0.0, 1.0, 2.0, 3.0
@@ -126,18 +138,32 @@ class LeanLimits:
     margin_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        values = (self.theta_lo_rad, self.theta_hi_rad, self.theta_dot_max_radps,
-                  self.theta_ddot_max_radps2, self.weight, self.margin_rad)
-        if (any(math.isnan(v) for v in values) or self.weight < 0.0 or self.margin_rad < 0.0
-                or not self.theta_lo_rad + self.margin_rad < 0.0 < self.theta_hi_rad
-                - self.margin_rad or self.theta_dot_max_radps <= 0.0
-                or self.theta_ddot_max_radps2 <= 0.0):
+        values = (
+            self.theta_lo_rad,
+            self.theta_hi_rad,
+            self.theta_dot_max_radps,
+            self.theta_ddot_max_radps2,
+            self.weight,
+            self.margin_rad,
+        )
+        if (
+            any(math.isnan(v) for v in values)
+            or self.weight < 0.0
+            or self.margin_rad < 0.0
+            or not self.theta_lo_rad + self.margin_rad < 0.0 < self.theta_hi_rad - self.margin_rad
+            or self.theta_dot_max_radps <= 0.0
+            or self.theta_ddot_max_radps2 <= 0.0
+        ):
             raise InvalidParameterError(
                 "lean limits need θ_lo + margin < 0 < θ_hi - margin, θ̇_max > 0, θ̈_max > 0, "
-                "weight >= 0", theta_lo_rad=self.theta_lo_rad, theta_hi_rad=self.theta_hi_rad,
+                "weight >= 0",
+                theta_lo_rad=self.theta_lo_rad,
+                theta_hi_rad=self.theta_hi_rad,
                 theta_dot_max_radps=self.theta_dot_max_radps,
-                theta_ddot_max_radps2=self.theta_ddot_max_radps2, weight=self.weight,
-                margin_rad=self.margin_rad)
+                theta_ddot_max_radps2=self.theta_ddot_max_radps2,
+                weight=self.weight,
+                margin_rad=self.margin_rad,
+            )
 
 
 def _wipm_state_bounds(spatial: bool, limits: LeanLimits | None) -> np.ndarray:
@@ -179,19 +205,26 @@ class Dynamics:
         return self.bounds[BOUND_HARD, : self.nx]
 
     @classmethod
-    def wipm(cls, params: wipm.WipmParams, spatial: bool, dt: float,
-             limits: LeanLimits | None = None) -> Dynamics:
+    def wipm(
+        cls, params: wipm.WipmParams, spatial: bool, dt: float, limits: LeanLimits | None = None
+    ) -> Dynamics:
         return cls.wipm_packed(params.packed_for(spatial), spatial, dt, limits)
 
     @classmethod
-    def wipm_packed(cls, packed: np.ndarray, spatial: bool, dt: float,
-                    limits: LeanLimits | None = None) -> Dynamics:
+    def wipm_packed(
+        cls, packed: np.ndarray, spatial: bool, dt: float, limits: LeanLimits | None = None
+    ) -> Dynamics:
         """The WIPM of a `WipmParams.packed_for` vector (an MPC keeps one, refilled per solve),
         with the lean limits' penalty in its cost."""
-        nx, nu = ((wipm.SPATIAL_NX, wipm.SPATIAL_NU) if spatial
-                  else (wipm.PLANAR_NX, wipm.PLANAR_NU))
-        return cls(MODEL_SPATIAL if spatial else MODEL_PLANAR, nx, nu, packed, float(dt),
-                   _wipm_state_bounds(spatial, limits))
+        nx, nu = (wipm.SPATIAL_NX, wipm.SPATIAL_NU) if spatial else (wipm.PLANAR_NX, wipm.PLANAR_NU)
+        return cls(
+            MODEL_SPATIAL if spatial else MODEL_PLANAR,
+            nx,
+            nu,
+            packed,
+            float(dt),
+            _wipm_state_bounds(spatial, limits),
+        )
 
     @classmethod
     def linear(cls, A_d: np.ndarray, B_d: np.ndarray) -> Dynamics:
@@ -361,6 +394,7 @@ def _quad(v, W, n):
         acc += v[a] * row
     return acc
 
+
 @njit(cache=True, inline="always", error_model="numpy")
 def _excess(v, bounds, lo, j):
     """How far v lies beyond the soft limits of entry j (rows lo, lo + 1), signed (0 inside
@@ -403,10 +437,15 @@ def _cost(X, U, Xref, Uref, Q, R, Qf, bounds, dx, du, nx, nu):
     for i in range(N):
         dx[:] = X[i] - Xref[i]
         du[:] = U[i] - Uref[i]
-        total += (_quad(dx, Q, nx) + _quad(du, R, nu) + _limit_cost(X[i], bounds, BOUND_LO, nx)
-                  + _limit_cost(U[i], bounds, BOUND_U_LO, nu))
+        total += (
+            _quad(dx, Q, nx)
+            + _quad(du, R, nu)
+            + _limit_cost(X[i], bounds, BOUND_LO, nx)
+            + _limit_cost(U[i], bounds, BOUND_U_LO, nu)
+        )
     dx[:] = X[N] - Xref[N]
     return total + _quad(dx, Qf, nx) + _limit_cost(X[N], bounds, BOUND_LO, nx)
+
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, mu, K, kff, nx, nu):
@@ -549,8 +588,30 @@ def _gradient_norm(kff, U):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, K, Xn, Un,
-                cost_log, info, dx, du, nx, nu):
+def _init_stage(
+    kind,
+    p,
+    dt,
+    x0,
+    U,
+    Xref,
+    Uref,
+    Q,
+    R,
+    Qf,
+    bounds,
+    mu_init,
+    X,
+    K,
+    Xn,
+    Un,
+    cost_log,
+    info,
+    dx,
+    du,
+    nx,
+    nu,
+):
     """Check the controls, roll out (`_initial_rollout`), cost; the next stage is a backward
     pass."""
     info[INFO_ITER] = 0.0
@@ -573,17 +634,39 @@ def _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, K,
     info[INFO_DMU] = 1.0
     info[INFO_STAGE] = STAGE_BACKWARD
 
+
 @njit(cache=True, inline="always", error_model="numpy")
-def _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_grad,
-                    mu_min, mu_max, K, kff, info, nx, nu):
+def _backward_stage(
+    kind,
+    p,
+    dt,
+    X,
+    U,
+    Xref,
+    Uref,
+    Q,
+    R,
+    Qf,
+    bounds,
+    max_iter,
+    tol_grad,
+    mu_min,
+    mu_max,
+    K,
+    kff,
+    info,
+    nx,
+    nu,
+):
     """The backward pass, linearizing as it goes (raising μ until Quu is PD)."""
     if info[INFO_ITER] >= max_iter:
         return _done(info, STATUS_MAX_ITER)
     mu = info[INFO_MU]
     dmu = info[INFO_DMU]
     while True:
-        ok, dV1, dV2 = _backward(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, mu, K, kff,
-                                 nx, nu)
+        ok, dV1, dV2 = _backward(
+            kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, mu, K, kff, nx, nu
+        )
         if ok:
             break
         dmu = max(dmu * _MU_FACTOR, _MU_FACTOR)
@@ -600,10 +683,36 @@ def _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, max_iter, t
     info[INFO_DV2] = dV2
     info[INFO_STAGE] = STAGE_FORWARD
 
+
 @njit(cache=True, inline="always", error_model="numpy")
-def _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel, mu_min,
-                   mu_max, n_line_search, accept_ratio, K, kff, Xn, Un, cost_log, info, dx,
-                   du, nx, nu):
+def _forward_stage(
+    kind,
+    p,
+    dt,
+    X,
+    U,
+    Xref,
+    Uref,
+    Q,
+    R,
+    Qf,
+    bounds,
+    tol_rel,
+    mu_min,
+    mu_max,
+    n_line_search,
+    accept_ratio,
+    K,
+    kff,
+    Xn,
+    Un,
+    cost_log,
+    info,
+    dx,
+    du,
+    nx,
+    nu,
+):
     """Backtracking line search; accept (and test convergence) or raise μ."""
     J = info[INFO_COST]
     dV1 = info[INFO_DV1]
@@ -620,8 +729,7 @@ def _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel, mu_
             expected = -alpha * (dV1 + alpha * dV2)
             if math.isfinite(J_new):
                 # a non-positive expected reduction (numerically flat) accepts any decrease
-                ratio = (J - J_new) / expected if expected > 0.0 else (
-                    1.0 if J_new < J else -1.0)
+                ratio = (J - J_new) / expected if expected > 0.0 else (1.0 if J_new < J else -1.0)
                 if ratio > accept_ratio:
                     accepted = True
                     break
@@ -653,9 +761,11 @@ def _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel, mu_
         if mu > mu_max:
             _done(info, STATUS_STALLED)
 
+
 @njit(cache=True, inline="always", error_model="numpy")
-def solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
-                 max_stages, nx, nu):
+def solve_stages(
+    kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work, max_stages, nx, nu
+):
     """The DDP loop as stages (rollout | backward pass | line search), resumable: runs at
     most max_stages of them from `info[INFO_STAGE]` (STAGE_INIT starts a solve) and
     returns; `info[INFO_STAGE] == STAGE_DONE` when the solve has ended. The stages do the
@@ -673,15 +783,82 @@ def solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, wor
         if stage != STAGE_DONE:
             info[INFO_STAGES] += 1.0
         if stage == STAGE_INIT:
-            _init_stage(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, mu_init, X, K,
-                        Xn, Un, cost_log, info, dx, du, nx, nu)
+            _init_stage(
+                kind,
+                p,
+                dt,
+                x0,
+                U,
+                Xref,
+                Uref,
+                Q,
+                R,
+                Qf,
+                bounds,
+                mu_init,
+                X,
+                K,
+                Xn,
+                Un,
+                cost_log,
+                info,
+                dx,
+                du,
+                nx,
+                nu,
+            )
         elif stage == STAGE_BACKWARD:
-            _backward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, max_iter,
-                            tol_grad, mu_min, mu_max, K, kff, info, nx, nu)
+            _backward_stage(
+                kind,
+                p,
+                dt,
+                X,
+                U,
+                Xref,
+                Uref,
+                Q,
+                R,
+                Qf,
+                bounds,
+                max_iter,
+                tol_grad,
+                mu_min,
+                mu_max,
+                K,
+                kff,
+                info,
+                nx,
+                nu,
+            )
         elif stage == STAGE_FORWARD:
-            _forward_stage(kind, p, dt, X, U, Xref, Uref, Q, R, Qf, bounds, tol_rel,
-                           mu_min, mu_max, n_line_search, accept_ratio, K, kff, Xn, Un,
-                           cost_log, info, dx, du, nx, nu)
+            _forward_stage(
+                kind,
+                p,
+                dt,
+                X,
+                U,
+                Xref,
+                Uref,
+                Q,
+                R,
+                Qf,
+                bounds,
+                tol_rel,
+                mu_min,
+                mu_max,
+                n_line_search,
+                accept_ratio,
+                K,
+                kff,
+                Xn,
+                Un,
+                cost_log,
+                info,
+                dx,
+                du,
+                nx,
+                nu,
+            )
         else:
             return
 
@@ -700,16 +877,51 @@ def kernels(nx: int, nu: int) -> SimpleNamespace:
     source_key = SOURCE_KEY
 
     @njit(cache=True, nogil=True, error_model="numpy")
-    def solve(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
-              mu_init, mu_min, mu_max, n_line_search, accept_ratio, X, K, kff, Xn, Un,
-              cost_log, info, max_stages):
+    def solve(
+        kind,
+        p,
+        dt,
+        x0,
+        U,
+        Xref,
+        Uref,
+        Q,
+        R,
+        Qf,
+        bounds,
+        max_iter,
+        tol_rel,
+        tol_grad,
+        mu_init,
+        mu_min,
+        mu_max,
+        n_line_search,
+        accept_ratio,
+        X,
+        K,
+        kff,
+        Xn,
+        Un,
+        cost_log,
+        info,
+        max_stages,
+    ):
         if source_key < 0:  # (never: the key is in the closure for numba's cache)
             return
-        settings = (max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max, n_line_search,
-                    accept_ratio)
+        settings = (
+            max_iter,
+            tol_rel,
+            tol_grad,
+            mu_init,
+            mu_min,
+            mu_max,
+            n_line_search,
+            accept_ratio,
+        )
         work = (X, K, kff, Xn, Un, cost_log, info)
-        solve_stages(kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work,
-                     max_stages, nx, nu)
+        solve_stages(
+            kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, settings, work, max_stages, nx, nu
+        )
 
     return SimpleNamespace(solve=solve)
 
@@ -729,13 +941,13 @@ class DdpOptions:
     """Stopping, regularization and line-search settings (Tassa et al. 2012 defaults)."""
 
     max_iter: int = 50
-    tol_rel: float = 1e-6          # stop when a step improves J by less than tol_rel * J
-    tol_grad: float = 1e-6         # ... or when mean max |k|/(|u|+1) is below this
-    mu_init: float = 0.0           # LM regularization on Quu
+    tol_rel: float = 1e-6  # stop when a step improves J by less than tol_rel * J
+    tol_grad: float = 1e-6  # ... or when mean max |k|/(|u|+1) is below this
+    mu_init: float = 0.0  # LM regularization on Quu
     mu_min: float = 1e-6
     mu_max: float = 1e10
-    line_search_steps: int = 12    # α = 1, ½, ..., 2^-11
-    accept_ratio: float = 1e-4     # accept when actual/expected reduction exceeds this
+    line_search_steps: int = 12  # α = 1, ½, ..., 2^-11
+    accept_ratio: float = 1e-4  # accept when actual/expected reduction exceeds this
 
 
 @dataclass
@@ -802,8 +1014,9 @@ def weight_matrix(W: np.ndarray, n: int, name: str) -> np.ndarray:
     if W.ndim == 1:
         W = np.diag(W)
     if W.shape != (n, n):
-        raise InvalidParameterError("weight has the wrong shape", name=name, shape=W.shape,
-                                    expected=(n, n))
+        raise InvalidParameterError(
+            "weight has the wrong shape", name=name, shape=W.shape, expected=(n, n)
+        )
     if not all_finite(W):
         raise NonFiniteError("weight is not finite", name=name)
     return np.ascontiguousarray(W)
@@ -812,8 +1025,12 @@ def weight_matrix(W: np.ndarray, n: int, name: str) -> np.ndarray:
 def _check_finite(name: str, value: np.ndarray) -> None:
     if not all_finite(value):
         bad = np.argwhere(~np.isfinite(np.atleast_1d(value)))
-        raise NonFiniteError("input is not finite", name=name, first_bad_index=bad[0].tolist(),
-                             value=np.atleast_1d(value)[tuple(bad[0])])
+        raise NonFiniteError(
+            "input is not finite",
+            name=name,
+            first_bad_index=bad[0].tolist(),
+            value=np.atleast_1d(value)[tuple(bad[0])],
+        )
 
 
 @dataclass
@@ -897,8 +1114,9 @@ LOADED_INPUTS = ("x0", "U_init", "X_ref", "params", "U_ref")  # `load_inputs`' c
 
 
 @njit(cache=True)
-def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Uref, ws_X, ws_K,
-                cost_log, info) -> int:
+def load_inputs(
+    x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Uref, ws_X, ws_K, cost_log, info
+) -> int:
     """A problem's inputs into its workspace in one call: x0, the initial controls (U_init, or
     with `shift` U_init one step on, its last control repeated: an MPC's warm start; U_init may
     be ws_U itself), X_ref, U_ref; cost_log NaN and the solve at its first stage. A shifted
@@ -937,22 +1155,46 @@ def load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws_x0, ws_U, ws_Xref, ws_Ure
     return 0 if all_finite_flat(ws_Uref.ravel()) else 5
 
 
-def load(ws: DdpWorkspace, p: np.ndarray, x0: np.ndarray, U_init: np.ndarray, shift: bool,
-         X_ref: np.ndarray, U_ref: np.ndarray, cost_log: np.ndarray) -> None:
+def load(
+    ws: DdpWorkspace,
+    p: np.ndarray,
+    x0: np.ndarray,
+    U_init: np.ndarray,
+    shift: bool,
+    X_ref: np.ndarray,
+    U_ref: np.ndarray,
+    cost_log: np.ndarray,
+) -> None:
     """`load_inputs`, raising NonFiniteError (with the first bad entry) on a non-finite input."""
-    code = load_inputs(x0, U_init, shift, X_ref, U_ref, p, ws.x0, ws.U, ws.Xref, ws.Uref, ws.X,
-                       ws.K, cost_log, ws.info)
+    code = load_inputs(
+        x0,
+        U_init,
+        shift,
+        X_ref,
+        U_ref,
+        p,
+        ws.x0,
+        ws.U,
+        ws.Xref,
+        ws.Uref,
+        ws.X,
+        ws.K,
+        cost_log,
+        ws.info,
+    )
     if code:
         _check_finite(LOADED_INPUTS[code - 1], (ws.x0, ws.U, ws.Xref, p, ws.Uref)[code - 1])
 
 
-def state_inputs(ws: DdpWorkspace, x0: np.ndarray, X_ref: np.ndarray) -> tuple[np.ndarray,
-                                                                               np.ndarray]:
+def state_inputs(
+    ws: DdpWorkspace, x0: np.ndarray, X_ref: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """x0 and X_ref as float arrays of the workspace's shapes (InvalidParameterError if not)."""
     x0, X_ref = np.asarray(x0, dtype=float), np.asarray(X_ref, dtype=float)
     if X_ref.shape != ws.Xref.shape or x0.shape != ws.x0.shape:
-        raise InvalidParameterError("shape mismatch", x0=x0.shape, X_ref=X_ref.shape,
-                                    expected_X_ref=ws.Xref.shape)
+        raise InvalidParameterError(
+            "shape mismatch", x0=x0.shape, X_ref=X_ref.shape, expected_X_ref=ws.Xref.shape
+        )
     return x0, X_ref
 
 
@@ -960,26 +1202,59 @@ def control_input(ws: DdpWorkspace, U: np.ndarray, name: str) -> np.ndarray:
     """Controls as a float array of the workspace's (N, nu) (InvalidParameterError if not)."""
     U = np.asarray(U, dtype=float).reshape(-1, ws.nu)
     if U.shape != ws.U.shape:
-        raise InvalidParameterError("controls have the wrong shape", name=name, shape=U.shape,
-                                    expected=ws.U.shape)
+        raise InvalidParameterError(
+            "controls have the wrong shape", name=name, shape=U.shape, expected=ws.U.shape
+        )
     return U
 
 
-def job_args(dynamics: Dynamics, ws: DdpWorkspace, weights: tuple, options: DdpOptions,
-             cost_log: np.ndarray) -> tuple:
+def job_args(
+    dynamics: Dynamics, ws: DdpWorkspace, weights: tuple, options: DdpOptions, cost_log: np.ndarray
+) -> tuple:
     """The kernel's arguments for a problem loaded into `ws` (`_solve_kernel`'s order)."""
     Qm, Rm, Qfm = weights
-    return (dynamics.kind, dynamics.packed, dynamics.dt, ws.x0, ws.U, ws.Xref, ws.Uref, Qm, Rm,
-            Qfm, dynamics.bounds, int(options.max_iter), options.tol_rel,
-            options.tol_grad, options.mu_init, options.mu_min, options.mu_max,
-            int(options.line_search_steps), options.accept_ratio, ws.X, ws.K, ws.k, ws.Xn,
-            ws.Un, cost_log, ws.info)
+    return (
+        dynamics.kind,
+        dynamics.packed,
+        dynamics.dt,
+        ws.x0,
+        ws.U,
+        ws.Xref,
+        ws.Uref,
+        Qm,
+        Rm,
+        Qfm,
+        dynamics.bounds,
+        int(options.max_iter),
+        options.tol_rel,
+        options.tol_grad,
+        options.mu_init,
+        options.mu_min,
+        options.mu_max,
+        int(options.line_search_steps),
+        options.accept_ratio,
+        ws.X,
+        ws.K,
+        ws.k,
+        ws.Xn,
+        ws.Un,
+        cost_log,
+        ws.info,
+    )
 
 
-def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
-                Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, U_ref: np.ndarray | None = None,
-                options: DdpOptions | None = None,
-                workspace: DdpWorkspace | None = None) -> DdpJob:
+def prepare_ddp(
+    dynamics: Dynamics,
+    x0: np.ndarray,
+    U_init: np.ndarray,
+    X_ref: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    Q_f: np.ndarray,
+    U_ref: np.ndarray | None = None,
+    options: DdpOptions | None = None,
+    workspace: DdpWorkspace | None = None,
+) -> DdpJob:
     """Validate the problem and load it into the workspace (see `solve_ddp`; raises on bad
     inputs): the job reads the workspace's copies of x0, U_init, X_ref and U_ref."""
     t_start = time.perf_counter()
@@ -989,16 +1264,22 @@ def prepare_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: n
     N = U_init.shape[0]
     ws = workspace if workspace is not None else DdpWorkspace(N, nx, nu)
     if (ws.N, ws.nx, ws.nu) != (N, nx, nu):
-        raise InvalidParameterError("workspace does not match", workspace=(ws.N, ws.nx, ws.nu),
-                                    problem=(N, nx, nu))
+        raise InvalidParameterError(
+            "workspace does not match", workspace=(ws.N, ws.nx, ws.nu), problem=(N, nx, nu)
+        )
     x0, X_ref = state_inputs(ws, x0, X_ref)
     U_ref = ws.Uref_zero if U_ref is None else control_input(ws, U_ref, "U_ref")
     weights = (weight_matrix(Q, nx, "Q"), weight_matrix(R, nu, "R"), weight_matrix(Q_f, nx, "Q_f"))
     cost_log = np.empty(options.max_iter + 1)
     load(ws, dynamics.packed, x0, U_init, False, X_ref, U_ref, cost_log)
-    return DdpJob(dynamics, ws.x0, ws, cost_log, job_args(dynamics, ws, weights, options,
-                                                          cost_log),
-                  time.perf_counter() - t_start)
+    return DdpJob(
+        dynamics,
+        ws.x0,
+        ws,
+        cost_log,
+        job_args(dynamics, ws, weights, options, cost_log),
+        time.perf_counter() - t_start,
+    )
 
 
 def finish_ddp(job: DdpJob, gains: bool = True) -> DdpResult:
@@ -1012,29 +1293,48 @@ def finish_ddp(job: DdpJob, gains: bool = True) -> DdpResult:
         raise InvalidParameterError("the DDP job has not finished", stage=info[INFO_STAGE])
     status = int(info[INFO_STATUS])
     if status == STATUS_NONFINITE:
-        raise NonFiniteError("initial rollout is not finite", step=int(info[INFO_FAIL_STEP]),
-                             x0=job.x0.tolist())
+        raise NonFiniteError(
+            "initial rollout is not finite", step=int(info[INFO_FAIL_STEP]), x0=job.x0.tolist()
+        )
     if status == STATUS_DIVERGED:
         step_i = int(info[INFO_FAIL_STEP])
-        raise DivergenceError("initial rollout left the state bounds", step=step_i,
-                              state=ws.X[step_i].tolist(),
-                              bounds=dynamics.state_abs_max.tolist())
+        raise DivergenceError(
+            "initial rollout left the state bounds",
+            step=step_i,
+            state=ws.X[step_i].tolist(),
+            bounds=dynamics.state_abs_max.tolist(),
+        )
     iterations = int(info[INFO_ITER])
-    result = DdpResult(X=ws.X.copy(), U=ws.U.copy(), K=ws.K.copy() if gains else None,
-                       k=ws.k.copy() if gains else None,
-                       cost=info[INFO_COST], iterations=iterations,
-                       status=STATUS_NAMES[status],
-                       cost_log=job.cost_log[: iterations + 1].copy(), solve_ms=0.0,
-                       mu=info[INFO_MU], rejected_candidates=int(info[INFO_REJECTED]),
-                       dt=dynamics.dt)
+    result = DdpResult(
+        X=ws.X.copy(),
+        U=ws.U.copy(),
+        K=ws.K.copy() if gains else None,
+        k=ws.k.copy() if gains else None,
+        cost=info[INFO_COST],
+        iterations=iterations,
+        status=STATUS_NAMES[status],
+        cost_log=job.cost_log[: iterations + 1].copy(),
+        solve_ms=0.0,
+        mu=info[INFO_MU],
+        rejected_candidates=int(info[INFO_REJECTED]),
+        dt=dynamics.dt,
+    )
     result.solve_ms = 1e3 * (job.busy_s + time.perf_counter() - t0)
     return result
 
 
-def solve_ddp(dynamics: Dynamics, x0: np.ndarray, U_init: np.ndarray, X_ref: np.ndarray,
-              Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, U_ref: np.ndarray | None = None,
-              options: DdpOptions | None = None,
-              workspace: DdpWorkspace | None = None) -> DdpResult:
+def solve_ddp(
+    dynamics: Dynamics,
+    x0: np.ndarray,
+    U_init: np.ndarray,
+    X_ref: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    Q_f: np.ndarray,
+    U_ref: np.ndarray | None = None,
+    options: DdpOptions | None = None,
+    workspace: DdpWorkspace | None = None,
+) -> DdpResult:
     """Minimize the tracking cost from x0, warm-started from U_init (N, nu).
 
     Raises NonFiniteError / DivergenceError when the inputs or the initial rollout are not a
@@ -1079,8 +1379,11 @@ class PlanWeights:
         if spatial:
             return cls(AUTHORS_STATE_8, AUTHORS_CONTROL_8, AUTHORS_TERMINAL_8)
         pick = PLANAR_FROM_SPATIAL
-        return cls(tuple(AUTHORS_STATE_8[i] for i in pick), (AUTHORS_CONTROL_8[0],),
-                   tuple(AUTHORS_TERMINAL_8[i] for i in pick))
+        return cls(
+            tuple(AUTHORS_STATE_8[i] for i in pick),
+            (AUTHORS_CONTROL_8[0],),
+            tuple(AUTHORS_TERMINAL_8[i] for i in pick),
+        )
 
 
 # Defaults: the authors' weights with θ 1 -> 500 (§IV: "a higher weight ... to the pendulum
@@ -1094,8 +1397,9 @@ DEFAULT_CONTROL_8 = AUTHORS_CONTROL_8
 DEFAULT_TERMINAL_8 = AUTHORS_TERMINAL_8
 
 
-def goal_reference(x0: np.ndarray, goal: Goal, weights: PlanWeights) -> tuple[np.ndarray,
-                                                                              PlanWeights]:
+def goal_reference(
+    x0: np.ndarray, goal: Goal, weights: PlanWeights
+) -> tuple[np.ndarray, PlanWeights]:
     """Constant goal state X^ref (§III-B3) and the weights (ψ unweighted without a heading)."""
     x0 = np.asarray(x0, dtype=float)
     if not wipm.is_spatial(x0):
@@ -1115,9 +1419,16 @@ def goal_reference(x0: np.ndarray, goal: Goal, weights: PlanWeights) -> tuple[np
     return ref, weights
 
 
-def lqr_initial_controls(dynamics: Dynamics, x0: np.ndarray, X_ref: np.ndarray, Q: np.ndarray,
-                         R: np.ndarray, Q_f: np.ndarray, heading_rad: float,
-                         params: wipm.WipmParams) -> tuple[np.ndarray, np.ndarray] | None:
+def lqr_initial_controls(
+    dynamics: Dynamics,
+    x0: np.ndarray,
+    X_ref: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    Q_f: np.ndarray,
+    heading_rad: float,
+    params: wipm.WipmParams,
+) -> tuple[np.ndarray, np.ndarray] | None:
     """(U, X) of a finite-horizon LQR (upright linearization) rolled out on the WIPM.
 
     None when that rollout leaves the state bounds (the caller then starts from zeros).
@@ -1129,8 +1440,9 @@ def lqr_initial_controls(dynamics: Dynamics, x0: np.ndarray, X_ref: np.ndarray, 
     K, _ = lqr.finite_horizon_lqr(A_d, B_d, Q, R, Q_f, N)
     U = np.zeros((N, dynamics.nu))
     X = np.zeros((N + 1, dynamics.nx))
-    code, _ = _lqr_rollout(dynamics.kind, dynamics.packed, dynamics.dt, x0, X_ref, K, U, X,
-                           dynamics.bounds)
+    code, _ = _lqr_rollout(
+        dynamics.kind, dynamics.packed, dynamics.dt, x0, X_ref, K, U, X, dynamics.bounds
+    )
     return (U, X) if code == 0 else None
 
 
@@ -1140,8 +1452,9 @@ def min_jerk(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tau**3 * (10 - 15 * tau + 6 * tau**2), 30 * tau**2 * (1 - tau) ** 2
 
 
-def ramped_reference(x0: np.ndarray, ref: np.ndarray, N: int, dt: float,
-                     ramp_s: float) -> np.ndarray:
+def ramped_reference(
+    x0: np.ndarray, ref: np.ndarray, N: int, dt: float, ramp_s: float
+) -> np.ndarray:
     """X_ref(t) moving from x0 to the goal `ref` along a minimum-jerk profile over ramp_s.
 
     The paper's X^ref is the goal itself from t = 0 (§III-B3); a quadratic cost on that step
@@ -1184,9 +1497,16 @@ class PlanProblem:
         return self.X_ref.shape[0] - 1
 
 
-def plan_problem(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = 20.0,
-                 dt: float = 0.01, weights: PlanWeights | None = None,
-                 ramp_s: float | None = None, limits: LeanLimits | None = None) -> PlanProblem:
+def plan_problem(
+    params: wipm.WipmParams,
+    x0: np.ndarray,
+    goal: Goal,
+    t_f: float = 20.0,
+    dt: float = 0.01,
+    weights: PlanWeights | None = None,
+    ramp_s: float | None = None,
+    limits: LeanLimits | None = None,
+) -> PlanProblem:
     """The problem `plan_trajectory` solves (see there; raises on bad inputs)."""
     x0 = np.asarray(x0, dtype=float)
     _check_finite("x0", x0)
@@ -1196,10 +1516,11 @@ def plan_problem(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float
     N = int(round(t_f / dt))
     if ramp_s is not None and ramp_s <= 0.0:
         raise InvalidParameterError("ramp must be positive", ramp_s=ramp_s)
-    X_ref = np.tile(ref, (N + 1, 1)) if ramp_s is None else ramped_reference(x0, ref, N, dt,
-                                                                              ramp_s)
-    Q, R, Q_f = (np.diag(np.asarray(w, dtype=float))
-                 for w in (weights.state, weights.control, weights.terminal))
+    X_ref = np.tile(ref, (N + 1, 1)) if ramp_s is None else ramped_reference(x0, ref, N, dt, ramp_s)
+    Q, R, Q_f = (
+        np.diag(np.asarray(w, dtype=float))
+        for w in (weights.state, weights.control, weights.terminal)
+    )
     return PlanProblem(params, Dynamics.wipm(params, spatial, dt, limits), x0, X_ref, Q, R, Q_f)
 
 
@@ -1207,8 +1528,9 @@ def initial_guess(pb: PlanProblem) -> tuple[np.ndarray, np.ndarray]:
     """(U, X) the plan's DDP starts from: the LQR rollout, or zero controls (and their
     rollout) when that leaves the state bounds."""
     heading = float(pb.x0[wipm.SP_PSI]) if wipm.is_spatial(pb.x0) else 0.0
-    start = lqr_initial_controls(pb.dynamics, pb.x0, pb.X_ref, pb.Q, pb.R, pb.Q_f, heading,
-                                 pb.params)
+    start = lqr_initial_controls(
+        pb.dynamics, pb.x0, pb.X_ref, pb.Q, pb.R, pb.Q_f, heading, pb.params
+    )
     if start is not None:
         return start
     dyn = pb.dynamics
@@ -1223,10 +1545,16 @@ def solve_plan(pb: PlanProblem, options: DdpOptions | None = None) -> DdpResult:
     return solve_ddp(pb.dynamics, pb.x0, U_init, pb.X_ref, pb.Q, pb.R, pb.Q_f, options=options)
 
 
-def plan_trajectory(params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = 20.0,
-                    dt: float = 0.01, weights: PlanWeights | None = None,
-                    options: DdpOptions | None = None,
-                    ramp_s: float | None = None) -> DdpResult:
+def plan_trajectory(
+    params: wipm.WipmParams,
+    x0: np.ndarray,
+    goal: Goal,
+    t_f: float = 20.0,
+    dt: float = 0.01,
+    weights: PlanWeights | None = None,
+    options: DdpOptions | None = None,
+    ramp_s: float | None = None,
+) -> DdpResult:
     """DDP reference trajectory over the full horizon t_f to a ground goal (§III-B3, §IV).
 
     x0 has 4 entries (planar, goal.x_m is the target x) or 8 (3D: target X0, Y0 and, when

@@ -111,8 +111,13 @@ class DecoupledController:
         self._gain_key: tuple | None = None
         self._t_last_gain = -math.inf
         self._drive_anchor: tuple[tuple[float, float], float, np.ndarray] | None = None
-        self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0,
-                         "lqr_failures": 0, "lqr_updates": 0}
+        self.counters = {
+            "qp_failures": 0,
+            "mpc_failures": 0,
+            "plan_failures": 0,
+            "lqr_failures": 0,
+            "lqr_updates": 0,
+        }
 
     # --- protocol ------------------------------------------------------------------------
     def reset(self, state: RobotState, targets: Targets) -> None:
@@ -147,8 +152,9 @@ class DecoupledController:
         tau[list(self.wip.act_body)] = self._body_torques(tau0)
         tau[list(self.wip.act_wheels)] = self.wip.wheels_from_tau01(tau0, tau1)
         tau_clamped = np.clip(tau, -self.limits_nm, self.limits_nm)
-        return ControlOutput(tau_clamped, self._diagnostics(ref, tau, tau_clamped, tau0, tau1,
-                                                            tau1_ff))
+        return ControlOutput(
+            tau_clamped, self._diagnostics(ref, tau, tau_clamped, tau0, tau1, tau1_ff)
+        )
 
     def _plan(self, t_s: float, goal: Goal) -> None:
         try:
@@ -174,8 +180,9 @@ class DecoupledController:
         except ControllerError:
             self.counters["lqr_failures"] += 1  # keep the previous gain
 
-    def _wheel_tau1(self, x_now: np.ndarray, ref: WheelReference,
-                    params: wipm.WipmParams) -> tuple[float, float]:
+    def _wheel_tau1(
+        self, x_now: np.ndarray, ref: WheelReference, params: wipm.WipmParams
+    ) -> tuple[float, float]:
         """τ1 = τ1_ff(θ̈_ref) - K (z - z_ref)."""
         z = _lqr_state(x_now)
         tau1_ff = tau1_for_theta_ddot(params, ref.z, ref.theta_ddot, len(self.wip.iv_wheels))
@@ -183,8 +190,7 @@ class DecoupledController:
             return tau1_ff, tau1_ff
         return tau1_ff - float(self.K[0] @ (z - ref.z)), tau1_ff
 
-    def _spin_tau0(self, x_now: np.ndarray, ref: WheelReference,
-                   params: wipm.WipmParams) -> float:
+    def _spin_tau0(self, x_now: np.ndarray, ref: WheelReference, params: wipm.WipmParams) -> float:
         """τ0 = τ0_plan + I_ψ(θ) (k_p e_ψ + k_v e_ψ̇) (the ψ row of the 3D WIPM)."""
         gains = self.task_params.get("spin_pd")
         if gains is None or not gains.enabled:
@@ -257,11 +263,18 @@ class DecoupledController:
         if not gains.enabled:
             return p[1:].copy()
         e = self.q_body_ref - d.q_body[1:]
-        e_dot = -d.qd_min[k + 1:]
+        e_dot = -d.qd_min[k + 1 :]
         return p[1:] + calA[1:, 1:] @ (gains.kp * e + gains.kv * e_dot)
 
-    def _diagnostics(self, ref: WheelReference, tau: np.ndarray, tau_clamped: np.ndarray,
-                     tau0: float, tau1: float, tau1_ff: float) -> dict:
+    def _diagnostics(
+        self,
+        ref: WheelReference,
+        tau: np.ndarray,
+        tau_clamped: np.ndarray,
+        tau0: float,
+        tau1: float,
+        tau1_ff: float,
+    ) -> dict:
         names = self.robot.actuator_names
         active = [names[i] for i in np.flatnonzero(np.abs(tau) > self.limits_nm)]
         return {
@@ -281,20 +294,23 @@ class DecoupledController:
             "tau1": tau1,
             "tau1_ff": tau1_ff,
             "lqr_gain": [float(v) for v in self.K[0]],
-            "posture_err_max_rad": float(np.max(np.abs(self.q_body_ref - self.data.q_body[1:]),
-                                                initial=0.0)),
+            "posture_err_max_rad": float(
+                np.max(np.abs(self.q_body_ref - self.data.q_body[1:]), initial=0.0)
+            ),
             **self.counters,
         }
 
 
 # --- the torque-input WIPM (eq 11-12) --------------------------------------------------------
-def torque_input_linearization(params: wipm.WipmParams,
-                               wheel_count: int) -> tuple[np.ndarray, np.ndarray]:
+def torque_input_linearization(
+    params: wipm.WipmParams, wheel_count: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Continuous (A, B) of eq 11-12 at upright rest, X = [θ, θ̇, x, ẋ], u = τ1.
 
     Central differences of `wipm.planar_forward_dynamics` (exact up to O(h²) on this smooth
     model; the tests compare with the analytic upright solution of the 2×2 mass matrix).
     """
+
     def f(X: np.ndarray, tau1: float) -> np.ndarray:
         x_ddot, theta_ddot = wipm.planar_forward_dynamics(params, X, tau1, wheel_count)
         return np.array([X[1], theta_ddot, X[3], x_ddot])
@@ -309,8 +325,9 @@ def torque_input_linearization(params: wipm.WipmParams,
     return A, B
 
 
-def wheel_lqr_gain(params: wipm.WipmParams, weights: TaskParams, wheel_count: int,
-                   dt: float = TICK_DT_S) -> np.ndarray:
+def wheel_lqr_gain(
+    params: wipm.WipmParams, weights: TaskParams, wheel_count: int, dt: float = TICK_DT_S
+) -> np.ndarray:
     """Discrete LQR gain K (1×4) of the Euler-discretized torque-input WIPM (u = -K z)."""
     A_c, B_c = torque_input_linearization(params, wheel_count)
     A_d, B_d = lqr.discretize_euler(A_c, B_c, dt)
@@ -320,8 +337,9 @@ def wheel_lqr_gain(params: wipm.WipmParams, weights: TaskParams, wheel_count: in
     return K
 
 
-def tau1_for_theta_ddot(params: wipm.WipmParams, X: np.ndarray, theta_ddot: float,
-                        wheel_count: int) -> float:
+def tau1_for_theta_ddot(
+    params: wipm.WipmParams, X: np.ndarray, theta_ddot: float, wheel_count: int
+) -> float:
     """The τ1 that gives θ̈ at state X in eq 11-12 (θ̈ is affine in τ1)."""
     _, th0 = wipm.planar_forward_dynamics(params, X, 0.0, wheel_count)
     _, th1 = wipm.planar_forward_dynamics(params, X, 1.0, wheel_count)
@@ -332,22 +350,25 @@ def _lqr_state(x_wipm: np.ndarray) -> np.ndarray:
     """[θ, θ̇, x, ẋ] of a planar (4) or 3D (8) WIPM state."""
     if x_wipm.shape[0] == wipm.PLANAR_NX:
         return np.asarray(x_wipm, dtype=float)
-    return np.array([x_wipm[wipm.SP_THETA], x_wipm[wipm.SP_THETA_DOT], x_wipm[wipm.SP_X],
-                     x_wipm[wipm.SP_X_DOT]])
+    return np.array(
+        [x_wipm[wipm.SP_THETA], x_wipm[wipm.SP_THETA_DOT], x_wipm[wipm.SP_X], x_wipm[wipm.SP_X_DOT]]
+    )
 
 
 def _lambda_moved(old: tuple, new: tuple) -> bool:
     """(L, I, weights) keys: weights changed, or L or I moved by more than LAMBDA_REL_TOL."""
     if old[2] != new[2]:
         return True
-    return any(abs(a - b) > LAMBDA_REL_TOL * abs(a) for a, b in zip(old[:2], new[:2],
-                                                                    strict=True))
+    return any(abs(a - b) > LAMBDA_REL_TOL * abs(a) for a, b in zip(old[:2], new[:2], strict=True))
 
 
 def _params_default(robot: Robot, name: str) -> TaskParams:
     """robot.toml [controller.decoupled.<name>] over DEFAULT_PARAMS."""
     base = DEFAULT_PARAMS[name]
     cfg = robot.config.get("controller", {}).get("decoupled", {}).get(name, {})
-    return TaskParams(weight=float(cfg.get("weight", base.weight)),
-                      kp=float(cfg.get("kp", base.kp)), kv=float(cfg.get("kv", base.kv)),
-                      enabled=bool(cfg.get("enabled", base.enabled)))
+    return TaskParams(
+        weight=float(cfg.get("weight", base.weight)),
+        kp=float(cfg.get("kp", base.kp)),
+        kv=float(cfg.get("kv", base.kv)),
+        enabled=bool(cfg.get("enabled", base.enabled)),
+    )

@@ -93,8 +93,10 @@ class WipModel:
         """Index of a task frame in `WipData.frame_*` (the frames `compute` evaluates)."""
         pm = self.pin_model
         if not pm.existFrame(frame_name) or pm.getFrameId(frame_name) not in self.frame_ids:
-            raise ModelError(f"{frame_name!r} is not a task frame of this model",
-                             task_frames=[pm.frames[f].name for f in self.frame_ids])
+            raise ModelError(
+                f"{frame_name!r} is not a task frame of this model",
+                task_frames=[pm.frames[f].name for f in self.frame_ids],
+            )
         return self.frame_ids.index(pm.getFrameId(frame_name))
 
     @classmethod
@@ -241,13 +243,18 @@ class WipModel:
         nothing) when q or v is not finite.
         """
         q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
-        out = dynamics_kernel.compute(q, v, *data.kernel_consts, data.arena.buffer,
-                                      data.arena.layout)
+        out = dynamics_kernel.compute(
+            q, v, *data.kernel_consts, data.arena.buffer, data.arena.layout
+        )
         if out[0] != out[0]:  # NaN: q or v is not finite (the kernel's check: nothing written)
-            raise NonFiniteError("non-finite state", q_bad=np.flatnonzero(~np.isfinite(q)).tolist(),
-                                 v_bad=np.flatnonzero(~np.isfinite(v)).tolist())
-        (data.psi, data.q1, data.X0_m, data.Y0_m, data.theta, data.theta_dot,
-         data.theta_drift) = out
+            raise NonFiniteError(
+                "non-finite state",
+                q_bad=np.flatnonzero(~np.isfinite(q)).tolist(),
+                v_bad=np.flatnonzero(~np.isfinite(v)).tolist(),
+            )
+        (data.psi, data.q1, data.X0_m, data.Y0_m, data.theta, data.theta_dot, data.theta_drift) = (
+            out
+        )
 
 
 @dataclass
@@ -344,10 +351,18 @@ class WipData:
         # compute's constants, in two arenas (int64, float64): 4 arrays to unbox, not ~24;
         # their order is `dynamics_layout.constants`'
         rbd_ints, rbd_floats = m.rbd.constants()
-        ints = Arena(rbd_ints + [self.iq_body, self.iv_body, self.jtf_col_ptr, self.jtf_rows,
-                                 np.array([int(m.planar)])], dtype=np.int64)
-        floats = Arena(rbd_floats + [np.asarray(m.damping_v, dtype=float),
-                                     np.array([com_scale])])
+        ints = Arena(
+            rbd_ints
+            + [
+                self.iq_body,
+                self.iv_body,
+                self.jtf_col_ptr,
+                self.jtf_rows,
+                np.array([int(m.planar)]),
+            ],
+            dtype=np.int64,
+        )
+        floats = Arena(rbd_floats + [np.asarray(m.damping_v, dtype=float), np.array([com_scale])])
         self.kernel_consts = (ints.buffer, ints.layout, floats.buffer, floats.layout)
         self.theta_terms = np.zeros(3)
         self._to_arena()
@@ -375,8 +390,9 @@ class WipData:
         return self.J_tf_body @ self.qd_min[self.model.n_wheel_coords :]
 
 
-def fill_minimal_state_reference(wip: WipModel, data: WipData, q: np.ndarray,
-                                 v: np.ndarray) -> None:
+def fill_minimal_state_reference(
+    wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray
+) -> None:
     """`fill_minimal_state` in numpy (the oracle of its compiled kernel)."""
     data.psi, data.q1 = wip.heading_pitch_from_q(q)
     data.X0_m, data.Y0_m = float(q[0]), (0.0 if wip.planar else float(q[1]))
@@ -452,8 +468,9 @@ def compute_reference(wip: WipModel, data: WipData, q: np.ndarray, v: np.ndarray
     _kinematics(wip, data, data.v_body_pin)
 
 
-def body_com_theta_reference(data: WipData, Jc: np.ndarray, com: np.ndarray,
-                              vcom: np.ndarray, acom: np.ndarray, scale: float) -> None:
+def body_com_theta_reference(
+    data: WipData, Jc: np.ndarray, com: np.ndarray, vcom: np.ndarray, acom: np.ndarray, scale: float
+) -> None:
     """The CoM/θ part of the kinematics in numpy (the oracle of its compiled kernel)."""
     data.J_com_body[:] = scale * (Jc @ data.J_tf_body)
     data.com_body_in_heading_m[:] = scale * (com - data.axle_in_world_m)
@@ -482,8 +499,7 @@ def lambda_values(wip: WipModel, data: WipData) -> tuple[float, float, float, fl
     """λ(q)'s state-dependent values of the last `compute` on `data` (III-B-2): the body CoM's
     X_com, Z_com in the heading frame, I = a_(q1)(q1) and the whole robot's a_ψψ (0 planar)."""
     k, com, A = wip.n_wheel_coords, data.com_body_in_heading_m, data.A
-    return (float(com[0]), float(com[2]), float(A[k, k]),
-            0.0 if wip.planar else float(A[1, 1]))
+    return (float(com[0]), float(com[2]), float(A[k, k]), 0.0 if wip.planar else float(A[1, 1]))
 
 
 def wipm_lambda(wip: WipModel, data: WipData) -> dict[str, float]:

@@ -49,8 +49,9 @@ def heading_pitch(q, planar):
 
 
 @njit(cache=True, error_model="numpy")
-def minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h, q_body, qd_min,
-                  v_full, v_body):
+def minimal_state(
+    q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body
+):
     """`fill_minimal_state_reference` in place, plus v_full = J_tf qd_min and v_body = J_tf_body
     qd_min[k:] (eq 2); returns (ψ, q1, X0, Y0), the ground pose."""
     psi, q1 = heading_pitch(q, planar)
@@ -91,8 +92,9 @@ def minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h, q_body, 
 
 
 @njit(cache=True, error_model="numpy")
-def project_dynamics(M_sym, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar,
-                     MJ, f, A, h):
+def project_dynamics(
+    M_sym, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar, MJ, f, A, h
+):
     """Eq 3 in place from the full (symmetric) mass matrix: f = M J̇_tf qd + nle + D v,
     MJ = M J_tf, A = J_tfᵀ MJ, h = J_tfᵀ f. Column j of J_tf has its nonzeros at
     rows[col_ptr[j] : col_ptr[j + 1]]."""
@@ -148,18 +150,58 @@ def compute(q, v, int_consts, int_layout, float_consts, float_layout, buf, layou
         return nan, nan, nan, nan, nan, nan, nan
     consts, rbd_arrays = constants(int_consts, int_layout, float_consts, float_layout)
     planar, iq_body, iv_body, col_ptr, rows, damping, com_scale = consts
-    (J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body, M, nle, MJ, force, A, h,
-     wheel_pos, com_total, Jc, frame_jac, frame_vel, frame_acc, frame_pose, axle,
-     J_com_body, com_body, com_vel, com_drift, J_theta, theta_terms) = data_views(buf, layout)
+    (
+        J_tf,
+        J_tf_body,
+        q_h,
+        q_body,
+        qd_min,
+        v_full,
+        v_body,
+        M,
+        nle,
+        MJ,
+        force,
+        A,
+        h,
+        wheel_pos,
+        com_total,
+        Jc,
+        frame_jac,
+        frame_vel,
+        frame_acc,
+        frame_pose,
+        axle,
+        J_com_body,
+        com_body,
+        com_vel,
+        com_drift,
+        J_theta,
+        theta_terms,
+    ) = data_views(buf, layout)
     com, vcom, acom = com_total[0], com_total[1], com_total[2]
     rbd_work = rbd_work_views(buf, layout, len(BUFFERS))
-    psi, q1, X0, Y0 = minimal_state(q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h,
-                                    q_body, qd_min, v_full, v_body)
+    psi, q1, X0, Y0 = minimal_state(
+        q, v, planar, iq_body, iv_body, J_tf, J_tf_body, q_h, q_body, qd_min, v_full, v_body
+    )
     rbd_kernel.dynamics(rbd_arrays, rbd_work, q_h, v_full, M, nle)
-    project_dynamics(M, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar, MJ,
-                     force, A, h)
-    rbd_kernel.kinematics_same_q(rbd_arrays, rbd_work, v_body, wheel_pos, com, vcom, acom, Jc,
-                                 frame_jac, frame_vel, frame_acc, frame_pose)
+    project_dynamics(
+        M, nle, J_tf, col_ptr, rows, damping, v_full, qd_min, q1, planar, MJ, force, A, h
+    )
+    rbd_kernel.kinematics_same_q(
+        rbd_arrays,
+        rbd_work,
+        v_body,
+        wheel_pos,
+        com,
+        vcom,
+        acom,
+        Jc,
+        frame_jac,
+        frame_vel,
+        frame_acc,
+        frame_pose,
+    )
     n_wheels = wheel_pos.shape[0]
     for r in range(3):  # the axle midpoint: the mean of the wheel origins
         if n_wheels == 2:
@@ -170,8 +212,20 @@ def compute(q, v, int_consts, int_layout, float_consts, float_layout, buf, layou
                 total += wheel_pos[w, r]
             axle[r] = total / n_wheels
     theta, theta_dot, theta_drift = qp_kernel.body_com_theta(
-        Jc, J_tf_body, (col_ptr, rows, 1 if planar else 2), com, vcom, acom, axle, com_scale,
-        J_com_body, com_body, com_vel, com_drift, J_theta)
+        Jc,
+        J_tf_body,
+        (col_ptr, rows, 1 if planar else 2),
+        com,
+        vcom,
+        acom,
+        axle,
+        com_scale,
+        J_com_body,
+        com_body,
+        com_vel,
+        com_drift,
+        J_theta,
+    )
     theta_terms[0], theta_terms[1], theta_terms[2] = theta, theta_dot, theta_drift
     return psi, q1, X0, Y0, theta, theta_dot, theta_drift
 

@@ -85,8 +85,15 @@ class HighLevelTargets:
     rows: np.ndarray = field(default_factory=lambda: np.zeros((4, 2)))
 
     @classmethod
-    def of(cls, t_s: float, dt_s: float, X_pred: np.ndarray, U: np.ndarray, theta_col: int,
-           theta_dot_col: int) -> HighLevelTargets:
+    def of(
+        cls,
+        t_s: float,
+        dt_s: float,
+        X_pred: np.ndarray,
+        U: np.ndarray,
+        theta_col: int,
+        theta_dot_col: int,
+    ) -> HighLevelTargets:
         """From an MPC result (X_pred (N+1, nx), U (N, nu); τ0 = U[:, 1] in 3D, else 0)."""
         rows = np.empty((4, X_pred.shape[0]))
         _prediction_rows(X_pred, U, theta_col, theta_dot_col, rows)
@@ -286,11 +293,11 @@ class HierarchicalController:
         θ̈^d and τ0 and solves (`build_solve_following`); otherwise (the first tick, new
         params, a task writing its rows in Python) the sample is set first and `build_solve`
         prepares the stack. The same problem either way, to the last bit."""
-        stack = self.qp.prepared_stack(tuple(map(self.task_params.__getitem__,
-                                                 self._task_names)))
+        stack = self.qp.prepared_stack(tuple(map(self.task_params.__getitem__, self._task_names)))
         if stack is not None and self.hl.t_s > -math.inf:
             problem, sol, self.refs_now = self.qp.build_solve_following(
-                self.data, stack, self.hl.rows, self.hl.steps_after(t_s), self._com_index)
+                self.data, stack, self.hl.rows, self.hl.steps_after(t_s), self._com_index
+            )
             return problem, sol
         self._set_theta_reference(t_s)
         tasks = [(task, self.task_params[name]) for name, task in self.tasks.items()]
@@ -312,8 +319,9 @@ class HierarchicalController:
             return
         xd = wipm.SP_X_DOT if self.spatial else wipm.PL_X_DOT
         lookahead = max(int(round(WAITER_LOOKAHEAD_S / self.hl.dt_s)), 1)
-        change = _planned_accel_change(res.X_pred, self.hl.steps_after(t_s), xd, self.hl.dt_s,
-                                       lookahead)
+        change = _planned_accel_change(
+            res.X_pred, self.hl.steps_after(t_s), xd, self.hl.dt_s, lookahead
+        )
         a_y = float(self.data.qd_min[0] * self.data.qd_min[1]) if self.spatial else 0.0
         waiter.follow((a_meas + WAITER_FEEDFORWARD_GAIN * change, a_y))
 
@@ -388,10 +396,22 @@ class HierarchicalController:
         wip = self.wip
         x_com, z_com, inertia, inertia_yaw = lambda_values(wip, self.data)
         M = wip.mass_body_kg
-        i_yaw = (max(inertia_yaw - wip.wheels_yaw_inertia - M * x_com**2, 1.0)
-                 if self.spatial else 0.0)
-        return (wip.wheel_radius_m, wip.mass_wheels_kg, wip.wheel_axial_inertia, M, x_com, z_com,
-                inertia, wipm.GRAVITY_MPS2, wip.wheel_damping_nm_s, wip.track_width_m, i_yaw)
+        i_yaw = (
+            max(inertia_yaw - wip.wheels_yaw_inertia - M * x_com**2, 1.0) if self.spatial else 0.0
+        )
+        return (
+            wip.wheel_radius_m,
+            wip.mass_wheels_kg,
+            wip.wheel_axial_inertia,
+            M,
+            x_com,
+            z_com,
+            inertia,
+            wipm.GRAVITY_MPS2,
+            wip.wheel_damping_nm_s,
+            wip.track_width_m,
+            i_yaw,
+        )
 
     def _plan(self, t_s: float, goal: Goal) -> None:
         x0 = self.wipm_state()
@@ -407,8 +427,9 @@ class HierarchicalController:
         if targets.drive is not None or targets.goal is None:
             drive = targets.drive or _HOLD
             return mpc.drive_reference(x0, drive.v_mps, drive.omega_radps, N, self.mpc_params.dt)
-        if self.plan is None or (targets.goal is not self.plan_goal
-                                 and targets.goal != self.plan_goal):  # (by value)
+        if self.plan is None or (
+            targets.goal is not self.plan_goal and targets.goal != self.plan_goal
+        ):  # (by value)
             self._plan(t_s, targets.goal)
         if self.plan is None:
             return mpc.drive_reference(x0, 0.0, 0.0, N, self.mpc_params.dt)
@@ -429,7 +450,8 @@ class HierarchicalController:
         try:
             self.stage_runner.drain()  # (a solve a reset abandoned may still use the workspace)
             job = self.mpc.start_packed(
-                x0, wipm.packed_checked(self._wipm_fields(), self.spatial), ref)
+                x0, wipm.packed_checked(self._wipm_fields(), self.spatial), ref
+            )
             if int(self.mpc_params.stages_per_tick) > 0 and self.hl.t_s > -math.inf:
                 self.stage_runner.submit(job)
                 self._mpc_job = [t_s, job, 0]
@@ -448,8 +470,9 @@ class HierarchicalController:
         """This tick's stages of a spread solve (`stages_per_tick` more of them); apply it
         when it has ended within the stages of the ticks so far."""
         pending = self._mpc_job
-        pending[2] = ddp.ALL_STAGES if all_stages else (
-            pending[2] + int(self.mpc_params.stages_per_tick))
+        pending[2] = (
+            ddp.ALL_STAGES if all_stages else (pending[2] + int(self.mpc_params.stages_per_tick))
+        )
         if pending[2] < MIN_STAGES_ASKED:
             return
         try:
@@ -471,8 +494,9 @@ class HierarchicalController:
         self.last_mpc = result
         th = wipm.SP_THETA if self.spatial else wipm.PL_THETA
         thd = wipm.SP_THETA_DOT if self.spatial else wipm.PL_THETA_DOT
-        self.hl = HighLevelTargets.of(t_s, float(self.mpc_params.dt), result.X_pred, result.U,
-                                      th, thd)
+        self.hl = HighLevelTargets.of(
+            t_s, float(self.mpc_params.dt), result.X_pred, result.U, th, thd
+        )
 
     def _mpc_failed(self) -> None:
         self.counters["mpc_failures"] += 1
@@ -499,10 +523,18 @@ class HierarchicalController:
         """This tick's diagnostics, built when read (`_diagnostics_dict`); the snapshot copies
         what the next tick overwrites (the task norms in the QP's buffers, the counters)."""
         theta_ref, _, theta_ddot_ref, _ = self.refs_now  # (the task's references, as floats)
-        return LazyDiagnostics(self._diagnostics_dict, sol, problem.tau0,
-                               task_norms(problem, sol), self.last_mpc, self.data.theta,
-                               theta_ref, theta_ddot_ref, dict(self.counters),
-                               self._bound_coordinates(problem, sol))
+        return LazyDiagnostics(
+            self._diagnostics_dict,
+            sol,
+            problem.tau0,
+            task_norms(problem, sol),
+            self.last_mpc,
+            self.data.theta,
+            theta_ref,
+            theta_ddot_ref,
+            dict(self.counters),
+            self._bound_coordinates(problem, sol),
+        )
 
     def _bound_coordinates(self, problem, sol) -> tuple[int, ...]:
         """The QP coordinates (0: base pitch, then the joints) whose position-limit
@@ -524,8 +556,9 @@ class HierarchicalController:
         labels = ["base_pitch", *self.robot.body_joints]
         return names + [labels[i] for i in bound_coordinates]
 
-    def _diagnostics_dict(self, sol, tau0, norms, res, theta, theta_ref, theta_ddot_ref,
-                          counters, bound_coordinates) -> dict:
+    def _diagnostics_dict(
+        self, sol, tau0, norms, res, theta, theta_ref, theta_ddot_ref, counters, bound_coordinates
+    ) -> dict:
         return {
             "qp_status": sol.status,
             "qp_iter": sol.iterations,
@@ -590,8 +623,9 @@ def _mpc_params(robot: Robot, spatial: bool) -> mpc.MpcParams:
     for key, attr in (("state_weights", "Q"), ("terminal_weights", "Qf")):
         if key in cfg:
             w8 = [float(v) for v in cfg[key]]
-            setattr(params, attr, np.array(w8 if spatial else
-                                           [w8[i] for i in ddp.PLANAR_FROM_SPATIAL]))
+            setattr(
+                params, attr, np.array(w8 if spatial else [w8[i] for i in ddp.PLANAR_FROM_SPATIAL])
+            )
     for key in ("horizon_steps", "stages_per_tick"):
         if key in cfg:
             setattr(params, key, int(cfg[key]))

@@ -103,9 +103,18 @@ def _riccati_step(A, B, Q, R, P, K_out, P_out, work, nx, nu):
 @njit(cache=True, inline="always", error_model="numpy")
 def _work(A, B, nx, nu):
     """Aᵀ, Bᵀ (contiguous) and the products' buffers, allocated once per recursion."""
-    return (np.ascontiguousarray(A.T), np.ascontiguousarray(B.T), np.empty((nx, nx)),
-            np.empty((nx, nu)), np.empty((nu, nu)), np.empty((nu, nu)),
-            np.empty((nu, nx)), np.empty((nx, nx)), np.empty(nu), np.empty(nu))
+    return (
+        np.ascontiguousarray(A.T),
+        np.ascontiguousarray(B.T),
+        np.empty((nx, nx)),
+        np.empty((nx, nu)),
+        np.empty((nu, nu)),
+        np.empty((nu, nu)),
+        np.empty((nu, nx)),
+        np.empty((nx, nx)),
+        np.empty(nu),
+        np.empty(nu),
+    )
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -167,8 +176,9 @@ def _checked(A, B, Q, R) -> tuple[np.ndarray, ...]:
     return A, B, Q, R
 
 
-def finite_horizon_lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
-                       Q_f: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+def finite_horizon_lqr(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, Q_f: np.ndarray, N: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Time-varying gains K (N, nu, nx) and cost-to-go matrices P (N+1, nx, nx)."""
     A, B, Q, R = _checked(A, B, Q, R)
     Q_f = np.ascontiguousarray(np.asarray(Q_f, dtype=float))
@@ -183,8 +193,14 @@ def finite_horizon_lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     return K, P
 
 
-def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_steps: int = 200_000,
-         tol: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+def dlqr(
+    A: np.ndarray,
+    B: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    max_steps: int = 200_000,
+    tol: float = 1e-12,
+) -> tuple[np.ndarray, np.ndarray]:
     """Infinite-horizon discrete LQR gain K (nu, nx) and DARE solution P (u = -K x)."""
     A, B, Q, R = _checked(A, B, Q, R)
     nx, nu = B.shape
@@ -192,8 +208,9 @@ def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_steps: 
     P = np.empty((nx, nx))
     steps = kernels(nx, nu).infinite_horizon(A, B, Q, R, max_steps, tol, K, P)
     if steps < 0:
-        raise DivergenceError("Riccati iteration did not converge (not stabilizable?)",
-                              steps=max_steps, code=steps)
+        raise DivergenceError(
+            "Riccati iteration did not converge (not stabilizable?)", steps=max_steps, code=steps
+        )
     return K, P
 
 

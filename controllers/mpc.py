@@ -66,9 +66,11 @@ class MpcParams:
     @classmethod
     def default(cls, spatial: bool, **overrides) -> MpcParams:
         """The authors' MPC weights for the 8-state or the 4-state [θ, θ̇, x, ẋ] model."""
-        base = cls(Q=_pick(MPC_STATE_8, spatial),
-                   R=np.array(MPC_CONTROL_8[: 2 if spatial else 1]),
-                   Qf=_pick(MPC_TERMINAL_8, spatial))
+        base = cls(
+            Q=_pick(MPC_STATE_8, spatial),
+            R=np.array(MPC_CONTROL_8[: 2 if spatial else 1]),
+            Qf=_pick(MPC_TERMINAL_8, spatial),
+        )
         for name, value in overrides.items():
             setattr(base, name, value)
         return base
@@ -105,8 +107,9 @@ class MpcResult:
 class Mpc:
     """One MPC loop (planar or 3D WIPM); call `solve` every T_s."""
 
-    def __init__(self, spatial: bool, params: MpcParams | None = None,
-                 options: ddp.DdpOptions | None = None) -> None:
+    def __init__(
+        self, spatial: bool, params: MpcParams | None = None, options: ddp.DdpOptions | None = None
+    ) -> None:
         self.spatial = spatial
         self.params = params or MpcParams.default(spatial)
         self.nx = wipm.SPATIAL_NX if spatial else wipm.PLANAR_NX
@@ -141,24 +144,39 @@ class Mpc:
         U[-1] = self._U_prev[-1]
         return U
 
-    def solve(self, x0: np.ndarray, params: wipm.WipmParams, ref_X: np.ndarray,
-              ref_U: np.ndarray | None = None,
-              warm_start: np.ndarray | None = None) -> MpcResult:
+    def solve(
+        self,
+        x0: np.ndarray,
+        params: wipm.WipmParams,
+        ref_X: np.ndarray,
+        ref_U: np.ndarray | None = None,
+        warm_start: np.ndarray | None = None,
+    ) -> MpcResult:
         """Track ref_X (N+1, nx) from x0 on the WIPM `params`. Raises ControllerError subclasses
         on non-finite or diverging inputs; a returned result is a finite plan."""
         return self.finish(self.start(x0, params, ref_X, ref_U, warm_start).run())
 
-    def start(self, x0: np.ndarray, params: wipm.WipmParams, ref_X: np.ndarray,
-              ref_U: np.ndarray | None = None,
-              warm_start: np.ndarray | None = None) -> ddp.DdpJob:
+    def start(
+        self,
+        x0: np.ndarray,
+        params: wipm.WipmParams,
+        ref_X: np.ndarray,
+        ref_U: np.ndarray | None = None,
+        warm_start: np.ndarray | None = None,
+    ) -> ddp.DdpJob:
         """`solve` in three steps: start (validate, load the workspace; raises on bad inputs),
         `job.run()` or `job.advance(n)` (the compiled solve, whole or a few stages at a time),
         `finish(job)`. One job at a time: the workspace (inputs included) is the Mpc's."""
         return self.start_packed(x0, params.packed_for(self.spatial), ref_X, ref_U, warm_start)
 
-    def start_packed(self, x0: np.ndarray, packed, ref_X: np.ndarray,
-                     ref_U: np.ndarray | None = None,
-                     warm_start: np.ndarray | None = None) -> ddp.DdpJob:
+    def start_packed(
+        self,
+        x0: np.ndarray,
+        packed,
+        ref_X: np.ndarray,
+        ref_U: np.ndarray | None = None,
+        warm_start: np.ndarray | None = None,
+    ) -> ddp.DdpJob:
         """`start` from the WIPM's kernel vector (`WipmParams.packed_for`, or
         `wipm.packed_checked` of λ(q)'s values: a controller's re-solve builds no WipmParams).
         The job's arguments are built once per workspace, weights and settings; each start
@@ -185,16 +203,32 @@ class Mpc:
         weights = self._weight_matrices()
         p, options = self.params, self._options
         options.max_iter, options.tol_rel = int(p.max_iter), float(p.tol_rel)
-        key = (float(p.dt), options.max_iter, options.tol_rel, options.tol_grad,
-               options.mu_init, options.mu_min, options.mu_max, options.line_search_steps,
-               options.accept_ratio, p.lean)
+        key = (
+            float(p.dt),
+            options.max_iter,
+            options.tol_rel,
+            options.tol_grad,
+            options.mu_init,
+            options.mu_min,
+            options.mu_max,
+            options.line_search_steps,
+            options.accept_ratio,
+            p.lean,
+        )
         parts = self._parts
         if parts is None or parts[0] is not ws or parts[1] is not weights or parts[2] != key:
-            dynamics = ddp.Dynamics.wipm_packed(np.zeros(wipm.N_PACKED), self.spatial, key[0],
-                                                p.lean)
+            dynamics = ddp.Dynamics.wipm_packed(
+                np.zeros(wipm.N_PACKED), self.spatial, key[0], p.lean
+            )
             cost_log = np.empty(options.max_iter + 1)
-            parts = (ws, weights, key, dynamics,
-                     ddp.job_args(dynamics, ws, weights, options, cost_log), cost_log)
+            parts = (
+                ws,
+                weights,
+                key,
+                dynamics,
+                ddp.job_args(dynamics, ws, weights, options, cost_log),
+                cost_log,
+            )
             self._parts = parts
         return parts[3:]
 
@@ -204,9 +238,11 @@ class Mpc:
         p = self.params
         key = (_value_key(p.Q), _value_key(p.R), _value_key(p.Qf))
         if key != self._weights_key:
-            self._weights = (ddp.weight_matrix(p.Q, self.nx, "Q"),
-                             ddp.weight_matrix(p.R, self.nu, "R"),
-                             ddp.weight_matrix(p.Qf, self.nx, "Q_f"))
+            self._weights = (
+                ddp.weight_matrix(p.Q, self.nx, "Q"),
+                ddp.weight_matrix(p.R, self.nu, "R"),
+                ddp.weight_matrix(p.Qf, self.nx, "Q_f"),
+            )
             self._weights_key = key
         return self._weights
 
@@ -214,9 +250,16 @@ class Mpc:
         """The result of a job that has run; it becomes the next warm start."""
         result = ddp.finish_ddp(job, gains=False)
         self._U_prev = result.U
-        return MpcResult(u0=result.U[0].copy(), X_pred=result.X, U=result.U, cost=result.cost,
-                         iterations=result.iterations, solve_ms=result.solve_ms,
-                         status=result.status, spatial=self.spatial)
+        return MpcResult(
+            u0=result.U[0].copy(),
+            X_pred=result.X,
+            U=result.U,
+            cost=result.cost,
+            iterations=result.iterations,
+            solve_ms=result.solve_ms,
+            status=result.status,
+            spatial=self.spatial,
+        )
 
 
 _FLOAT64 = np.dtype(np.float64)
@@ -241,8 +284,9 @@ def plan_window(X_traj: np.ndarray, start: int, N: int) -> np.ndarray:
     return X_traj[idx]
 
 
-def drive_reference(x0_state: np.ndarray, v_mps: float, omega_radps: float, N: int,
-                    dt: float) -> np.ndarray:
+def drive_reference(
+    x0_state: np.ndarray, v_mps: float, omega_radps: float, N: int, dt: float
+) -> np.ndarray:
     """Teleop reference (N+1, nx): upright, constant v and ω from the current state.
 
     v = ω = 0 is the balanced stop/hold at the current position. The planar model ignores ω.
@@ -262,10 +306,12 @@ def drive_reference(x0_state: np.ndarray, v_mps: float, omega_radps: float, N: i
     ref[:, wipm.SP_PSI_DOT] = omega_radps
     if abs(omega_radps) > 1e-9:
         # exact arc of Ẋ0 = v cosψ, Ẏ0 = v sinψ
-        ref[:, wipm.SP_X0] = x0_state[wipm.SP_X0] + v_mps / omega_radps * (np.sin(psi)
-                                                                            - math.sin(psi0))
-        ref[:, wipm.SP_Y0] = x0_state[wipm.SP_Y0] - v_mps / omega_radps * (np.cos(psi)
-                                                                            - math.cos(psi0))
+        ref[:, wipm.SP_X0] = x0_state[wipm.SP_X0] + v_mps / omega_radps * (
+            np.sin(psi) - math.sin(psi0)
+        )
+        ref[:, wipm.SP_Y0] = x0_state[wipm.SP_Y0] - v_mps / omega_radps * (
+            np.cos(psi) - math.cos(psi0)
+        )
     else:
         ref[:, wipm.SP_X0] = x0_state[wipm.SP_X0] + v_mps * t * math.cos(psi0)
         ref[:, wipm.SP_Y0] = x0_state[wipm.SP_Y0] + v_mps * t * math.sin(psi0)

@@ -41,12 +41,12 @@ class Planner:
         cfg = robot.config.get("controller", {}).get("plan", {})
         base = cls()
         return cls(
-            weights_8=(tuple(float(v) for v in cfg["state_weights"]) if "state_weights" in cfg
-                       else None),
+            weights_8=(
+                tuple(float(v) for v in cfg["state_weights"]) if "state_weights" in cfg else None
+            ),
             ramp=bool(cfg.get("ramp", base.ramp)),
             ramp_mean_speed_mps=float(cfg.get("ramp_mean_speed_mps", base.ramp_mean_speed_mps)),
-            ramp_mean_turn_radps=float(cfg.get("ramp_mean_turn_radps",
-                                               base.ramp_mean_turn_radps)),
+            ramp_mean_turn_radps=float(cfg.get("ramp_mean_turn_radps", base.ramp_mean_turn_radps)),
             ramp_min_s=float(cfg.get("ramp_min_s", base.ramp_min_s)),
         )
 
@@ -71,9 +71,17 @@ class Planner:
         """The DDP reference trajectory from x0 to the goal (raises ControllerError)."""
         return ddp.solve_plan(self.problem(params, x0, goal))
 
-    def problem(self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal,
-                t_f: float = PLAN_HORIZON_S) -> ddp.PlanProblem:
+    def problem(
+        self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = PLAN_HORIZON_S
+    ) -> ddp.PlanProblem:
         """The optimal-control problem `plan` solves (over t_f: benchmarks shorten it)."""
-        return ddp.plan_problem(params, x0, goal, t_f, PLAN_DT_S,
-                                self.weights(wipm.is_spatial(x0)), self.ramp_s(x0, goal),
-                                self.lean)
+        return ddp.plan_problem(
+            params,
+            x0,
+            goal,
+            t_f,
+            PLAN_DT_S,
+            self.weights(wipm.is_spatial(x0)),
+            self.ramp_s(x0, goal),
+            self.lean,
+        )

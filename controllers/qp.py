@@ -42,8 +42,13 @@ _INACTIVE = (0.0, 0.0, 0.0, 0.0)  # a disabled task's gains row
 # tau 0.995 is IPOPT's fraction-to-boundary (PIQP's default is 0.99): one iteration fewer.
 # On QPs recorded from Krang and wip7 runs the optima stay within 8.4e-9 / 2.7e-7 of a 1e-12
 # solve, as close as with PIQP's defaults (1.7e-8 / 1.3e-7; docs/performance.md).
-PIQP_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-9, "preconditioner_iter": 1,
-                 "preconditioner_reuse_on_update": True, "tau": 0.995}
+PIQP_SETTINGS = {
+    "eps_abs": 1e-8,
+    "eps_rel": 1e-9,
+    "preconditioner_iter": 1,
+    "preconditioner_reuse_on_update": True,
+    "tau": 0.995,
+}
 
 
 class TaskStack:
@@ -61,9 +66,14 @@ class TaskStack:
         meta[:, 0], meta[:, 1] = offsets[:-1], dims
         # the fused tick's task table in two arenas (`qp_kernel.low_level_tick` reads them):
         # each task's compiled kind, frame slot and rows; the rows, norms and gains
-        ints = Arena([np.array([int(task.kind) for task, _ in tasks]),
-                      np.array([int(getattr(task, "slot", -1)) for task, _ in tasks]), meta],
-                     np.int64)
+        ints = Arena(
+            [
+                np.array([int(task.kind) for task, _ in tasks]),
+                np.array([int(getattr(task, "slot", -1)) for task, _ in tasks]),
+                meta,
+            ],
+            np.int64,
+        )
         floats = Arena([*qp_kernel.empty_rows(m, n), np.zeros((2, k)), np.zeros(4 * k)])
         self.kinds, self.slots, self.meta = ints.views
         self.J, self.terms, self.norms, self.gains = floats.views
@@ -79,9 +89,13 @@ class TaskStack:
         self.targets = tuple([task.target_vector for task, _ in tasks])
         t = self.terms
         self.rows = [
-            TaskRows(self.J[o : o + d], t[qp_kernel.DRIFT, o : o + d],
-                     t[qp_kernel.ERROR, o : o + d], t[qp_kernel.VELOCITY, o : o + d],
-                     t[qp_kernel.FEEDFORWARD, o : o + d])
+            TaskRows(
+                self.J[o : o + d],
+                t[qp_kernel.DRIFT, o : o + d],
+                t[qp_kernel.ERROR, o : o + d],
+                t[qp_kernel.VELOCITY, o : o + d],
+                t[qp_kernel.FEEDFORWARD, o : o + d],
+            )
             for o, d in zip(offsets[:-1].tolist(), dims, strict=True)
         ]
 
@@ -140,8 +154,9 @@ class QpSolution:
 class WeightedTaskQp:
     """Builds and solves the QP; keeps the PIQP solver between ticks (update, warm start)."""
 
-    def __init__(self, wip: WipModel, joint_lo: np.ndarray, joint_hi: np.ndarray,
-                 reference: bool = False):
+    def __init__(
+        self, wip: WipModel, joint_lo: np.ndarray, joint_hi: np.ndarray, reference: bool = False
+    ):
         self.wip = wip
         self.reference = reference  # the numpy code path (the tests' oracle)
         # the base pitch q1 and the body joints q2..qn (±inf if none)
@@ -170,25 +185,64 @@ class WeightedTaskQp:
         `low_level_tick` unboxes a few arrays, not ~35."""
         wip, n = self.wip, self.wip.n_body
         self._T2 = LIMIT_LOOKAHEAD_S**2
-        consts = [wip.wheel_radius_m, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG, TIKHONOV,
-                  self._r_over_l, self._tau0_cap, self._wheel_lim_min]
-        arena = Arena([np.zeros((n, n)), np.zeros((6, n)), np.zeros((n, n)), np.zeros((n, 2)),
-                       np.zeros((n, n)), np.zeros(12), self._gamma_lim, self.joint_lo,
-                       self.joint_hi, wip.torque_limits_nm, np.array(consts)])
-        (self._H, self._vec, self._calA, self._Gw, self._L, _, self._gamma_lim, self.joint_lo,
-         self.joint_hi, self._tau_lim, _) = arena.views
+        consts = [
+            wip.wheel_radius_m,
+            LIMIT_LOOKAHEAD_S,
+            self._T2,
+            ACC_BOUND_BIG,
+            TIKHONOV,
+            self._r_over_l,
+            self._tau0_cap,
+            self._wheel_lim_min,
+        ]
+        arena = Arena(
+            [
+                np.zeros((n, n)),
+                np.zeros((6, n)),
+                np.zeros((n, n)),
+                np.zeros((n, 2)),
+                np.zeros((n, n)),
+                np.zeros(12),
+                self._gamma_lim,
+                self.joint_lo,
+                self.joint_hi,
+                wip.torque_limits_nm,
+                np.array(consts),
+            ]
+        )
+        (
+            self._H,
+            self._vec,
+            self._calA,
+            self._Gw,
+            self._L,
+            _,
+            self._gamma_lim,
+            self.joint_lo,
+            self.joint_hi,
+            self._tau_lim,
+            _,
+        ) = arena.views
         self._c, self._p, self._g_lo, self._g_hi, self._x_lo, self._x_hi = self._vec
         self._bounds = self._vec[2:]
         self._stack: TaskStack | None = None
         self._problem_of_stack: QpProblem | None = None  # `_problem`'s
         # the fused tick's other arguments (`qp_kernel.low_level_tick`)
-        ints = Arena([np.array([wip.n_wheel_coords, int(wip.planar)]), self.act_body,
-                      self.act_wheels, *wip.transform_jacobian_pattern()], np.int64)
+        ints = Arena(
+            [
+                np.array([wip.n_wheel_coords, int(wip.planar)]),
+                self.act_body,
+                self.act_wheels,
+                *wip.transform_jacobian_pattern(),
+            ],
+            np.int64,
+        )
         self._fused = (arena.buffer, arena.layout, ints.buffer, ints.layout)
 
     # --- the fused tick ------------------------------------------------------------------
-    def build_solve(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
-                    tau0: float) -> tuple[QpProblem, QpSolution]:
+    def build_solve(
+        self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float
+    ) -> tuple[QpProblem, QpSolution]:
         """`build` then `solve` in one compiled call (`qp_kernel.low_level_tick`): the rows of
         the compiled task kinds, the QP, its fast-path solve and the residuals; PIQP (through
         `solve`'s fallbacks) when a limit binds. The same problem and solution as `build` +
@@ -201,8 +255,15 @@ class WeightedTaskQp:
         tau0, stack, _ = self._prepare(data, tasks, tau0, python_rows_only=True)
         n, wip = self.wip.n_body, self.wip
         out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
-        code = qp_kernel.low_level_tick(*stack.table, stack.targets, data.arena.buffer,
-                                        data.arena.layout, *self._fused, tau0, out)
+        code = qp_kernel.low_level_tick(
+            *stack.table,
+            stack.targets,
+            data.arena.buffer,
+            data.arena.layout,
+            *self._fused,
+            tau0,
+            out,
+        )
         return self._tick_result(code, out, tau0, stack, t0)
 
     def prepared_stack(self, params: tuple[TaskParams, ...]) -> TaskStack | None:
@@ -214,9 +275,9 @@ class WeightedTaskQp:
             return None
         return stack
 
-    def build_solve_following(self, data: WipData, stack: TaskStack, rows: np.ndarray,
-                              steps: float, com_index: int) -> tuple[QpProblem, QpSolution,
-                                                                     tuple]:
+    def build_solve_following(
+        self, data: WipData, stack: TaskStack, rows: np.ndarray, steps: float, com_index: int
+    ) -> tuple[QpProblem, QpSolution, tuple]:
         """`build_solve` with the CoM-angle task's references and τ0 sampled from the MPC's
         prediction `rows` at `steps` after its start, in the same compiled call
         (`qp_kernel.low_level_tick_following`; `stack` from `prepared_stack`, `com_index` the
@@ -227,12 +288,21 @@ class WeightedTaskQp:
         n, wip = self.wip.n_body, self.wip
         out = (np.empty(n), np.empty(n), np.zeros(wip.n_act))
         code, *refs, tau0 = qp_kernel.low_level_tick_following(
-            rows, steps, stack.targets[com_index], *stack.table, stack.targets,
-            data.arena.buffer, data.arena.layout, *self._fused, out)
+            rows,
+            steps,
+            stack.targets[com_index],
+            *stack.table,
+            stack.targets,
+            data.arena.buffer,
+            data.arena.layout,
+            *self._fused,
+            out,
+        )
         return (*self._tick_result(code, out, tau0, stack, t0), tuple(refs))
 
-    def _tick_result(self, code: int, out: tuple, tau0: float, stack: TaskStack,
-                     t0: float) -> tuple[QpProblem, QpSolution]:
+    def _tick_result(
+        self, code: int, out: tuple, tau0: float, stack: TaskStack, t0: float
+    ) -> tuple[QpProblem, QpSolution]:
         """The fused tick's problem and solution: `out` (q̈, Γ, τ) when the kernel solved it,
         else PIQP's turn (`_solve_after`)."""
         problem = self._problem(tau0, stack)
@@ -242,8 +312,13 @@ class WeightedTaskQp:
             return problem, sol
         return problem, self._solve_after(problem, code, t0)
 
-    def _prepare(self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float,
-                 python_rows_only: bool) -> tuple[float, TaskStack, np.ndarray]:
+    def _prepare(
+        self,
+        data: WipData,
+        tasks: list[tuple[Task, TaskParams]],
+        tau0: float,
+        python_rows_only: bool,
+    ) -> tuple[float, TaskStack, np.ndarray]:
         """What both compiled builds start with: τ0 clamped (eq 5) and |τ1|'s limit set from
         it, the task stack of this task list and this tick's gains; the tasks write their rows
         (all of them, or with `python_rows_only` those `qp_kernel.task_rows` cannot)."""
@@ -267,8 +342,18 @@ class WeightedTaskQp:
         problem = self._problem_of_stack
         if problem is None or problem.stack is not stack:
             problem = self._problem_of_stack = QpProblem(
-                self._H, self._c, self._calA, self._g_lo, self._g_hi, self._x_lo, self._x_hi,
-                self._p, tau0, [], stack)
+                self._H,
+                self._c,
+                self._calA,
+                self._g_lo,
+                self._g_hi,
+                self._x_lo,
+                self._x_hi,
+                self._p,
+                tau0,
+                [],
+                stack,
+            )
         problem.tau0 = tau0
         return problem
 
@@ -281,16 +366,37 @@ class WeightedTaskQp:
         tau0, stack, gains = self._prepare(data, tasks, tau0, python_rows_only=False)
         k = wip.n_wheel_coords
         qp_kernel.build_qp(
-            data.A, data.h, k, wip.wheel_radius_m, tau0, self._gamma_lim, data.q_body,
+            data.A,
+            data.h,
+            k,
+            wip.wheel_radius_m,
+            tau0,
+            self._gamma_lim,
+            data.q_body,
             data.qd_min[k:],
-            self.joint_lo, self.joint_hi, LIMIT_LOOKAHEAD_S, self._T2, ACC_BOUND_BIG,
-            stack.J, stack.terms, stack.meta, gains, TIKHONOV,
-            self._H, self._c, self._calA, self._p, self._bounds, self._Gw, stack.error_norms,
+            self.joint_lo,
+            self.joint_hi,
+            LIMIT_LOOKAHEAD_S,
+            self._T2,
+            ACC_BOUND_BIG,
+            stack.J,
+            stack.terms,
+            stack.meta,
+            gains,
+            TIKHONOV,
+            self._H,
+            self._c,
+            self._calA,
+            self._p,
+            self._bounds,
+            self._Gw,
+            stack.error_norms,
         )
         return self._problem(tau0, stack)
 
-    def build_reference(self, data: WipData, tasks: list[tuple[Task, TaskParams]],
-                        tau0: float) -> QpProblem:
+    def build_reference(
+        self, data: WipData, tasks: list[tuple[Task, TaskParams]], tau0: float
+    ) -> QpProblem:
         """`build` in readable numpy (new arrays per tick): the oracle of the compiled path."""
         wip = self.wip
         tau0 = self.clamp_tau0(tau0)
@@ -321,8 +427,9 @@ class WeightedTaskQp:
     def tau1_limit(self, tau0: float) -> float:
         """Largest |τ1| with both wheel torques -τ1/2 ∓ (R/L)τ0 within their limits (eq 5:
         `qp_kernel.tau1_limit`)."""
-        return qp_kernel.tau1_limit(float(tau0), self.wip.planar, self._r_over_l,
-                                    self._wheel_lim_min)
+        return qp_kernel.tau1_limit(
+            float(tau0), self.wip.planar, self._r_over_l, self._wheel_lim_min
+        )
 
     def acceleration_bounds(self, data: WipData) -> tuple[np.ndarray, np.ndarray]:
         """q̈ that stops the base pitch and each limited joint before its range ends within
@@ -360,12 +467,14 @@ class WeightedTaskQp:
                 gamma = pb.G @ qdd + pb.p
                 tau = self.actuator_torques(gamma, pb.tau0)
                 self.prev_qdd = qdd
-                return QpSolution(qdd, gamma, tau, status, iterations,
-                                  1e6 * (time.perf_counter() - t0), False)
+                return QpSolution(
+                    qdd, gamma, tau, status, iterations, 1e6 * (time.perf_counter() - t0), False
+                )
         return self._finish_solve(pb, "constrained", 0, self.prev_qdd, t0)
 
-    def _finish_solve(self, problem: QpProblem, status: str, iterations: int, qdd: np.ndarray,
-                      t0: float) -> QpSolution:
+    def _finish_solve(
+        self, problem: QpProblem, status: str, iterations: int, qdd: np.ndarray, t0: float
+    ) -> QpSolution:
         """PIQP unless the fast path solved it; the damped previous solution if all failed."""
         if status != "solved":
             status, iterations, qdd = self._piqp(problem)
@@ -385,9 +494,24 @@ class WeightedTaskQp:
         n, wip = self.wip.n_body, self.wip
         qdd, gamma, tau = np.empty(n), np.empty(n), np.zeros(wip.n_act)
         code = qp_kernel.solve_unconstrained(
-            pb.H, pb.c, pb.G, pb.p, pb.g_lo, pb.g_hi, pb.x_lo, pb.x_hi, pb.tau0,
-            self._r_over_l, wip.planar, self.act_body, self.act_wheels, self._tau_lim,
-            self._L, qdd, gamma, tau,
+            pb.H,
+            pb.c,
+            pb.G,
+            pb.p,
+            pb.g_lo,
+            pb.g_hi,
+            pb.x_lo,
+            pb.x_hi,
+            pb.tau0,
+            self._r_over_l,
+            wip.planar,
+            self.act_body,
+            self.act_wheels,
+            self._tau_lim,
+            self._L,
+            qdd,
+            gamma,
+            tau,
         )
         if code != qp_kernel.SOLVED:
             return self._solve_after(pb, code, t0)
@@ -403,8 +527,12 @@ class WeightedTaskQp:
         except np.linalg.LinAlgError:
             return "singular", 0, self.prev_qdd
         g = pb.G @ qdd
-        inside = (np.all(g >= pb.g_lo) and np.all(g <= pb.g_hi) and np.all(qdd >= pb.x_lo)
-                  and np.all(qdd <= pb.x_hi))
+        inside = (
+            np.all(g >= pb.g_lo)
+            and np.all(g <= pb.g_hi)
+            and np.all(qdd >= pb.x_lo)
+            and np.all(qdd <= pb.x_hi)
+        )
         return ("solved", 0, qdd) if inside and all_finite(qdd) else ("constrained", 0, qdd)
 
     def _piqp(self, pb: QpProblem) -> tuple[str, int, np.ndarray]:
@@ -480,12 +608,25 @@ def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:
     st, qdd = problem.stack, sol.qdd
     if st is None:
         rows = problem.task_rows
-        return TaskNorms([name for name, *_ in rows], list(range(len(rows))),
-                         np.array([list(task_errors(problem).values()),
-                                   [_norm(P @ qdd - b) for _, _, P, b, _ in rows]]))
+        return TaskNorms(
+            [name for name, *_ in rows],
+            list(range(len(rows))),
+            np.array(
+                [
+                    list(task_errors(problem).values()),
+                    [_norm(P @ qdd - b) for _, _, P, b, _ in rows],
+                ]
+            ),
+        )
     if not sol.residuals_computed:
-        qp_kernel.task_residuals(st.J, st.terms, st.meta, st.gains,
-                                 np.ascontiguousarray(qdd, dtype=float), st.residual_norms)
+        qp_kernel.task_residuals(
+            st.J,
+            st.terms,
+            st.meta,
+            st.gains,
+            np.ascontiguousarray(qdd, dtype=float),
+            st.residual_norms,
+        )
     return TaskNorms(*st.active_names(), st.norms.copy())
 
 

@@ -42,8 +42,14 @@ from controllers.arena import view1, view2
 SOLVED, CONSTRAINED, NOT_POSITIVE_DEFINITE = 0, 1, 2
 DRIFT, ERROR, VELOCITY, FEEDFORWARD, TARGET = 0, 1, 2, 3, 4  # rows of `terms`
 # `Task.kind`: the tasks whose rows `task_rows` writes (TASK_PYTHON: the task writes its own)
-(TASK_PYTHON, TASK_COM_ANGLE, TASK_EE_POSITION, TASK_EE_ORIENTATION, TASK_POSTURE,
- TASK_REGULARIZATION) = range(6)
+(
+    TASK_PYTHON,
+    TASK_COM_ANGLE,
+    TASK_EE_POSITION,
+    TASK_EE_ORIENTATION,
+    TASK_POSTURE,
+    TASK_REGULARIZATION,
+) = range(6)
 
 
 @njit(cache=True, error_model="numpy")
@@ -166,8 +172,33 @@ def task_cost(J, terms, meta, gains, tikhonov, H, c, error_norms, row):
 
 
 @njit(cache=True, error_model="numpy")
-def build_qp(A, h, k, R, tau0, gamma_lim, q_body, qd_body, joint_lo, joint_hi, T, T2, big,
-             J, terms, meta, gains, tikhonov, H, c, calA, p, bounds, Gw, error_norms):
+def build_qp(
+    A,
+    h,
+    k,
+    R,
+    tau0,
+    gamma_lim,
+    q_body,
+    qd_body,
+    joint_lo,
+    joint_hi,
+    T,
+    T2,
+    big,
+    J,
+    terms,
+    meta,
+    gains,
+    tikhonov,
+    H,
+    c,
+    calA,
+    p,
+    bounds,
+    Gw,
+    error_norms,
+):
     """The whole QP of one tick: eq 7, eq 8/16 cost, bounds. `bounds` rows: g_lo, g_hi (on Γ),
     x_lo, x_hi (on q̈); gamma_lim = [|τ1|max, body torque limits]. Gw (n × 2): scratch."""
     isolated_manipulator(A, h, k, R, tau0, calA, p, Gw)
@@ -210,8 +241,26 @@ def cholesky_solve(H, rhs, L, x):
 
 
 @njit(cache=True, error_model="numpy")
-def solve_unconstrained(H, c, calA, p, g_lo, g_hi, x_lo, x_hi, tau0, r_over_l, planar,
-                        act_body, act_wheels, tau_lim, L, qdd, gamma, tau):
+def solve_unconstrained(
+    H,
+    c,
+    calA,
+    p,
+    g_lo,
+    g_hi,
+    x_lo,
+    x_hi,
+    tau0,
+    r_over_l,
+    planar,
+    act_body,
+    act_wheels,
+    tau_lim,
+    L,
+    qdd,
+    gamma,
+    tau,
+):
     """The cost's minimizer q̈ = -H⁻¹c; SOLVED when it is finite and inside every bound, then
     Γ = 𝒜 q̈ + p and the actuator torques (body from Γ[1:], wheels by eq 5 from τ0, τ1,
     clamped to their limits) are filled. CONSTRAINED / NOT_POSITIVE_DEFINITE otherwise."""
@@ -312,8 +361,9 @@ def _frame_rows(J_frame, J_tf_body, pattern, first, v6, a6, J, drift, velocity):
 
 
 @njit(cache=True, error_model="numpy")
-def position_task_rows(J_frame, J_tf_body, pattern, v6, a6, oMf, axle, target, J, drift,
-                       error, velocity):
+def position_task_rows(
+    J_frame, J_tf_body, pattern, v6, a6, oMf, axle, target, J, drift, error, velocity
+):
     """EePositionTask.terms in place: error = (p_frame - axle) - target (heading frame)."""
     _frame_rows(J_frame, J_tf_body, pattern, 0, v6, a6, J, drift, velocity)
     for i in range(3):
@@ -321,8 +371,9 @@ def position_task_rows(J_frame, J_tf_body, pattern, v6, a6, oMf, axle, target, J
 
 
 @njit(cache=True, error_model="numpy")
-def orientation_task_rows(J_frame, J_tf_body, pattern, v6, a6, oMf, R_d, J, drift, error,
-                          velocity, scratch):
+def orientation_task_rows(
+    J_frame, J_tf_body, pattern, v6, a6, oMf, R_d, J, drift, error, velocity, scratch
+):
     """EeOrientationTask.terms in place: error = R_d log3(R_dᵀ R) (world), with `log3` (the
     same map as pin.log3). `scratch` (3 × 3 + 3 = 12 floats) holds R_dᵀ R and the log."""
     _frame_rows(J_frame, J_tf_body, pattern, 3, v6, a6, J, drift, velocity)
@@ -394,8 +445,21 @@ def log3(R, out):
 
 
 @njit(cache=True, error_model="numpy")
-def body_com_theta(Jc, J_tf_body, pattern, com, vcom, acom, axle, scale, J_com_body,
-                   com_body, com_vel, com_drift, J_theta):
+def body_com_theta(
+    Jc,
+    J_tf_body,
+    pattern,
+    com,
+    vcom,
+    acom,
+    axle,
+    scale,
+    J_com_body,
+    com_body,
+    com_vel,
+    com_drift,
+    J_theta,
+):
     """The body CoM in the heading frame (scale = M_total / M_body), its velocity, drift and
     Jacobian w.r.t. the body rates, and θ = atan2(X, Z) with θ̇ = (Z Ẋ - X Ż) / L², J_θ and
     J̇_θq̇ (III-B-2), in place; returns (θ, θ̇, J̇_θq̇). `dynamics_kernel.compute`'s tail."""
@@ -431,8 +495,18 @@ def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scr
     `targets[t]`: task t's `target_vector`; `slots[t]`: its frame in the `kin` arrays
     (`dynamics_layout.qp_inputs`); `pattern`: J_tf's (`rows_times_body`); rows that are never
     written stay zero."""
-    (frame_jac, frame_vel, frame_acc, frame_pose, J_tf_body, axle, J_theta, theta_terms,
-     q_body, qd_min) = kin
+    (
+        frame_jac,
+        frame_vel,
+        frame_acc,
+        frame_pose,
+        J_tf_body,
+        axle,
+        J_theta,
+        theta_terms,
+        q_body,
+        qd_min,
+    ) = kin
     for t in range(kinds.shape[0]):
         if gains[4 * t] == 0.0:
             continue
@@ -450,13 +524,36 @@ def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scr
             terms[FEEDFORWARD, off] = tg[2]
         elif kind == TASK_EE_POSITION:
             f = slots[t]
-            position_task_rows(frame_jac[f], J_tf_body, pattern, frame_vel[f], frame_acc[f],
-                               frame_pose[f], axle, tg, rows, drift, error, velocity)
+            position_task_rows(
+                frame_jac[f],
+                J_tf_body,
+                pattern,
+                frame_vel[f],
+                frame_acc[f],
+                frame_pose[f],
+                axle,
+                tg,
+                rows,
+                drift,
+                error,
+                velocity,
+            )
         elif kind == TASK_EE_ORIENTATION:
             f = slots[t]
-            orientation_task_rows(frame_jac[f], J_tf_body, pattern, frame_vel[f], frame_acc[f],
-                                  frame_pose[f], tg.reshape((3, 3)), rows, drift, error,
-                                  velocity, scratch)
+            orientation_task_rows(
+                frame_jac[f],
+                J_tf_body,
+                pattern,
+                frame_vel[f],
+                frame_acc[f],
+                frame_pose[f],
+                tg.reshape((3, 3)),
+                rows,
+                drift,
+                error,
+                velocity,
+                scratch,
+            )
         elif kind == TASK_POSTURE:  # J = diag(w) [0 | I], e = w (q - q_ref), ė = w q̇
             for r in range(dim):
                 w = tg[dim + r]
@@ -473,13 +570,37 @@ def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scr
 
 # `WeightedTaskQp`'s arena, in this order (consts: R, T, T², the unlimited |q̈| box, the
 # Tikhonov weight, R / L).
-QP_BUFFERS = ("H", "vec", "calA", "Gw", "L", "scratch", "gamma_lim", "joint_lo", "joint_hi",
-              "tau_lim", "consts")
+QP_BUFFERS = (
+    "H",
+    "vec",
+    "calA",
+    "Gw",
+    "L",
+    "scratch",
+    "gamma_lim",
+    "joint_lo",
+    "joint_hi",
+    "tau_lim",
+    "consts",
+)
 
 
 @njit(cache=True, error_model="numpy")
-def low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout, targets,
-                   data_buf, data_layout, qp_buf, qp_layout, qp_ints, qp_ints_layout, tau0, out):
+def low_level_tick(
+    task_ints,
+    task_ints_layout,
+    task_floats,
+    task_floats_layout,
+    targets,
+    data_buf,
+    data_layout,
+    qp_buf,
+    qp_layout,
+    qp_ints,
+    qp_ints_layout,
+    tau0,
+    out,
+):
     """The low-level QP of one tick in one call (the fused tick): the compiled tasks' rows
     (`task_rows`), eq 7 + the eq 8/16 cost + bounds (`build_qp`), the cost's minimizer checked
     against the bounds (`solve_unconstrained`) and, when it is the optimum, the residuals.
@@ -492,30 +613,88 @@ def low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout,
     kinds, slots = view1(task_ints, task_ints_layout, 0), view1(task_ints, task_ints_layout, 1)
     meta = view2(task_ints, task_ints_layout, 2)
     J, terms = view2(task_floats, task_floats_layout, 0), view2(task_floats, task_floats_layout, 1)
-    norms, gains = view2(task_floats, task_floats_layout, 2), view1(task_floats,
-                                                                   task_floats_layout, 3)
+    norms, gains = (
+        view2(task_floats, task_floats_layout, 2),
+        view1(task_floats, task_floats_layout, 3),
+    )
     error_norms, residual_norms = norms[0], norms[1]
     ints, act_body = view1(qp_ints, qp_ints_layout, 0), view1(qp_ints, qp_ints_layout, 1)
     act_wheels = view1(qp_ints, qp_ints_layout, 2)
     kin, (A, h, q_body, qd_min) = dynamics_layout.qp_inputs(data_buf, data_layout)
-    H, vec, calA, Gw, L, scratch = (view2(qp_buf, qp_layout, 0), view2(qp_buf, qp_layout, 1),
-                                    view2(qp_buf, qp_layout, 2), view2(qp_buf, qp_layout, 3),
-                                    view2(qp_buf, qp_layout, 4), view1(qp_buf, qp_layout, 5))
-    gamma_lim, joint_lo, joint_hi = (view1(qp_buf, qp_layout, 6), view1(qp_buf, qp_layout, 7),
-                                     view1(qp_buf, qp_layout, 8))
+    H, vec, calA, Gw, L, scratch = (
+        view2(qp_buf, qp_layout, 0),
+        view2(qp_buf, qp_layout, 1),
+        view2(qp_buf, qp_layout, 2),
+        view2(qp_buf, qp_layout, 3),
+        view2(qp_buf, qp_layout, 4),
+        view1(qp_buf, qp_layout, 5),
+    )
+    gamma_lim, joint_lo, joint_hi = (
+        view1(qp_buf, qp_layout, 6),
+        view1(qp_buf, qp_layout, 7),
+        view1(qp_buf, qp_layout, 8),
+    )
     tau_lim, consts = view1(qp_buf, qp_layout, 9), view1(qp_buf, qp_layout, 10)
-    R, T, T2, big, tikhonov, r_over_l = (consts[0], consts[1], consts[2], consts[3], consts[4],
-                                         consts[5])
+    R, T, T2, big, tikhonov, r_over_l = (
+        consts[0],
+        consts[1],
+        consts[2],
+        consts[3],
+        consts[4],
+        consts[5],
+    )
     k, planar = ints[0], ints[1] != 0
     c, p, bounds = vec[0], vec[1], vec[2:]
     qdd, gamma, tau = out
     pattern = (view1(qp_ints, qp_ints_layout, 3), view1(qp_ints, qp_ints_layout, 4), k)
     task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scratch)
-    build_qp(A, h, k, R, tau0, gamma_lim, q_body, qd_min[k:], joint_lo, joint_hi, T, T2, big,
-             J, terms, meta, gains, tikhonov, H, c, calA, p, bounds, Gw, error_norms)
-    code = solve_unconstrained(H, c, calA, p, bounds[0], bounds[1], bounds[2], bounds[3], tau0,
-                               r_over_l, planar, act_body, act_wheels, tau_lim, L, qdd, gamma,
-                               tau)
+    build_qp(
+        A,
+        h,
+        k,
+        R,
+        tau0,
+        gamma_lim,
+        q_body,
+        qd_min[k:],
+        joint_lo,
+        joint_hi,
+        T,
+        T2,
+        big,
+        J,
+        terms,
+        meta,
+        gains,
+        tikhonov,
+        H,
+        c,
+        calA,
+        p,
+        bounds,
+        Gw,
+        error_norms,
+    )
+    code = solve_unconstrained(
+        H,
+        c,
+        calA,
+        p,
+        bounds[0],
+        bounds[1],
+        bounds[2],
+        bounds[3],
+        tau0,
+        r_over_l,
+        planar,
+        act_body,
+        act_wheels,
+        tau_lim,
+        L,
+        qdd,
+        gamma,
+        tau,
+    )
     if code == SOLVED:
         task_residuals(J, terms, meta, gains, qdd, residual_norms)
     return code
@@ -533,8 +712,12 @@ def sample_rows(rows, steps) -> tuple[float, float, float, float]:
     s = min(max(steps, 0.0), last + 1.0)  # (past the end: the last step's end, as unclamped)
     j = min(int(s), last)
     frac = min(s - j, 1.0)
-    return (rows[0, j] + frac * (rows[0, j + 1] - rows[0, j]),
-            rows[1, j] + frac * (rows[1, j + 1] - rows[1, j]), rows[2, j], rows[3, j])
+    return (
+        rows[0, j] + frac * (rows[0, j + 1] - rows[0, j]),
+        rows[1, j] + frac * (rows[1, j + 1] - rows[1, j]),
+        rows[2, j],
+        rows[3, j],
+    )
 
 
 @njit(cache=True, error_model="numpy")
@@ -559,9 +742,23 @@ def tau1_limit(tau0, planar, r_over_l, wheel_lim_min):
 
 
 @njit(cache=True, error_model="numpy")
-def low_level_tick_following(rows, steps, com_target, task_ints, task_ints_layout, task_floats,
-                             task_floats_layout, targets, data_buf, data_layout, qp_buf,
-                             qp_layout, qp_ints, qp_ints_layout, out):
+def low_level_tick_following(
+    rows,
+    steps,
+    com_target,
+    task_ints,
+    task_ints_layout,
+    task_floats,
+    task_floats_layout,
+    targets,
+    data_buf,
+    data_layout,
+    qp_buf,
+    qp_layout,
+    qp_ints,
+    qp_ints_layout,
+    out,
+):
     """`low_level_tick` following the MPC's prediction, in one call: θ^d, θ̇^d, θ̈^d sampled
     from `rows` (`sample_rows`) into the CoM-angle task's targets (`com_target`, one of
     `targets`), the MPC's τ0 clamped so that τ1 keeps room within the wheel limits and |τ1|'s
@@ -574,7 +771,19 @@ def low_level_tick_following(rows, steps, com_target, task_ints, task_ints_layou
     tau0 = clamp_tau0(tau0_ref, planar, tau0_cap)
     # gamma_lim[0]: |τ1|'s limit
     view1(qp_buf, qp_layout, 6)[0] = tau1_limit(tau0, planar, r_over_l, wheel_lim_min)
-    code = low_level_tick(task_ints, task_ints_layout, task_floats, task_floats_layout, targets,
-                          data_buf, data_layout, qp_buf, qp_layout, qp_ints, qp_ints_layout,
-                          tau0, out)
+    code = low_level_tick(
+        task_ints,
+        task_ints_layout,
+        task_floats,
+        task_floats_layout,
+        targets,
+        data_buf,
+        data_layout,
+        qp_buf,
+        qp_layout,
+        qp_ints,
+        qp_ints_layout,
+        tau0,
+        out,
+    )
     return code, theta, theta_dot, theta_ddot, tau0_ref, tau0

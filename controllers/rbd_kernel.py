@@ -48,8 +48,23 @@ _AXES = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
 
 # indices of `RbdModel.arrays` and of `RbdModel.workspace()` (documentation; the kernels unpack)
 ARRAY_NAMES = (
-    "parent", "jtype", "axis", "place_R", "place_p", "iq", "iv", "nv_body", "mass", "lever",
-    "inertia_c", "gravity", "frame_body", "frame_R", "frame_p", "joint_body", "total_mass",
+    "parent",
+    "jtype",
+    "axis",
+    "place_R",
+    "place_p",
+    "iq",
+    "iv",
+    "nv_body",
+    "mass",
+    "lever",
+    "inertia_c",
+    "gravity",
+    "frame_body",
+    "frame_R",
+    "frame_p",
+    "joint_body",
+    "total_mass",
 )
 WORK_NAMES = ("oR", "op", "S", "vel", "acc", "m_sub", "h_sub", "Io_sub", "force", "F6", "R3")
 # `RbdModel.constants`: which of the arrays go to the int64 arena, which to the float64 one
@@ -89,39 +104,61 @@ class RbdModel:
     arrays: tuple = field(repr=False)
 
     @classmethod
-    def from_pin(cls, pm: pin.Model, frame_ids: Sequence[int],
-                 joint_ids: Sequence[int]) -> RbdModel:
+    def from_pin(
+        cls, pm: pin.Model, frame_ids: Sequence[int], joint_ids: Sequence[int]
+    ) -> RbdModel:
         bodies, joint_body = _expand_joints(pm)
         frame_ids = [int(f) for f in frame_ids]
         joint_ids = [int(j) for j in joint_ids]
         bad_frames = [f for f in frame_ids if not 0 <= f < pm.nframes]
         bad_joints = [j for j in joint_ids if not 0 <= j < pm.njoints]
         if bad_frames or bad_joints:
-            raise ModelError("frame or joint id out of range", bad_frames=bad_frames,
-                             bad_joints=bad_joints, nframes=pm.nframes, njoints=pm.njoints)
+            raise ModelError(
+                "frame or joint id out of range",
+                bad_frames=bad_frames,
+                bad_joints=bad_joints,
+                nframes=pm.nframes,
+                njoints=pm.njoints,
+            )
         arrays = _pack_bodies(bodies) + (
             np.array(pm.gravity.linear, dtype=float),
             *_pack_frames(pm, frame_ids, joint_body),
             np.array([joint_body[j] for j in joint_ids], dtype=np.int64),
             float(sum(b.inertia.mass for b in bodies)),
         )
-        return cls(nq=pm.nq, nv=pm.nv, n_frames=len(frame_ids), n_joints_out=len(joint_ids),
-                   n_bodies=len(bodies), arrays=arrays)
+        return cls(
+            nq=pm.nq,
+            nv=pm.nv,
+            n_frames=len(frame_ids),
+            n_joints_out=len(joint_ids),
+            n_bodies=len(bodies),
+            arrays=arrays,
+        )
 
     def constants(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """`arrays` split for two arenas (controllers/arena.py): the int64 arrays, then the
         float64 ones with the total mass last (as a 1-vector); `unpack` takes them back."""
         a = self.arrays
-        return ([a[i] for i in _INT_ARRAYS],
-                [a[i] for i in _FLOAT_ARRAYS] + [np.array([a[_TOTAL_MASS]])])
+        return (
+            [a[i] for i in _INT_ARRAYS],
+            [a[i] for i in _FLOAT_ARRAYS] + [np.array([a[_TOTAL_MASS]])],
+        )
 
     def workspace(self) -> tuple:
         """Fresh scratch for one caller of the kernels (see WORK_NAMES)."""
         nb, nv = self.n_bodies, self.nv
         return (
-            np.zeros((nb, 3, 3)), np.zeros((nb, 3)), np.zeros((nv, 6)), np.zeros((nb, 6)),
-            np.zeros((nb, 6)), np.zeros(nb), np.zeros((nb, 3)), np.zeros((nb, 3, 3)),
-            np.zeros((nb, 6)), np.zeros(6), np.zeros((3, 3)),
+            np.zeros((nb, 3, 3)),
+            np.zeros((nb, 3)),
+            np.zeros((nv, 6)),
+            np.zeros((nb, 6)),
+            np.zeros((nb, 6)),
+            np.zeros(nb),
+            np.zeros((nb, 3)),
+            np.zeros((nb, 3, 3)),
+            np.zeros((nb, 6)),
+            np.zeros(6),
+            np.zeros((3, 3)),
         )
 
 
@@ -141,12 +178,14 @@ def _expand_joints(pm: pin.Model) -> tuple[list[_Body], list[int]]:
             bodies[-1] = _Body(**{**bodies[-1].__dict__, "inertia": inertia})
             # the composite's own placement precedes its first sub-joint's
             first = len(bodies) - pm.joints[j].extract().njoints
-            bodies[first] = _Body(**{**bodies[first].__dict__,
-                                     "placement": placement * bodies[first].placement})
+            bodies[first] = _Body(
+                **{**bodies[first].__dict__, "placement": placement * bodies[first].placement}
+            )
         else:
             jtype, axis = _primitive(joint, pm.names[j])
-            bodies.append(_Body(parent, jtype, axis, placement, joint.idx_q, joint.idx_v,
-                                joint.nv, inertia))
+            bodies.append(
+                _Body(parent, jtype, axis, placement, joint.idx_q, joint.idx_v, joint.nv, inertia)
+            )
         joint_body.append(len(bodies) - 1)
     return bodies, joint_body
 
@@ -160,10 +199,23 @@ def _composite_bodies(pm: pin.Model, j: int, parent: int, first: int) -> list[_B
         sub = comp.joints[k]
         jtype, axis = _primitive(sub, f"{pm.names[j]}[{k}]")
         if jtype == FREE_FLYER:
-            raise ModelError("free flyer inside a composite joint is not supported",
-                             joint=pm.names[j], sub_joint=k)
-        out.append(_Body(parent if k == 0 else first + k - 1, jtype, axis,
-                         pin.SE3(comp.jointPlacements[k]), iq, iv, 1, pin.Inertia.Zero()))
+            raise ModelError(
+                "free flyer inside a composite joint is not supported",
+                joint=pm.names[j],
+                sub_joint=k,
+            )
+        out.append(
+            _Body(
+                parent if k == 0 else first + k - 1,
+                jtype,
+                axis,
+                pin.SE3(comp.jointPlacements[k]),
+                iq,
+                iv,
+                1,
+                pin.Inertia.Zero(),
+            )
+        )
         iq, iv = iq + sub.nq, iv + sub.nv
     return out
 
@@ -212,11 +264,25 @@ def _pack_frames(pm: pin.Model, frame_ids: list[int], joint_body: list[int]) -> 
 @njit(cache=True, inline="always")
 def unpack(ib, il, fb, fl):
     """`RbdModel.arrays` from the arenas of `RbdModel.constants` (views, no copy)."""
-    return (view1(ib, il, 0), view1(ib, il, 1), view2(fb, fl, 0), view3(fb, fl, 1),
-            view2(fb, fl, 2), view1(ib, il, 2), view1(ib, il, 3), view1(ib, il, 4),
-            view1(fb, fl, 3), view2(fb, fl, 4), view3(fb, fl, 5), view1(fb, fl, 6),
-            view1(ib, il, 5), view3(fb, fl, 7), view2(fb, fl, 8), view1(ib, il, 6),
-            view1(fb, fl, 9)[0])
+    return (
+        view1(ib, il, 0),
+        view1(ib, il, 1),
+        view2(fb, fl, 0),
+        view3(fb, fl, 1),
+        view2(fb, fl, 2),
+        view1(ib, il, 2),
+        view1(ib, il, 3),
+        view1(ib, il, 4),
+        view1(fb, fl, 3),
+        view2(fb, fl, 4),
+        view3(fb, fl, 5),
+        view1(fb, fl, 6),
+        view1(ib, il, 5),
+        view3(fb, fl, 7),
+        view2(fb, fl, 8),
+        view1(ib, il, 6),
+        view1(fb, fl, 9)[0],
+    )
 
 
 # --- compiled passes ---------------------------------------------------------------------------
@@ -262,10 +328,17 @@ def _placements(arrays, work, q):
         lam = parent[i]
         for r in range(3):  # local: R_i = Rp Rj, p_i = pp + Rp pj
             for c in range(3):
-                oR[i, r, c] = (place_R[i, r, 0] * Rj[0, c] + place_R[i, r, 1] * Rj[1, c]
-                               + place_R[i, r, 2] * Rj[2, c])
-            op[i, r] = (place_p[i, r] + place_R[i, r, 0] * pj[0] + place_R[i, r, 1] * pj[1]
-                        + place_R[i, r, 2] * pj[2])
+                oR[i, r, c] = (
+                    place_R[i, r, 0] * Rj[0, c]
+                    + place_R[i, r, 1] * Rj[1, c]
+                    + place_R[i, r, 2] * Rj[2, c]
+                )
+            op[i, r] = (
+                place_p[i, r]
+                + place_R[i, r, 0] * pj[0]
+                + place_R[i, r, 1] * pj[1]
+                + place_R[i, r, 2] * pj[2]
+            )
         if lam == NO_BODY:
             continue
         for c in range(3):  # world: oR_i = oR_λ R_i (column by column, in place)
@@ -295,8 +368,16 @@ def _columns(arrays, work):
                 _set_column(S, d + k, oR[i, 0, k], oR[i, 1, k], oR[i, 2, k], 0.0, 0.0, 0.0)
             for k in range(3):
                 wx, wy, wz = oR[i, 0, k], oR[i, 1, k], oR[i, 2, k]
-                _set_column(S, d + 3 + k, py * wz - pz * wy, pz * wx - px * wz,
-                            px * wy - py * wx, wx, wy, wz)
+                _set_column(
+                    S,
+                    d + 3 + k,
+                    py * wz - pz * wy,
+                    pz * wx - px * wz,
+                    px * wy - py * wx,
+                    wx,
+                    wy,
+                    wz,
+                )
             continue
         ax, ay, az = axis[i, 0], axis[i, 1], axis[i, 2]
         wx = oR[i, 0, 0] * ax + oR[i, 0, 1] * ay + oR[i, 0, 2] * az
@@ -305,8 +386,7 @@ def _columns(arrays, work):
         if jtype[i] == PRISMATIC:
             _set_column(S, d, wx, wy, wz, 0.0, 0.0, 0.0)
         else:  # revolute about the axis through the body origin: linear part op × ω
-            _set_column(S, d, py * wz - pz * wy, pz * wx - px * wz, px * wy - py * wx,
-                        wx, wy, wz)
+            _set_column(S, d, py * wz - pz * wy, pz * wx - px * wz, px * wy - py * wx, wx, wy, wz)
 
 
 @njit(cache=True, error_model="numpy")
@@ -326,8 +406,7 @@ def _motion(arrays, work, v):
             vel[i, k] = vj[k] + (vel[lam, k] if lam != NO_BODY else 0.0)
             acc[i, k] = acc[lam, k] if lam != NO_BODY else 0.0
         # a += v_i × v_J, motion cross (lin first): (ω × m_l + v_l × m_ω, ω × m_ω)
-        vl0, vl1, vl2, w0, w1, w2 = vel[i, 0], vel[i, 1], vel[i, 2], vel[i, 3], vel[i, 4], \
-            vel[i, 5]
+        vl0, vl1, vl2, w0, w1, w2 = vel[i, 0], vel[i, 1], vel[i, 2], vel[i, 3], vel[i, 4], vel[i, 5]
         acc[i, 0] += w1 * vj[2] - w2 * vj[1] + vl1 * vj[5] - vl2 * vj[4]
         acc[i, 1] += w2 * vj[0] - w0 * vj[2] + vl2 * vj[3] - vl0 * vj[5]
         acc[i, 2] += w0 * vj[1] - w1 * vj[0] + vl0 * vj[4] - vl1 * vj[3]
@@ -351,26 +430,44 @@ def _world_inertias(arrays, work):
     oR, op, m_sub, h_sub, Io_sub, RI = work[0], work[1], work[5], work[6], work[7], work[10]
     for i in range(mass.shape[0]):
         m = mass[i]
-        c0 = op[i, 0] + oR[i, 0, 0] * lever[i, 0] + oR[i, 0, 1] * lever[i, 1] \
+        c0 = (
+            op[i, 0]
+            + oR[i, 0, 0] * lever[i, 0]
+            + oR[i, 0, 1] * lever[i, 1]
             + oR[i, 0, 2] * lever[i, 2]
-        c1 = op[i, 1] + oR[i, 1, 0] * lever[i, 0] + oR[i, 1, 1] * lever[i, 1] \
+        )
+        c1 = (
+            op[i, 1]
+            + oR[i, 1, 0] * lever[i, 0]
+            + oR[i, 1, 1] * lever[i, 1]
             + oR[i, 1, 2] * lever[i, 2]
-        c2 = op[i, 2] + oR[i, 2, 0] * lever[i, 0] + oR[i, 2, 1] * lever[i, 1] \
+        )
+        c2 = (
+            op[i, 2]
+            + oR[i, 2, 0] * lever[i, 0]
+            + oR[i, 2, 1] * lever[i, 1]
             + oR[i, 2, 2] * lever[i, 2]
+        )
         m_sub[i] = m
         h_sub[i, 0], h_sub[i, 1], h_sub[i, 2] = m * c0, m * c1, m * c2
         for r in range(3):  # RI = oR I_c
             for c in range(3):
-                RI[r, c] = (oR[i, r, 0] * inertia_c[i, 0, c] + oR[i, r, 1] * inertia_c[i, 1, c]
-                            + oR[i, r, 2] * inertia_c[i, 2, c])
+                RI[r, c] = (
+                    oR[i, r, 0] * inertia_c[i, 0, c]
+                    + oR[i, r, 1] * inertia_c[i, 1, c]
+                    + oR[i, r, 2] * inertia_c[i, 2, c]
+                )
         cc = c0 * c0 + c1 * c1 + c2 * c2
         for r in range(3):
             cr = c0 if r == 0 else (c1 if r == 1 else c2)
             for c in range(3):
                 cc_ = c0 if c == 0 else (c1 if c == 1 else c2)
-                Io_sub[i, r, c] = (RI[r, 0] * oR[i, c, 0] + RI[r, 1] * oR[i, c, 1]
-                                   + RI[r, 2] * oR[i, c, 2]
-                                   + m * ((cc if r == c else 0.0) - cr * cc_))
+                Io_sub[i, r, c] = (
+                    RI[r, 0] * oR[i, c, 0]
+                    + RI[r, 1] * oR[i, c, 1]
+                    + RI[r, 2] * oR[i, c, 2]
+                    + m * ((cc if r == c else 0.0) - cr * cc_)
+                )
 
 
 @njit(cache=True, error_model="numpy")
@@ -391,17 +488,47 @@ def _inertia_times(m_sub, h_sub, Io_sub, i, ml0, ml1, ml2, mw0, mw1, mw2, out, k
 def _body_forces(arrays, work):
     """RNEA's forward forces f_i = I_i (a_i - g) + v_i ×* (I_i v_i) (own inertia)."""
     gravity = arrays[11]
-    vel, acc, m_sub, h_sub, Io_sub, force, Iv = work[3], work[4], work[5], work[6], work[7], \
-        work[8], work[9]
+    vel, acc, m_sub, h_sub, Io_sub, force, Iv = (
+        work[3],
+        work[4],
+        work[5],
+        work[6],
+        work[7],
+        work[8],
+        work[9],
+    )
     Iv2 = Iv.reshape((1, 6))
     for i in range(vel.shape[0]):
-        _inertia_times(m_sub, h_sub, Io_sub, i, acc[i, 0] - gravity[0], acc[i, 1] - gravity[1],
-                       acc[i, 2] - gravity[2], acc[i, 3], acc[i, 4], acc[i, 5], force, i)
-        _inertia_times(m_sub, h_sub, Io_sub, i, vel[i, 0], vel[i, 1], vel[i, 2], vel[i, 3],
-                       vel[i, 4], vel[i, 5], Iv2, 0)
+        _inertia_times(
+            m_sub,
+            h_sub,
+            Io_sub,
+            i,
+            acc[i, 0] - gravity[0],
+            acc[i, 1] - gravity[1],
+            acc[i, 2] - gravity[2],
+            acc[i, 3],
+            acc[i, 4],
+            acc[i, 5],
+            force,
+            i,
+        )
+        _inertia_times(
+            m_sub,
+            h_sub,
+            Io_sub,
+            i,
+            vel[i, 0],
+            vel[i, 1],
+            vel[i, 2],
+            vel[i, 3],
+            vel[i, 4],
+            vel[i, 5],
+            Iv2,
+            0,
+        )
         # force cross (lin first): v ×* f = (ω × f_l, v_l × f_l + ω × n)
-        vl0, vl1, vl2, w0, w1, w2 = vel[i, 0], vel[i, 1], vel[i, 2], vel[i, 3], vel[i, 4], \
-            vel[i, 5]
+        vl0, vl1, vl2, w0, w1, w2 = vel[i, 0], vel[i, 1], vel[i, 2], vel[i, 3], vel[i, 4], vel[i, 5]
         f0, f1, f2, n0, n1, n2 = Iv[0], Iv[1], Iv[2], Iv[3], Iv[4], Iv[5]
         force[i, 0] += w1 * f2 - w2 * f1
         force[i, 1] += w2 * f0 - w0 * f2
@@ -413,8 +540,14 @@ def _body_forces(arrays, work):
 
 @njit(cache=True, error_model="numpy")
 def _dot6(S, d, F, k):
-    return (S[d, 0] * F[k, 0] + S[d, 1] * F[k, 1] + S[d, 2] * F[k, 2] + S[d, 3] * F[k, 3]
-            + S[d, 4] * F[k, 4] + S[d, 5] * F[k, 5])
+    return (
+        S[d, 0] * F[k, 0]
+        + S[d, 1] * F[k, 1]
+        + S[d, 2] * F[k, 2]
+        + S[d, 3] * F[k, 3]
+        + S[d, 4] * F[k, 4]
+        + S[d, 5] * F[k, 5]
+    )
 
 
 @njit(cache=True, error_model="numpy")
@@ -427,8 +560,9 @@ def _backward(arrays, work, M_out, nle_out):
     for i in range(parent.shape[0] - 1, -1, -1):
         for d in range(iv[i], iv[i] + nv_body[i]):
             nle_out[d] = _dot6(S, d, force, i)
-            _inertia_times(m_sub, h_sub, Io_sub, i, S[d, 0], S[d, 1], S[d, 2], S[d, 3], S[d, 4],
-                           S[d, 5], F2, 0)
+            _inertia_times(
+                m_sub, h_sub, Io_sub, i, S[d, 0], S[d, 1], S[d, 2], S[d, 3], S[d, 4], S[d, 5], F2, 0
+            )
             j = i
             while j != NO_BODY:
                 for e in range(iv[j], iv[j] + nv_body[j]):
@@ -466,18 +600,35 @@ def dynamics(arrays, work, q, v, M_out, nle_out):
 def _center_of_mass(arrays, work, com_out, vcom_out, acom_out, Jcom_out):
     """CoM c = Σ m c_i / m_tot, its velocity and its acceleration at q̈ = 0 (J_com q̇ and
     J̇_com q̇, III-B-2), and J_com columns (m_sub S_l + S_ω × h_sub) / m_tot."""
-    parent, iv, nv_body, mass, lever, total = arrays[0], arrays[6], arrays[7], arrays[8], \
-        arrays[9], arrays[16]
-    oR, op, S, vel, acc, m_sub, h_sub = work[0], work[1], work[2], work[3], work[4], work[5], \
-        work[6]
+    parent, iv, nv_body, mass, lever, total = (
+        arrays[0],
+        arrays[6],
+        arrays[7],
+        arrays[8],
+        arrays[9],
+        arrays[16],
+    )
+    oR, op, S, vel, acc, m_sub, h_sub = (
+        work[0],
+        work[1],
+        work[2],
+        work[3],
+        work[4],
+        work[5],
+        work[6],
+    )
     for k in range(3):
         com_out[k] = vcom_out[k] = acom_out[k] = 0.0
     for i in range(parent.shape[0]):
         m = mass[i]
         m_sub[i] = m
         for r in range(3):
-            h_sub[i, r] = m * (op[i, r] + oR[i, r, 0] * lever[i, 0] + oR[i, r, 1] * lever[i, 1]
-                               + oR[i, r, 2] * lever[i, 2])
+            h_sub[i, r] = m * (
+                op[i, r]
+                + oR[i, r, 0] * lever[i, 0]
+                + oR[i, r, 1] * lever[i, 1]
+                + oR[i, r, 2] * lever[i, 2]
+            )
         h0, h1, h2 = h_sub[i, 0], h_sub[i, 1], h_sub[i, 2]
         w0, w1, w2 = vel[i, 3], vel[i, 4], vel[i, 5]
         # m v_c = m v_o + ω × h; m a_c = m a_o + α × h + ω × (m v_c)
@@ -515,20 +666,39 @@ def _frames(arrays, work, J_frames_out, v_frames_out, a_frames_out, oMf_out):
     """Per frame, LOCAL_WORLD_ALIGNED (origin at the frame, world axes): J (support columns
     S_l + S_ω × p, zero elsewhere), spatial velocity, classical acceleration at q̈ = 0
     (a_l + α × p + ω × v_p, eq 16's J̇ q̇) and oMf = oM_body · placement."""
-    parent, iv, nv_body, frame_body, frame_R, frame_p = arrays[0], arrays[6], arrays[7], \
-        arrays[12], arrays[13], arrays[14]
+    parent, iv, nv_body, frame_body, frame_R, frame_p = (
+        arrays[0],
+        arrays[6],
+        arrays[7],
+        arrays[12],
+        arrays[13],
+        arrays[14],
+    )
     oR, op, S, vel, acc = work[0], work[1], work[2], work[3], work[4]
     for f in range(frame_body.shape[0]):
         b = frame_body[f]
         T = oMf_out[f]
         for r in range(3):
             for c in range(3):
-                T[r, c] = frame_R[f, r, c] if b == NO_BODY else (
-                    oR[b, r, 0] * frame_R[f, 0, c] + oR[b, r, 1] * frame_R[f, 1, c]
-                    + oR[b, r, 2] * frame_R[f, 2, c])
-            T[r, 3] = frame_p[f, r] if b == NO_BODY else (
-                op[b, r] + oR[b, r, 0] * frame_p[f, 0] + oR[b, r, 1] * frame_p[f, 1]
-                + oR[b, r, 2] * frame_p[f, 2])
+                T[r, c] = (
+                    frame_R[f, r, c]
+                    if b == NO_BODY
+                    else (
+                        oR[b, r, 0] * frame_R[f, 0, c]
+                        + oR[b, r, 1] * frame_R[f, 1, c]
+                        + oR[b, r, 2] * frame_R[f, 2, c]
+                    )
+                )
+            T[r, 3] = (
+                frame_p[f, r]
+                if b == NO_BODY
+                else (
+                    op[b, r]
+                    + oR[b, r, 0] * frame_p[f, 0]
+                    + oR[b, r, 1] * frame_p[f, 1]
+                    + oR[b, r, 2] * frame_p[f, 2]
+                )
+            )
         T[3, 0] = T[3, 1] = T[3, 2] = 0.0
         T[3, 3] = 1.0
         J = J_frames_out[f]
@@ -556,26 +726,62 @@ def _frames(arrays, work, J_frames_out, v_frames_out, a_frames_out, oMf_out):
         a_frames_out[f, 0] = acc[b, 0] + acc[b, 4] * pz - acc[b, 5] * py + w1 * vp2 - w2 * vp1
         a_frames_out[f, 1] = acc[b, 1] + acc[b, 5] * px - acc[b, 3] * pz + w2 * vp0 - w0 * vp2
         a_frames_out[f, 2] = acc[b, 2] + acc[b, 3] * py - acc[b, 4] * px + w0 * vp1 - w1 * vp0
-        a_frames_out[f, 3], a_frames_out[f, 4], a_frames_out[f, 5] = acc[b, 3], acc[b, 4], \
-            acc[b, 5]
+        a_frames_out[f, 3], a_frames_out[f, 4], a_frames_out[f, 5] = acc[b, 3], acc[b, 4], acc[b, 5]
 
 
 @njit(cache=True, error_model="numpy")
-def kinematics(arrays, work, q, v, joint_pos_out, com_out, vcom_out, acom_out, Jcom_out,
-               J_frames_out, v_frames_out, a_frames_out, oMf_out):
+def kinematics(
+    arrays,
+    work,
+    q,
+    v,
+    joint_pos_out,
+    com_out,
+    vcom_out,
+    acom_out,
+    Jcom_out,
+    J_frames_out,
+    v_frames_out,
+    a_frames_out,
+    oMf_out,
+):
     """The kinematics pass at (q, v, q̈ = 0) of `controllers.dynamics._kinematics` and the
     tasks' frame terms: joint origins (oMi translations of `joint_ids`), CoM, its velocity,
     drift and Jacobian (III-B-2), and per frame of `frame_ids` J, v, classical a (LWA, linear
     then angular) and oMf (eq 16's r_ee, φ_ee rows)."""
     _placements(arrays, work, q)
     _columns(arrays, work)
-    kinematics_same_q(arrays, work, v, joint_pos_out, com_out, vcom_out, acom_out, Jcom_out,
-                      J_frames_out, v_frames_out, a_frames_out, oMf_out)
+    kinematics_same_q(
+        arrays,
+        work,
+        v,
+        joint_pos_out,
+        com_out,
+        vcom_out,
+        acom_out,
+        Jcom_out,
+        J_frames_out,
+        v_frames_out,
+        a_frames_out,
+        oMf_out,
+    )
 
 
 @njit(cache=True, error_model="numpy")
-def kinematics_same_q(arrays, work, v, joint_pos_out, com_out, vcom_out, acom_out, Jcom_out,
-                      J_frames_out, v_frames_out, a_frames_out, oMf_out):
+def kinematics_same_q(
+    arrays,
+    work,
+    v,
+    joint_pos_out,
+    com_out,
+    vcom_out,
+    acom_out,
+    Jcom_out,
+    J_frames_out,
+    v_frames_out,
+    a_frames_out,
+    oMf_out,
+):
     """`kinematics` right after `dynamics` (or `kinematics`) at the same q, at another v: the
     body placements and motion columns depend on q only, so they are reused from `work`."""
     _motion(arrays, work, v)

@@ -146,8 +146,12 @@ class _FrameTask(Task):
     def _frame(self, wip: WipModel, data: WipData):
         """(J (6 × n, w.r.t. the body rates), v6, a6, oMf (4 × 4)), world-aligned."""
         k = self.slot
-        return data.frame_jac[k] @ data.J_tf_body, data.frame_vel[k], data.frame_acc[k], \
-            data.frame_pose[k]
+        return (
+            data.frame_jac[k] @ data.J_tf_body,
+            data.frame_vel[k],
+            data.frame_acc[k],
+            data.frame_pose[k],
+        )
 
     def _frame_raw(self, wip: WipModel, data: WipData):
         """(J_frame (6 × nv), v6, a6, oMf (4 × 4)): the compiled task rows' inputs."""
@@ -185,9 +189,18 @@ class EePositionTask(_FrameTask):
     def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
         J_frame, v6, a6, oMf = self._frame_raw(wip, data)
         qp_kernel.position_task_rows(
-            J_frame, data.J_tf_body, data.jtf_pattern, v6, a6, oMf, data.axle_in_world_m,
+            J_frame,
+            data.J_tf_body,
+            data.jtf_pattern,
+            v6,
+            a6,
+            oMf,
+            data.axle_in_world_m,
             np.asarray(self.target_in_heading_m, dtype=float),
-            out.J, out.drift, out.error, out.velocity,
+            out.J,
+            out.drift,
+            out.error,
+            out.velocity,
         )
 
 
@@ -218,8 +231,19 @@ class EeOrientationTask(_FrameTask):
     def write_terms(self, wip, data, out):  # feedforward: zero (the rows start zeroed)
         J_frame, v6, a6, oMf = self._frame_raw(wip, data)
         qp_kernel.orientation_task_rows(
-            J_frame, data.J_tf_body, data.jtf_pattern, v6, a6, oMf, self.target_rotation,
-            out.J, out.drift, out.error, out.velocity, self._scratch)
+            J_frame,
+            data.J_tf_body,
+            data.jtf_pattern,
+            v6,
+            a6,
+            oMf,
+            self.target_rotation,
+            out.J,
+            out.drift,
+            out.error,
+            out.velocity,
+            self._scratch,
+        )
 
 
 WAITER_TILT_MAX_RAD = 0.3
@@ -244,8 +268,9 @@ class WaiterTask(EeOrientationTask):
         anyway, and a tray swung further takes the arm's torque from the balance). One
         compiled call writes the target in place (`tilted_target`)."""
         a_x, a_y = accel_in_heading_mps2
-        self.tilt_rad = tilted_target(float(a_x), float(a_y), WAITER_TILT_MAX_RAD,
-                                      self.level_rotation, self.target_vector)
+        self.tilt_rad = tilted_target(
+            float(a_x), float(a_y), WAITER_TILT_MAX_RAD, self.level_rotation, self.target_vector
+        )
 
 
 @njit(cache=True)

@@ -122,15 +122,27 @@ class WipmParams:
         Example figures for tests and defaults; a controller uses `with_lambda` from the robot.
         """
         m_wheel_kg = 4.66
-        return cls(R=0.25, m_w=2 * m_wheel_kg, I_w=2 * 0.5 * m_wheel_kg * 0.25**2, M=133.0,
-                   X_com=0.0, Z_com=0.55, I=55.0, g=9.81, c_wheel=0.5, L_track=0.715,
-                   I_yaw=6.0)
+        return cls(
+            R=0.25,
+            m_w=2 * m_wheel_kg,
+            I_w=2 * 0.5 * m_wheel_kg * 0.25**2,
+            M=133.0,
+            X_com=0.0,
+            Z_com=0.55,
+            I=55.0,
+            g=9.81,
+            c_wheel=0.5,
+            L_track=0.715,
+            I_yaw=6.0,
+        )
 
-    def with_lambda(self, X_com: float, Z_com: float, I: float,
-                    I_yaw: float | None = None) -> WipmParams:
+    def with_lambda(
+        self, X_com: float, Z_com: float, I: float, I_yaw: float | None = None
+    ) -> WipmParams:
         """λ(q) from the full robot (§III-B2): CoM, inertia about the axle, yaw inertia."""
-        return replace(self, X_com=X_com, Z_com=Z_com, I=I,
-                       I_yaw=self.I_yaw if I_yaw is None else I_yaw)
+        return replace(
+            self, X_com=X_com, Z_com=Z_com, I=I, I_yaw=self.I_yaw if I_yaw is None else I_yaw
+        )
 
     @property
     def L(self) -> float:
@@ -161,11 +173,11 @@ class WipmParams:
         try:
             p = np.array(packed_values(*self.field_values()))
         except ArithmeticError as exc:  # (Python floats raise on overflow, not give inf)
-            raise NonFiniteError("derived WIPM constants overflow", error=str(exc),
-                                 params=self) from exc
+            raise NonFiniteError(
+                "derived WIPM constants overflow", error=str(exc), params=self
+            ) from exc
         if not all_finite(p):
-            raise NonFiniteError("derived WIPM constants overflow", packed=p.tolist(),
-                                 params=self)
+            raise NonFiniteError("derived WIPM constants overflow", packed=p.tolist(), params=self)
         return p
 
     def field_values(self) -> tuple[float, ...]:
@@ -176,25 +188,43 @@ class WipmParams:
         """`packed()`, checking the 3D model's yaw inertia is not zero."""
         p = self.packed()
         if spatial and p[P_IPSI0] <= 0.0:
-            raise InvalidParameterError("3D WIPM needs a yaw inertia", I_yaw=self.I_yaw,
-                                        L_track=self.L_track, I_w=self.I_w)
+            raise InvalidParameterError(
+                "3D WIPM needs a yaw inertia", I_yaw=self.I_yaw, L_track=self.L_track, I_w=self.I_w
+            )
         return p
 
 
 _WIPM_FIELDS = tuple(f.name for f in fields(WipmParams))  # dataclasses.fields per call is slow
 
 
-def packed_values(R: float, m_w: float, I_w: float, M: float, X_com: float, Z_com: float,
-                  I: float, g: float, c_wheel: float, L_track: float,
-                  I_yaw: float) -> tuple[float, ...]:
+def packed_values(
+    R: float,
+    m_w: float,
+    I_w: float,
+    M: float,
+    X_com: float,
+    Z_com: float,
+    I: float,
+    g: float,
+    c_wheel: float,
+    L_track: float,
+    I_yaw: float,
+) -> tuple[float, ...]:
     """The kernels' parameter vector of these WipmParams fields, in P_* order: eq 14's α, β,
     L, M L², the yaw inertia without the body's pitch term and the wheels' spin damping
     (Python floats: the one formula, `packed` and `packed_checked` both use it)."""
     L = math.hypot(X_com, Z_com)
     half_track_over_r = 0.5 * L_track / R
-    return (R, g, R / (M * L) * (M + m_w + I_w / R**2), I / (M * L), L, M * L**2,
-            I_yaw + m_w * (0.5 * L_track) ** 2 + 0.5 * I_w + I_w * half_track_over_r**2,
-            2.0 * c_wheel * half_track_over_r**2)
+    return (
+        R,
+        g,
+        R / (M * L) * (M + m_w + I_w / R**2),
+        I / (M * L),
+        L,
+        M * L**2,
+        I_yaw + m_w * (0.5 * L_track) ** 2 + 0.5 * I_w + I_w * half_track_over_r**2,
+        2.0 * c_wheel * half_track_over_r**2,
+    )
 
 
 def packed_checked(values: tuple[float, ...], spatial: bool) -> tuple[float, ...]:
@@ -203,8 +233,12 @@ def packed_checked(values: tuple[float, ...], spatial: bool) -> tuple[float, ...
     object is built and raises its own error (with the field and value)."""
     R, m_w, I_w, M, X_com, Z_com, I, g, c_wheel, L_track, I_yaw = values
     p = None
-    if (min(R, M, I) > 0.0 and min(m_w, I_w, g, c_wheel, L_track, I_yaw) >= 0.0
-            and (X_com != 0.0 or Z_com != 0.0) and math.isfinite(sum(values))):
+    if (
+        min(R, M, I) > 0.0
+        and min(m_w, I_w, g, c_wheel, L_track, I_yaw) >= 0.0
+        and (X_com != 0.0 or Z_com != 0.0)
+        and math.isfinite(sum(values))
+    ):
         with contextlib.suppress(ArithmeticError):
             p = packed_values(*values)
     # (every entry is >= 0 here: a finite sum is all of them finite)
@@ -224,8 +258,12 @@ def _x_ddot(p, theta, theta_dot, psi_dot, theta_ddot):
     s = math.sin(theta)
     c = math.cos(theta)
     r = p[P_R]
-    num = (p[P_G] * s + r * s * theta_dot * theta_dot + (r + p[P_L] * c) * s * psi_dot * psi_dot
-           - (p[P_BETA] + r * c) * theta_ddot)
+    num = (
+        p[P_G] * s
+        + r * s * theta_dot * theta_dot
+        + (r + p[P_L] * c) * s * psi_dot * psi_dot
+        - (p[P_BETA] + r * c) * theta_ddot
+    )
     return num / (p[P_ALPHA] + c)
 
 
@@ -238,10 +276,18 @@ def _x_ddot_partials(p, theta, theta_dot, psi_dot, theta_ddot):
     ell = p[P_L]
     den = p[P_ALPHA] + c
     psi2 = psi_dot * psi_dot
-    xdd = (p[P_G] * s + r * s * theta_dot * theta_dot + (r + ell * c) * s * psi2
-           - (p[P_BETA] + r * c) * theta_ddot) / den
-    dnum_dtheta = (p[P_G] * c + r * c * theta_dot * theta_dot
-                   + ((r + ell * c) * c - ell * s * s) * psi2 + r * s * theta_ddot)
+    xdd = (
+        p[P_G] * s
+        + r * s * theta_dot * theta_dot
+        + (r + ell * c) * s * psi2
+        - (p[P_BETA] + r * c) * theta_ddot
+    ) / den
+    dnum_dtheta = (
+        p[P_G] * c
+        + r * c * theta_dot * theta_dot
+        + ((r + ell * c) * c - ell * s * s) * psi2
+        + r * s * theta_ddot
+    )
     d_theta = (dnum_dtheta + xdd * s) / den
     d_theta_dot = 2.0 * r * s * theta_dot / den
     d_psi_dot = 2.0 * (r + ell * c) * s * psi_dot / den
@@ -370,8 +416,9 @@ def continuous_dynamics(params: WipmParams, X: np.ndarray, u: np.ndarray) -> np.
     return step(params, X, u, 1.0) - X
 
 
-def jacobians(params: WipmParams, X: np.ndarray, u: np.ndarray,
-              dt: float) -> tuple[np.ndarray, np.ndarray]:
+def jacobians(
+    params: WipmParams, X: np.ndarray, u: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Analytic (f_x, f_u) of the discrete step."""
     X = np.asarray(X, dtype=float)
     u = np.atleast_1d(np.asarray(u, dtype=float))
@@ -386,8 +433,9 @@ def jacobians(params: WipmParams, X: np.ndarray, u: np.ndarray,
     return fx, fu
 
 
-def linearize_upright(params: WipmParams, spatial: bool = False,
-                      heading_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def linearize_upright(
+    params: WipmParams, spatial: bool = False, heading_rad: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Continuous (A, B) of f_c at rest upright (θ = 0, all rates 0, ψ = heading_rad).
 
     Euler makes f_x = I + Δt A and f_u = Δt B exactly, so (A, B) is read off with Δt = 1.
@@ -400,8 +448,9 @@ def linearize_upright(params: WipmParams, spatial: bool = False,
     return fx - np.eye(nx), fu
 
 
-def planar_forward_dynamics(params: WipmParams, X: np.ndarray, tau1_nm: float,
-                            wheel_count: int = 2) -> tuple[float, float]:
+def planar_forward_dynamics(
+    params: WipmParams, X: np.ndarray, tau1_nm: float, wheel_count: int = 2
+) -> tuple[float, float]:
     """(ẍ, θ̈) of eq 11-12 (corrected) under motor torque τ1 (eq 5) and wheel friction.
 
     Not used by the planner (it eliminates τ1); it is the model the zero dynamics come from,
@@ -413,8 +462,12 @@ def planar_forward_dynamics(params: WipmParams, X: np.ndarray, tau1_nm: float,
     m_total = params.m_w + params.I_w / R**2 + M
     tau_fric = -wheel_count * params.c_wheel * (x_dot / R - theta_dot)  # on the wheels
     mass = np.array([[m_total, M * L * c], [M * L * c, params.I]])
-    rhs = np.array([(-tau1_nm + tau_fric) / R + M * L * s * theta_dot**2,
-                    tau1_nm - tau_fric + M * params.g * L * s])
+    rhs = np.array(
+        [
+            (-tau1_nm + tau_fric) / R + M * L * s * theta_dot**2,
+            tau1_nm - tau_fric + M * params.g * L * s,
+        ]
+    )
     x_ddot, theta_ddot = np.linalg.solve(mass, rhs)
     return float(x_ddot), float(theta_ddot)
 
@@ -424,6 +477,9 @@ def planar_energy(params: WipmParams, X: np.ndarray) -> float:
     theta, theta_dot, _, x_dot = (float(v) for v in X)
     M, L = params.M, params.L
     m_total = params.m_w + params.I_w / params.R**2 + M
-    kinetic = (0.5 * m_total * x_dot**2 + M * L * math.cos(theta) * x_dot * theta_dot
-               + 0.5 * params.I * theta_dot**2)
+    kinetic = (
+        0.5 * m_total * x_dot**2
+        + M * L * math.cos(theta) * x_dot * theta_dot
+        + 0.5 * params.I * theta_dot**2
+    )
     return kinetic + M * params.g * L * math.cos(theta)

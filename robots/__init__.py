@@ -217,12 +217,15 @@ def _free_root_mj_to_pin(qpos, qvel, nq, nv):
     w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
     q[3], q[4], q[5], q[6] = x, y, z, w
     a, b, c = qvel[0], qvel[1], qvel[2]  # v_world; v_local[j] = Σ_i R[i, j] v_world[i]
-    v[0] = (w * w + x * x - y * y - z * z) * a + 2.0 * (x * y + w * z) * b \
-        + 2.0 * (x * z - w * y) * c
-    v[1] = 2.0 * (x * y - w * z) * a + (w * w - x * x + y * y - z * z) * b \
-        + 2.0 * (y * z + w * x) * c
-    v[2] = 2.0 * (x * z + w * y) * a + 2.0 * (y * z - w * x) * b \
-        + (w * w - x * x - y * y + z * z) * c
+    v[0] = (
+        (w * w + x * x - y * y - z * z) * a + 2.0 * (x * y + w * z) * b + 2.0 * (x * z - w * y) * c
+    )
+    v[1] = (
+        2.0 * (x * y - w * z) * a + (w * w - x * x + y * y - z * z) * b + 2.0 * (y * z + w * x) * c
+    )
+    v[2] = (
+        2.0 * (x * z + w * y) * a + 2.0 * (y * z - w * x) * b + (w * w - x * x - y * y + z * z) * c
+    )
     return q, v
 
 

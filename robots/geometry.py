@@ -84,8 +84,9 @@ def robot_nonwheel_geoms(robot) -> np.ndarray:
     bodies whose floor contact is a fall: the fall detector's set too)."""
     m = robot.mj_model
     base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, robot.frames["base_body"])
-    wheels = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b)
-              for b in robot.frames["wheel_bodies"]]
+    wheels = [
+        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in robot.frames["wheel_bodies"]
+    ]
     body = m.geom_bodyid
     return (m.body_rootid[body] == m.body_rootid[base]) & ~np.isin(body, wheels)
 
@@ -94,8 +95,7 @@ def _robot_geoms(robot) -> list[int]:
     """`robot_nonwheel_geoms` that can collide with the floor (not visual geoms)."""
     m = robot.mj_model
     floors = _floor_geoms(m)
-    return [int(g) for g in np.flatnonzero(robot_nonwheel_geoms(robot))
-            if _collides(m, g, floors)]
+    return [int(g) for g in np.flatnonzero(robot_nonwheel_geoms(robot)) if _collides(m, g, floors)]
 
 
 def _collides(m, g: int, floors: list[int]) -> bool:

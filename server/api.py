@@ -44,12 +44,20 @@ class RunRequest(BaseModel):
     duration_s: float | None = Field(None, gt=0.0, le=3600.0)
 
 
-def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = None,
-               runs_dir: str = str(RUNS_DIR), presets_dir: str | Path = "presets") -> FastAPI:
+def create_app(
+    loop: Any,
+    token: str | None = None,
+    jobs: JobManager | None = None,
+    runs_dir: str = str(RUNS_DIR),
+    presets_dir: str | Path = "presets",
+) -> FastAPI:
     """`loop`: anything with submit(cmd), snapshot() and robot (SimLoop, RemoteLoop, ReplayLoop).
     `presets_dir`: where the task presets live (the UI's folder: web.ui.DEFAULT_PRESETS_DIR)."""
-    app = FastAPI(title="Wheelie", version="0.1.0",
-                  description="Whole-body control of wheeled humanoids: sim loop API.")
+    app = FastAPI(
+        title="Wheelie",
+        version="0.1.0",
+        description="Whole-body control of wheeled humanoids: sim loop API.",
+    )
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(_BadValueError, _bad_value)
     auth = Depends(bearer_auth(token))
@@ -65,8 +73,15 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
     @app.get("/api/health")
     def health() -> dict[str, Any]:
         snap = snapshot()
-        return {"ok": True, "robot": loop.robot.name, "t_s": snap.t_s, "seq": snap.seq,
-                "paused": snap.paused, "fallen": snap.fallen, "tick_count": snap.tick_count}
+        return {
+            "ok": True,
+            "robot": loop.robot.name,
+            "t_s": snap.t_s,
+            "seq": snap.seq,
+            "paused": snap.paused,
+            "fallen": snap.fallen,
+            "tick_count": snap.tick_count,
+        }
 
     @app.get("/api/state")
     def state() -> dict[str, Any]:
@@ -81,8 +96,12 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
         """The served robot and scenario, and the choices of `PUT /api/scenario`."""
         snap = snapshot()
         robot = snap.robot or loop.robot.name
-        return {"robot": robot, "scenario": getattr(snap, "scenario", None),
-                "robots": list_robots(), "scenarios": list_scenarios(robot)}
+        return {
+            "robot": robot,
+            "scenario": getattr(snap, "scenario", None),
+            "robots": list_robots(),
+            "scenarios": list_scenarios(robot),
+        }
 
     # --- robot and scenario -----------------------------------------------------------
     @app.put("/api/scenario", status_code=202, dependencies=[auth])
@@ -92,8 +111,12 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
         robots = list_robots()
         _require(cmd.robot in robots, "robot", cmd.robot, f"unknown robot; known: {robots}")
         known = list_scenarios(cmd.robot)
-        _require(cmd.scenario is None or cmd.scenario in known, "scenario", cmd.scenario,
-                 f"unknown scenario of {cmd.robot}; known: {known}")
+        _require(
+            cmd.scenario is None or cmd.scenario in known,
+            "scenario",
+            cmd.scenario,
+            f"unknown scenario of {cmd.robot}; known: {known}",
+        )
         return submit(cmd)
 
     # --- controller targets and parameters --------------------------------------------
@@ -134,8 +157,12 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
         known = snapshot().mpc_params
         if known:  # empty: a controller without MPC parameters; the loop rejects and counts it
             for name in cmd.weights:
-                _require(name in known, f"weights.{name}", name,
-                         f"unknown MPC parameter; known: {list(known)}")
+                _require(
+                    name in known,
+                    f"weights.{name}",
+                    name,
+                    f"unknown MPC parameter; known: {list(known)}",
+                )
         return submit(cmd)
 
     # --- sim control ------------------------------------------------------------------
@@ -215,8 +242,12 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
         known = snapshot().task_params
         for cmd in commands:
             if isinstance(cmd, cmds.SetTask):
-                _require(cmd.name in known, "name", name,
-                         f"preset task {cmd.name!r} unknown; known: {list(known)}")
+                _require(
+                    cmd.name in known,
+                    "name",
+                    name,
+                    f"preset task {cmd.name!r} unknown; known: {list(known)}",
+                )
         return {"queued": [submit(cmd)["queued"] for cmd in commands]}
 
     # --- runs and recordings ----------------------------------------------------------
@@ -225,8 +256,9 @@ def create_app(loop: Any, token: str | None = None, jobs: JobManager | None = No
         if jobs is None:
             raise HTTPException(503, "this server has no job manager")
         try:
-            job_id = jobs.submit(req.robot or loop.robot.name, req.scenario, req.controller,
-                                 req.duration_s)
+            job_id = jobs.submit(
+                req.robot or loop.robot.name, req.scenario, req.controller, req.duration_s
+            )
         except BadJobError as exc:
             raise _BadValueError(exc.field, exc.value, str(exc)) from exc
         return {"id": job_id, **jobs.get(job_id)}
@@ -265,20 +297,28 @@ def _require(ok: bool, field: str, value: Any, why: str) -> None:
 
 
 async def _bad_value(request: Request, exc: _BadValueError) -> JSONResponse:
-    detail = [{"loc": ["body", *exc.field.split(".")], "msg": exc.why, "type": "unknown_name",
-               "input": _safe(exc.value)}]
+    detail = [
+        {
+            "loc": ["body", *exc.field.split(".")],
+            "msg": exc.why,
+            "type": "unknown_name",
+            "input": _safe(exc.value),
+        }
+    ]
     return JSONResponse(status_code=422, content={"message": str(exc), "detail": detail})
 
 
 def bearer_auth(token: str | None):
     """FastAPI dependency: the bearer token is required only when the server has one."""
+
     def check(creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:  # noqa: B008
         if token is None:
             return
         given = "" if creds is None else creds.credentials
         if not hmac.compare_digest(given.encode(), token.encode()):
-            raise HTTPException(401, "missing or wrong bearer token",
-                                headers={"WWW-Authenticate": "Bearer"})
+            raise HTTPException(
+                401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"}
+            )
 
     return check
 
@@ -292,8 +332,9 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
         field = ".".join(p for p in loc if p != "body") or "(body)"
         value = _safe(err.get("input"))
         parts.append(f"{field}={value!r}: {err.get('msg')}")
-        detail.append({"loc": loc, "msg": str(err.get("msg")), "type": str(err.get("type")),
-                       "input": value})
+        detail.append(
+            {"loc": loc, "msg": str(err.get("msg")), "type": str(err.get("type")), "input": value}
+        )
     return JSONResponse(status_code=422, content={"message": "; ".join(parts), "detail": detail})
 
 

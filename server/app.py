@@ -31,22 +31,38 @@ DEFAULT_SCENARIO = "cup-tray"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="krang", help="robot folder under robots/")
-    parser.add_argument("--scenario", default=None,
-                        help=f"scenario of the robot (default: {DEFAULT_SCENARIO} where it exists;"
-                             " 'none' for a free session)")
+    parser.add_argument(
+        "--scenario",
+        default=None,
+        help=f"scenario of the robot (default: {DEFAULT_SCENARIO} where it exists;"
+        " 'none' for a free session)",
+    )
     parser.add_argument("--host", default="127.0.0.1", help="bind address of the UI and the API")
     parser.add_argument("--ui-port", type=int, default=8080)
     parser.add_argument("--api-port", type=int, default=8000)
-    parser.add_argument("--token", default=os.environ.get("WHEELIE_TOKEN"),
-                        help="bearer token for mutating API calls (default: $WHEELIE_TOKEN)")
-    parser.add_argument("--remote", metavar="ROBOT_ID", default=None,
-                        help="drive a robot bridge over Zenoh instead of the local sim")
+    parser.add_argument(
+        "--token",
+        default=os.environ.get("WHEELIE_TOKEN"),
+        help="bearer token for mutating API calls (default: $WHEELIE_TOKEN)",
+    )
+    parser.add_argument(
+        "--remote",
+        metavar="ROBOT_ID",
+        default=None,
+        help="drive a robot bridge over Zenoh instead of the local sim",
+    )
     parser.add_argument("--zenoh-config", default=None, help="Zenoh config file (with --remote)")
-    parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-                        help="Zenoh endpoint of the bridge or router (with --remote; default "
-                             "the profile's, or tcp/127.0.0.1:7447)")
-    parser.add_argument("--operator", default="app",
-                        help="operator name on the bridge's lease (with --remote)")
+    parser.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of the bridge or router (with --remote; default "
+        "the profile's, or tcp/127.0.0.1:7447)",
+    )
+    parser.add_argument(
+        "--operator", default="app", help="operator name on the bridge's lease (with --remote)"
+    )
     parser.add_argument("--runs-dir", default="runs", help="where recordings and runs go")
     parser.add_argument("--no-record", action="store_true", help="do not record the session")
     parser.add_argument("--no-ui", action="store_true", help="serve the API only")
@@ -63,9 +79,11 @@ def is_loopback(host: str) -> bool:
 
 def main(args: argparse.Namespace) -> int:
     if not is_loopback(args.host) and not args.token:
-        print(f"wheelie serve: --host {args.host} is not loopback; pass --token T (or set "
-              "WHEELIE_TOKEN) so that mutating API calls need 'Authorization: Bearer T'",
-              file=sys.stderr)
+        print(
+            f"wheelie serve: --host {args.host} is not loopback; pass --token T (or set "
+            "WHEELIE_TOKEN) so that mutating API calls need 'Authorization: Bearer T'",
+            file=sys.stderr,
+        )
         return 2
     try:
         parts = _build(args)
@@ -98,9 +116,18 @@ def _build(args: argparse.Namespace) -> dict[str, Any]:
     except (RobotError, ScenarioError) as exc:
         raise _UsageError(str(exc)) from exc
     scenario_name = None if scenario is None else scenario.name
-    recorder = None if args.no_record else Recorder.open_session(
-        robot.name, scenario_name, args.runs_dir, remote=args.remote, tray=robot.scene.tray,
-        cup=robot.scene.cup)
+    recorder = (
+        None
+        if args.no_record
+        else Recorder.open_session(
+            robot.name,
+            scenario_name,
+            args.runs_dir,
+            remote=args.remote,
+            tray=robot.scene.tray,
+            cup=robot.scene.cup,
+        )
+    )
     loop = _make_loop(args, robot, scenario, recorder)
     jobs = JobManager(args.runs_dir)
     app = create_app(loop, args.token, jobs, runs_dir=args.runs_dir)
@@ -130,8 +157,14 @@ def _make_loop(args: argparse.Namespace, robot: Any, scenario: Any, recorder: An
         from server import protocol as proto
 
         try:
-            return RemoteLoop(robot, args.remote, args.zenoh_config, operator=args.operator,
-                              connect=args.zenoh_connect, recorder=recorder)
+            return RemoteLoop(
+                robot,
+                args.remote,
+                args.zenoh_config,
+                operator=args.operator,
+                connect=args.zenoh_connect,
+                recorder=recorder,
+            )
         except proto.ProtocolError as exc:  # a robot id or operator name that is not a key chunk
             raise _UsageError(str(exc)) from exc
     from controllers.errors import ModelError
@@ -150,8 +183,9 @@ class ApiStartError(RuntimeError):
         self.host, self.port = host, port
 
 
-def _start_api(app: Any, host: str, port: int, timeout_s: float = 20.0
-               ) -> tuple[Any, threading.Thread]:
+def _start_api(
+    app: Any, host: str, port: int, timeout_s: float = 20.0
+) -> tuple[Any, threading.Thread]:
     """uvicorn in a thread; returns once it listens, or raises ApiStartError."""
     import time
 
@@ -174,8 +208,10 @@ def _start_ui(loop: Any, host: str, port: int) -> Any:
     try:
         from web.ui import start_ui
     except ImportError as exc:
-        print(f"warning: browser UI unavailable (web.ui.start_ui: {exc}); serving the API only",
-              file=sys.stderr)
+        print(
+            f"warning: browser UI unavailable (web.ui.start_ui: {exc}); serving the API only",
+            file=sys.stderr,
+        )
         return None
     return start_ui(loop, host, port)
 
@@ -184,14 +220,22 @@ def _check_bridge(remote: Any, timeout_s: float = 2.0) -> None:
     """Say which bridge answered (or that none did yet: the app keeps waiting for it)."""
     config = remote.query_config(timeout_s)
     if config is None:
-        print(f"warning: no bridge {remote.keys.robot_id!r} answered yet; the app shows it "
-              "once its liveliness token appears", file=sys.stderr)
+        print(
+            f"warning: no bridge {remote.keys.robot_id!r} answered yet; the app shows it "
+            "once its liveliness token appears",
+            file=sys.stderr,
+        )
         return
-    print(f"bridge: {config.get('robot')} as {config.get('robot_id')} "
-          f"(boot {config.get('boot_id')}, backend {config.get('backend')})")
+    print(
+        f"bridge: {config.get('robot')} as {config.get('robot_id')} "
+        f"(boot {config.get('boot_id')}, backend {config.get('backend')})"
+    )
     if config.get("robot") != remote.robot.name:
-        print(f"warning: the bridge runs {config.get('robot')!r} but the app loaded "
-              f"{remote.robot.name!r}; pass --robot {config.get('robot')}", file=sys.stderr)
+        print(
+            f"warning: the bridge runs {config.get('robot')!r} but the app loaded "
+            f"{remote.robot.name!r}; pass --robot {config.get('robot')}",
+            file=sys.stderr,
+        )
 
 
 def _url(host: str, port: int) -> str:
@@ -217,12 +261,16 @@ def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: A
     ui = None if args.no_ui else _start_ui(loop, args.host, args.ui_port)
     if not is_loopback(args.host):
         ui_url = ui.url if ui else _url(args.host, args.ui_port)
-        print("warning: the browser UI (viser) has no authentication: anyone who reaches "
-              f"{ui_url} can operate the robot", file=sys.stderr)
+        print(
+            "warning: the browser UI (viser) has no authentication: anyone who reaches "
+            f"{ui_url} can operate the robot",
+            file=sys.stderr,
+        )
     if ui is not None:
         print(f"UI:  {ui.url}")
-    print(f"API: {_url(args.host, args.api_port)}/api  (docs: {_url(args.host, args.api_port)}"
-          "/docs)")
+    print(
+        f"API: {_url(args.host, args.api_port)}/api  (docs: {_url(args.host, args.api_port)}/docs)"
+    )
     if recorder is not None:
         print(f"recording: {recorder.path}")
     print("Ctrl-C to stop.", flush=True)
@@ -235,8 +283,9 @@ def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: A
     return code
 
 
-def _shutdown(ui: Any, api_server: Any, api_thread: threading.Thread, loop: Any, jobs: Any,
-              recorder: Any) -> None:
+def _shutdown(
+    ui: Any, api_server: Any, api_thread: threading.Thread, loop: Any, jobs: Any, recorder: Any
+) -> None:
     for handle in (ui,):
         stop = getattr(handle, "stop", None)
         if callable(stop):

@@ -67,8 +67,18 @@ from server.bridge_io import (
 )
 from server.safety import SafetyParams, SafetySupervisor, apply_drive, apply_goal
 
-__all__ = ["DEFAULT_ENDPOINT", "DEFAULT_ZENOH_CONFIG", "PHASES", "REPO", "BodyMetrics",
-           "BridgeError", "ControlLoop", "IoSupervisor", "TickProfile", "zenoh_config"]
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "DEFAULT_ZENOH_CONFIG",
+    "PHASES",
+    "REPO",
+    "BodyMetrics",
+    "BridgeError",
+    "ControlLoop",
+    "IoSupervisor",
+    "TickProfile",
+    "zenoh_config",
+]
 DEFAULT_CONTROLLER = "controllers.hierarchical:HierarchicalController"
 SCALARS_PACK = struct.Struct(f"<{len(SCALARS)}d")  # the frame's scalars, packed in place
 FRAME_EVERY_TICKS = 100  # a telemetry frame at least this often, requested or not
@@ -97,8 +107,14 @@ class BodyMetrics:
     def __call__(self, state: RobotState) -> dict[str, float]:
         q, v = state.q, state.v
         if self.planar:  # composite root: x, z, pitch (slides/hinge in world axes)
-            return {"x": float(q[0]), "y": 0.0, "psi": 0.0, "v": float(v[0]), "omega": 0.0,
-                    "pitch": float(q[2]) - self._pitch0}
+            return {
+                "x": float(q[0]),
+                "y": 0.0,
+                "psi": 0.0,
+                "v": float(v[0]),
+                "omega": 0.0,
+                "pitch": float(q[2]) - self._pitch0,
+            }
         x_m, y_m, _, qx, qy, qz, qw = q[:7].tolist()
         R = _rot_rows(qx, qy, qz, qw)
         R0 = self._R0
@@ -110,16 +126,19 @@ class BodyMetrics:
         pitch = math.atan2(c * r02 + s * r12, r22)  # heading · up_now vs up_now.z
         vx, vy, vz, wx, wy, wz = v[:6].tolist()
         v_fwd = c * (R[0][0] * vx + R[0][1] * vy + R[0][2] * vz) + s * (
-            R[1][0] * vx + R[1][1] * vy + R[1][2] * vz)
+            R[1][0] * vx + R[1][1] * vy + R[1][2] * vz
+        )
         omega_z = R[2][0] * wx + R[2][1] * wy + R[2][2] * wz
         return {"x": x_m, "y": y_m, "psi": psi, "v": v_fwd, "omega": omega_z, "pitch": pitch}
 
 
 def _rot_rows(x: float, y: float, z: float, w: float) -> tuple[tuple[float, ...], ...]:
     """Rotation matrix rows of a unit quaternion (x, y, z, w)."""
-    return ((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
-            (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
-            (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)))
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+        (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+        (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
+    )
 
 
 def _dot(a, b) -> float:
@@ -168,10 +187,19 @@ class ControlLoop:
     child asks for a frame (at its publish rates) and at least every 100 ticks.
     """
 
-    def __init__(self, robot: Robot, backend, controller, safety: SafetySupervisor,
-                 fall_pitch_rad: float = 1.0, overrun_stop: bool = False,
-                 max_controller_errors: int = 50, telemetry: TelemetrySegment | None = None,
-                 cpus: list[int] | None = None, wait: str = "spin"):
+    def __init__(
+        self,
+        robot: Robot,
+        backend,
+        controller,
+        safety: SafetySupervisor,
+        fall_pitch_rad: float = 1.0,
+        overrun_stop: bool = False,
+        max_controller_errors: int = 50,
+        telemetry: TelemetrySegment | None = None,
+        cpus: list[int] | None = None,
+        wait: str = "spin",
+    ):
         if wait not in WAITS:
             raise BridgeError(f"unknown wait {wait!r}; known: {', '.join(WAITS)}")
         self.robot, self.backend, self.controller, self.safety = robot, backend, controller, safety
@@ -186,8 +214,11 @@ class ControlLoop:
         self.telemetry = telemetry
         self.profile = telemetry.profile if telemetry is not None else TickProfile()
         nu = robot.mj_model.nu
-        self._frame = TelemetryFrame(telemetry.layout if telemetry is not None else
-                                     TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, nu))
+        self._frame = TelemetryFrame(
+            telemetry.layout
+            if telemetry is not None
+            else TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, nu)
+        )
         self._texts: tuple[str, str] | None = None
         self._rejects_seen = -1
         self._frame_countdown = 0  # the first tick writes a frame
@@ -379,8 +410,9 @@ class ControlLoop:
     def on_command(self, rec: CommandRecord) -> None:
         """Judge one validated command on the bridge's clock (its receive time in the child)."""
         safety = self.safety
-        decision = safety.on_command(rec.kind, rec.operator, rec.seq, rec.t_sender_s, rec.rx_s,
-                                     apply=_applier(rec))
+        decision = safety.on_command(
+            rec.kind, rec.operator, rec.seq, rec.t_sender_s, rec.rx_s, apply=_applier(rec)
+        )
         if not decision.accepted:
             return
         lease = safety.lease_min_delay_s()
@@ -398,29 +430,63 @@ class ControlLoop:
             if name not in params:
                 self.safety.on_reject("unknown_task")
                 continue
-            values = rec.floats[4 * i: 4 * i + 4]
-            changed = {attr: bool(value) if attr == "enabled" else value
-                       for attr, value in zip(("weight", "kp", "kv", "enabled"), values,
-                                              strict=True) if not math.isnan(value)}
+            values = rec.floats[4 * i : 4 * i + 4]
+            changed = {
+                attr: bool(value) if attr == "enabled" else value
+                for attr, value in zip(("weight", "kp", "kv", "enabled"), values, strict=True)
+                if not math.isnan(value)
+            }
             params[name] = dataclasses.replace(params[name], **changed)
 
     # --- outputs: the shared telemetry frame --------------------------------------------------
-    def _write_telemetry(self, now_s: float, state: RobotState, tau: np.ndarray,
-                         m: dict[str, float], d: dict[str, Any]) -> None:
+    def _write_telemetry(
+        self,
+        now_s: float,
+        state: RobotState,
+        tau: np.ndarray,
+        m: dict[str, float],
+        d: dict[str, Any],
+    ) -> None:
         """One struct pack + three array copies into the staging frame, one memcpy into the
         seqlock (~5 µs on Krang); the I/O child does the rest at the publish rates."""
         s, st, frame = self.safety, self.stats, self._frame
         lay, f = frame.layout, frame.f
         SCALARS_PACK.pack_into(
-            frame.raw.data, 0,
-            state.t_s, now_s, proto.MODE_CODES[s.mode], s.operator is not None,
-            _number(s.last_rx_s), _number(s.stop_since_s), s.accepted,
-            m["x"], m["y"], m["psi"], m["v"], m["omega"], m["pitch"],
-            _number(d.get("theta")), _number(d.get("theta_ref")), _number(d.get("qp_status")),
-            _number(d.get("qp_solve_us")), _number(d.get("mpc_solve_ms")),
-            st.ticks, st.deadline_misses, st.deadline_misses_mpc, st.mpc_ticks, st.max_late_us,
-            st.tick_us, st.tick_us_max, st.resyncs, st.overruns, st.overrun_streak_max,
-            st.overrun_stops, st.controller_errors, st.max_applied_delay_s, st.io_losses)
+            frame.raw.data,
+            0,
+            state.t_s,
+            now_s,
+            proto.MODE_CODES[s.mode],
+            s.operator is not None,
+            _number(s.last_rx_s),
+            _number(s.stop_since_s),
+            s.accepted,
+            m["x"],
+            m["y"],
+            m["psi"],
+            m["v"],
+            m["omega"],
+            m["pitch"],
+            _number(d.get("theta")),
+            _number(d.get("theta_ref")),
+            _number(d.get("qp_status")),
+            _number(d.get("qp_solve_us")),
+            _number(d.get("mpc_solve_ms")),
+            st.ticks,
+            st.deadline_misses,
+            st.deadline_misses_mpc,
+            st.mpc_ticks,
+            st.max_late_us,
+            st.tick_us,
+            st.tick_us_max,
+            st.resyncs,
+            st.overruns,
+            st.overrun_streak_max,
+            st.overrun_stops,
+            st.controller_errors,
+            st.max_applied_delay_s,
+            st.io_losses,
+        )
         f[lay.q] = state.q
         f[lay.v] = state.v
         f[lay.tau] = tau
@@ -473,11 +539,17 @@ class IoSupervisor:
         self.io.kill()  # reaps it (already gone: the pipe hit EOF)
         rc = self.io.proc.returncode if self.io.proc else None
         self.restarts += 1
-        print(f"wheelie bridge: I/O process exited (rc {rc}); balanced stop, respawning",
-              file=sys.stderr, flush=True)
+        print(
+            f"wheelie bridge: I/O process exited (rc {rc}); balanced stop, respawning",
+            file=sys.stderr,
+            flush=True,
+        )
         if not self._spawn():
-            print("wheelie bridge: I/O process failed to restart; robot held", file=sys.stderr,
-                  flush=True)
+            print(
+                "wheelie bridge: I/O process failed to restart; robot held",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def stop(self) -> None:
         if self.io is not None:
@@ -534,14 +606,23 @@ def load_controller(spec: str, robot: Robot):
 
 def build_info(args, robot: Robot, dt_s: float) -> dict[str, Any]:
     return {
-        "version": proto.PROTOCOL_VERSION, "robot": robot.name, "robot_id": args.robot_id,
-        "backend": args.backend, "controller": args.controller, "dt_s": dt_s,
-        "status_hz": args.status_hz, "state_hz": args.state_hz,
-        "watchdog_ms": args.watchdog_ms, "fall_pitch_rad": args.fall_pitch_rad,
+        "version": proto.PROTOCOL_VERSION,
+        "robot": robot.name,
+        "robot_id": args.robot_id,
+        "backend": args.backend,
+        "controller": args.controller,
+        "dt_s": dt_s,
+        "status_hz": args.status_hz,
+        "state_hz": args.state_hz,
+        "watchdog_ms": args.watchdog_ms,
+        "fall_pitch_rad": args.fall_pitch_rad,
         "overrun_stop": args.overrun_stop,
-        "nq": robot.pin_model.nq, "nv": robot.pin_model.nv,
-        "actuators": robot.actuator_names, "torque_limits_nm": robot.torque_limits_nm.tolist(),
-        "diag_names": list(proto.DIAG_NAMES), "modes": list(proto.MODES),
+        "nq": robot.pin_model.nq,
+        "nv": robot.pin_model.nv,
+        "actuators": robot.actuator_names,
+        "torque_limits_nm": robot.torque_limits_nm.tolist(),
+        "diag_names": list(proto.DIAG_NAMES),
+        "modes": list(proto.MODES),
         "cmd_kinds": list(proto.CMD_KINDS),
         "limits": {"v_mps": sc.MAX_DRIVE_V_MPS, "omega_radps": sc.MAX_DRIVE_OMEGA_RADPS},
         "capabilities": {"reset": args.backend == "sim"},
@@ -556,29 +637,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot-id", default="krang-01")
     parser.add_argument("--backend", default="sim", help="'sim' (MuJoCo twin) or 'hardware'")
     parser.add_argument("--zenoh-config", default=None, help="JSON5 profile (config/zenoh/)")
-    parser.add_argument("--listen", action="append", default=None,
-                        help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})")
-    parser.add_argument("--connect", action="append", default=None,
-                        help="Zenoh endpoint to connect to (a router)")
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument(
+        "--connect", action="append", default=None, help="Zenoh endpoint to connect to (a router)"
+    )
     parser.add_argument("--controller", default=DEFAULT_CONTROLLER, help="module:Class")
     parser.add_argument("--watchdog-ms", type=float, default=200.0)
     parser.add_argument("--max-delay-ms", type=float, default=100.0)
     parser.add_argument("--fall-pitch-rad", type=float, default=1.0)
-    parser.add_argument("--overrun-stop", choices=("auto", "on", "off"), default="auto",
-                        help="balanced stop when the loop falls 50 ticks behind its deadline "
-                             "(auto: on for hardware, off for the sim twin, whose time waits)")
+    parser.add_argument(
+        "--overrun-stop",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="balanced stop when the loop falls 50 ticks behind its deadline "
+        "(auto: on for hardware, off for the sim twin, whose time waits)",
+    )
     parser.add_argument("--status-hz", type=float, default=20.0)
     parser.add_argument("--state-hz", type=float, default=100.0)
-    parser.add_argument("--control-cpus", default=None, type=_cpus,
-                        help="pin the 1 kHz loop thread to these CPUs, e.g. '1' or '2,3'")
-    parser.add_argument("--io-cpus", default=None, type=_cpus,
-                        help="pin the I/O process (Zenoh, status/state) to these CPUs")
-    parser.add_argument("--wait", choices=WAITS, default="spin",
-                        help="between ticks: spin (a core busy, steadier ticks) or sleep")
+    parser.add_argument(
+        "--control-cpus",
+        default=None,
+        type=_cpus,
+        help="pin the 1 kHz loop thread to these CPUs, e.g. '1' or '2,3'",
+    )
+    parser.add_argument(
+        "--io-cpus",
+        default=None,
+        type=_cpus,
+        help="pin the I/O process (Zenoh, status/state) to these CPUs",
+    )
+    parser.add_argument(
+        "--wait",
+        choices=WAITS,
+        default="spin",
+        help="between ticks: spin (a core busy, steadier ticks) or sleep",
+    )
     parser.add_argument("--no-tray", action="store_true")
     parser.add_argument("--duration-s", type=float, default=None, help="exit after this long")
-    parser.add_argument("--router", action="store_true",
-                        help="run only a Zenoh router with --zenoh-config (no robot)")
+    parser.add_argument(
+        "--router",
+        action="store_true",
+        help="run only a Zenoh router with --zenoh-config (no robot)",
+    )
 
 
 def _cpus(text: str) -> list[int]:
@@ -607,22 +712,37 @@ def main(args: argparse.Namespace) -> int:
         print(f"wheelie bridge: {exc}", file=sys.stderr)
         return 2
     params = SafetyParams(watchdog_s=args.watchdog_ms / 1e3, max_delay_s=args.max_delay_ms / 1e3)
-    overrun_stop = args.overrun_stop == "on" or (args.overrun_stop == "auto"
-                                                  and args.backend != "sim")
+    overrun_stop = args.overrun_stop == "on" or (
+        args.overrun_stop == "auto" and args.backend != "sim"
+    )
     segment = TelemetrySegment.create(
-        TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, robot.mj_model.nu))
-    loop = ControlLoop(robot, backend, controller, SafetySupervisor(params), args.fall_pitch_rad,
-                       overrun_stop=overrun_stop, telemetry=segment, cpus=args.control_cpus,
-                       wait=args.wait)
+        TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, robot.mj_model.nu)
+    )
+    loop = ControlLoop(
+        robot,
+        backend,
+        controller,
+        SafetySupervisor(params),
+        args.fall_pitch_rad,
+        overrun_stop=overrun_stop,
+        telemetry=segment,
+        cpus=args.control_cpus,
+        wait=args.wait,
+    )
     boot_id = uuid.uuid4().hex[:12]
     io = IoSupervisor(loop, io_spec(args, robot, backend.dt_s, tray, boot_id, segment))
     loop.start()
     try:
         if not io.start():
-            raise BridgeError(f"the I/O process did not start (zenoh {args.listen or ''} "
-                              f"{args.connect or ''}); see its messages above")
-        print(f"wheelie bridge: {robot.name} as {args.robot_id}, boot {boot_id}, "
-              f"zenoh {io.io.zid}, io pid {io.io.pid}", flush=True)
+            raise BridgeError(
+                f"the I/O process did not start (zenoh {args.listen or ''} "
+                f"{args.connect or ''}); see its messages above"
+            )
+        print(
+            f"wheelie bridge: {robot.name} as {args.robot_id}, boot {boot_id}, "
+            f"zenoh {io.io.zid}, io pid {io.io.pid}",
+            flush=True,
+        )
         _wait(args.duration_s, io.supervise)
     finally:
         io.stop()
@@ -632,17 +752,26 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-def io_spec(args, robot: Robot, dt_s: float, tray: bool | None, boot_id: str,
-            segment: TelemetrySegment) -> dict[str, Any]:
+def io_spec(
+    args, robot: Robot, dt_s: float, tray: bool | None, boot_id: str, segment: TelemetrySegment
+) -> dict[str, Any]:
     """What the I/O child needs (JSON on its stdin): keys, Zenoh profile, rates, the shared
     segment and its sizes, the robot (for the state frame's CoM) and the config answer."""
-    return {"robot": robot.name, "tray": tray, "robot_id": args.robot_id,
-            "zenoh_config": args.zenoh_config, "listen": args.listen, "connect": args.connect,
-            "status_hz": args.status_hz, "state_hz": args.state_hz, "boot_id": boot_id,
-            "cpus": args.io_cpus,
-            "shm": segment.name,
-            "sizes": [segment.layout.nq, segment.layout.nv, segment.layout.nu],
-            "info": build_info(args, robot, dt_s)}
+    return {
+        "robot": robot.name,
+        "tray": tray,
+        "robot_id": args.robot_id,
+        "zenoh_config": args.zenoh_config,
+        "listen": args.listen,
+        "connect": args.connect,
+        "status_hz": args.status_hz,
+        "state_hz": args.state_hz,
+        "boot_id": boot_id,
+        "cpus": args.io_cpus,
+        "shm": segment.name,
+        "sizes": [segment.layout.nq, segment.layout.nv, segment.layout.nu],
+        "info": build_info(args, robot, dt_s),
+    }
 
 
 def _run_router(args: argparse.Namespace) -> int:
@@ -671,4 +800,3 @@ if __name__ == "__main__":
     from server.cli import main as cli_main
 
     sys.exit(cli_main(["bridge", *sys.argv[1:]]))
-

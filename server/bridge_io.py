@@ -60,8 +60,13 @@ class BridgeIoError(Exception):
     """Base of the I/O process's errors (server package)."""
 
 
-def zenoh_config(path: str | Path | None, *, mode: str | None = None,
-                 listen: list[str] | None = None, connect: list[str] | None = None):
+def zenoh_config(
+    path: str | Path | None,
+    *,
+    mode: str | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+):
     """Load a JSON5 profile and override mode/endpoints (tests use free ports)."""
     import zenoh  # the control process never opens a session: import only where used
 
@@ -135,22 +140,40 @@ def command_body(cmd: proto.WireCommand) -> tuple[list[float], list[str]]:
     return [], []
 
 
-def encode_record(rec_type: int, *, code: int = 0, seq: int = 0, t_sender_s: float = 0.0,
-                  rx_s: float = 0.0, floats=(), text: str = "") -> bytes:
+def encode_record(
+    rec_type: int,
+    *,
+    code: int = 0,
+    seq: int = 0,
+    t_sender_s: float = 0.0,
+    rx_s: float = 0.0,
+    floats=(),
+    text: str = "",
+) -> bytes:
     """`code`: the command kind (KIND_CODES) of a command, 1/0 (put/delete) of a token event."""
     raw = text.encode()
     n = RECORD.size + 8 * len(floats) + len(raw)
     if n > PIPE_ATOMIC_BYTES:
         raise BridgeIoError(f"record of {n} bytes > {PIPE_ATOMIC_BYTES} (pipe writes stay atomic)")
-    return (RECORD.pack(n, rec_type, code, len(floats), seq, t_sender_s, rx_s)
-            + struct.pack(f"<{len(floats)}d", *floats) + raw)
+    return (
+        RECORD.pack(n, rec_type, code, len(floats), seq, t_sender_s, rx_s)
+        + struct.pack(f"<{len(floats)}d", *floats)
+        + raw
+    )
 
 
 def encode_command_record(cmd: proto.WireCommand, rx_s: float) -> bytes:
     floats, names = command_body(cmd)
     env = cmd.envelope
-    return encode_record(REC_COMMAND, code=KIND_CODES[cmd.kind], seq=env.seq, t_sender_s=env.t,
-                         rx_s=rx_s, floats=floats, text=TEXT_SEP.join([env.operator, *names]))
+    return encode_record(
+        REC_COMMAND,
+        code=KIND_CODES[cmd.kind],
+        seq=env.seq,
+        t_sender_s=env.t,
+        rx_s=rx_s,
+        floats=floats,
+        text=TEXT_SEP.join([env.operator, *names]),
+    )
 
 
 def decode_records(buf: bytes | bytearray, out: list) -> int:
@@ -161,12 +184,15 @@ def decode_records(buf: bytes | bytearray, out: list) -> int:
         if end - pos < n:
             break
         floats = struct.unpack_from(f"<{nf}d", buf, pos + RECORD.size)
-        text = bytes(buf[pos + RECORD.size + 8 * nf: pos + n]).decode()
+        text = bytes(buf[pos + RECORD.size + 8 * nf : pos + n]).decode()
         pos += n
         if rec_type == REC_COMMAND:
             operator, *names = text.split(TEXT_SEP)
-            out.append(CommandRecord(proto.CMD_KINDS[kind_code], operator, seq, t_sender, rx_s,
-                                     floats, tuple(names)))
+            out.append(
+                CommandRecord(
+                    proto.CMD_KINDS[kind_code], operator, seq, t_sender, rx_s, floats, tuple(names)
+                )
+            )
         elif rec_type == REC_ALIVE:
             out.append(AliveRecord(text, bool(kind_code), rx_s))
         elif rec_type == REC_READY:
@@ -233,8 +259,9 @@ class Seqlock:
 
     def __init__(self, buf: memoryview, payload_bytes: int):
         self._hdr = np.ndarray((2,), dtype=np.uint64, buffer=buf)
-        self._payload = np.ndarray((payload_bytes,), dtype=np.uint8, buffer=buf,
-                                   offset=self.HEADER_BYTES)
+        self._payload = np.ndarray(
+            (payload_bytes,), dtype=np.uint8, buffer=buf, offset=self.HEADER_BYTES
+        )
         self.payload_bytes = payload_bytes
         self.read_retries = 0
 
@@ -276,16 +303,51 @@ class Seqlock:
 
 # --- the telemetry frame ------------------------------------------------------------------
 SCALARS = (
-    "t_sim_s", "t_tick_s", "mode", "leased", "last_rx_s", "stop_since_s", "accepted",
-    "x", "y", "psi", "v", "omega", "pitch",
-    "theta", "theta_ref", "qp_status", "qp_solve_us", "mpc_solve_ms",
-    "ticks", "deadline_misses", "deadline_misses_mpc", "mpc_ticks", "max_late_us", "tick_us",
-    "tick_us_max", "resyncs", "overruns", "overrun_streak_max", "overrun_stops",
-    "controller_errors", "max_applied_delay_s", "io_losses",
+    "t_sim_s",
+    "t_tick_s",
+    "mode",
+    "leased",
+    "last_rx_s",
+    "stop_since_s",
+    "accepted",
+    "x",
+    "y",
+    "psi",
+    "v",
+    "omega",
+    "pitch",
+    "theta",
+    "theta_ref",
+    "qp_status",
+    "qp_solve_us",
+    "mpc_solve_ms",
+    "ticks",
+    "deadline_misses",
+    "deadline_misses_mpc",
+    "mpc_ticks",
+    "max_late_us",
+    "tick_us",
+    "tick_us_max",
+    "resyncs",
+    "overruns",
+    "overrun_streak_max",
+    "overrun_stops",
+    "controller_errors",
+    "max_applied_delay_s",
+    "io_losses",
 )
 # the judge's reject reasons (server.safety, the bridge's unknown_task); anything else: other
-CONTROL_REJECTS = ("fallen", "no_liveliness", "lease_held", "not_leaseholder", "stale_seq",
-                   "stale_time", "not_armed", "unknown_task", "other")
+CONTROL_REJECTS = (
+    "fallen",
+    "no_liveliness",
+    "lease_held",
+    "not_leaseholder",
+    "stale_seq",
+    "stale_time",
+    "not_armed",
+    "unknown_task",
+    "other",
+)
 FRAME_LEAD_S = 0.0015  # request a frame this long before a publish: one tick and a margin
 TEXT_BYTES = 64  # operator names are <= 64 ASCII characters (sc.NAME_PATTERN)
 TEXTS = ("operator", "stop_reason")
@@ -301,8 +363,11 @@ class TelemetryLayout:
         k = len(SCALARS)
         self.rejects = slice(k, k + len(CONTROL_REJECTS))
         k = self.rejects.stop
-        self.q, self.v, self.tau = (slice(k, k + nq), slice(k + nq, k + nq + nv),
-                                    slice(k + nq + nv, k + nq + nv + nu))
+        self.q, self.v, self.tau = (
+            slice(k, k + nq),
+            slice(k + nq, k + nq + nv),
+            slice(k + nq + nv, k + nq + nv + nu),
+        )
         self.n_floats = self.tau.stop
         self.text_offset = 8 * self.n_floats
         self.payload_bytes = self.text_offset + len(TEXTS) * (1 + TEXT_BYTES)
@@ -320,11 +385,11 @@ class TelemetryFrame:
         raw = text.encode()[:TEXT_BYTES]
         at = self.layout.text_offset + which * (1 + TEXT_BYTES)
         self.raw[at] = len(raw)
-        self.raw[at + 1: at + 1 + len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+        self.raw[at + 1 : at + 1 + len(raw)] = np.frombuffer(raw, dtype=np.uint8)
 
     def text(self, which: int) -> str:
         at = self.layout.text_offset + which * (1 + TEXT_BYTES)
-        return self.raw[at + 1: at + 1 + int(self.raw[at])].tobytes().decode(errors="replace")
+        return self.raw[at + 1 : at + 1 + int(self.raw[at])].tobytes().decode(errors="replace")
 
     def scalar(self, name: str) -> float:
         return float(self.f[self.layout.index[name]])
@@ -352,8 +417,17 @@ class TickProfile:
     def nbytes(n: int = 1000) -> int:
         return 8 * (1 + len(PROFILE_ROWS) * n)
 
-    def record(self, t0: float, t1: float, t2: float, t3: float, t4: float, t5: float,
-               t6: float, mpc: float) -> None:
+    def record(
+        self,
+        t0: float,
+        t1: float,
+        t2: float,
+        t3: float,
+        t4: float,
+        t5: float,
+        t6: float,
+        mpc: float,
+    ) -> None:
         """perf_counter stamps: start, after read, after the pipe drain, after safety, after
         control, after step, after the telemetry write; `mpc` 1/0/NaN."""
         i, us = self._i, self._us
@@ -402,8 +476,8 @@ class TelemetrySegment:
         a = self.REQUEST_BYTES
         n_frame = Seqlock.nbytes(layout.payload_bytes)
         n_frame += -n_frame % 8
-        self.seqlock = Seqlock(shm.buf[a: a + n_frame], layout.payload_bytes)
-        self.profile = TickProfile(buf=shm.buf[a + n_frame: a + n_frame + TickProfile.nbytes()])
+        self.seqlock = Seqlock(shm.buf[a : a + n_frame], layout.payload_bytes)
+        self.profile = TickProfile(buf=shm.buf[a + n_frame : a + n_frame + TickProfile.nbytes()])
 
     @classmethod
     def size(cls, layout: TelemetryLayout) -> int:
@@ -451,12 +525,20 @@ class IoProcess:
     def spawn(self, timeout_s: float = 60.0) -> bool:
         """Start one child and wait for its `ready` (session open, everything declared)."""
         read_fd, write_fd = os.pipe()
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-            p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)}
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(
+                p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p
+            ),
+        }
         try:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "server.bridge_io", "--fd", str(write_fd)],
-                stdin=subprocess.PIPE, pass_fds=(write_fd,), env=env, text=True)
+                stdin=subprocess.PIPE,
+                pass_fds=(write_fd,),
+                env=env,
+                text=True,
+            )
         finally:
             os.close(write_fd)  # ours closed: EOF on the pipe == the child is gone
         try:
@@ -494,11 +576,19 @@ class IoProcess:
 # --- the child ------------------------------------------------------------------------------
 # the telemetry scalar behind each entry of the state frame's diag (proto.DIAG_NAMES; its
 # rejected_total is the sum of the reject counters)
-_DIAG_SCALARS = {"theta_rad": "theta", "theta_ref_rad": "theta_ref", "pitch_rad": "pitch",
-                 "psi_rad": "psi", "v_mps": "v", "omega_radps": "omega",
-                 "qp_status": "qp_status", "qp_solve_us": "qp_solve_us",
-                 "mpc_solve_ms": "mpc_solve_ms", "tick_us": "tick_us",
-                 "deadline_misses": "deadline_misses"}
+_DIAG_SCALARS = {
+    "theta_rad": "theta",
+    "theta_ref_rad": "theta_ref",
+    "pitch_rad": "pitch",
+    "psi_rad": "psi",
+    "v_mps": "v",
+    "omega_radps": "omega",
+    "qp_status": "qp_status",
+    "qp_solve_us": "qp_solve_us",
+    "mpc_solve_ms": "mpc_solve_ms",
+    "tick_us": "tick_us",
+    "deadline_misses": "deadline_misses",
+}
 
 
 class StatusBuilder:
@@ -544,25 +634,47 @@ class StatusBuilder:
         rejected = self._rejected()
         op = self.frame.text(0)
         return {
-            "t": now_s, "t_sim": s("t_sim_s"), "mode": proto.MODES[int(s("mode"))],
+            "t": now_s,
+            "t_sim": s("t_sim_s"),
+            "mode": proto.MODES[int(s("mode"))],
             # how old the loop's last frame is: a stalled loop shows here, not as silence
             "loop_age_ms": (now_s - s("t_tick_s")) * 1e3,
             **{k: proto.finite_or_none(s(k)) for k in ("x", "y", "psi", "v", "omega", "pitch")},
             "operator": op or None,
             "last_cmd_age_ms": None if math.isnan(last_rx) else (now_s - last_rx) * 1e3,
             "last_cmd_rx": None if math.isnan(last_rx) else last_rx,
-            "rejected": rejected, "rejected_total": sum(rejected.values()),
-            "accepted": int(s("accepted")), "stop_reason": self.frame.text(1),
-            "stop_since": None if math.isnan(since) else since, "boot_id": self.boot_id,
-            **{k: int(s(k)) for k in ("ticks", "deadline_misses", "deadline_misses_mpc",
-                                      "mpc_ticks", "resyncs", "controller_errors", "overruns",
-                                      "overrun_streak_max", "overrun_stops", "io_losses")},
-            "max_late_us": s("max_late_us"), "tick_us_max": s("tick_us_max"),
+            "rejected": rejected,
+            "rejected_total": sum(rejected.values()),
+            "accepted": int(s("accepted")),
+            "stop_reason": self.frame.text(1),
+            "stop_since": None if math.isnan(since) else since,
+            "boot_id": self.boot_id,
+            **{
+                k: int(s(k))
+                for k in (
+                    "ticks",
+                    "deadline_misses",
+                    "deadline_misses_mpc",
+                    "mpc_ticks",
+                    "resyncs",
+                    "controller_errors",
+                    "overruns",
+                    "overrun_streak_max",
+                    "overrun_stops",
+                    "io_losses",
+                )
+            },
+            "max_late_us": s("max_late_us"),
+            "tick_us_max": s("tick_us_max"),
             "max_applied_delay_ms": s("max_applied_delay_s") * 1e3,
             "io_restarts": self.io_restarts,
-            "tick_profile_us": {**self.profile.summary(), **{
-                name: {"last": round(us, 1), "max": round(self.publish_us_max[name], 1)}
-                for name, us in self.publish_us.items()}},
+            "tick_profile_us": {
+                **self.profile.summary(),
+                **{
+                    name: {"last": round(us, 1), "max": round(self.publish_us_max[name], 1)}
+                    for name, us in self.publish_us.items()
+                },
+            },
         }
 
     def state(self) -> bytes:
@@ -572,12 +684,27 @@ class StatusBuilder:
         self._seq += 1
         mode = proto.MODES[int(self._s("mode"))]
         flags = (proto.FLAG_FALLEN if mode == "fallen" else 0) | (
-            proto.FLAG_LEASED if self._s("leased") else 0)
+            proto.FLAG_LEASED if self._s("leased") else 0
+        )
         rejected_total = float(sum(self._rejected().values()))
-        diag = np.array([rejected_total if name == "rejected_total"
-                         else self._s(_DIAG_SCALARS[name]) for name in proto.DIAG_NAMES])
-        frame = proto.StateFrame(self._seq, self._s("t_sim_s"), time.monotonic(), mode, flags, q,
-                                 f[lay.v].copy(), f[lay.tau].copy(), np.asarray(com), diag)
+        diag = np.array(
+            [
+                rejected_total if name == "rejected_total" else self._s(_DIAG_SCALARS[name])
+                for name in proto.DIAG_NAMES
+            ]
+        )
+        frame = proto.StateFrame(
+            self._seq,
+            self._s("t_sim_s"),
+            time.monotonic(),
+            mode,
+            flags,
+            q,
+            f[lay.v].copy(),
+            f[lay.tau].copy(),
+            np.asarray(com),
+            diag,
+        )
         return self._encoder.encode(frame)
 
 
@@ -641,15 +768,16 @@ class IoChild:
         import zenoh
 
         spec, k = self.spec, self.keys
-        session = zenoh.open(zenoh_config(spec["zenoh_config"], listen=spec["listen"],
-                                          connect=spec["connect"]))
+        session = zenoh.open(
+            zenoh_config(spec["zenoh_config"], listen=spec["listen"], connect=spec["connect"])
+        )
         drop = zenoh.CongestionControl.DROP
         self._status_pub = session.declare_publisher(k.status, congestion_control=drop)
-        self._state_pub = session.declare_publisher(k.state, congestion_control=drop,
-                                                    express=True)
+        self._state_pub = session.declare_publisher(k.state, congestion_control=drop, express=True)
         entities = [
-            session.liveliness().declare_subscriber(k.alive_operator_all,
-                                                    self.on_operator_token, history=True),
+            session.liveliness().declare_subscriber(
+                k.alive_operator_all, self.on_operator_token, history=True
+            ),
             session.declare_subscriber(k.cmd_all, self.on_command),
             session.declare_queryable(k.config, self.on_query),
         ]
@@ -685,13 +813,14 @@ class IoChild:
             if now >= next_state:
                 next_state = max(next_state + state_period_s, now)
                 if self._have_frame:
-                    self._timed("publish_state",
-                                lambda: self._state_pub.put(self.builder.state()))
+                    self._timed("publish_state", lambda: self._state_pub.put(self.builder.state()))
             if now >= next_status:
                 next_status = max(next_status + status_period_s, now)
                 if self._have_frame:
-                    self._timed("publish_status", lambda: self._status_pub.put(
-                        proto.encode_status(self.builder.status())))
+                    self._timed(
+                        "publish_status",
+                        lambda: self._status_pub.put(proto.encode_status(self.builder.status())),
+                    )
 
     def _timed(self, name: str, publish) -> None:
         start = time.perf_counter()

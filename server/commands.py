@@ -131,8 +131,10 @@ class SetMpc(_Command):
 
     horizon_steps: int | None = Field(None, ge=1, le=2000)
     weights: dict[Name, Weight | Annotated[list[Weight], Field(max_length=64)]] = Field(
-        default_factory=dict, max_length=32,
-        description="name -> scalar, or a list for a diagonal (same length as the current one)")
+        default_factory=dict,
+        max_length=32,
+        description="name -> scalar, or a list for a diagonal (same length as the current one)",
+    )
 
 
 # --- sim control ----------------------------------------------------------------------------
@@ -199,8 +201,23 @@ class Seek(_Command):
 
 
 Command = (
-    SetTask | SetGoal | SetEeTarget | SetGaze | SetDrive | ClearDrive | SetMpc | Reset | Pause
-    | Resume | Step | SetSpeed | Push | SetController | SetCompare | LoadScenario | Seek
+    SetTask
+    | SetGoal
+    | SetEeTarget
+    | SetGaze
+    | SetDrive
+    | ClearDrive
+    | SetMpc
+    | Reset
+    | Pause
+    | Resume
+    | Step
+    | SetSpeed
+    | Push
+    | SetController
+    | SetCompare
+    | LoadScenario
+    | Seek
 )
 
 COMMAND_TYPES: dict[str, type[_Command]] = {

@@ -70,8 +70,12 @@ class Job:
 
 
 class JobManager:
-    def __init__(self, runs_dir: Path | str = "runs", max_wall_s: float = 3600.0,
-                 runner: str = DEFAULT_RUNNER):
+    def __init__(
+        self,
+        runs_dir: Path | str = "runs",
+        max_wall_s: float = 3600.0,
+        runner: str = DEFAULT_RUNNER,
+    ):
         """`runner`: "module:function" the child process calls (tests pass their own)."""
         self.runs_dir = Path(runs_dir)
         self.runner = runner
@@ -86,8 +90,13 @@ class JobManager:
         self._worker = threading.Thread(target=self._work, name="run-jobs", daemon=True)
         self._worker.start()
 
-    def submit(self, robot: str, scenario: str, controller: str = "hierarchical",
-               duration_s: float | None = None) -> str:
+    def submit(
+        self,
+        robot: str,
+        scenario: str,
+        controller: str = "hierarchical",
+        duration_s: float | None = None,
+    ) -> str:
         self._check(robot, scenario, controller)
         job_id = f"{datetime.now():%Y%m%d-%H%M%S}-{next(self._ids)}"
         out_dir = self.runs_dir / f"{job_id}-{robot}-{scenario}"
@@ -122,12 +131,14 @@ class JobManager:
             raise BadJobError("robot", robot, f"unknown robot {robot!r}; known: {known}")
         if scenario not in list_scenarios(robot):
             known = ", ".join(list_scenarios(robot))
-            raise BadJobError("scenario", scenario,
-                              f"unknown scenario {scenario!r} for {robot}; known: {known}")
+            raise BadJobError(
+                "scenario", scenario, f"unknown scenario {scenario!r} for {robot}; known: {known}"
+            )
         if controller not in CONTROLLERS:
             known = ", ".join(CONTROLLERS)
-            raise BadJobError("controller", controller,
-                              f"unknown controller {controller!r}; known: {known}")
+            raise BadJobError(
+                "controller", controller, f"unknown controller {controller!r}; known: {known}"
+            )
 
     # --- worker thread ----------------------------------------------------------------
     def _work(self) -> None:
@@ -146,8 +157,10 @@ class JobManager:
     def _run(self, job_id: str) -> None:
         with self._lock:
             job = self._jobs[job_id]
-            spec = {k: getattr(job, k) for k in ("robot", "scenario", "controller", "duration_s",
-                                                 "out_dir")}
+            spec = {
+                k: getattr(job, k)
+                for k in ("robot", "scenario", "controller", "duration_s", "out_dir")
+            }
             spec["runner"] = self.runner
         self._update(job_id, status="running", started=datetime.now().isoformat())
         reports = self._ctx.Queue()
@@ -191,8 +204,11 @@ def _child_main(spec: dict[str, Any], reports: Any) -> None:
     try:
         Path(spec["out_dir"]).mkdir(parents=True, exist_ok=True)
         metrics = run_scenario(
-            spec["robot"], spec["scenario"], controller=spec["controller"],
-            duration_s=spec["duration_s"], out_dir=spec["out_dir"],
+            spec["robot"],
+            spec["scenario"],
+            controller=spec["controller"],
+            duration_s=spec["duration_s"],
+            out_dir=spec["out_dir"],
             progress=lambda fraction: reports.put(("progress", float(fraction))),
         )
         reports.put(("done", _jsonable(metrics)))

@@ -199,13 +199,21 @@ def jsonable(value: Any) -> Any:
 def rpy_to_matrix(rpy_rad: tuple[float, float, float]) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll) (fixed-axis roll-pitch-yaw)."""
     r, p, y = rpy_rad
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), \
-        math.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 @dataclass
@@ -311,8 +319,11 @@ def decimated(points: np.ndarray, max_points: int = MAX_PATH_POINTS) -> np.ndarr
         return points
     stride = int(math.ceil((len(points) - 1) / (max_points - 1)))
     picked = points[::stride]
-    return picked if picked.shape[0] and np.array_equal(picked[-1], points[-1]) else \
-        np.vstack([picked, points[-1:]])
+    return (
+        picked
+        if picked.shape[0] and np.array_equal(picked[-1], points[-1])
+        else np.vstack([picked, points[-1:]])
+    )
 
 
 def mpc_ground_path(result: Any) -> np.ndarray | None:
@@ -393,8 +404,9 @@ class SnapshotPublisher:
     def start(self) -> None:
         if self._thread is None:
             self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="snapshot-publisher",
-                                            daemon=True)
+            self._thread = threading.Thread(
+                target=self._run, name="snapshot-publisher", daemon=True
+            )
             self._thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -459,8 +471,9 @@ class SimLoop:
         self._wake = threading.Condition()
 
         backend = make_backend(backend_kind, robot)
-        self._main = _SimRig(backend, self._scenario_controller(robot, controller_kind,
-                                                                scenario), controller_kind)
+        self._main = _SimRig(
+            backend, self._scenario_controller(robot, controller_kind, scenario), controller_kind
+        )
         self._ghost: _SimRig | None = None
         self._fall = FallDetector(robot)
         self._cup = CupWatch(robot.mj_model)
@@ -646,8 +659,11 @@ class SimLoop:
         reason = None
         try:
             if handler is None:
-                what = "not supported by the live loop" if isinstance(cmd, cmds._Command) else \
-                    "not a server.commands command"
+                what = (
+                    "not supported by the live loop"
+                    if isinstance(cmd, cmds._Command)
+                    else "not a server.commands command"
+                )
                 raise CommandRejectedError(f"{type(cmd).__name__}: {what}")
             handler(cmd)
             self._accepted += 1
@@ -715,8 +731,9 @@ class SimLoop:
         self._targets.drive = Drive(cmd.v, cmd.omega)
         moving = cmd.v != 0.0 or cmd.omega != 0.0
         expires = moving and self._drive_timeout_s is not None
-        self._drive_deadline_s = time.perf_counter() + self._drive_timeout_s if expires \
-            else math.inf
+        self._drive_deadline_s = (
+            time.perf_counter() + self._drive_timeout_s if expires else math.inf
+        )
 
     def _on_clear_drive(self, cmd: cmds.ClearDrive) -> None:
         self._targets.drive = None if self._targets.goal is not None else Drive()
@@ -732,7 +749,9 @@ class SimLoop:
         if self._recorder is not None:
             self._recorder.record_command(
                 self._main.backend.t_s,
-                {"type": "set_drive", "v": 0.0, "omega": 0.0, "source": "drive_timeout"}, None)
+                {"type": "set_drive", "v": 0.0, "omega": 0.0, "source": "drive_timeout"},
+                None,
+            )
         return True
 
     def _on_set_mpc(self, cmd: cmds.SetMpc) -> None:
@@ -822,8 +841,13 @@ class SimLoop:
             return
         robot, scenario = self._robot, self._scenario
         self._recorder = open_session(
-            robot.name, None if scenario is None else scenario.name, Path(path).parent,
-            tray=robot.scene.tray, cup=robot.scene.cup, controller=self._main.kind)
+            robot.name,
+            None if scenario is None else scenario.name,
+            Path(path).parent,
+            tray=robot.scene.tray,
+            cup=robot.scene.cup,
+            controller=self._main.kind,
+        )
         old.close()
         self._owns_recorder = True
 
@@ -833,8 +857,9 @@ class SimLoop:
         except ControllerUnavailableError as exc:
             raise CommandRejectedError(str(exc)) from exc
 
-    def _scenario_controller(self, robot: Robot, kind: str,
-                             scenario: Scenario | None) -> Controller:
+    def _scenario_controller(
+        self, robot: Robot, kind: str, scenario: Scenario | None
+    ) -> Controller:
         """A controller of the factory with the scenario's task settings."""
         controller = self._factory(robot, kind)
         if scenario is not None:
@@ -904,8 +929,9 @@ class SimLoop:
             tick_us_p50=self._tick_us_median(),
             fallen=self._fallen,
             targets=self._targets_summary(),
-            task_params={k: dataclasses.asdict(v)
-                         for k, v in self._main.controller.task_params.items()},
+            task_params={
+                k: dataclasses.asdict(v) for k, v in self._main.controller.task_params.items()
+            },
             mpc_params=_mpc_dict(getattr(self._main.controller, "mpc_params", None)),
             diagnostics=jsonable(diagnostics),
             ghost_qpos=None if self._ghost is None else _frozen(self._ghost.backend.data.qpos),
@@ -940,12 +966,16 @@ class SimLoop:
     def _targets_summary(self) -> dict[str, Any]:
         t = self._targets
         return {
-            "goal": None if t.goal is None else
-            {"x": t.goal.x_m, "y": t.goal.y_m, "heading": t.goal.heading_rad},
-            "drive": None if t.drive is None else
-            {"v": t.drive.v_mps, "omega": t.drive.omega_radps},
-            "ee": {name: {"position": p.position_m.tolist(), "rotation": p.rotation.tolist()}
-                   for name, p in t.ee.items()},
+            "goal": None
+            if t.goal is None
+            else {"x": t.goal.x_m, "y": t.goal.y_m, "heading": t.goal.heading_rad},
+            "drive": None
+            if t.drive is None
+            else {"v": t.drive.v_mps, "omega": t.drive.omega_radps},
+            "ee": {
+                name: {"position": p.position_m.tolist(), "rotation": p.rotation.tolist()}
+                for name, p in t.ee.items()
+            },
             "gaze": None if t.gaze_point_world_m is None else t.gaze_point_world_m.tolist(),
         }
 
@@ -989,16 +1019,19 @@ def _finite(value: Any) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _load_robot_scenario(robot_name: str, scenario_name: str | None
-                         ) -> tuple[Robot, Scenario | None]:
+def _load_robot_scenario(
+    robot_name: str, scenario_name: str | None
+) -> tuple[Robot, Scenario | None]:
     """The robot (with the scenario's scene options) and scenario a LoadScenario names."""
     robots = list_robots()
     if robot_name not in robots:
         raise CommandRejectedError(f"unknown robot {robot_name!r}; known: {', '.join(robots)}")
     known = list_scenarios(robot_name)
     if scenario_name is not None and scenario_name not in known:
-        raise CommandRejectedError(f"unknown scenario {scenario_name!r} of {robot_name}; known: "
-                                   f"{', '.join(known) or '(none)'}")
+        raise CommandRejectedError(
+            f"unknown scenario {scenario_name!r} of {robot_name}; known: "
+            f"{', '.join(known) or '(none)'}"
+        )
     try:
         if scenario_name is None:
             return load_robot(robot_name), None
@@ -1020,7 +1053,8 @@ def _mpc_value(mpc: Any, name: str, value: Any) -> Any:
     """`value` in the type and shape of `mpc.<name>`, or CommandRejectedError saying why."""
     if name.startswith("_") or not hasattr(mpc, name):
         raise CommandRejectedError(
-            f"unknown MPC parameter {name!r}; known: {', '.join(_mpc_dict(mpc))}")
+            f"unknown MPC parameter {name!r}; known: {', '.join(_mpc_dict(mpc))}"
+        )
     current = getattr(mpc, name)
     if isinstance(current, np.ndarray):
         new = np.asarray(value, dtype=float)
@@ -1028,7 +1062,8 @@ def _mpc_value(mpc: Any, name: str, value: Any) -> Any:
             new = np.full(current.shape, float(new))  # a scalar sets every entry
         if new.shape != current.shape:
             raise CommandRejectedError(
-                f"MPC {name}: shape {list(new.shape)} != {list(current.shape)} (value {value!r})")
+                f"MPC {name}: shape {list(new.shape)} != {list(current.shape)} (value {value!r})"
+            )
         return new
     if isinstance(value, list):
         raise CommandRejectedError(f"MPC {name} is a scalar; got {value!r}")

@@ -35,13 +35,17 @@ def cup_in_tray_m(data: mujoco.MjData, tray_site: int, cup_site: int) -> np.ndar
 def tray_half_extent_m(model: mujoco.MjModel, tray_site: int) -> np.ndarray:
     """(x, y) half-extent of the tray: the largest box geom of the tray site's body."""
     body = model.site_bodyid[tray_site]
-    halves = [model.geom_size[g][:2] for g in range(model.ngeom)
-              if model.geom_bodyid[g] == body and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
+    halves = [
+        model.geom_size[g][:2]
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] == body and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+    ]
     return np.max(halves, axis=0) if halves else np.array(DEFAULT_TRAY_HALF_M)
 
 
-def cup_off_tray(data: mujoco.MjData, tray_site: int, cup_site: int,
-                 tray_half_m: np.ndarray) -> bool:
+def cup_off_tray(
+    data: mujoco.MjData, tray_site: int, cup_site: int, tray_half_m: np.ndarray
+) -> bool:
     """Tipped, outside the tray footprint, or dropped below it (module docstring)."""
     rel = cup_in_tray_m(data, tray_site, cup_site)
     cup_z = data.site_xmat[cup_site].reshape(3, 3)[:, 2]

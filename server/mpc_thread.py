@@ -61,34 +61,48 @@ WAIT_LIMIT_S = 0.5  # a worker silent this long is reported (a solve takes ~0.3 
 # on it
 POSTED, SOLVED, LEAVE, RUNNING, T_START_NS, T_END_NS, WAKE, SLEEPING = range(8)
 # the job's scalars, in the runner's float buffer
-(S_KIND, S_DT, S_MAX_ITER, S_TOL_REL, S_TOL_GRAD, S_MU_INIT, S_MU_MIN, S_MU_MAX,
- S_LINE_SEARCH, S_ACCEPT) = range(10)
+(
+    S_KIND,
+    S_DT,
+    S_MAX_ITER,
+    S_TOL_REL,
+    S_TOL_GRAD,
+    S_MU_INIT,
+    S_MU_MIN,
+    S_MU_MAX,
+    S_LINE_SEARCH,
+    S_ACCEPT,
+) = range(10)
 
 
 @intrinsic
 def _usleep(typingctx, us):
     """libc usleep(us): the worker's idle wait (an opaque call: the mailbox is read again)."""
+
     def codegen(context, builder, signature, args):
         i32 = ir.IntType(32)
-        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(i32, [i32]),
-                                            "usleep")
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(i32, [i32]), "usleep")
         return builder.call(fn, [builder.trunc(args[0], i32)])
+
     return types.int32(types.int64), codegen
 
 
 @intrinsic
 def _monotonic_ns(typingctx):
     """clock_gettime(CLOCK_MONOTONIC) in ns (the clock of time.perf_counter on Linux)."""
+
     def codegen(context, builder, signature, args):
         i32, i64 = ir.IntType(32), ir.IntType(64)
         timespec = ir.LiteralStructType([i64, i64])
         ts = cgutils.alloca_once(builder, timespec)
         fn = cgutils.get_or_insert_function(
-            builder.module, ir.FunctionType(i32, [i32, timespec.as_pointer()]), "clock_gettime")
+            builder.module, ir.FunctionType(i32, [i32, timespec.as_pointer()]), "clock_gettime"
+        )
         builder.call(fn, [ir.Constant(i32, 1), ts])  # CLOCK_MONOTONIC
         sec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 0))
         nsec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 1))
         return builder.add(builder.mul(sec, ir.Constant(i64, 1_000_000_000)), nsec)
+
     return types.int64(), codegen
 
 
@@ -96,6 +110,7 @@ def _monotonic_ns(typingctx):
 def _futex(typingctx, mail, slot, op, val, timeout_ns):
     """syscall(SYS_futex, &mail[slot] (its low 32 bits), op, val, timeout): the worker sleeps
     on its mailbox (FUTEX_WAIT) until the loop posts a job and wakes it (FUTEX_WAKE)."""
+
     def codegen(context, builder, signature, args):
         i32, i64 = ir.IntType(32), ir.IntType(64)
         ary = context.make_array(signature.args[0])(context, builder, args[0])
@@ -106,19 +121,24 @@ def _futex(typingctx, mail, slot, op, val, timeout_ns):
         builder.store(builder.sdiv(args[4], billion), cgutils.gep_inbounds(builder, ts, 0, 0))
         builder.store(builder.srem(args[4], billion), cgutils.gep_inbounds(builder, ts, 0, 1))
         fn = cgutils.get_or_insert_function(
-            builder.module, ir.FunctionType(i64, [i64], var_arg=True), "syscall")
+            builder.module, ir.FunctionType(i64, [i64], var_arg=True), "syscall"
+        )
         null = ir.Constant(i32.as_pointer(), None)
-        return builder.call(fn, [ir.Constant(i64, SYS_FUTEX), word, args[2], args[3], ts, null,
-                                 ir.Constant(i64, 0)])
+        return builder.call(
+            fn, [ir.Constant(i64, SYS_FUTEX), word, args[2], args[3], ts, null, ir.Constant(i64, 0)]
+        )
+
     return types.int64(mail, types.int64, types.int64, types.int64, types.int64), codegen
 
 
 @intrinsic
 def _fence(typingctx):
     """A full memory fence: the plan is in memory before the mailbox says it is solved."""
+
     def codegen(context, builder, signature, args):
         builder.fence("seq_cst")
         return context.get_dummy_value()
+
     return types.void(), codegen
 
 
@@ -141,8 +161,28 @@ def serve_kernel(nx: int, nu: int):
     source_key = ddp.SOURCE_KEY
 
     @njit(cache=True, nogil=True, error_model="numpy")
-    def serve(mail, scalars, p, x0, U, Xref, Uref, Q, R, Qf, bounds, X, K, kff, Xn, Un,
-              cost_log, info, poll_us, idle_ns):
+    def serve(
+        mail,
+        scalars,
+        p,
+        x0,
+        U,
+        Xref,
+        Uref,
+        Q,
+        R,
+        Qf,
+        bounds,
+        X,
+        K,
+        kff,
+        Xn,
+        Un,
+        cost_log,
+        info,
+        poll_us,
+        idle_ns,
+    ):
         if source_key < 0:  # (never: the key is in the closure for numba's cache)
             return
         last_ns = _monotonic_ns()  # of the last job (or of the entry)
@@ -164,12 +204,34 @@ def serve_kernel(nx: int, nu: int):
                 mail[SLEEPING] = 0
                 continue
             mail[T_START_NS] = _monotonic_ns()
-            settings = (int(scalars[S_MAX_ITER]), scalars[S_TOL_REL], scalars[S_TOL_GRAD],
-                        scalars[S_MU_INIT], scalars[S_MU_MIN], scalars[S_MU_MAX],
-                        int(scalars[S_LINE_SEARCH]), scalars[S_ACCEPT])
-            ddp.solve_stages(int(scalars[S_KIND]), p, scalars[S_DT], x0, U, Xref, Uref, Q, R,
-                             Qf, bounds, settings, (X, K, kff, Xn, Un, cost_log, info),
-                             ddp.ALL_STAGES, nx, nu)
+            settings = (
+                int(scalars[S_MAX_ITER]),
+                scalars[S_TOL_REL],
+                scalars[S_TOL_GRAD],
+                scalars[S_MU_INIT],
+                scalars[S_MU_MIN],
+                scalars[S_MU_MAX],
+                int(scalars[S_LINE_SEARCH]),
+                scalars[S_ACCEPT],
+            )
+            ddp.solve_stages(
+                int(scalars[S_KIND]),
+                p,
+                scalars[S_DT],
+                x0,
+                U,
+                Xref,
+                Uref,
+                Q,
+                R,
+                Qf,
+                bounds,
+                settings,
+                (X, K, kff, Xn, Un, cost_log, info),
+                ddp.ALL_STAGES,
+                nx,
+                nu,
+            )
             mail[T_END_NS] = _monotonic_ns()
             _fence()
             mail[SOLVED] = posted
@@ -216,8 +278,27 @@ class ThreadStages:
         mail[LEAVE] = 1
         v, m = np.zeros(1), np.zeros((1, 1))
         try:
-            serve_kernel(nx, nu)(mail, np.zeros(10), v, v, m, m, m, m, m, m, m, m,
-                                 np.zeros((1, 1, 1)), m, m, m, v, v, *self._poll)
+            serve_kernel(nx, nu)(
+                mail,
+                np.zeros(10),
+                v,
+                v,
+                m,
+                m,
+                m,
+                m,
+                m,
+                m,
+                m,
+                m,
+                np.zeros((1, 1, 1)),
+                m,
+                m,
+                m,
+                v,
+                v,
+                *self._poll,
+            )
             _nudge(mail, 0)  # (no worker sleeps on this mailbox: only loaded)
         except Exception as exc:  # numba could not build it here: run the stages inline
             self._errors.append(exc)
@@ -242,9 +323,20 @@ class ThreadStages:
         if self._thread is None:
             others = self._cpus - _affinity()
             self._thread = threading.Thread(
-                target=_work, args=(self._mail, self._wake, self._lock, self._box,
-                                    self._closed, self._poll, self._errors,
-                                    others or self._cpus), name="mpc-stages", daemon=True)
+                target=_work,
+                args=(
+                    self._mail,
+                    self._wake,
+                    self._lock,
+                    self._box,
+                    self._closed,
+                    self._poll,
+                    self._errors,
+                    others or self._cpus,
+                ),
+                name="mpc-stages",
+                daemon=True,
+            )
             self._thread.start()
         if not mail[RUNNING]:  # (a worker in its kernel sees the post; `_wait` covers one
             self._wake.set()  # that left it just now without seeing it)
@@ -274,7 +366,7 @@ class ThreadStages:
         is the next job's)."""
         mail = self._mail
         if self.fallback is None and mail[SOLVED] != mail[POSTED]:  # (a stopped worker
-            self._wait(lambda mail: mail[SOLVED] == mail[POSTED])   # writes nothing more)
+            self._wait(lambda mail: mail[SOLVED] == mail[POSTED])  # writes nothing more)
 
     def close(self) -> None:
         _close(self._closed, self._mail, self._wake)
@@ -292,8 +384,10 @@ class ThreadStages:
                 self._wake.set()  # (a worker that left its kernel as a job came: back to it)
             if self._thread is not None and not self._thread.is_alive():
                 self.fallback = ddp.InlineStages()
-                raise StageRunnerError("the MPC worker thread stopped; solving inline now",
-                                       error=repr(self._errors[-1]) if self._errors else None)
+                raise StageRunnerError(
+                    "the MPC worker thread stopped; solving inline now",
+                    error=repr(self._errors[-1]) if self._errors else None,
+                )
             now = time.monotonic()
             if deadline is None:
                 deadline = now + WAIT_LIMIT_S
@@ -309,26 +403,90 @@ class ThreadStages:
         arguments takes the worker out of its kernel to rebind it (and back in at the post)."""
         if job.args is self._args:
             return
-        (kind, p, dt, x0, U, Xref, Uref, Q, R, Qf, bounds, max_iter, tol_rel, tol_grad,
-         mu_init, mu_min, mu_max, n_line_search, accept_ratio, X, K, kff, Xn, Un, cost_log,
-         info) = job.args
+        (
+            kind,
+            p,
+            dt,
+            x0,
+            U,
+            Xref,
+            Uref,
+            Q,
+            R,
+            Qf,
+            bounds,
+            max_iter,
+            tol_rel,
+            tol_grad,
+            mu_init,
+            mu_min,
+            mu_max,
+            n_line_search,
+            accept_ratio,
+            X,
+            K,
+            kff,
+            Xn,
+            Un,
+            cost_log,
+            info,
+        ) = job.args
         with self._lock:  # no worker enters the kernel with the old arguments meanwhile
             self._mail[LEAVE] = 1
             _nudge(self._mail, 0)
             self._wait(lambda mail: mail[RUNNING] == 0)
-            scalars = np.array([kind, dt, max_iter, tol_rel, tol_grad, mu_init, mu_min, mu_max,
-                                n_line_search, accept_ratio], dtype=float)
+            scalars = np.array(
+                [
+                    kind,
+                    dt,
+                    max_iter,
+                    tol_rel,
+                    tol_grad,
+                    mu_init,
+                    mu_min,
+                    mu_max,
+                    n_line_search,
+                    accept_ratio,
+                ],
+                dtype=float,
+            )
             # (the state bounds are a read-only constant: a writable copy is the type `warm`
             # loaded the kernel for, not a second specialization compiled in the worker)
-            self._box[0] = (serve_kernel(job.workspace.nx, job.workspace.nu), self._mail,
-                            scalars, p, x0, U, Xref, Uref, Q, R, Qf, np.array(bounds), X, K,
-                            kff, Xn, Un, cost_log, info)
+            self._box[0] = (
+                serve_kernel(job.workspace.nx, job.workspace.nu),
+                self._mail,
+                scalars,
+                p,
+                x0,
+                U,
+                Xref,
+                Uref,
+                Q,
+                R,
+                Qf,
+                np.array(bounds),
+                X,
+                K,
+                kff,
+                Xn,
+                Un,
+                cost_log,
+                info,
+            )
             self._args = job.args
             self._mail[LEAVE] = 0
 
 
-def _work(mail: np.ndarray, wake: threading.Event, lock: threading.Lock, box: list,
-          closed: list, poll: tuple[int, int], errors: list, cpus: set) -> None:
+def _work(
+    mail: np.ndarray,
+    wake: threading.Event,
+    lock: threading.Lock,
+    box: list,
+    closed: list,
+    poll: tuple[int, int],
+    errors: list,
+    cpus: set,
+) -> None:
     """The worker thread: into the kernel when woken, back to sleep when it idles out (it
     holds no reference to its runner, which may then be collected). An exception ends it
     (kept in `errors`; the runner sees the thread stopped)."""

@@ -67,8 +67,14 @@ def fig3b(path: Path, s: dict, robot, edges: list[tuple[int, int]]) -> Path:
         for back, alpha in zip(range(0, 25, 5), (1.0, 0.45, 0.3, 0.2, 0.1), strict=True):
             pts = s["xpos"][max(i - back, 0)]
             for child, parent in edges:
-                ax.plot(pts[[parent, child], 0], pts[[parent, child], 2], "-", color="0.2",
-                        alpha=alpha, lw=1.5)
+                ax.plot(
+                    pts[[parent, child], 0],
+                    pts[[parent, child], 2],
+                    "-",
+                    color="0.2",
+                    alpha=alpha,
+                    lw=1.5,
+                )
         com = s["com"][i]
         ax.plot(com[0], com[2], "o", color="C0", ms=8)
         if s["tray"][i] is not None:

@@ -30,7 +30,15 @@ KEY_ROOT = "wheelie"
 
 # --- key expressions ----------------------------------------------------------------------
 CMD_KINDS = (
-    "drive", "goal", "ee-target", "gaze", "tasks", "estop", "arm", "release", "heartbeat",
+    "drive",
+    "goal",
+    "ee-target",
+    "gaze",
+    "tasks",
+    "estop",
+    "arm",
+    "release",
+    "heartbeat",
     "reset",
 )
 # Kinds whose envelope is the whole payload (no server.commands body).
@@ -71,7 +79,7 @@ class Keys:
     def cmd_kind_of(self, key_expr: str) -> str:
         """`wheelie/<id>/cmd/drive` → `drive`; raises ProtocolError for anything else."""
         head = f"{self.prefix}/cmd/"
-        kind = key_expr[len(head):] if key_expr.startswith(head) else ""
+        kind = key_expr[len(head) :] if key_expr.startswith(head) else ""
         if kind not in CMD_KINDS:
             raise ProtocolError("unknown_kind", f"key {key_expr!r}")
         return kind
@@ -80,12 +88,15 @@ class Keys:
         head = f"{self.prefix}/alive/operator/"
         if not key_expr.startswith(head):
             raise ProtocolError("bad_key", f"not an operator token: {key_expr!r}")
-        return key_expr[len(head):]
+        return key_expr[len(head) :]
 
 
 def _valid_chunk(name: str) -> bool:
-    return bool(name) and len(name) <= 64 and all(c.isascii() and (c.isalnum() or c in "_.-")
-                                                  for c in name)
+    return (
+        bool(name)
+        and len(name) <= 64
+        and all(c.isascii() and (c.isalnum() or c in "_.-") for c in name)
+    )
 
 
 def valid_name(name: str) -> bool:
@@ -185,8 +196,12 @@ def _reject_constant(name: str) -> float:
 def wire_from_server_command(cmd: sc.Command) -> tuple[str, dict[str, Any]]:
     """`server.commands` object → (kind, body dict) for a RemoteLoop; ProtocolError if the
     command has no remote twin (pause, speed, push: the bridge owns its clock and its body)."""
-    mapping = {sc.SetDrive: "drive", sc.SetGoal: "goal", sc.SetEeTarget: "ee-target",
-               sc.SetGaze: "gaze"}
+    mapping = {
+        sc.SetDrive: "drive",
+        sc.SetGoal: "goal",
+        sc.SetEeTarget: "ee-target",
+        sc.SetGaze: "gaze",
+    }
     if type(cmd) in mapping:
         return mapping[type(cmd)], cmd.model_dump(mode="json")
     if isinstance(cmd, sc.SetTask):
@@ -227,8 +242,18 @@ FLAG_FALLEN = 1
 FLAG_LEASED = 2
 FLAG_DEADLINE_MISSED = 4
 DIAG_NAMES = (
-    "theta_rad", "theta_ref_rad", "pitch_rad", "psi_rad", "v_mps", "omega_radps",
-    "qp_status", "qp_solve_us", "mpc_solve_ms", "tick_us", "deadline_misses", "rejected_total",
+    "theta_rad",
+    "theta_ref_rad",
+    "pitch_rad",
+    "psi_rad",
+    "v_mps",
+    "omega_radps",
+    "qp_status",
+    "qp_solve_us",
+    "mpc_solve_ms",
+    "tick_us",
+    "deadline_misses",
+    "rejected_total",
 )
 
 
@@ -254,8 +279,16 @@ class StateFrame:
 
 def encode_state(frame: StateFrame) -> bytes:
     header = STATE_HEADER.pack(
-        STATE_MAGIC, PROTOCOL_VERSION, MODE_CODES[frame.mode], frame.flags, len(frame.q),
-        len(frame.v), len(frame.tau_nm), len(frame.diag), frame.seq, frame.t_sim_s,
+        STATE_MAGIC,
+        PROTOCOL_VERSION,
+        MODE_CODES[frame.mode],
+        frame.flags,
+        len(frame.q),
+        len(frame.v),
+        len(frame.tau_nm),
+        len(frame.diag),
+        frame.seq,
+        frame.t_sim_s,
         frame.t_bridge_s,
     )
     body = np.concatenate([frame.q, frame.v, frame.tau_nm, frame.com_world_m, frame.diag])
@@ -280,9 +313,21 @@ class StateEncoder:
         if sizes[:3] + sizes[4:] != self.sizes or sizes[3] != 3:
             raise ProtocolError("bad_size", f"frame sizes {sizes}, encoder {self.sizes}")
         nq, nv, nu, nd = self.sizes
-        STATE_HEADER.pack_into(self._buf, 0, STATE_MAGIC, PROTOCOL_VERSION,
-                               MODE_CODES[frame.mode], frame.flags, nq, nv, nu, nd, frame.seq,
-                               frame.t_sim_s, frame.t_bridge_s)
+        STATE_HEADER.pack_into(
+            self._buf,
+            0,
+            STATE_MAGIC,
+            PROTOCOL_VERSION,
+            MODE_CODES[frame.mode],
+            frame.flags,
+            nq,
+            nv,
+            nu,
+            nd,
+            frame.seq,
+            frame.t_sim_s,
+            frame.t_bridge_s,
+        )
         for part, values in zip(self._slices, arrays, strict=True):
             self._body[part] = values
         return bytes(self._buf)
@@ -292,7 +337,8 @@ def decode_state(payload: bytes) -> StateFrame:
     if len(payload) < STATE_HEADER.size:
         raise ProtocolError("malformed", f"state frame of {len(payload)} bytes")
     magic, version, mode, flags, nq, nv, nu, nd, seq, t_sim, t_bridge = STATE_HEADER.unpack_from(
-        payload)
+        payload
+    )
     if magic != STATE_MAGIC or version != PROTOCOL_VERSION:
         raise ProtocolError("bad_version", f"magic {magic!r} version {version}")
     n = nq + nv + nu + 3 + nd

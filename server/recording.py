@@ -80,8 +80,9 @@ def session_path(robot: str, scenario: str | None, runs_dir: Path | str = RUNS_D
 class Recorder:
     """Writes an MCAP file from a background thread; `record_*` only enqueue."""
 
-    def __init__(self, path: Path | str, meta: dict[str, Any] | None = None,
-                 flush_period_s: float = 0.5):
+    def __init__(
+        self, path: Path | str, meta: dict[str, Any] | None = None, flush_period_s: float = 0.5
+    ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -97,10 +98,12 @@ class Recorder:
         self._put("/meta", 0.0, {"started": datetime.now().isoformat(), **(meta or {})})
 
     @classmethod
-    def open_session(cls, robot: str, scenario: str | None, runs_dir: Path | str = RUNS_DIR,
-                     **meta: Any) -> Recorder:
-        return cls(session_path(robot, scenario, runs_dir),
-                   {"robot": robot, "scenario": scenario, **meta})
+    def open_session(
+        cls, robot: str, scenario: str | None, runs_dir: Path | str = RUNS_DIR, **meta: Any
+    ) -> Recorder:
+        return cls(
+            session_path(robot, scenario, runs_dir), {"robot": robot, "scenario": scenario, **meta}
+        )
 
     def _register(self, topic: str, schema: dict[str, Any]) -> int:
         schema_id = self._writer.register_schema(
@@ -115,8 +118,11 @@ class Recorder:
         self._put("/state", t_s, {"t": t_s, "qpos": _rounded(qpos), "qvel": _rounded(qvel)})
 
     def record_command(self, t_s: float, command: dict[str, Any], reason: str | None) -> None:
-        self._put("/commands", t_s,
-                  {"t": t_s, "accepted": reason is None, "reason": reason, "command": command})
+        self._put(
+            "/commands",
+            t_s,
+            {"t": t_s, "accepted": reason is None, "reason": reason, "command": command},
+        )
 
     def record_diagnostics(self, t_s: float, diagnostics: dict[str, Any]) -> None:
         self._put("/diagnostics", t_s, {"t": t_s, **diagnostics})
@@ -162,8 +168,9 @@ class Recorder:
 
     def _write(self, topic: str, t_s: float, wall_ns: int, message: dict[str, Any]) -> None:
         data = json.dumps(message, allow_nan=False, default=_json_default).encode()
-        self._writer.add_message(self._channels[topic], log_time=int(round(t_s * 1e9)),
-                                 data=data, publish_time=wall_ns)
+        self._writer.add_message(
+            self._channels[topic], log_time=int(round(t_s * 1e9)), data=data, publish_time=wall_ns
+        )
 
 
 def _rounded(values: Any) -> list[float]:
@@ -191,8 +198,11 @@ def read_recording(path: Path | str) -> Iterator[tuple[str, float, dict[str, Any
                 if isinstance(record, Channel):
                     channels[record.id] = record
                 elif isinstance(record, Message) and record.channel_id in channels:
-                    yield (channels[record.channel_id].topic, record.log_time / 1e9,
-                           json.loads(record.data))
+                    yield (
+                        channels[record.channel_id].topic,
+                        record.log_time / 1e9,
+                        json.loads(record.data),
+                    )
         except (EndOfFile, struct.error):  # a killed writer's tail: stop at the last whole record
             return
 
@@ -204,7 +214,11 @@ def list_recordings(runs_dir: Path | str = RUNS_DIR) -> list[dict[str, Any]]:
         return []
     files = sorted(root.rglob("*.mcap"), key=lambda p: p.stat().st_mtime, reverse=True)
     return [
-        {"name": p.name, "path": str(p), "size_bytes": p.stat().st_size,
-         "modified": datetime.fromtimestamp(p.stat().st_mtime).isoformat()}
+        {
+            "name": p.name,
+            "path": str(p),
+            "size_bytes": p.stat().st_size,
+            "modified": datetime.fromtimestamp(p.stat().st_mtime).isoformat(),
+        }
         for p in files
     ]

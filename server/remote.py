@@ -36,10 +36,19 @@ ARM_GRACE_S = 0.5
 
 
 class RemoteLoop:
-    def __init__(self, robot: Robot, robot_id: str, zenoh_config_path: str | Path | None = None,
-                 *, operator: str = "app", connect: list[str] | None = None,
-                 heartbeat_hz: float = 20.0, publish_hz: float = 60.0, auto_arm: bool = False,
-                 recorder: Any = None):
+    def __init__(
+        self,
+        robot: Robot,
+        robot_id: str,
+        zenoh_config_path: str | Path | None = None,
+        *,
+        operator: str = "app",
+        connect: list[str] | None = None,
+        heartbeat_hz: float = 20.0,
+        publish_hz: float = 60.0,
+        auto_arm: bool = False,
+        recorder: Any = None,
+    ):
         if not proto.valid_name(operator):
             raise proto.ProtocolError("bad_operator", f"{operator!r} must match {sc.NAME_PATTERN}")
         self._robot, self.keys, self.operator = robot, proto.Keys(robot_id), operator
@@ -70,21 +79,29 @@ class RemoteLoop:
 
     # --- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
-        connect = self._connect if self._connect is not None else (
-            None if self._config_path else [DEFAULT_ENDPOINT])
-        config = zenoh_config(self._config_path, mode="client", listen=[] if self._config_path
-                              is None else None, connect=connect)
+        connect = (
+            self._connect
+            if self._connect is not None
+            else (None if self._config_path else [DEFAULT_ENDPOINT])
+        )
+        config = zenoh_config(
+            self._config_path,
+            mode="client",
+            listen=[] if self._config_path is None else None,
+            connect=connect,
+        )
         self._session = s = zenoh.open(config)
         k = self.keys
         self._entities = [
             s.liveliness().declare_token(k.alive_operator(self.operator)),
-            s.liveliness().declare_subscriber(k.alive_bridge, self._on_bridge_token,
-                                              history=True),
+            s.liveliness().declare_subscriber(k.alive_bridge, self._on_bridge_token, history=True),
             s.declare_subscriber(k.status, self._on_status),
             s.declare_subscriber(k.state, self._on_state),
         ]
-        self._threads = [threading.Thread(target=self._heartbeat, daemon=True),
-                         threading.Thread(target=self._publish, daemon=True)]
+        self._threads = [
+            threading.Thread(target=self._heartbeat, daemon=True),
+            threading.Thread(target=self._publish, daemon=True),
+        ]
         for thread in self._threads:
             thread.start()
 
@@ -138,8 +155,9 @@ class RemoteLoop:
         """Why there is nothing to arm (no liveliness token from the bridge), or None."""
         if self.bridge_alive:
             return None
-        return (f"bridge {self.keys.robot_id!r} is not reachable (no liveliness token); "
-                "nothing to arm")
+        return (
+            f"bridge {self.keys.robot_id!r} is not reachable (no liveliness token); nothing to arm"
+        )
 
     def estop(self) -> None:
         self._drive = (0.0, 0.0)
@@ -167,19 +185,24 @@ class RemoteLoop:
         """The operator's view of the link and the lease (GET /api/teleop/status)."""
         status, age_s = self._status, self.status_age_s()
         return {
-            "robot_id": self.keys.robot_id, "app_operator": self.operator,
-            "bridge_alive": self.bridge_alive, "bridge_restarts": self.bridge_restarts,
+            "robot_id": self.keys.robot_id,
+            "app_operator": self.operator,
+            "bridge_alive": self.bridge_alive,
+            "bridge_restarts": self.bridge_restarts,
             "boot_id": status.get("boot_id"),
             "connected": self.bridge_alive and age_s is not None and age_s < STALE_STATUS_S,
             "status_age_ms": None if age_s is None else age_s * 1e3,
-            "mode": status.get("mode"), "operator": status.get("operator"),  # the leaseholder
+            "mode": status.get("mode"),
+            "operator": status.get("operator"),  # the leaseholder
             "we_hold_lease": status.get("operator") == self.operator,
             "stop_reason": status.get("stop_reason"),
             "last_cmd_age_ms": status.get("last_cmd_age_ms"),
             "rejected": status.get("rejected", {}),
             "rejected_total": status.get("rejected_total", 0),
-            "local_rejected": self.local_rejected, "last_rejection": self.last_rejection,
-            "deadline_misses": status.get("deadline_misses"), "ticks": status.get("ticks"),
+            "local_rejected": self.local_rejected,
+            "last_rejection": self.last_rejection,
+            "deadline_misses": status.get("deadline_misses"),
+            "ticks": status.get("ticks"),
             "drive": {"v": self._drive[0], "omega": self._drive[1]},
         }
 
@@ -196,8 +219,9 @@ class RemoteLoop:
         with self._lock:
             self._seq += 1
             payload = proto.encode_command(kind, self.operator, self._seq, time.time(), **body)
-        self._session.put(self.keys.cmd(kind), payload,
-                          congestion_control=zenoh.CongestionControl.DROP)
+        self._session.put(
+            self.keys.cmd(kind), payload, congestion_control=zenoh.CongestionControl.DROP
+        )
         if self._recorder is not None and kind != "heartbeat":
             t_s = self._frame.t_sim_s if self._frame is not None else 0.0
             self._recorder.record_command(t_s, {"type": f"remote/{kind}", **body}, None)
@@ -248,8 +272,11 @@ class RemoteLoop:
         while not self._stop.wait(self._publish_period_s):
             # a new frame, a new status or a liveliness change: a dead bridge sends no frames,
             # and the app must still show that it went away
-            mark = (id(self._frame), self._changes, self.status_age_s() is not None
-                    and self.status_age_s() > STALE_STATUS_S)
+            mark = (
+                id(self._frame),
+                self._changes,
+                self.status_age_s() is not None and self.status_age_s() > STALE_STATUS_S,
+            )
             if mark == last:
                 continue
             last = mark
@@ -281,13 +308,24 @@ class RemoteLoop:
         qvel.setflags(write=False)
         v, omega = self._drive
         return Snapshot(
-            seq=self._snap_seq, t_s=frame.t_sim_s if frame else 0.0, qpos=qpos, qvel=qvel,
-            paused=False, speed=1.0, realtime_factor=1.0 if frame else 0.0,
-            tick_us_p50=diag.get("tick_us") or 0.0, fallen=status.get("mode") == "fallen",
+            seq=self._snap_seq,
+            t_s=frame.t_sim_s if frame else 0.0,
+            qpos=qpos,
+            qvel=qvel,
+            paused=False,
+            speed=1.0,
+            realtime_factor=1.0 if frame else 0.0,
+            tick_us_p50=diag.get("tick_us") or 0.0,
+            fallen=status.get("mode") == "fallen",
             targets={"goal": None, "drive": {"v": v, "omega": omega}, "ee": {}, "gaze": None},
-            task_params={}, mpc_params={}, diagnostics=diag, ghost_qpos=None,
+            task_params={},
+            mpc_params={},
+            diagnostics=diag,
+            ghost_qpos=None,
             rejected_commands=int(status.get("rejected_total", 0)) + self.local_rejected,
-            robot=robot.name, tick_count=int(status.get("ticks", 0)),
+            robot=robot.name,
+            tick_count=int(status.get("ticks", 0)),
             overruns=int(status.get("deadline_misses", 0)),
-            accepted_commands=int(status.get("accepted", 0)), last_rejection=self.last_rejection,
+            accepted_commands=int(status.get("accepted", 0)),
+            last_rejection=self.last_rejection,
         )

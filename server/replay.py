@@ -91,8 +91,7 @@ class Recording:
 class ReplayLoop:
     """Plays a `Recording` at wall time × speed; SimLoop's viewer interface plus a timeline."""
 
-    def __init__(self, recording: Recording, robot: Robot | None = None,
-                 publish_hz: float = 60.0):
+    def __init__(self, recording: Recording, robot: Robot | None = None, publish_hz: float = 60.0):
         self.recording = recording
         self._robot = robot or _robot_of(recording)
         self._mailbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -211,14 +210,27 @@ class ReplayLoop:
         qpos, qvel = rec.qpos[i].copy(), rec.qvel[i].copy()
         qpos.flags.writeable = qvel.flags.writeable = False
         return Snapshot(
-            seq=self._seq, t_s=self._t_s, qpos=qpos, qvel=qvel, paused=self._paused,
-            speed=self._speed, realtime_factor=0.0 if self._paused else self._speed,
-            tick_us_p50=0.0, fallen=False, targets=rec.targets_at(self._t_s), task_params={},
-            mpc_params={}, diagnostics=diagnostics, ghost_qpos=None,
-            rejected_commands=self._rejected, robot=self._robot.name,
+            seq=self._seq,
+            t_s=self._t_s,
+            qpos=qpos,
+            qvel=qvel,
+            paused=self._paused,
+            speed=self._speed,
+            realtime_factor=0.0 if self._paused else self._speed,
+            tick_us_p50=0.0,
+            fallen=False,
+            targets=rec.targets_at(self._t_s),
+            task_params={},
+            mpc_params={},
+            diagnostics=diagnostics,
+            ghost_qpos=None,
+            rejected_commands=self._rejected,
+            robot=self._robot.name,
             controller_kind=str(rec.meta.get("controller", "hierarchical")),
-            tick_count=i, last_rejection=self._last_rejection,
-            scenario=rec.meta.get("scenario"), cup_on_tray=diagnostics.get("cup_on_tray"),
+            tick_count=i,
+            last_rejection=self._last_rejection,
+            scenario=rec.meta.get("scenario"),
+            cup_on_tray=diagnostics.get("cup_on_tray"),
             drive_timeouts=int(diagnostics.get("drive_timeouts") or 0),
         )
 
@@ -230,9 +242,11 @@ def _robot_of(recording: Recording) -> Robot:
         raise ReplayError(f"{recording.path}: /meta names no robot")
     robot = load_robot(name, tray=meta.get("tray"), cup=meta.get("cup"))
     if robot.mj_model.nq != recording.qpos.shape[1]:
-        raise ReplayError(f"{recording.path}: qpos has {recording.qpos.shape[1]} entries, "
-                          f"{name} with tray={meta.get('tray')} cup={meta.get('cup')} has "
-                          f"{robot.mj_model.nq}")
+        raise ReplayError(
+            f"{recording.path}: qpos has {recording.qpos.shape[1]} entries, "
+            f"{name} with tray={meta.get('tray')} cup={meta.get('cup')} has "
+            f"{robot.mj_model.nq}"
+        )
     return robot
 
 
@@ -241,8 +255,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="an .mcap recording (runs/...)")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--ui-port", type=int, default=8080)
-    parser.add_argument("--api-port", type=int, default=8000,
-                        help="read-only state API of the replay (0: off)")
+    parser.add_argument(
+        "--api-port", type=int, default=8000, help="read-only state API of the replay (0: off)"
+    )
 
 
 def main(args: argparse.Namespace) -> int:

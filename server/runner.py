@@ -55,8 +55,9 @@ class ScenarioRig:
     targets: Targets
 
 
-def prepare_scenario(robot_name: str, scenario_name: str,
-                     controller: str = "hierarchical") -> ScenarioRig:
+def prepare_scenario(
+    robot_name: str, scenario_name: str, controller: str = "hierarchical"
+) -> ScenarioRig:
     scenario = load_scenario(robot_name, scenario_name)
     robot = load_robot(robot_name, tray=scenario.tray, cup=scenario.cup)
     ctrl = make_controller(robot, controller)
@@ -268,8 +269,11 @@ class RunMonitor:
         self.robot_bodies = _robot_body_ids(robot)
         order = sorted(self.robot_bodies)
         # Tree edges (child, parent) as indices into the sampled body positions (Fig. 3b).
-        self.body_edges = [(order.index(b), order.index(int(m.body_parentid[b])))
-                           for b in order if int(m.body_parentid[b]) in self.robot_bodies]
+        self.body_edges = [
+            (order.index(b), order.index(int(m.body_parentid[b])))
+            for b in order
+            if int(m.body_parentid[b]) in self.robot_bodies
+        ]
         self._fall = FallDetector(robot)
         self.psi0 = self._heading()
         self.ee0 = {k: self._ee_in_heading(i) for k, i in self.site_ids.items()}

@@ -33,7 +33,13 @@ from dataclasses import dataclass, field, replace
 from controllers.interface import Drive, Goal, PoseTarget, Targets
 
 IDLE, ARMED, STOPPING, STOPPED, ESTOP, FALLEN = (
-    "idle", "armed", "stopping", "stopped", "estop", "fallen")
+    "idle",
+    "armed",
+    "stopping",
+    "stopped",
+    "estop",
+    "fallen",
+)
 HALTED = (STOPPING, STOPPED, ESTOP)
 
 
@@ -104,9 +110,16 @@ class SafetySupervisor:
         hold = self._hold
         if hold is None or hold[0] is not self.targets or hold[1] is not self._frozen_ee:
             ee = dict(self._frozen_ee or self.targets.ee)
-            hold = self._hold = (self.targets, self._frozen_ee, Targets(
-                goal=None, drive=Drive(0.0, 0.0), ee=ee,
-                gaze_point_world_m=self.targets.gaze_point_world_m))
+            hold = self._hold = (
+                self.targets,
+                self._frozen_ee,
+                Targets(
+                    goal=None,
+                    drive=Drive(0.0, 0.0),
+                    ee=ee,
+                    gaze_point_world_m=self.targets.gaze_point_world_m,
+                ),
+            )
         return hold[2]
 
     # --- inputs -----------------------------------------------------------------------------
@@ -125,8 +138,9 @@ class SafetySupervisor:
         self.reject_count += 1
         return Decision(False, reason)
 
-    def on_command(self, kind: str, operator: str, seq: int, t_sender_s: float, now_s: float,
-                   apply=None) -> Decision:
+    def on_command(
+        self, kind: str, operator: str, seq: int, t_sender_s: float, now_s: float, apply=None
+    ) -> Decision:
         """Judge one validated command. `apply(targets) -> Targets` updates the operator's
         targets when the command is accepted and may act (drive, goal, ee, tasks)."""
         if self.mode == FALLEN and kind not in ("reset", "arm"):
@@ -164,8 +178,11 @@ class SafetySupervisor:
 
     def tick(self, now_s: float, speed_mps: float, rate_radps: float) -> str:
         """Advance the watchdog and the stopping → stopped transition; returns the mode."""
-        if self.mode == ARMED and self._lease is not None and (
-                now_s - self._lease.last_rx_s > self.params.watchdog_s):
+        if (
+            self.mode == ARMED
+            and self._lease is not None
+            and (now_s - self._lease.last_rx_s > self.params.watchdog_s)
+        ):
             self._halt(STOPPING, "watchdog", now_s)
         if self.mode == STOPPING:
             self._settle(now_s, speed_mps, rate_radps)
@@ -234,8 +251,10 @@ class SafetySupervisor:
             self._slow_since_s = None
 
     def _settle(self, now_s: float, speed_mps: float, rate_radps: float) -> None:
-        slow = (abs(speed_mps) < self.params.stopped_speed_mps
-                and abs(rate_radps) < self.params.stopped_rate_radps)
+        slow = (
+            abs(speed_mps) < self.params.stopped_speed_mps
+            and abs(rate_radps) < self.params.stopped_rate_radps
+        )
         if not slow:
             self._slow_since_s = None
             return

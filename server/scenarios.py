@@ -57,20 +57,26 @@ def _tasks(table: dict, path, robot: str) -> dict:
     names = _task_names(robot) if table else []
     for name, cfg in table.items():
         if name not in names:
-            raise ScenarioError(f"{path}: [tasks.{name}]: no such task of {robot}; tasks: "
-                                f"{', '.join(names)}")
+            raise ScenarioError(
+                f"{path}: [tasks.{name}]: no such task of {robot}; tasks: {', '.join(names)}"
+            )
         if not isinstance(cfg, dict):
             raise ScenarioError(f"{path}: [tasks.{name}] must be a table")
         for key, value in cfg.items():
             kind = TASK_KEYS.get(key)
             if kind is None:
-                raise ScenarioError(f"{path}: [tasks.{name}] unknown key {key!r}; valid: "
-                                    f"{', '.join(TASK_KEYS)}")
-            ok = (isinstance(value, bool) if kind is bool
-                  else isinstance(value, int | float) and not isinstance(value, bool))
+                raise ScenarioError(
+                    f"{path}: [tasks.{name}] unknown key {key!r}; valid: {', '.join(TASK_KEYS)}"
+                )
+            ok = (
+                isinstance(value, bool)
+                if kind is bool
+                else isinstance(value, int | float) and not isinstance(value, bool)
+            )
             if not ok:
-                raise ScenarioError(f"{path}: [tasks.{name}] {key} must be {kind.__name__}, "
-                                    f"not {value!r}")
+                raise ScenarioError(
+                    f"{path}: [tasks.{name}] {key} must be {kind.__name__}, not {value!r}"
+                )
         out[name] = {k: (float(v) if TASK_KEYS[k] is float else v) for k, v in cfg.items()}
     return out
 

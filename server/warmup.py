@@ -30,8 +30,9 @@ def main(args) -> int:
     robots = args.robot or list_robots()
     unknown = sorted(set(robots) - set(list_robots()))
     if unknown:
-        print(f"wheelie warmup: unknown robot(s) {unknown}; known: {list_robots()}",
-              file=sys.stderr)
+        print(
+            f"wheelie warmup: unknown robot(s) {unknown}; known: {list_robots()}", file=sys.stderr
+        )
         return 2
     for robot in robots:
         for kind in CONTROLLER_KINDS:

@@ -42,12 +42,18 @@ R_BASE_FROM_URDF = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]
 TOOL_POINT_IN_GRIPPER_M = (0.0, 0.0, 0.127)
 # tauLim of 13b_controlParams_HEAD.cfg line 7: tau1 = 300 N·m on -(tauL + tauR) -> 150 per wheel.
 TORQUE_LIMIT_NM = {
-    "JLWheel": 150.0, "JRWheel": 150.0, "JWaist": 740.0, "JTorso": 370.0, "JKinect": 10.0,
-    **{f"LJ{i}": t for i, t in zip("123456", (370.0, 370.0, 175.0, 175.0, 40.0, 40.0),
-                                 strict=True)},
+    "JLWheel": 150.0,
+    "JRWheel": 150.0,
+    "JWaist": 740.0,
+    "JTorso": 370.0,
+    "JKinect": 10.0,
+    **{
+        f"LJ{i}": t for i, t in zip("123456", (370.0, 370.0, 175.0, 175.0, 40.0, 40.0), strict=True)
+    },
     "LJFT": 9.5,
-    **{f"RJ{i}": t for i, t in zip("123456", (370.0, 370.0, 175.0, 175.0, 40.0, 40.0),
-                                 strict=True)},
+    **{
+        f"RJ{i}": t for i, t in zip("123456", (370.0, 370.0, 175.0, 175.0, 40.0, 40.0), strict=True)
+    },
     "RJFT": 9.5,
 }
 ACTUATED_JOINTS = tuple(TORQUE_LIMIT_NM)
@@ -101,8 +107,14 @@ class UrdfRobot:
 def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
     """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll)."""
     r, p, y = rpy
-    cx, sx, cy, sy, cz, sz = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), \
-        math.sin(y)
+    cx, sx, cy, sy, cz, sz = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
@@ -134,10 +146,19 @@ def parse_urdf(path: Path) -> UrdfRobot:
     for je in root.findall("joint"):
         xyz, rot = _origin(je.find("origin"))
         limit = je.find("limit")
-        robot.joints.append(UrdfJoint(
-            je.get("name"), je.get("type"), je.find("parent").get("link"),
-            je.find("child").get("link"), xyz, rot, _vec(je.find("axis").get("xyz")),
-            float(limit.get("lower")), float(limit.get("upper"))))
+        robot.joints.append(
+            UrdfJoint(
+                je.get("name"),
+                je.get("type"),
+                je.find("parent").get("link"),
+                je.find("child").get("link"),
+                xyz,
+                rot,
+                _vec(je.find("axis").get("xyz")),
+                float(limit.get("lower")),
+                float(limit.get("upper")),
+            )
+        )
     return robot
 
 
@@ -145,8 +166,12 @@ def box_inertia_about_com(link: UrdfLink) -> np.ndarray:
     """Uniform box of the link's mass (collision box), about the URDF CoM (parallel axis)."""
     a, b, c = link.box_size_m
     m = link.mass_kg
-    i_box = link.box_rot @ np.diag([b * b + c * c, a * a + c * c, a * a + b * b]) @ \
-        link.box_rot.T * (m / 12.0)
+    i_box = (
+        link.box_rot
+        @ np.diag([b * b + c * c, a * a + c * c, a * a + b * b])
+        @ link.box_rot.T
+        * (m / 12.0)
+    )
     d = link.box_pos_m - link.com_m
     return i_box + m * (np.dot(d, d) * np.eye(3) - np.outer(d, d))
 
@@ -183,22 +208,39 @@ IDENTITY = LinkPlacement(np.eye(3), np.zeros(3))
 
 def robot_geom(parent: ET.Element, name: str, **attrs: str) -> ET.Element:
     contype, conaffinity = BITS["robot"]
-    return ET.SubElement(parent, "geom", name=name, contype=str(contype),
-                         conaffinity=str(conaffinity), **attrs)
+    return ET.SubElement(
+        parent, "geom", name=name, contype=str(contype), conaffinity=str(conaffinity), **attrs
+    )
 
 
 def add_link_content(body: ET.Element, link: UrdfLink, place: LinkPlacement) -> None:
     inertia = place.rot @ box_inertia_about_com(link) @ place.rot.T
-    ET.SubElement(body, "inertial", pos=fmt(place.point(link.com_m)), mass=fmt([link.mass_kg]),
-                  fullinertia=fullinertia(inertia))
-    robot_geom(body, f"{link.name}_box", type="box", size=fmt(link.box_size_m / 2),
-               pos=fmt(place.point(link.box_pos_m)),
-               quat=fmt(mat_to_quat(place.rot @ link.box_rot)), material="body")
+    ET.SubElement(
+        body,
+        "inertial",
+        pos=fmt(place.point(link.com_m)),
+        mass=fmt([link.mass_kg]),
+        fullinertia=fullinertia(inertia),
+    )
+    robot_geom(
+        body,
+        f"{link.name}_box",
+        type="box",
+        size=fmt(link.box_size_m / 2),
+        pos=fmt(place.point(link.box_pos_m)),
+        quat=fmt(mat_to_quat(place.rot @ link.box_rot)),
+        material="body",
+    )
 
 
 def add_joint(body: ET.Element, joint: UrdfJoint, axis: np.ndarray) -> None:
-    attrs = {"name": joint.name, "type": "hinge", "axis": fmt(axis),
-             "damping": fmt([JOINT_DAMPING_NMS]), "armature": "0"}
+    attrs = {
+        "name": joint.name,
+        "type": "hinge",
+        "axis": fmt(axis),
+        "damping": fmt([JOINT_DAMPING_NMS]),
+        "armature": "0",
+    }
     if joint.name not in UNLIMITED_JOINTS:
         attrs["range"] = fmt([joint.lower_rad, joint.upper_rad])
     ET.SubElement(body, "joint", **attrs)
@@ -209,26 +251,52 @@ def add_wheel(base: ET.Element, joint: UrdfJoint, place: LinkPlacement) -> None:
     body = ET.SubElement(base, "body", name=joint.child, pos=fmt(place.point(joint.xyz_m)))
     i_diam = WHEEL_MASS_KG * WHEEL_RADIUS_M**2 / 4.0  # uniform thin disc
     i_axis = WHEEL_MASS_KG * WHEEL_RADIUS_M**2 / 2.0
-    ET.SubElement(body, "inertial", pos="0 0 0", mass=fmt([WHEEL_MASS_KG]),
-                  diaginertia=fmt([i_diam, i_axis, i_diam]))
+    ET.SubElement(
+        body,
+        "inertial",
+        pos="0 0 0",
+        mass=fmt([WHEEL_MASS_KG]),
+        diaginertia=fmt([i_diam, i_axis, i_diam]),
+    )
     add_joint(body, joint, np.array([0.0, 1.0, 0.0]))
     # Contact: a sphere of the wheel radius touches the floor in ONE point under the axle. A
     # cylinder touches at both rim edges, and turning then scrubs those points sideways: a yaw
     # friction torque the rolling model (eq 2) has not got, which left Krang's heading short of
     # its target. The cylinder stays as the visual.
-    robot_geom(body, f"{joint.child}_tyre", type="sphere", size=fmt([WHEEL_RADIUS_M]),
-               friction="1.5 0.02 0.001", condim="3", priority="1", solref=TYRE_SOLREF,
-               rgba="0 0 0 0")
-    ET.SubElement(body, "geom", name=f"{joint.child}_rim", type="cylinder", contype="0",
-                  conaffinity="0", size=fmt([WHEEL_RADIUS_M, WHEEL_HALF_WIDTH_M]),
-                  quat=fmt(mat_to_quat(np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]))),
-                  material="tyre")
+    robot_geom(
+        body,
+        f"{joint.child}_tyre",
+        type="sphere",
+        size=fmt([WHEEL_RADIUS_M]),
+        friction="1.5 0.02 0.001",
+        condim="3",
+        priority="1",
+        solref=TYRE_SOLREF,
+        rgba="0 0 0 0",
+    )
+    ET.SubElement(
+        body,
+        "geom",
+        name=f"{joint.child}_rim",
+        type="cylinder",
+        contype="0",
+        conaffinity="0",
+        size=fmt([WHEEL_RADIUS_M, WHEEL_HALF_WIDTH_M]),
+        quat=fmt(mat_to_quat(np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]))),
+        material="tyre",
+    )
 
 
-def add_link_body(parent: ET.Element, robot: UrdfRobot, joint: UrdfJoint,
-                  place: LinkPlacement) -> ET.Element:
-    body = ET.SubElement(parent, "body", name=joint.child, pos=fmt(place.point(joint.xyz_m)),
-                         quat=fmt(mat_to_quat(place.rot @ joint.rot), digits=12))
+def add_link_body(
+    parent: ET.Element, robot: UrdfRobot, joint: UrdfJoint, place: LinkPlacement
+) -> ET.Element:
+    body = ET.SubElement(
+        parent,
+        "body",
+        name=joint.child,
+        pos=fmt(place.point(joint.xyz_m)),
+        quat=fmt(mat_to_quat(place.rot @ joint.rot), digits=12),
+    )
     link = robot.links[joint.child]
     add_joint(body, joint, joint.axis)
     add_link_content(body, link, IDENTITY)
@@ -241,13 +309,26 @@ def add_link_body(parent: ET.Element, robot: UrdfRobot, joint: UrdfJoint,
 def add_sites(body: ET.Element, link: str) -> None:
     if link in ("lGripper", "rGripper"):
         name = "left_ee" if link == "lGripper" else "right_ee"
-        ET.SubElement(body, "site", name=name, pos=fmt(TOOL_POINT_IN_GRIPPER_M), size="0.02",
-                      rgba="1 0.2 0.2 1")
+        ET.SubElement(
+            body,
+            "site",
+            name=name,
+            pos=fmt(TOOL_POINT_IN_GRIPPER_M),
+            size="0.02",
+            rgba="1 0.2 0.2 1",
+        )
     if link == "Kinect":
         # Line of sight is -z of the Kinect link frame; the site's +x points along it.
         rot = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]]).T
-        ET.SubElement(body, "site", name="gaze", pos="0 -0.0251 -0.05", quat=fmt(mat_to_quat(rot)),
-                      size="0.015", rgba="0.2 0.2 1 1")
+        ET.SubElement(
+            body,
+            "site",
+            name="gaze",
+            pos="0 -0.0251 -0.05",
+            quat=fmt(mat_to_quat(rot)),
+            size="0.015",
+            rgba="0.2 0.2 1 1",
+        )
 
 
 def build_robot(world: ET.Element, robot: UrdfRobot) -> ET.Element:
@@ -272,8 +353,17 @@ def mjcf_skeleton() -> ET.Element:
     visual = ET.SubElement(root, "visual")
     ET.SubElement(visual, "global", offwidth="1280", offheight="960")
     asset = ET.SubElement(root, "asset")
-    ET.SubElement(asset, "texture", name="grid", type="2d", builtin="checker", width="512",
-                  height="512", rgb1="0.82 0.84 0.86", rgb2="0.68 0.70 0.72")
+    ET.SubElement(
+        asset,
+        "texture",
+        name="grid",
+        type="2d",
+        builtin="checker",
+        width="512",
+        height="512",
+        rgb1="0.82 0.84 0.86",
+        rgb2="0.68 0.70 0.72",
+    )
     ET.SubElement(asset, "material", name="grid", texture="grid", texrepeat="8 8")
     ET.SubElement(asset, "material", name="body", rgba="0.55 0.58 0.62 1")
     ET.SubElement(asset, "material", name="tyre", rgba="0.12 0.12 0.12 1")
@@ -282,16 +372,32 @@ def mjcf_skeleton() -> ET.Element:
     world = ET.SubElement(root, "worldbody")
     ET.SubElement(world, "light", name="sun", pos="2 -2 4", dir="-0.4 0.4 -1", directional="true")
     contype, conaffinity = BITS["floor"]
-    ET.SubElement(world, "geom", name="floor", type="plane", size="0 0 0.05", material="grid",
-                  friction="1.5 0.02 0.001", contype=str(contype), conaffinity=str(conaffinity))
+    ET.SubElement(
+        world,
+        "geom",
+        name="floor",
+        type="plane",
+        size="0 0 0.05",
+        material="grid",
+        friction="1.5 0.02 0.001",
+        contype=str(contype),
+        conaffinity=str(conaffinity),
+    )
     return root
 
 
 def add_actuators(root: ET.Element) -> None:
     actuator = ET.SubElement(root, "actuator")
     for name, limit in TORQUE_LIMIT_NM.items():
-        ET.SubElement(actuator, "motor", name=name, joint=name, gear="1", ctrllimited="true",
-                      ctrlrange=fmt([-limit, limit]))
+        ET.SubElement(
+            actuator,
+            "motor",
+            name=name,
+            joint=name,
+            gear="1",
+            ctrllimited="true",
+            ctrlrange=fmt([-limit, limit]),
+        )
 
 
 @dataclass
@@ -303,25 +409,55 @@ class TrayMount:
 
 
 def add_tray(gripper: ET.Element, mount: TrayMount) -> None:
-    tray = ET.SubElement(gripper, "body", name="tray", pos=fmt(mount.pos_m, digits=12),
-                         quat=fmt(mount.quat, digits=12))
+    tray = ET.SubElement(
+        gripper,
+        "body",
+        name="tray",
+        pos=fmt(mount.pos_m, digits=12),
+        quat=fmt(mount.quat, digits=12),
+    )
     lx, ly, lz = TRAY_SIZE_M
     # The rim is a massless contact lip; the plate carries the tray's mass.
     inertia = TRAY_MASS_KG / 12.0 * np.array([ly**2 + lz**2, lx**2 + lz**2, lx**2 + ly**2])
-    ET.SubElement(tray, "inertial", pos=fmt([0, 0, -lz / 2]), mass=fmt([TRAY_MASS_KG]),
-                  diaginertia=fmt(inertia))
+    ET.SubElement(
+        tray,
+        "inertial",
+        pos=fmt([0, 0, -lz / 2]),
+        mass=fmt([TRAY_MASS_KG]),
+        diaginertia=fmt(inertia),
+    )
     contype, conaffinity = BITS["tray"]
-    common = {"contype": str(contype), "conaffinity": str(conaffinity), "material": "tray",
-              "friction": fmt([TRAY_CUP_FRICTION, 0.005, 0.0001])}
-    ET.SubElement(tray, "geom", name="tray_plate", type="box", size=fmt([lx / 2, ly / 2, lz / 2]),
-                  pos=fmt([0, 0, -lz / 2]), **common)
+    common = {
+        "contype": str(contype),
+        "conaffinity": str(conaffinity),
+        "material": "tray",
+        "friction": fmt([TRAY_CUP_FRICTION, 0.005, 0.0001]),
+    }
+    ET.SubElement(
+        tray,
+        "geom",
+        name="tray_plate",
+        type="box",
+        size=fmt([lx / 2, ly / 2, lz / 2]),
+        pos=fmt([0, 0, -lz / 2]),
+        **common,
+    )
     rim = TRAY_RIM_HEIGHT_M
     for side, (px, py, sx, sy) in {
-        "front": (lx / 2, 0, 0.005, ly / 2), "back": (-lx / 2, 0, 0.005, ly / 2),
-        "left": (0, ly / 2, lx / 2, 0.005), "right": (0, -ly / 2, lx / 2, 0.005),
+        "front": (lx / 2, 0, 0.005, ly / 2),
+        "back": (-lx / 2, 0, 0.005, ly / 2),
+        "left": (0, ly / 2, lx / 2, 0.005),
+        "right": (0, -ly / 2, lx / 2, 0.005),
     }.items():
-        ET.SubElement(tray, "geom", name=f"tray_rim_{side}", type="box",
-                      size=fmt([sx, sy, rim / 2]), pos=fmt([px, py, rim / 2]), **common)
+        ET.SubElement(
+            tray,
+            "geom",
+            name=f"tray_rim_{side}",
+            type="box",
+            size=fmt([sx, sy, rim / 2]),
+            pos=fmt([px, py, rim / 2]),
+            **common,
+        )
     ET.SubElement(tray, "site", name="tray_center", pos="0 0 0", size="0.01", rgba="0 1 0 1")
 
 
@@ -330,14 +466,29 @@ def add_cup(world: ET.Element) -> None:
     ET.SubElement(cup, "freejoint", name="cup_root")
     r, h, m = CUP_RADIUS_M, CUP_HEIGHT_M, CUP_MASS_KG
     i_diam = m * (3 * r * r + h * h) / 12.0
-    ET.SubElement(cup, "inertial", pos="0 0 0", mass=fmt([m]),
-                  diaginertia=fmt([i_diam, i_diam, m * r * r / 2.0]))
+    ET.SubElement(
+        cup,
+        "inertial",
+        pos="0 0 0",
+        mass=fmt([m]),
+        diaginertia=fmt([i_diam, i_diam, m * r * r / 2.0]),
+    )
     contype, conaffinity = BITS["cup"]
-    ET.SubElement(cup, "geom", name="cup_shell", type="cylinder", size=fmt([r, h / 2]),
-                  friction=fmt([TRAY_CUP_FRICTION, 0.005, 0.0001]), condim="4",
-                  contype=str(contype), conaffinity=str(conaffinity), material="cup")
-    ET.SubElement(cup, "site", name="cup_bottom", pos=fmt([0, 0, -h / 2]), size="0.01",
-                  rgba="1 1 0 1")
+    ET.SubElement(
+        cup,
+        "geom",
+        name="cup_shell",
+        type="cylinder",
+        size=fmt([r, h / 2]),
+        friction=fmt([TRAY_CUP_FRICTION, 0.005, 0.0001]),
+        condim="4",
+        contype=str(contype),
+        conaffinity=str(conaffinity),
+        material="cup",
+    )
+    ET.SubElement(
+        cup, "site", name="cup_bottom", pos=fmt([0, 0, -h / 2]), size="0.01", rgba="1 1 0 1"
+    )
 
 
 def read_init_pose(path: Path) -> dict[str, float]:
@@ -345,8 +496,13 @@ def read_init_pose(path: Path) -> dict[str, float]:
     7 left-arm, 7 right-arm. The waist -4.2976 is wrapped by +2*pi into the URDF range [0, 2.7]."""
     values = [float(v) for v in path.read_text().split()]
     waist = values[7] + 2.0 * math.pi if values[7] < 0.0 else values[7]
-    names = ["JWaist", "JTorso", "JKinect"] + [f"LJ{i}" for i in "123456"] + ["LJFT"] + \
-        [f"RJ{i}" for i in "123456"] + ["RJFT"]
+    names = (
+        ["JWaist", "JTorso", "JKinect"]
+        + [f"LJ{i}" for i in "123456"]
+        + ["LJFT"]
+        + [f"RJ{i}" for i in "123456"]
+        + ["RJFT"]
+    )
     return dict(zip(names, [waist] + values[8:24], strict=True))
 
 
@@ -407,8 +563,9 @@ def tray_mount(model: mujoco.MjModel, qpos: np.ndarray) -> TrayMount:
     mujoco.mj_kinematics(model, data)
     body_front_x = max(geom_corners_w(model, data, g)[:, 0].max() for g in TRAY_CLEAR_OF_GEOMS)
     gripper_bottom_z = geom_corners_w(model, data, "lGripper_box")[:, 2].min()
-    center_w = np.array([body_front_x + TRAY_SIZE_M[0] / 2 + TRAY_CLEARANCE_M, 0.0,
-                         gripper_bottom_z - 0.01])
+    center_w = np.array(
+        [body_front_x + TRAY_SIZE_M[0] / 2 + TRAY_CLEARANCE_M, 0.0, gripper_bottom_z - 0.01]
+    )
     gripper = model.body("lGripper").id
     rot_gw = data.xmat[gripper].reshape(3, 3)
     pos_in_gripper = rot_gw.T @ (center_w - data.xpos[gripper])
@@ -458,7 +615,7 @@ def solve_initial_state(robot: UrdfRobot, pose: dict[str, float]) -> tuple[TrayM
     pitch = balance_pitch(model, pose, pitch)
     qpos = robot_qpos(model, pitch, pose)
     cup_adr = model.joint("cup_root").qposadr[0]
-    qpos[cup_adr:cup_adr + 7] = cup_qpos_on_tray(model, qpos)
+    qpos[cup_adr : cup_adr + 7] = cup_qpos_on_tray(model, qpos)
     return mount, qpos
 
 
@@ -511,9 +668,11 @@ def main() -> None:
     root = build_xml(robot, mount, qpos)
     write_mjcf(root, args.out)
     model = to_model(root)
-    print(f"wrote {args.out}: nq={model.nq} nv={model.nv} nu={model.nu} "
-          f"base pitch={2 * math.atan2(qpos[5], qpos[3]):.6f} rad "
-          f"mass={model.body_mass.sum():.4f} kg")
+    print(
+        f"wrote {args.out}: nq={model.nq} nv={model.nv} nu={model.nu} "
+        f"base pitch={2 * math.atan2(qpos[5], qpos[3]):.6f} rad "
+        f"mass={model.body_mass.sum():.4f} kg"
+    )
     if args.render:
         render_png(args.out, args.render)
 

@@ -26,15 +26,23 @@ class PlotSpec:
 
 
 PLOTS: tuple[PlotSpec, ...] = (
-    PlotSpec("theta", "θ vs θ_ref [rad]",
-             (("theta", "θ", "#1f77b4"), ("theta_ref", "θ_ref", "#ff7f0e"))),
+    PlotSpec(
+        "theta", "θ vs θ_ref [rad]", (("theta", "θ", "#1f77b4"), ("theta_ref", "θ_ref", "#ff7f0e"))
+    ),
     PlotSpec("x", "x vs plan [m]", (("x", "x", "#1f77b4"), ("x_plan", "plan", "#2ca02c"))),
     PlotSpec("xdot", "ẋ [m/s]", (("xdot", "ẋ", "#9467bd"),)),
-    PlotSpec("tau", "|τ| / τ_lim [%]",
-             (("tau_wheel_pct", "wheels max", "#d62728"), ("tau_body_pct", "body max", "#8c564b"),
-              ("limit_pct", "limit", "#7f7f7f"))),
-    PlotSpec("solve", "solve time [ms]",
-             (("qp_ms", "QP", "#17becf"), ("mpc_ms", "MPC", "#e377c2"))),
+    PlotSpec(
+        "tau",
+        "|τ| / τ_lim [%]",
+        (
+            ("tau_wheel_pct", "wheels max", "#d62728"),
+            ("tau_body_pct", "body max", "#8c564b"),
+            ("limit_pct", "limit", "#7f7f7f"),
+        ),
+    ),
+    PlotSpec(
+        "solve", "solve time [ms]", (("qp_ms", "QP", "#17becf"), ("mpc_ms", "MPC", "#e377c2"))
+    ),
 )
 CHANNELS = tuple(ch for spec in PLOTS for ch, _, _ in spec.series)
 
@@ -88,9 +96,7 @@ class PlotHistory:
     def __init__(self, window_s: float = WINDOW_S, max_samples: int = 1200):
         self.window_s = window_s
         self._t: deque[float] = deque(maxlen=max_samples)
-        self._values: dict[str, deque[float]] = {
-            ch: deque(maxlen=max_samples) for ch in CHANNELS
-        }
+        self._values: dict[str, deque[float]] = {ch: deque(maxlen=max_samples) for ch in CHANNELS}
         self._last: dict[str, float] = dict.fromkeys(CHANNELS, 0.0)
         self._lock = threading.Lock()
 

@@ -71,7 +71,12 @@ def rpy_from_matrix(rotation: np.ndarray) -> tuple[float, float, float]:
 def matrix_from_rpy(rpy: Sequence[float]) -> np.ndarray:
     roll, pitch, yaw = (float(a) for a in rpy)
     cr, sr, cp, sp, cy, sy = (
-        np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+        np.cos(roll),
+        np.sin(roll),
+        np.cos(pitch),
+        np.sin(pitch),
+        np.cos(yaw),
+        np.sin(yaw),
     )
     rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
     ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
@@ -184,9 +189,7 @@ class RobotScene:
         self.root_frame = scene.add_frame(root, show_axes=False)
         self.body_frames: dict[int, viser.FrameHandle] = {}
         for body_id in range(1, model.nbody):
-            self.body_frames[body_id] = scene.add_frame(
-                f"{root}/b{body_id}", show_axes=False
-            )
+            self.body_frames[body_id] = scene.add_frame(f"{root}/b{body_id}", show_axes=False)
         for geom_id in range(model.ngeom):
             body_id = int(model.geom_bodyid[geom_id])
             rgba = geom_rgba(model, geom_id)
@@ -214,11 +217,13 @@ class RobotScene:
         elif gtype == g.mjGEOM_CAPSULE:
             (radius, height), ends = capsule_parts(float(size[0]), float(size[1]))
             scene.add_frame(name, show_axes=False, **pose)
-            scene.add_cylinder(f"{name}/c", radius=radius, height=height, color=color,
-                               opacity=opacity)
+            scene.add_cylinder(
+                f"{name}/c", radius=radius, height=height, color=color, opacity=opacity
+            )
             for i, end in enumerate(ends):
-                scene.add_icosphere(f"{name}/s{i}", radius=radius, color=color, opacity=opacity,
-                                    position=end)
+                scene.add_icosphere(
+                    f"{name}/s{i}", radius=radius, color=color, opacity=opacity, position=end
+                )
         elif gtype == g.mjGEOM_MESH:
             vertices, faces = mesh_arrays(model, int(model.geom_dataid[gid]))
             scene.add_mesh_simple(name, vertices, faces, **common)
@@ -243,7 +248,7 @@ class RobotScene:
 def mesh_arrays(model: mujoco.MjModel, mesh_id: int) -> tuple[np.ndarray, np.ndarray]:
     vadr, vnum = int(model.mesh_vertadr[mesh_id]), int(model.mesh_vertnum[mesh_id])
     fadr, fnum = int(model.mesh_faceadr[mesh_id]), int(model.mesh_facenum[mesh_id])
-    return model.mesh_vert[vadr: vadr + vnum].copy(), model.mesh_face[fadr: fadr + fnum].copy()
+    return model.mesh_vert[vadr : vadr + vnum].copy(), model.mesh_face[fadr : fadr + fnum].copy()
 
 
 def polyline_segments(points_xyz: np.ndarray) -> np.ndarray:
@@ -286,8 +291,10 @@ class PathLine:
             if self.handle is not None and self.handle.visible:
                 self.handle.visible = False
             return
-        if self._last is not None and self._last.shape == points.shape and np.allclose(
-            self._last, points, atol=1e-4
+        if (
+            self._last is not None
+            and self._last.shape == points.shape
+            and np.allclose(self._last, points, atol=1e-4)
         ):
             if not self.handle.visible:
                 self.handle.visible = True
@@ -357,4 +364,3 @@ def aim_initial_camera(server: viser.ViserServer, robot_point_m: np.ndarray) -> 
     server.initial_camera.look_at = tuple(look_at)
     server.initial_camera.position = tuple(look_at + CAMERA_EYE_OFFSET_M)
     server.initial_camera.up = (0.0, 0.0, 1.0)
-

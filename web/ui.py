@@ -90,8 +90,10 @@ class UiPortBusyError(WebError):
     """The UI could not listen on the port asked for (strict_port=True)."""
 
     def __init__(self, host: str, requested: int, bound: int):
-        super().__init__(f"the UI port {host}:{requested} is in use (viser would have taken "
-                         f"{bound}); pass another --ui-port")
+        super().__init__(
+            f"the UI port {host}:{requested} is in use (viser would have taken "
+            f"{bound}); pass another --ui-port"
+        )
         self.host, self.requested, self.bound = host, requested, bound
 
 
@@ -171,10 +173,9 @@ def diagnostics_markdown(snap: Any) -> str:
         f"**MPC** cost {_fmt(d.get('mpc_cost'))} · {_fmt(d.get('mpc_solve_ms'), '.2f')} ms",
         f"**torque limits active** {', '.join(map(str, active)) if active else 'none'}",
         f"**physical limits binding** {', '.join(map(str, binding)) if binding else 'none'}",
-        f"**fallen** {'**YES**' if snap.fallen else 'no'} · "
-        f"**cup on tray** {_fmt(cup)}",
-        f"**drive timeouts** {timeouts}" + (" (teleop not refreshed: braked to a stop)"
-                                            if timeouts else ""),
+        f"**fallen** {'**YES**' if snap.fallen else 'no'} · **cup on tray** {_fmt(cup)}",
+        f"**drive timeouts** {timeouts}"
+        + (" (teleop not refreshed: braked to a stop)" if timeouts else ""),
         f"**commands** rejected {snap.rejected_commands}"
         + (f" — last: {snap.last_rejection}" if getattr(snap, "last_rejection", None) else ""),
     ]
@@ -225,13 +226,16 @@ class RemoteWatch:
         connected, restarts = bool(view.get("connected")), int(view.get("bridge_restarts", 0))
         if restarts > self.restarts:
             self.rearm_needed = True
-            events.append(("Bridge restarted: re-arm",
-                           f"bridge {view.get('robot_id')!r} restarted (boot "
-                           f"{view.get('boot_id')}); it is idle until you arm it again",
-                           "yellow"))
+            events.append(
+                (
+                    "Bridge restarted: re-arm",
+                    f"bridge {view.get('robot_id')!r} restarted (boot "
+                    f"{view.get('boot_id')}); it is idle until you arm it again",
+                    "yellow",
+                )
+            )
         if connected is False and self.connected is not False:
-            events.append(("Bridge not connected",
-                           _link_problem(view), "red"))
+            events.append(("Bridge not connected", _link_problem(view), "red"))
         if view.get("mode") == "armed" and view.get("we_hold_lease"):
             self.rearm_needed = False
         self.connected, self.restarts = connected, restarts
@@ -264,8 +268,11 @@ class WheelieUi:
         self.scene_period_s = 1.0 / scene_hz
         self.server = viser.ViserServer(host=host, port=port, label="Wheelie", verbose=False)
         self.server.gui.configure_theme(
-            control_layout="floating", control_width="large", show_share_button=False,
-            brand_color=(40, 120, 230), titlebar_content=None,
+            control_layout="floating",
+            control_width="large",
+            show_share_button=False,
+            brand_color=(40, 120, 230),
+            titlebar_content=None,
         )
         self._latest = loop.snapshot()
         self.scene_version = getattr(self._latest, "scene_version", 0)
@@ -294,8 +301,9 @@ class WheelieUi:
         # client's camera then follows the robot from there (ClientPanel._follow_robot).
         self.camera_aim_xy_m = self.kin.base_ground_xy_m()
         self.robot_scene = RobotScene(self.server.scene, self.kin, "/robot")
-        self.ghost_scene = RobotScene(self.server.scene, self.ghost_kin, "/ghost",
-                                      color=GHOST_COLOR, opacity=0.35)
+        self.ghost_scene = RobotScene(
+            self.server.scene, self.ghost_kin, "/ghost", color=GHOST_COLOR, opacity=0.35
+        )
         self.ghost_scene.set_visible(False)
         self.gizmos = Gizmos(self)
 
@@ -451,8 +459,9 @@ class WheelieUi:
             self._stop.wait(max(0.0, self.scene_period_s - (time.perf_counter() - t0)))
 
     def _render_scene(self, snap: Any) -> None:
-        if getattr(snap, "scene_version", 0) != self.scene_version and \
-                not self._rebuild_for_new_robot(snap):
+        if getattr(
+            snap, "scene_version", 0
+        ) != self.scene_version and not self._rebuild_for_new_robot(snap):
             return
         self.kin.update(snap.qpos)
         diag = snap.diagnostics or {}
@@ -463,8 +472,11 @@ class WheelieUi:
         mpc_xy = getattr(snap, "mpc_pred_xy", None)
         with self.server.atomic():
             self.robot_scene.update()
-            self.overlays.update(com, diag.get("ddp_plan_xy") if plan_xy is None else plan_xy,
-                                 diag.get("mpc_pred_xy") if mpc_xy is None else mpc_xy)
+            self.overlays.update(
+                com,
+                diag.get("ddp_plan_xy") if plan_xy is None else plan_xy,
+                diag.get("mpc_pred_xy") if mpc_xy is None else mpc_xy,
+            )
             if snap.ghost_qpos is not None:
                 self.ghost_kin.update(snap.ghost_qpos)
                 self.ghost_scene.update()
@@ -479,8 +491,9 @@ class WheelieUi:
         tau = getattr(snap, "tau_nm", None)
         limits = getattr(snap, "tau_limit_nm", None)
         limits = self.robot.torque_limits_nm if limits is None else np.asarray(limits)
-        sample = sample_from_diagnostics(diag if tau is None else {**diag, "tau": tau},
-                                         limits, self.gizmos.wheel_idx)
+        sample = sample_from_diagnostics(
+            diag if tau is None else {**diag, "tau": tau}, limits, self.gizmos.wheel_idx
+        )
         for key, attr in (("x", "x_m"), ("x_plan", "x_plan_m")):
             if getattr(snap, attr, None) is not None:
                 sample[key] = float(getattr(snap, attr))
@@ -549,23 +562,24 @@ class Gizmos:
         self.ui = ui
         robot = ui.robot
         scene = ui.server.scene
-        self.wheel_idx = [
-            i for i, n in enumerate(robot.actuator_names) if n in robot.wheel_joints
-        ]
+        self.wheel_idx = [i for i, n in enumerate(robot.actuator_names) if n in robot.wheel_joints]
         self._dragging: dict[str, set[int]] = {}
         self._last_goal_submit_s = 0.0
         self._goal_yaw_shown = 0.0
         self.root = scene.add_frame("/gizmo", show_axes=False)  # remove() takes every gizmo
         planar = robot.planar
         self.goal = scene.add_transform_controls(
-            "/gizmo/goal", scale=0.7, line_width=3.0,
+            "/gizmo/goal",
+            scale=0.7,
+            line_width=3.0,
             active_axes=(True, not planar, True),
             disable_rotations=planar,
             translation_limits=((-1000.0, 1000.0), (-1000.0, 1000.0), (0.0, 0.0)),
             rotation_limits=((0.0, 0.0), (0.0, 0.0), (-1000.0, 1000.0)),
         )
-        scene.add_cylinder("/gizmo/goal/disc", radius=0.18, height=0.01,
-                           color=(40, 200, 90), opacity=0.7)
+        scene.add_cylinder(
+            "/gizmo/goal/disc", radius=0.18, height=0.01, color=(40, 200, 90), opacity=0.7
+        )
         scene.add_label("/gizmo/goal/label", "goal", position=(0.0, 0.0, 0.25))
         self._wire(self.goal, "goal", self._on_goal)
         self.ee: dict[str, viser.TransformControlsHandle] = {}
@@ -626,16 +640,21 @@ class Gizmos:
             return
         now = time.perf_counter()
         dragging = event.client_id in self._dragging["goal"]
-        if event.phase == "update" and dragging and (
-            now - self._last_goal_submit_s < GOAL_SUBMIT_PERIOD_S
+        if (
+            event.phase == "update"
+            and dragging
+            and (now - self._last_goal_submit_s < GOAL_SUBMIT_PERIOD_S)
         ):
             return
         self._last_goal_submit_s = now
         pos = event.target.position
         heading = self._goal_heading(event.target.wxyz)
-        self.ui.submit(event.client_id, lambda: cmds.SetGoal(
-            x=float(pos[0]), y=0.0 if self.ui.robot.planar else float(pos[1]), heading=heading
-        ))
+        self.ui.submit(
+            event.client_id,
+            lambda: cmds.SetGoal(
+                x=float(pos[0]), y=0.0 if self.ui.robot.planar else float(pos[1]), heading=heading
+            ),
+        )
 
     def _goal_heading(self, wxyz) -> float | None:
         """The goal's heading: the gizmo's yaw once the user has turned it; else the current
@@ -655,9 +674,10 @@ class Gizmos:
             frame = self.ui.kin.heading_frame()
             p_h, r_h = frame.to_heading(event.target.position, matrix_from_wxyz(event.target.wxyz))
             rpy = rpy_from_matrix(r_h)
-            self.ui.submit(event.client_id, lambda: cmds.SetEeTarget(
-                name=name, position=tuple(float(c) for c in p_h), rpy=rpy
-            ))
+            self.ui.submit(
+                event.client_id,
+                lambda: cmds.SetEeTarget(name=name, position=tuple(float(c) for c in p_h), rpy=rpy),
+            )
 
         return on_pose
 
@@ -686,8 +706,9 @@ class Gizmos:
                 continue
             target = (targets.get("ee") or {}).get(name)
             if target is not None:
-                p_w, r_w = frame.to_world(np.array(target["position"]),
-                                          np.array(target["rotation"]))
+                p_w, r_w = frame.to_world(
+                    np.array(target["position"]), np.array(target["rotation"])
+                )
             else:
                 p_w, r_w = kin.site_pose_world(self.ui.robot.frames["end_effectors"][name])
             _set_pose(handle, p_w, wxyz_from_matrix(r_w))
@@ -756,6 +777,7 @@ class ClientPanel:
         (viser also calls back, with client_id None, when we set a value from the snapshot)."""
         self.controls.append(handle)
         if on_update is not None:
+
             def callback(event) -> None:
                 if event.client_id is None:
                     return
@@ -804,8 +826,10 @@ class ClientPanel:
         self.notify("Requested", "The operator has been asked to release control.")
         op_panel = self.ui.panels.get(roles.operator)
         if op_panel is not None:
-            op_panel.notify("Control requested",
-                            f"Client {self.client_id} asks for control: press 'Release control'.")
+            op_panel.notify(
+                "Control requested",
+                f"Client {self.client_id} asks for control: press 'Release control'.",
+            )
 
     def set_operator(self, is_operator: bool) -> None:
         if is_operator == self._is_operator:
@@ -816,7 +840,8 @@ class ClientPanel:
                 handle.disabled = not is_operator
             self.role_button.label = "Release control" if is_operator else "Request control"
             self.role_md.content = (
-                "**Operator** — your controls are live." if is_operator
+                "**Operator** — your controls are live."
+                if is_operator
                 else "**Observer** — read-only. Request control to operate."
             )
 
@@ -826,19 +851,27 @@ class ClientPanel:
             self.remote_banner = self.gui.add_markdown("")
             self.remote_md = self.gui.add_markdown("waiting for the bridge…")
             self.arm_button = self._control(
-                self.gui.add_button("Arm", color="green", icon=viser.Icon.PLAYER_PLAY,
-                                    hint="take the lease / re-arm after a stop"),
+                self.gui.add_button(
+                    "Arm",
+                    color="green",
+                    icon=viser.Icon.PLAYER_PLAY,
+                    hint="take the lease / re-arm after a stop",
+                ),
                 lambda e: self.ui.remote_action(e.client_id, "arm"),
             )
             self.release_button = self._control(
-                self.gui.add_button("Release", icon=viser.Icon.HAND_STOP,
-                                    hint="give the lease back (balanced stop)"),
+                self.gui.add_button(
+                    "Release", icon=viser.Icon.HAND_STOP, hint="give the lease back (balanced stop)"
+                ),
                 lambda e: self.ui.remote_action(e.client_id, "release"),
             )
             # not a _control: every client, observers too, can stop the robot
             self.estop_button = self.gui.add_button(
-                "E-stop", color="red", icon=viser.Icon.ALERT_OCTAGON,
-                hint="balanced stop, latched until Arm (any client)")
+                "E-stop",
+                color="red",
+                icon=viser.Icon.ALERT_OCTAGON,
+                hint="balanced stop, latched until Arm (any client)",
+            )
             self.estop_button.on_click(lambda e: self.ui.remote_action(e.client_id, "estop"))
 
     def update_remote(self, text: str, banner: str, events: list[tuple[str, str, str]]) -> None:
@@ -860,23 +893,33 @@ class ClientPanel:
             robots = list_robots() or [robot.name]
             if robot.name not in robots:
                 robots.append(robot.name)
-            scenarios = [NO_SCENARIO, *list_scenarios(robot.name)] \
-                if robot.name in list_robots() else [NO_SCENARIO]
+            scenarios = (
+                [NO_SCENARIO, *list_scenarios(robot.name)]
+                if robot.name in list_robots()
+                else [NO_SCENARIO]
+            )
             if scenario not in scenarios:
                 scenarios.append(scenario)
             if replay or self.ui.remote:  # a recording / a real robot cannot switch robot
                 self.gui.add_dropdown("Robot", robots, initial_value=robot.name, disabled=True)
-                self.gui.add_dropdown("Scenario", scenarios, initial_value=scenario,
-                                      disabled=True)
+                self.gui.add_dropdown("Scenario", scenarios, initial_value=scenario, disabled=True)
             else:
                 self.robot_dropdown = self._control(
-                    self.gui.add_dropdown("Robot", robots, initial_value=robot.name,
-                                          hint="Loads the robot with its default scenario."),
+                    self.gui.add_dropdown(
+                        "Robot",
+                        robots,
+                        initial_value=robot.name,
+                        hint="Loads the robot with its default scenario.",
+                    ),
                     lambda e: self._load(e, str(e.target.value), None),
                 )
                 self.scenario_dropdown = self._control(
-                    self.gui.add_dropdown("Scenario", scenarios, initial_value=scenario,
-                                          hint="Reloads the robot with this scenario."),
+                    self.gui.add_dropdown(
+                        "Scenario",
+                        scenarios,
+                        initial_value=scenario,
+                        hint="Reloads the robot with this scenario.",
+                    ),
                     lambda e: self._load(e, self.ui.robot.name, str(e.target.value)),
                 )
             self._build_timeline()
@@ -885,27 +928,34 @@ class ClientPanel:
                 ("Pause", cmds.Pause, viser.Icon.PLAYER_PAUSE),
                 ("Reset", cmds.Reset, viser.Icon.REFRESH),
             ):
-                self._sim_control(self.gui.add_button(label, icon=icon),
-                                  lambda e, b=build: self._submit(e, b))
+                self._sim_control(
+                    self.gui.add_button(label, icon=icon), lambda e, b=build: self._submit(e, b)
+                )
             self.step_ticks = self._sim_control(
                 self.gui.add_number("Step ticks", 10, min=1, max=cmds.MAX_STEP_TICKS, step=1)
             )
-            self._sim_control(self.gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT),
-                              self._on_step)
+            self._sim_control(
+                self.gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT), self._on_step
+            )
             self.speed = self._sim_control(
                 self.gui.add_slider("Speed ×", 0.05, 4.0, 0.05, float(snap.speed)),
                 lambda e: self._submit(e, lambda: cmds.SetSpeed(factor=float(e.target.value))),
             )
             self.controller = self._sim_control(
-                self.gui.add_dropdown("Controller", CONTROLLER_KINDS,
-                                      initial_value=getattr(snap, "controller_kind",
-                                                            "hierarchical")),
+                self.gui.add_dropdown(
+                    "Controller",
+                    CONTROLLER_KINDS,
+                    initial_value=getattr(snap, "controller_kind", "hierarchical"),
+                ),
                 lambda e: self._submit(e, lambda: cmds.SetController(kind=e.target.value)),
             )
             self.compare = self._sim_control(
-                self.gui.add_checkbox("Compare (decoupled ghost)", snap.ghost_qpos is not None,
-                                      hint="Runs the decoupled controller in a second sim from "
-                                           "the same state, drawn translucent."),
+                self.gui.add_checkbox(
+                    "Compare (decoupled ghost)",
+                    snap.ghost_qpos is not None,
+                    hint="Runs the decoupled controller in a second sim from "
+                    "the same state, drawn translucent.",
+                ),
                 lambda e: self._submit(e, lambda: cmds.SetCompare(enabled=bool(e.target.value))),
             )
 
@@ -925,10 +975,14 @@ class ClientPanel:
         """LoadScenario; a robot alone gets its default scenario (cup-tray, else the first)."""
         if scenario is None:
             known = list_scenarios(robot) if robot in list_robots() else []
-            scenario = DEFAULT_SCENARIO if DEFAULT_SCENARIO in known else \
-                (known[0] if known else NO_SCENARIO)
+            scenario = (
+                DEFAULT_SCENARIO
+                if DEFAULT_SCENARIO in known
+                else (known[0] if known else NO_SCENARIO)
+            )
         if robot == self.ui.robot.name and scenario == _scenario_name(
-                getattr(self.ui.loop, "scenario", None)):
+            getattr(self.ui.loop, "scenario", None)
+        ):
             return True  # the panel showing the loop's value again: nothing to load
         name = None if scenario == NO_SCENARIO else scenario
         self.notify("Loading", f"{robot} / {scenario}…")
@@ -946,18 +1000,24 @@ class ClientPanel:
                     self.task_handles[name] = self._task_controls(name, params)
             with self.gui.add_folder("Presets", expand_by_default=False):
                 self.preset_name = self._control(
-                    self.gui.add_text("Preset name", self.ui.robot.name,
-                                      hint=f"saved as {self.ui.presets_dir}/<name>.toml")
+                    self.gui.add_text(
+                        "Preset name",
+                        self.ui.robot.name,
+                        hint=f"saved as {self.ui.presets_dir}/<name>.toml",
+                    )
                 )
                 self._control(self.gui.add_button("Save preset"), self._on_save_preset)
                 self._control(self.gui.add_button("Load preset"), self._on_load_preset)
 
     def _task_controls(self, name: str, params: dict) -> dict[str, Any]:
-        handles = {"enabled": self._control(
-            self.gui.add_checkbox("enabled", bool(params.get("enabled", True))),
-            lambda e: self._submit(e, lambda: cmds.SetTask(name=name,
-                                                           enabled=bool(e.target.value))),
-        )}
+        handles = {
+            "enabled": self._control(
+                self.gui.add_checkbox("enabled", bool(params.get("enabled", True))),
+                lambda e: self._submit(
+                    e, lambda: cmds.SetTask(name=name, enabled=bool(e.target.value))
+                ),
+            )
+        }
         for key, floor in (("weight", 100.0), ("kp", 1000.0), ("kv", 500.0)):
             value = float(params.get(key) or 0.0)
             top = max(floor, 4.0 * value)
@@ -981,8 +1041,9 @@ class ClientPanel:
         snap = self.ui._latest
         try:
             path = presets.preset_path(self.ui.presets_dir, self.preset_name.value)
-            preset = presets.preset_from_snapshot(self.ui.robot.name, snap.task_params,
-                                                  snap.mpc_params)
+            preset = presets.preset_from_snapshot(
+                self.ui.robot.name, snap.task_params, snap.mpc_params
+            )
             presets.save_preset(path, preset)
         except (presets.PresetError, OSError) as exc:
             self.notify("Preset not saved", str(exc), "red")
@@ -1016,10 +1077,12 @@ class ClientPanel:
                 return
             if isinstance(mpc.get("horizon_steps"), int):
                 self.mpc_handles["horizon_steps"] = self._control(
-                    self.gui.add_slider("horizon [10 ms steps]", 1, 200, 1,
-                                        int(mpc["horizon_steps"])),
-                    lambda e: self._submit(e, lambda: cmds.SetMpc(
-                        horizon_steps=int(e.target.value))),
+                    self.gui.add_slider(
+                        "horizon [10 ms steps]", 1, 200, 1, int(mpc["horizon_steps"])
+                    ),
+                    lambda e: self._submit(
+                        e, lambda: cmds.SetMpc(horizon_steps=int(e.target.value))
+                    ),
                 )
             for name, value in mpc_weights(mpc).items():
                 self.mpc_handles[name] = self._control(
@@ -1058,8 +1121,10 @@ class ClientPanel:
     # --- Teleop -------------------------------------------------------------------------------
     def _build_teleop(self) -> None:
         with self.gui.add_folder("Teleop", expand_by_default=False):
-            self.gui.add_markdown("Keys: **W/S** faster/slower · **A/D** turn · **X** stop · "
-                                  "**G** follow goal (Ctrl/Cmd+K lists commands)")
+            self.gui.add_markdown(
+                "Keys: **W/S** faster/slower · **A/D** turn · **X** stop · "
+                "**G** follow goal (Ctrl/Cmd+K lists commands)"
+            )
             vmax, wmax = cmds.MAX_DRIVE_V_MPS, cmds.MAX_DRIVE_OMEGA_RADPS
             self.v_slider = self._control(
                 self.gui.add_slider("forward speed [m/s]", -vmax, vmax, 0.05, 0.0),
@@ -1069,14 +1134,23 @@ class ClientPanel:
                 self.gui.add_slider("turn rate [rad/s]", -wmax, wmax, 0.05, 0.0),
                 lambda e: self._drive(e, self.drive_v, float(e.target.value)),
             )
-            for label, action in (("Faster ▲", "▲"), ("Slower ▼", "▼"), ("Left ◀", "◀"),
-                                  ("Right ▶", "▶"), ("Stop ■", "■")):
-                self._control(self.gui.add_button(label),
-                              lambda e, a=action: self._drive_action(e, a))
+            for label, action in (
+                ("Faster ▲", "▲"),
+                ("Slower ▼", "▼"),
+                ("Left ◀", "◀"),
+                ("Right ▶", "▶"),
+                ("Stop ■", "■"),
+            ):
+                self._control(
+                    self.gui.add_button(label), lambda e, a=action: self._drive_action(e, a)
+                )
             self._control(self.gui.add_button("Follow goal (clear drive)"), self._follow_goal)
         for label, key, action in (
-            ("Drive faster", "W", "▲"), ("Drive slower", "S", "▼"),
-            ("Turn left", "A", "◀"), ("Turn right", "D", "▶"), ("Stop", "X", "■"),
+            ("Drive faster", "W", "▲"),
+            ("Drive slower", "S", "▼"),
+            ("Turn left", "A", "◀"),
+            ("Turn right", "D", "▶"),
+            ("Stop", "X", "■"),
         ):
             command = self.gui.add_command(label, hotkey=key, description="teleop")
             self._control(command, None)
@@ -1149,23 +1223,28 @@ class ClientPanel:
         model = self.ui.robot.mj_model
         import mujoco
 
-        bodies = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i)
-                  for i in range(1, model.nbody)]
+        bodies = [
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, model.nbody)
+        ]
         default = self.ui.robot.frames.get("push_body") or bodies[0]
         with self.gui.add_folder("Perturb", expand_by_default=False):
             if self.ui.remote:
                 self.gui.add_markdown("Pushes act on the local sim only.")
             self.push_body = self._sim_control(
-                self.gui.add_dropdown("body", bodies, initial_value=default))
+                self.gui.add_dropdown("body", bodies, initial_value=default)
+            )
             self.push_dir = self._sim_control(
-                self.gui.add_vector3("direction (world)", (1.0, 0.0, 0.0), step=0.1))
+                self.gui.add_vector3("direction (world)", (1.0, 0.0, 0.0), step=0.1)
+            )
             self.push_force = self._sim_control(
-                self.gui.add_slider("force [N]", 0.0, cmds.MAX_PUSH_FORCE_N, 5.0, 120.0))
+                self.gui.add_slider("force [N]", 0.0, cmds.MAX_PUSH_FORCE_N, 5.0, 120.0)
+            )
             self.push_duration = self._sim_control(
-                self.gui.add_slider("duration [s]", 0.01, cmds.MAX_PUSH_DURATION_S, 0.01, 0.2))
+                self.gui.add_slider("duration [s]", 0.01, cmds.MAX_PUSH_DURATION_S, 0.01, 0.2)
+            )
             self._sim_control(
-                self.gui.add_button("Push", color="red", icon=viser.Icon.HAND_FINGER),
-                self._on_push)
+                self.gui.add_button("Push", color="red", icon=viser.Icon.HAND_FINGER), self._on_push
+            )
 
     def _on_push(self, event) -> None:
         direction = np.asarray(self.push_dir.value, dtype=float)
@@ -1174,8 +1253,14 @@ class ClientPanel:
             self.notify("Push not sent", f"direction {tuple(direction)} has no length", "red")
             return
         force = tuple(float(c) for c in direction / norm * float(self.push_force.value))
-        self._submit(event, lambda: cmds.Push(body=str(self.push_body.value), force=force,
-                                              duration_s=float(self.push_duration.value)))
+        self._submit(
+            event,
+            lambda: cmds.Push(
+                body=str(self.push_body.value),
+                force=force,
+                duration_s=float(self.push_duration.value),
+            ),
+        )
 
     # --- Diagnostics and plots -----------------------------------------------------------------
     def _build_diagnostics(self) -> None:
@@ -1221,8 +1306,9 @@ class ClientPanel:
                 self._sync(handle, None if value is None else type(handle.value)(value))
         self._sync(self.speed, float(snap.speed))
         if self.timeline is not None:
-            self._sync(self.timeline, float(np.clip(snap.t_s, self.timeline.min,
-                                                    self.timeline.max)))
+            self._sync(
+                self.timeline, float(np.clip(snap.t_s, self.timeline.min, self.timeline.max))
+            )
         self._sync(self.controller, getattr(snap, "controller_kind", None))
         self._sync(self.compare, bool(snap.ghost_qpos is not None))
         mpc = snap.mpc_params or {}
@@ -1252,15 +1338,19 @@ def mpc_weights(mpc: dict) -> dict[str, float]:
     if isinstance(nested, dict):
         return {k: float(v) for k, v in nested.items() if isinstance(v, int | float)}
     return {
-        k: float(v) for k, v in mpc.items()
+        k: float(v)
+        for k, v in mpc.items()
         if k not in MPC_FIXED and isinstance(v, int | float) and not isinstance(v, bool)
     }
 
 
 def mpc_diagonals(mpc: dict) -> dict[str, list[float]]:
     """The cost diagonals (Q, R, Qf of `MpcParams`) as lists of numbers."""
-    return {k: [float(x) for x in v] for k, v in (mpc or {}).items()
-            if isinstance(v, list) and v and all(isinstance(x, int | float) for x in v)}
+    return {
+        k: [float(x) for x in v]
+        for k, v in (mpc or {}).items()
+        if isinstance(v, list) and v and all(isinstance(x, int | float) for x in v)
+    }
 
 
 def mpc_state_labels(name: str, n: int) -> tuple[str, ...]:
@@ -1272,8 +1362,11 @@ def mpc_state_labels(name: str, n: int) -> tuple[str, ...]:
 def layout_key(snap: Any) -> tuple:
     """What a panel's layout depends on: the robot (scene version), the controller's task and
     MPC parameter names. A change rebuilds the panel."""
-    return (getattr(snap, "scene_version", 0), tuple(sorted(snap.task_params or {})),
-            tuple(sorted(snap.mpc_params or {})))
+    return (
+        getattr(snap, "scene_version", 0),
+        tuple(sorted(snap.task_params or {})),
+        tuple(sorted(snap.mpc_params or {})),
+    )
 
 
 def presets_commands_or_notify(panel: ClientPanel, preset: presets.Preset) -> list[Any]:
@@ -1284,8 +1377,16 @@ def presets_commands_or_notify(panel: ClientPanel, preset: presets.Preset) -> li
         return []
 
 
-__all__ = ["RemoteWatch", "UiHandle", "UiPortBusyError", "WheelieUi", "diagnostics_markdown",
-           "layout_key", "remote_markdown", "start_ui"]
+__all__ = [
+    "RemoteWatch",
+    "UiHandle",
+    "UiPortBusyError",
+    "WheelieUi",
+    "diagnostics_markdown",
+    "layout_key",
+    "remote_markdown",
+    "start_ui",
+]
 
 
 def _scenario_name(scenario) -> str:

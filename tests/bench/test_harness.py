@@ -11,11 +11,18 @@ import math
 
 from server.cli import main as cli_main
 
-PER_ROBOT = {"realtime_factor", "tick_us_p50", "tick_us_p99", "mjstep_us_p50",
-             "tick_over_mjstep"}
-TOP = {"qp_us_p50", "qp_speedup_vs_slsqp", "qp_max_abs_diff", "mpc_resolve_ms_p50",
-       "mpc_resolve_ms_p99", "ddp_full_ms", "ddp_speedup_vs_ipopt", "ddp_cost_rel_diff",
-       "startup_s"}
+PER_ROBOT = {"realtime_factor", "tick_us_p50", "tick_us_p99", "mjstep_us_p50", "tick_over_mjstep"}
+TOP = {
+    "qp_us_p50",
+    "qp_speedup_vs_slsqp",
+    "qp_max_abs_diff",
+    "mpc_resolve_ms_p50",
+    "mpc_resolve_ms_p99",
+    "ddp_full_ms",
+    "ddp_speedup_vs_ipopt",
+    "ddp_cost_rel_diff",
+    "startup_s",
+}
 
 
 def test_quick_bench_reports_every_figure(capsys):

@@ -37,26 +37,64 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_bridge(port: int, robot_id: str, *, robot: str = "wip7",
-                 controller: str = DEV_CONTROLLER, extra: list[str] | None = None,
-                 listen: bool = True) -> subprocess.Popen:
-    args = [sys.executable, "-m", "server.cli", "bridge", "--robot", robot, "--robot-id",
-            robot_id, "--controller", controller, *(extra or [])]
+def start_bridge(
+    port: int,
+    robot_id: str,
+    *,
+    robot: str = "wip7",
+    controller: str = DEV_CONTROLLER,
+    extra: list[str] | None = None,
+    listen: bool = True,
+) -> subprocess.Popen:
+    args = [
+        sys.executable,
+        "-m",
+        "server.cli",
+        "bridge",
+        "--robot",
+        robot,
+        "--robot-id",
+        robot_id,
+        "--controller",
+        controller,
+        *(extra or []),
+    ]
     if listen:
         args += ["--listen", f"tcp/127.0.0.1:{port}"]
     if controller == DEV_CONTROLLER:
         args += ["--fall-pitch-rad", "100"]  # the stand-in does not balance
-    return subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    return subprocess.Popen(
+        args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
-def start_operator(endpoint: str, robot_id: str, name: str = "op", hz: float = 50.0,
-                   v: float = 0.3, extra: list[str] | None = None) -> subprocess.Popen:
-    args = [sys.executable, "-m", "tests.bridge.operator_proc", "--connect", endpoint,
-            "--robot-id", robot_id, "--name", name, "--hz", str(hz), "--v", str(v),
-            *(extra or [])]
-    return subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+def start_operator(
+    endpoint: str,
+    robot_id: str,
+    name: str = "op",
+    hz: float = 50.0,
+    v: float = 0.3,
+    extra: list[str] | None = None,
+) -> subprocess.Popen:
+    args = [
+        sys.executable,
+        "-m",
+        "tests.bridge.operator_proc",
+        "--connect",
+        endpoint,
+        "--robot-id",
+        robot_id,
+        "--name",
+        name,
+        "--hz",
+        str(hz),
+        "--v",
+        str(v),
+        *(extra or []),
+    ]
+    return subprocess.Popen(
+        args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
 def wait_line(proc: subprocess.Popen, text: str, timeout_s: float = 15.0) -> None:
@@ -83,8 +121,9 @@ def stop(proc: subprocess.Popen) -> None:
 class Watcher:
     """A client session (or a given config) that keeps the bridge's latest status."""
 
-    def __init__(self, robot_id: str, endpoint: str | None = None,
-                 config: zenoh.Config | None = None):
+    def __init__(
+        self, robot_id: str, endpoint: str | None = None, config: zenoh.Config | None = None
+    ):
         self.keys = proto.Keys(robot_id)
         if config is None:
             config = zenoh_config(None, mode="client", listen=[], connect=[endpoint])
@@ -175,4 +214,3 @@ class Relay:
     def close(self) -> None:
         self.drop()
         self.server.close()
-

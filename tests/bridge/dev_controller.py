@@ -34,5 +34,6 @@ class HoldController:
         err = self._q_ref - state.q[self._idx_q]
         tau = (p.kp * err - p.kv * state.v[self._idx_v]) * self._is_body
         tau = np.clip(tau, -self._limits, self._limits)
-        return ControlOutput(tau, {"qp_status": 0, "drive_v": (targets.drive or None) and
-                                   targets.drive.v_mps})
+        return ControlOutput(
+            tau, {"qp_status": 0, "drive_v": (targets.drive or None) and targets.drive.v_mps}
+        )

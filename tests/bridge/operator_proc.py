@@ -30,8 +30,12 @@ def main() -> int:
     parser.add_argument("--zenoh-config", default=None)
     parser.add_argument("--no-arm", action="store_true")
     args = parser.parse_args()
-    config = zenoh_config(args.zenoh_config, mode="client",
-                          listen=[] if args.zenoh_config is None else None, connect=args.connect)
+    config = zenoh_config(
+        args.zenoh_config,
+        mode="client",
+        listen=[] if args.zenoh_config is None else None,
+        connect=args.connect,
+    )
     session = zenoh.open(config)
     keys = proto.Keys(args.robot_id)
     armed = threading.Event()
@@ -48,8 +52,7 @@ def main() -> int:
     def send(kind: str, **body) -> None:
         nonlocal seq
         seq += 1
-        session.put(keys.cmd(kind), proto.encode_command(kind, args.name, seq, time.time(),
-                                                         **body))
+        session.put(keys.cmd(kind), proto.encode_command(kind, args.name, seq, time.time(), **body))
 
     time.sleep(0.2)  # let the bridge see the token before arming
     announced = False

@@ -109,7 +109,8 @@ def test_bad_payloads_are_rejected_counted_and_never_applied(bridge):
             b'{"operator":"op","seq":999999,"t":1,"v":1e999,"omega":0}',
             proto.encode_command("drive", "op", 999999, time.time(), v=50.0, omega=0.0),
             proto.encode_command("drive", "op", 999999, time.time(), v=0.1, boost=1),
-            b"not json", b"[]",
+            b"not json",
+            b"[]",
         ]
         for payload in bad:
             w.put("drive", payload)
@@ -133,9 +134,12 @@ def test_second_operator_is_rejected(bridge):
         w.put("arm", proto.encode_command("arm", "mallory", 1, time.time()))
         w.put("drive", proto.encode_command("drive", "mallory", 2, time.time(), v=1.0, omega=0))
         w.put("estop", proto.encode_command("estop", "mallory", 3, time.time()))
-        after = w.wait(lambda s: rejected(s, "not_leaseholder") >= rejected(
-            before, "not_leaseholder") + 2 and rejected(s, "lease_held") > rejected(
-            before, "lease_held"))
+        after = w.wait(
+            lambda s: (
+                rejected(s, "not_leaseholder") >= rejected(before, "not_leaseholder") + 2
+                and rejected(s, "lease_held") > rejected(before, "lease_held")
+            )
+        )
         assert after["operator"] == "alice" and after["mode"] == "armed"
         token.undeclare()
     finally:
@@ -152,11 +156,16 @@ def test_sigkill_mid_drive_stops_and_latches_until_rearmed(bridge):
         time.sleep(0.3)
         t_kill = time.monotonic()  # CLOCK_MONOTONIC: the same clock as the bridge's
         kill(op)
-        status = w.wait(lambda s, t=t_kill: s["mode"] in ("stopping", "stopped")
-                        and s["stop_since"] > t - 1.0)
-        figures.append({"cmd_to_stop_ms": (status["stop_since"] - status["last_cmd_rx"]) * 1e3,
-                        "kill_to_stop_ms": (status["stop_since"] - t_kill) * 1e3,
-                        "reason": status["stop_reason"]})
+        status = w.wait(
+            lambda s, t=t_kill: s["mode"] in ("stopping", "stopped") and s["stop_since"] > t - 1.0
+        )
+        figures.append(
+            {
+                "cmd_to_stop_ms": (status["stop_since"] - status["last_cmd_rx"]) * 1e3,
+                "kill_to_stop_ms": (status["stop_since"] - t_kill) * 1e3,
+                "reason": status["stop_reason"],
+            }
+        )
         w.wait(lambda s: s["mode"] == "stopped", timeout_s=15.0)
         time.sleep(0.3)
         assert w.status["mode"] == "stopped"  # latched: nobody re-armed
@@ -179,8 +188,7 @@ def test_stall_then_burst_never_applies_stale_commands(bridge):
         relay.resume()  # the queued commands arrive in a burst, all late
         time.sleep(0.5)
         after = w.status
-        stale = sum(rejected(after, r) - rejected(before, r)
-                    for r in ("stale_time", "not_armed"))
+        stale = sum(rejected(after, r) - rejected(before, r) for r in ("stale_time", "not_armed"))
         assert stale > 0
         assert after["mode"] in ("stopping", "stopped")  # nothing re-armed or moved it
         assert after["max_applied_delay_ms"] <= 100.0 + 1e-6
@@ -212,8 +220,10 @@ def test_1khz_command_burst_keeps_the_loop_running(bridge):
         ticks = after["ticks"] - before["ticks"]
         misses = after["deadline_misses"] - before["deadline_misses"]
         accepted = after["accepted"] - before["accepted"]
-        print(f"1 kHz burst: {accepted} commands accepted, {ticks} ticks, {misses} deadline "
-              f"misses, max late {after['max_late_us']:.0f} µs")
+        print(
+            f"1 kHz burst: {accepted} commands accepted, {ticks} ticks, {misses} deadline "
+            f"misses, max late {after['max_late_us']:.0f} µs"
+        )
         assert after["mode"] == "armed" and ticks > 0 and accepted > 0
         assert after["controller_errors"] == 0
     finally:
@@ -243,24 +253,25 @@ def test_bridge_restart_is_noticed_by_the_remote_loop():
         h.stop(proc)
 
 
-@pytest.mark.skipif(not h.hierarchical_available(),
-                    reason="needs controllers.hierarchical (balancing)")
+@pytest.mark.skipif(
+    not h.hierarchical_available(), reason="needs controllers.hierarchical (balancing)"
+)
 @pytest.mark.parametrize("robot", ["wip7", "krang"])
 def test_drives_and_stops_balanced_after_operator_sigkill(robot):
     """The hierarchical controller through the bridge (wip7 planar; Krang 3D, 19 DoF): drive,
     SIGKILL the operator, stop without falling."""
     port = h.free_port()
     robot_id = f"{robot}-e2e"
-    proc = h.start_bridge(port, robot_id, robot=robot, controller="controllers.hierarchical:"
-                          "HierarchicalController")
+    proc = h.start_bridge(
+        port, robot_id, robot=robot, controller="controllers.hierarchical:HierarchicalController"
+    )
     h.wait_line(proc, "wheelie bridge:", timeout_s=60.0)
     w = h.Watcher(robot_id, f"tcp/127.0.0.1:{port}")
     try:
         w.wait(lambda s: s["mode"] == "idle", timeout_s=30.0)
         op = h.start_operator(f"tcp/127.0.0.1:{port}", robot_id, hz=50.0, v=0.3)
         h.wait_line(op, "armed")
-        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1,
-                        timeout_s=60.0)
+        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1, timeout_s=60.0)
         kill(op)
         halted = w.wait(lambda s: s["mode"] in ("stopping", "stopped", "fallen"))
         assert halted["stop_reason"] in ("lease_lost", "watchdog")

@@ -46,13 +46,18 @@ BODIES = {
     "gaze": {"point": [1.0, 2.0, 0.5]},
     "ee-target": {"name": "left", "position": [0.4, 0.1, 1.2], "rpy": [0.1, 0.0, -0.3]},
     "tasks": {"tasks": [{"name": "posture", "kp": 12.0}, {"name": "balance", "enabled": False}]},
-    "arm": {}, "heartbeat": {}, "estop": {}, "release": {}, "reset": {},
+    "arm": {},
+    "heartbeat": {},
+    "estop": {},
+    "release": {},
+    "reset": {},
 }
 
 
 def _record(kind: str, seq: int, rx_s: float, operator: str = "op") -> bytes:
-    cmd = proto.decode_command(kind, proto.encode_command(kind, operator, seq, 100.0 + seq,
-                                                          **BODIES[kind]))
+    cmd = proto.decode_command(
+        kind, proto.encode_command(kind, operator, seq, 100.0 + seq, **BODIES[kind])
+    )
     return encode_command_record(cmd, rx_s)
 
 
@@ -76,7 +81,7 @@ def test_command_records_round_trip_through_a_pipe_in_any_chunking():
         got, pending = [], b""
         for a, b in zip([0, *cuts], [*cuts, len(stream)], strict=True):
             data = pending + stream[a:b]
-            pending = data[decode_records(data, got):]
+            pending = data[decode_records(data, got) :]
         assert list(map(repr, got)) == list(map(repr, whole)) and pending == b""  # NaN
     r, w = os.pipe()
     reader = RecordReader(r)
@@ -121,9 +126,12 @@ def test_seqlock_never_returns_a_torn_or_unfinished_frame():
 def test_seqlock_frames_read_while_another_process_writes_are_never_torn():
     payload_bytes = 256 * 1024
     shm = shared_memory.SharedMemory(create=True, size=Seqlock.nbytes(payload_bytes))
-    writer = subprocess.Popen([sys.executable, "-m", "tests.bridge.seqlock_writer", shm.name,
-                               str(payload_bytes), "3.0"], cwd=h.REPO, stdout=subprocess.PIPE,
-                              text=True)
+    writer = subprocess.Popen(
+        [sys.executable, "-m", "tests.bridge.seqlock_writer", shm.name, str(payload_bytes), "3.0"],
+        cwd=h.REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     lock = Seqlock(shm.buf, payload_bytes)
     try:
         h.wait_line(writer, "writing")
@@ -135,13 +143,16 @@ def test_seqlock_frames_read_while_another_process_writes_are_never_torn():
             seq = lock.read(out)
             if seq is not None:
                 assert frames[0] == frames[-1] and (frames == frames[0]).all(), (
-                    f"torn frame accepted at seq {seq}")
+                    f"torn frame accepted at seq {seq}"
+                )
                 accepted += 1
                 seqs.append(seq)
             out[:] = lock._payload  # noqa: SLF001 the same copy without the protocol
             torn_raw += not (frames == frames[0]).all()
-        print(f"seqlock: {accepted} frames accepted, {torn_raw} raw copies torn, "
-              f"{lock.read_retries} retries")
+        print(
+            f"seqlock: {accepted} frames accepted, {torn_raw} raw copies torn, "
+            f"{lock.read_retries} retries"
+        )
         assert accepted > 20 and seqs == sorted(seqs)
         if (os.cpu_count() or 1) >= 2:
             assert torn_raw > 0  # the test can see tearing: the check above is not vacuous
@@ -157,8 +168,14 @@ def wip_loop():
     robot = load_robot("wip7")
     layout = TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, robot.mj_model.nu)
     segment = TelemetrySegment.create(layout)
-    loop = ControlLoop(robot, make_backend("sim", robot), HoldController(robot),
-                       SafetySupervisor(), fall_pitch_rad=100.0, telemetry=segment)
+    loop = ControlLoop(
+        robot,
+        make_backend("sim", robot),
+        HoldController(robot),
+        SafetySupervisor(),
+        fall_pitch_rad=100.0,
+        telemetry=segment,
+    )
     loop._reset()
     yield loop, segment
     loop.telemetry = loop.profile = None
@@ -170,8 +187,12 @@ def test_io_process_death_is_an_operator_loss_balanced_stop(wip_loop):
     r, w = os.pipe()
     loop.inbox = RecordReader(r)
     now = time.monotonic()
-    os.write(w, encode_record(REC_ALIVE, code=1, rx_s=now, text="op")
-             + _record("arm", 1, now) + _record("drive", 2, now))
+    os.write(
+        w,
+        encode_record(REC_ALIVE, code=1, rx_s=now, text="op")
+        + _record("arm", 1, now)
+        + _record("drive", 2, now),
+    )
     loop.tick()
     assert loop.safety.mode == "armed" and loop.safety.operator == "op"
     assert loop.safety.effective_targets().drive == Drive(0.4, -0.2)
@@ -216,8 +237,9 @@ def _io_pid(proc) -> int:
 def test_sigkill_of_the_io_process_mid_drive_stops_balanced_and_respawns():
     port = h.free_port()
     robot_id = "wip-io"
-    proc = h.start_bridge(port, robot_id, controller="controllers.hierarchical:"
-                          "HierarchicalController")
+    proc = h.start_bridge(
+        port, robot_id, controller="controllers.hierarchical:HierarchicalController"
+    )
     io_pid = _io_pid(proc)
     endpoint = f"tcp/127.0.0.1:{port}"
     w = h.Watcher(robot_id, endpoint)
@@ -226,8 +248,7 @@ def test_sigkill_of_the_io_process_mid_drive_stops_balanced_and_respawns():
         w.wait(lambda s: s["mode"] == "idle", timeout_s=30.0)
         op = h.start_operator(endpoint, robot_id, hz=50.0, v=0.3)
         h.wait_line(op, "armed")
-        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1,
-                        timeout_s=30.0)
+        moving = w.wait(lambda s: s["mode"] == "armed" and (s["v"] or 0.0) > 0.1, timeout_s=30.0)
         t_kill = time.monotonic()
         os.kill(io_pid, signal.SIGKILL)
         # the next status comes from a fresh I/O child (same boot: the robot never restarted)
@@ -251,8 +272,14 @@ def test_sigkill_of_the_io_process_mid_drive_stops_balanced_and_respawns():
 
 def test_late_streaks_are_attributed_to_the_tick_that_began_them(wip_loop):
     loop, _ = wip_loop
-    ticks = [(1.0, True), (0.0, True), (0.0, False),  # MPC tick put it behind: 2 misses
-             (0.0, True), (1.0, True), (0.0, False)]  # behind before the MPC tick: other
+    ticks = [
+        (1.0, True),
+        (0.0, True),
+        (0.0, False),  # MPC tick put it behind: 2 misses
+        (0.0, True),
+        (1.0, True),
+        (0.0, False),
+    ]  # behind before the MPC tick: other
     for mpc, late in ticks:
         loop._tick_mpc = mpc
         if late:
@@ -268,12 +295,18 @@ def test_records_before_ready_are_kept_for_the_loop():
     r, w = os.pipe()
     reader = RecordReader(r)
     os.write(w, encode_record(REC_ALIVE, code=1, rx_s=1.0, text="op-a"))
-    os.write(w, encode_record(REC_READY, text="zid-1")
-             + encode_record(REC_ALIVE, code=1, rx_s=2.0, text="op-b"))
+    os.write(
+        w,
+        encode_record(REC_READY, text="zid-1")
+        + encode_record(REC_ALIVE, code=1, rx_s=2.0, text="op-b"),
+    )
     ready = reader.wait_ready(1.0)
     assert ready == ReadyRecord("zid-1")
     os.write(w, encode_record(REC_ALIVE, code=0, rx_s=3.0, text="op-a"))
-    assert reader.drain() == [AliveRecord("op-a", True, 1.0), AliveRecord("op-b", True, 2.0),
-                              AliveRecord("op-a", False, 3.0)]
+    assert reader.drain() == [
+        AliveRecord("op-a", True, 1.0),
+        AliveRecord("op-b", True, 2.0),
+        AliveRecord("op-a", False, 3.0),
+    ]
     assert reader.drain() == []
     os.close(w)

@@ -33,8 +33,14 @@ def reference_metrics(robot, state: RobotState) -> dict[str, float]:
     psi = math.atan2(R_rel[1, 0], R_rel[0, 0])
     heading = np.array([math.cos(psi), math.sin(psi), 0.0])
     up = R_rel[:, 2]
-    return {"x": state.q[0], "y": state.q[1], "psi": psi, "v": heading @ (R @ state.v[:3]),
-            "omega": (R @ state.v[3:6])[2], "pitch": math.atan2(heading @ up, up[2])}
+    return {
+        "x": state.q[0],
+        "y": state.q[1],
+        "psi": psi,
+        "v": heading @ (R @ state.v[:3]),
+        "omega": (R @ state.v[3:6])[2],
+        "pitch": math.atan2(heading @ up, up[2]),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +52,9 @@ def test_body_metrics_match_the_matrix_definition_on_random_states(krang):
     metrics = BodyMetrics(krang)
     rng = np.random.default_rng(3)
     for _ in range(50):
-        q = pin.randomConfiguration(krang.pin_model, -np.ones(krang.pin_model.nq),
-                                    np.ones(krang.pin_model.nq))
+        q = pin.randomConfiguration(
+            krang.pin_model, -np.ones(krang.pin_model.nq), np.ones(krang.pin_model.nq)
+        )
         q[3:7] = pin.Quaternion(pin.exp3(rng.normal(scale=0.6, size=3))).coeffs()
         state = RobotState(0.0, q, rng.normal(size=krang.pin_model.nv))
         got, want = metrics(state), reference_metrics(krang, state)
@@ -59,13 +66,23 @@ def test_state_encoder_is_byte_identical_to_encode_state():
     rng = np.random.default_rng(0)
     encoder = proto.StateEncoder(9, 8, 6)
     for seq in range(3):
-        frame = proto.StateFrame(seq, 0.1 * seq, 5.0 + seq, proto.MODES[seq], seq,
-                                 rng.normal(size=9), rng.normal(size=8), rng.normal(size=6),
-                                 rng.normal(size=3), rng.normal(size=len(proto.DIAG_NAMES)))
+        frame = proto.StateFrame(
+            seq,
+            0.1 * seq,
+            5.0 + seq,
+            proto.MODES[seq],
+            seq,
+            rng.normal(size=9),
+            rng.normal(size=8),
+            rng.normal(size=6),
+            rng.normal(size=3),
+            rng.normal(size=len(proto.DIAG_NAMES)),
+        )
         assert encoder.encode(frame) == proto.encode_state(frame)
     with pytest.raises(proto.ProtocolError):
-        encoder.encode(proto.StateFrame(0, 0, 0, "idle", 0, np.zeros(3), np.zeros(8),
-                                        np.zeros(6), np.zeros(3)))
+        encoder.encode(
+            proto.StateFrame(0, 0, 0, "idle", 0, np.zeros(3), np.zeros(8), np.zeros(6), np.zeros(3))
+        )
 
 
 def test_balanced_stop_targets_are_built_once_per_halt():
@@ -102,8 +119,14 @@ class FlakyController:
 def test_controller_errors_hold_the_previous_torque_then_zero_it():
     robot = load_robot("wip7")
     backend = make_backend("sim", robot)
-    loop = ControlLoop(robot, backend, FlakyController(robot.mj_model.nu),
-                       SafetySupervisor(), fall_pitch_rad=100.0, max_controller_errors=5)
+    loop = ControlLoop(
+        robot,
+        backend,
+        FlakyController(robot.mj_model.nu),
+        SafetySupervisor(),
+        fall_pitch_rad=100.0,
+        max_controller_errors=5,
+    )
     loop._reset()
     for _ in range(3):
         loop.tick()
@@ -130,9 +153,17 @@ def test_a_tasks_command_replaces_the_params_and_the_next_tick_uses_them():
     loop.tick()
     before = ctrl.task_params["posture"]
     nan = math.nan
-    loop._apply_tasks(CommandRecord("tasks", "op", 1, 0.0, 0.0,
-                                    floats=(nan, 12.0, nan, nan, nan, nan, nan, 0.0),
-                                    names=("posture", "regularization")))
+    loop._apply_tasks(
+        CommandRecord(
+            "tasks",
+            "op",
+            1,
+            0.0,
+            0.0,
+            floats=(nan, 12.0, nan, nan, nan, nan, nan, 0.0),
+            names=("posture", "regularization"),
+        )
+    )
     after = ctrl.task_params["posture"]
     assert after is not before and after == replace(before, kp=12.0)
     assert not ctrl.task_params["regularization"].enabled

@@ -70,9 +70,17 @@ def test_keys_round_trip():
 def test_state_frame_round_trips_bit_exactly():
     rng = np.random.default_rng(0)
     frame = proto.StateFrame(
-        seq=7, t_sim_s=1.25, t_bridge_s=99.5, mode="stopping", flags=proto.FLAG_LEASED,
-        q=rng.normal(size=26), v=rng.normal(size=25), tau_nm=rng.normal(size=19),
-        com_world_m=rng.normal(size=3), diag=rng.normal(size=len(proto.DIAG_NAMES)))
+        seq=7,
+        t_sim_s=1.25,
+        t_bridge_s=99.5,
+        mode="stopping",
+        flags=proto.FLAG_LEASED,
+        q=rng.normal(size=26),
+        v=rng.normal(size=25),
+        tau_nm=rng.normal(size=19),
+        com_world_m=rng.normal(size=3),
+        diag=rng.normal(size=len(proto.DIAG_NAMES)),
+    )
     raw = proto.encode_state(frame)
     assert len(raw) == proto.STATE_HEADER.size + 8 * (26 + 25 + 19 + 3 + len(proto.DIAG_NAMES))
     back = proto.decode_state(raw)
@@ -82,8 +90,9 @@ def test_state_frame_round_trips_bit_exactly():
 
 
 def test_state_frame_rejects_wrong_version_and_truncation():
-    frame = proto.StateFrame(1, 0.0, 0.0, "idle", 0, np.zeros(3), np.zeros(3), np.zeros(1),
-                             np.zeros(3))
+    frame = proto.StateFrame(
+        1, 0.0, 0.0, "idle", 0, np.zeros(3), np.zeros(3), np.zeros(1), np.zeros(3)
+    )
     raw = bytearray(proto.encode_state(frame))
     with pytest.raises(proto.ProtocolError):
         proto.decode_state(bytes(raw[:-8]))

@@ -15,18 +15,41 @@ import httpx
 import pytest
 
 HIERARCHICAL = "controllers.hierarchical:HierarchicalController"
-pytestmark = pytest.mark.skipif(not h.hierarchical_available(),
-                                reason="needs controllers.hierarchical (balancing)")
+pytestmark = pytest.mark.skipif(
+    not h.hierarchical_available(), reason="needs controllers.hierarchical (balancing)"
+)
 
 
-def start_app(zenoh_port: int, robot_id: str, api_port: int, ui_port: int | None,
-              runs_dir: str, operator: str = "pilot") -> subprocess.Popen:
-    args = [sys.executable, "-m", "server.cli", "serve", "--robot", "wip7", "--remote", robot_id,
-            "--zenoh-connect", f"tcp/127.0.0.1:{zenoh_port}", "--operator", operator,
-            "--api-port", str(api_port), "--runs-dir", runs_dir]
+def start_app(
+    zenoh_port: int,
+    robot_id: str,
+    api_port: int,
+    ui_port: int | None,
+    runs_dir: str,
+    operator: str = "pilot",
+) -> subprocess.Popen:
+    args = [
+        sys.executable,
+        "-m",
+        "server.cli",
+        "serve",
+        "--robot",
+        "wip7",
+        "--remote",
+        robot_id,
+        "--zenoh-connect",
+        f"tcp/127.0.0.1:{zenoh_port}",
+        "--operator",
+        operator,
+        "--api-port",
+        str(api_port),
+        "--runs-dir",
+        runs_dir,
+    ]
     args += ["--no-ui"] if ui_port is None else ["--ui-port", str(ui_port)]
-    return subprocess.Popen(args, cwd=h.REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    return subprocess.Popen(
+        args, cwd=h.REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
 def poll(client: httpx.Client, path: str, pred, timeout_s: float = 15.0) -> dict:
@@ -70,8 +93,9 @@ def test_app_drives_the_twin_and_dying_app_stops_it_balanced(ports, tmp_path):
         assert httpx.get(f"http://127.0.0.1:{ports['ui']}", timeout=5.0).status_code == 200
         start = arm_and_drive(api, 0.3)
         # the twin moves: the bridge's status and the app's snapshot (its telemetry) agree
-        moving = watcher.wait(lambda s: (s["v"] or 0.0) > 0.1 and s["mode"] == "armed",
-                              timeout_s=20.0)
+        moving = watcher.wait(
+            lambda s: (s["v"] or 0.0) > 0.1 and s["mode"] == "armed", timeout_s=20.0
+        )
         state = poll(api, "/api/state", lambda s: s["qpos"][0] > start["qpos"][0] + 0.05)
         assert state["robot"] == "wip7" and remote_view(state)["operator"] == "pilot"
         assert api.post("/api/pause").status_code == 202  # no remote twin: counted locally
@@ -109,8 +133,12 @@ def test_bridge_restart_shows_in_the_app(ports, tmp_path):
         assert api.post("/api/teleop/arm").status_code == 503  # nothing to arm
         bridge = h.start_bridge(ports["zenoh"], robot_id)
         h.wait_line(bridge, "wheelie bridge:")
-        back = poll(api, "/api/teleop/status",
-                    lambda s: s["connected"] and s["bridge_restarts"] == 1, timeout_s=20.0)
+        back = poll(
+            api,
+            "/api/teleop/status",
+            lambda s: s["connected"] and s["bridge_restarts"] == 1,
+            timeout_s=20.0,
+        )
         assert back["boot_id"] != first["boot_id"]
         assert back["mode"] == "idle" and not back["we_hold_lease"]  # a new bridge: re-arm
         poll(api, "/api/state", lambda s: remote_view(s)["bridge_restarts"] == 1)

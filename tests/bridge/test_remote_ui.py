@@ -26,8 +26,18 @@ from test_remote_app import poll, start_app
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "web"))
 from webkit import WireClient  # noqa: E402
 
-SIM_ONLY = ("Play", "Pause", "Reset", "Step", "Speed ×", "Controller",
-            "Compare (decoupled ghost)", "Robot", "Scenario", "Push")
+SIM_ONLY = (
+    "Play",
+    "Pause",
+    "Reset",
+    "Step",
+    "Speed ×",
+    "Controller",
+    "Compare (decoupled ghost)",
+    "Robot",
+    "Scenario",
+    "Push",
+)
 
 
 class GuiMirror(WireClient):
@@ -65,8 +75,11 @@ class GuiMirror(WireClient):
 
     def find(self, label: str, kind: str = "GuiButtonMessage") -> tuple[str, dict[str, Any]]:
         with self._lock:
-            found = [(u, c) for u, c in self.components.items()
-                     if c.get("label") == label and c["type"] == kind]
+            found = [
+                (u, c)
+                for u, c in self.components.items()
+                if c.get("label") == label and c["type"] == kind
+            ]
         assert len(found) == 1, f"{len(found)} {kind} labelled {label!r}"
         return found[0]
 
@@ -74,16 +87,20 @@ class GuiMirror(WireClient):
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:
-                if any(c.get("label") == label and c["type"] == kind
-                       for c in self.components.values()):
+                if any(
+                    c.get("label") == label and c["type"] == kind for c in self.components.values()
+                ):
                     return self.find(label, kind)
             time.sleep(0.05)
         raise AssertionError(f"no {kind} labelled {label!r} arrived")
 
     def markdown(self) -> str:
         with self._lock:
-            return "\n".join(c.get("_markdown", "") for c in self.components.values()
-                             if c["type"] == "GuiMarkdownMessage")
+            return "\n".join(
+                c.get("_markdown", "")
+                for c in self.components.values()
+                if c["type"] == "GuiMarkdownMessage"
+            )
 
     def click(self, label: str) -> None:
         self.set_gui_value(self.find(label)[0], True)
@@ -99,8 +116,9 @@ def _decode(frame: bytes) -> list[dict[str, Any]]:
         return []
     size = int.from_bytes(frame[:8], "little")
     compressed = int.from_bytes(frame[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + compressed],
-                                                   max_output_size=size)
+    inner = zstandard.ZstdDecompressor().decompress(
+        frame[16 : 16 + compressed], max_output_size=size
+    )
     return list(msgspec.msgpack.decode(inner).get("messages", ()))
 
 
@@ -150,9 +168,13 @@ def test_remote_panel_arms_estops_and_warns_of_a_restart(ports, tmp_path):
         operator.click("Arm")
         armed = watcher.wait(lambda s: s["mode"] == "armed")
         assert armed["operator"] == "pilot"
-        wait_until(lambda: "mode **armed**" in observer.markdown()
-                   and "leaseholder** pilot (this app)" in observer.markdown(),
-                   "the observer sees the lease")
+        wait_until(
+            lambda: (
+                "mode **armed**" in observer.markdown()
+                and "leaseholder** pilot (this app)" in observer.markdown()
+            ),
+            "the observer sees the lease",
+        )
         time.sleep(0.5)  # the app's heartbeats keep it armed past the 200 ms watchdog
         assert watcher.status["mode"] == "armed", watcher.status
 
@@ -179,8 +201,11 @@ def test_remote_panel_arms_estops_and_warns_of_a_restart(ports, tmp_path):
         bridge = h.start_bridge(ports["zenoh"], robot_id)
         h.wait_line(bridge, "wheelie bridge:")
         for client in (operator, observer):
-            wait_until(lambda c=client: "Bridge restarted: re-arm" in c.titles(),
-                       "restart notice", timeout_s=20.0)
+            wait_until(
+                lambda c=client: "Bridge restarted: re-arm" in c.titles(),
+                "restart notice",
+                timeout_s=20.0,
+            )
         wait_until(lambda: "Bridge restarted: re-arm" in operator.markdown(), "re-arm banner")
         operator.click("Arm")
         watcher.wait(lambda s: s["mode"] == "armed")

@@ -19,8 +19,14 @@ class Operator:
 
     def send(self, kind: str, now_s: float, apply=None, delay_s: float = 0.001, seq=None):
         self.seq += 1
-        return self.sup.on_command(kind, self.name, self.seq if seq is None else seq,
-                                   now_s - delay_s + self.offset, now_s, apply)
+        return self.sup.on_command(
+            kind,
+            self.name,
+            self.seq if seq is None else seq,
+            now_s - delay_s + self.offset,
+            now_s,
+            apply,
+        )
 
 
 def armed(now_s: float = 0.0):

@@ -23,9 +23,11 @@ def secure_config(who: str, certs_dir, endpoint: str, **overrides) -> zenoh.Conf
     """The shipped profile of `who`, with absolute cert paths and the test's endpoint."""
     config = zenoh.Config.from_file(str(CONFIG_DIR / f"secure-{who}.json5"))
     config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    tls = {"root_ca_certificate": str(certs_dir / "ca.pem"),
-           "connect_private_key": str(certs_dir / f"{who}-key.pem"),
-           "connect_certificate": str(certs_dir / f"{who}.pem")}
+    tls = {
+        "root_ca_certificate": str(certs_dir / "ca.pem"),
+        "connect_private_key": str(certs_dir / f"{who}-key.pem"),
+        "connect_certificate": str(certs_dir / f"{who}.pem"),
+    }
     for key, value in {**tls, **overrides}.items():
         config.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return config
@@ -34,23 +36,51 @@ def secure_config(who: str, certs_dir, endpoint: str, **overrides) -> zenoh.Conf
 @pytest.fixture(scope="module")
 def secure(tmp_path_factory):
     work = tmp_path_factory.mktemp("secure")
-    subprocess.run(["bash", str(h.REPO / "tools" / "gen_test_certs.sh"), str(work / "certs")],
-                   check=True, capture_output=True)
+    subprocess.run(
+        ["bash", str(h.REPO / "tools" / "gen_test_certs.sh"), str(work / "certs")],
+        check=True,
+        capture_output=True,
+    )
     port = h.free_port()
     endpoint = f"tls/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONPATH": str(h.REPO)}
 
     def spawn(*args: str) -> subprocess.Popen:  # cwd holds certs/: the profiles' paths resolve
-        return subprocess.Popen([sys.executable, "-m", *args], cwd=work, env=env, text=True,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        return subprocess.Popen(
+            [sys.executable, "-m", *args],
+            cwd=work,
+            env=env,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
 
-    router = spawn("server.cli", "bridge", "--router", "--zenoh-config",
-                   str(CONFIG_DIR / "secure-router.json5"), "--listen", endpoint)
+    router = spawn(
+        "server.cli",
+        "bridge",
+        "--router",
+        "--zenoh-config",
+        str(CONFIG_DIR / "secure-router.json5"),
+        "--listen",
+        endpoint,
+    )
     h.wait_line(router, "--router: zenoh")
-    bridge = spawn("server.cli", "bridge", "--robot", "wip7", "--robot-id", ROBOT_ID,
-                   "--controller", h.DEV_CONTROLLER, "--fall-pitch-rad", "100",
-                   "--zenoh-config", str(CONFIG_DIR / "secure-bridge.json5"),
-                   "--connect", endpoint)
+    bridge = spawn(
+        "server.cli",
+        "bridge",
+        "--robot",
+        "wip7",
+        "--robot-id",
+        ROBOT_ID,
+        "--controller",
+        h.DEV_CONTROLLER,
+        "--fall-pitch-rad",
+        "100",
+        "--zenoh-config",
+        str(CONFIG_DIR / "secure-bridge.json5"),
+        "--connect",
+        endpoint,
+    )
     h.wait_line(bridge, "wheelie bridge:")
     observer = h.Watcher(ROBOT_ID, config=secure_config("observer", work / "certs", endpoint))
     observer.wait(lambda s: s["mode"] == "idle")
@@ -63,14 +93,26 @@ def secure(tmp_path_factory):
 def test_unauthenticated_sessions_cannot_connect(secure):
     certs, endpoint = secure["work"] / "certs", secure["endpoint"]
     # plain TCP to a TLS-only router
-    plain = zenoh.Config.from_json5(json.dumps({
-        "mode": "client", "connect": {"endpoints": [endpoint.replace("tls/", "tcp/")]},
-        "scouting": {"multicast": {"enabled": False}}}))
+    plain = zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [endpoint.replace("tls/", "tcp/")]},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
     # TLS that trusts the CA but shows no client certificate
-    no_cert = zenoh.Config.from_json5(json.dumps({
-        "mode": "client", "connect": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tls": {"root_ca_certificate": str(certs / "ca.pem")}}}}))
+    no_cert = zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [endpoint]},
+                "scouting": {"multicast": {"enabled": False}},
+                "transport": {"link": {"tls": {"root_ca_certificate": str(certs / "ca.pem")}}},
+            }
+        )
+    )
     # a valid certificate with the wrong password
     bad_password = secure_config("operator", certs, endpoint)
     bad_password.insert_json5("transport/auth/usrpwd/password", json.dumps("guess"))
@@ -97,9 +139,19 @@ def test_only_the_operator_identity_can_command(secure):
     assert after["rejected_total"] == before["rejected_total"]  # never reached the bridge
     token.undeclare()
     # the operator identity (its own profile, its own process) arms and drives
-    op = secure["spawn"]("tests.bridge.operator_proc", "--robot-id", ROBOT_ID, "--name", "op",
-                         "--zenoh-config", str(CONFIG_DIR / "secure-operator.json5"),
-                         "--connect", secure["endpoint"], "--v", "0.0")
+    op = secure["spawn"](
+        "tests.bridge.operator_proc",
+        "--robot-id",
+        ROBOT_ID,
+        "--name",
+        "op",
+        "--zenoh-config",
+        str(CONFIG_DIR / "secure-operator.json5"),
+        "--connect",
+        secure["endpoint"],
+        "--v",
+        "0.0",
+    )
     try:
         h.wait_line(op, "armed")
         status = observer.wait(lambda s: s["mode"] == "armed")

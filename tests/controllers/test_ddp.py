@@ -33,8 +33,9 @@ def test_ddp_on_linear_quadratic_problem_is_riccati_in_one_iteration():
     for i in range(N):
         U_lqr[i] = -K[i] @ X_lqr[i]
         X_lqr[i + 1] = A @ X_lqr[i] + B @ U_lqr[i]
-    result = ddp.solve_ddp(ddp.Dynamics.linear(A, B), x0, np.zeros((N, 1)), np.zeros((N + 1, 4)),
-                           Q, R, Qf)
+    result = ddp.solve_ddp(
+        ddp.Dynamics.linear(A, B), x0, np.zeros((N, 1)), np.zeros((N + 1, 4)), Q, R, Qf
+    )
     assert result.status == "converged"
     assert result.iterations == 1
     np.testing.assert_allclose(result.U, U_lqr, rtol=0, atol=1e-8)
@@ -62,8 +63,15 @@ def test_wipm_cost_decreases_monotonically_and_converges():
     ref[wipm.SP_Y0] = 0.3
     weights = ddp.PlanWeights.default(spatial=True)
     Q, R, Qf = (np.diag(w) for w in (weights.state, weights.control, weights.terminal))
-    result = ddp.solve_ddp(ddp.Dynamics.wipm(PARAMS, True, 0.01), x0, np.zeros((N, 2)),
-                           np.tile(ref, (N + 1, 1)), Q, R, Qf)
+    result = ddp.solve_ddp(
+        ddp.Dynamics.wipm(PARAMS, True, 0.01),
+        x0,
+        np.zeros((N, 2)),
+        np.tile(ref, (N + 1, 1)),
+        Q,
+        R,
+        Qf,
+    )
     assert result.status == "converged", result
     assert result.iterations >= 2
     assert np.all(np.diff(result.cost_log) < 0.0)
@@ -78,8 +86,11 @@ def test_wipm_cost_decreases_monotonically_and_converges():
         for i in range(N):
             X[i + 1] = wipm.step(PARAMS, X[i], U[i], dyn.dt)
         dX = X - ref
-        cost = (np.einsum("ij,jk,ik->", dX[:-1], Q, dX[:-1]) + np.einsum("ij,jk,ik->", U, R, U)
-                + dX[-1] @ Qf @ dX[-1])
+        cost = (
+            np.einsum("ij,jk,ik->", dX[:-1], Q, dX[:-1])
+            + np.einsum("ij,jk,ik->", U, R, U)
+            + dX[-1] @ Qf @ dX[-1]
+        )
         assert cost >= result.cost * (1 - 1e-9)
 
 
@@ -120,8 +131,15 @@ def test_absurd_parameters_and_overflowing_rollouts_are_reported():
     blowup = ddp.Dynamics.linear(1e200 * np.eye(4), np.ones((4, 1)))
     N = 50
     with pytest.raises(NonFiniteError) as err:  # x = 1, 1e200, inf
-        ddp.solve_ddp(blowup, np.ones(4), np.zeros((N, 1)), np.zeros((N + 1, 4)), np.eye(4),
-                      [[1.0]], np.eye(4))
+        ddp.solve_ddp(
+            blowup,
+            np.ones(4),
+            np.zeros((N, 1)),
+            np.zeros((N + 1, 4)),
+            np.eye(4),
+            [[1.0]],
+            np.eye(4),
+        )
     assert err.value.evidence["step"] == 2
     dyn = ddp.Dynamics.wipm(PARAMS, False, 0.01)
     U = np.zeros((N, 1))
@@ -145,8 +163,16 @@ def test_line_search_rejects_falling_candidates_and_keeps_a_finite_plan():
     N = 200
     x0 = np.array([1.3, 0.0, 0.0, 0.0])
     Q = np.diag([1.0, 0.1, 1e3, 1.0])
-    result = ddp.solve_ddp(dyn, x0, np.zeros((N, 1)), np.zeros((N + 1, 4)), Q, [[1e-4]], Q * 10,
-                           options=ddp.DdpOptions(max_iter=30))
+    result = ddp.solve_ddp(
+        dyn,
+        x0,
+        np.zeros((N, 1)),
+        np.zeros((N + 1, 4)),
+        Q,
+        [[1e-4]],
+        Q * 10,
+        options=ddp.DdpOptions(max_iter=30),
+    )
     assert result.rejected_candidates > 0
     assert np.all(np.isfinite(result.X)) and np.all(np.abs(result.X[:, 0]) < math.pi / 2)
     assert np.all(np.diff(result.cost_log) < 0.0)
@@ -159,8 +185,15 @@ def _staged_problem():
     ref[wipm.SP_X0], ref[wipm.SP_Y0] = 1.0, 0.3
     weights = ddp.PlanWeights.default(spatial=True)
     Q, R, Qf = (np.diag(w) for w in (weights.state, weights.control, weights.terminal))
-    return (ddp.Dynamics.wipm(PARAMS, True, 0.01), x0, np.zeros((N, 2)),
-            np.tile(ref, (N + 1, 1)), Q, R, Qf)
+    return (
+        ddp.Dynamics.wipm(PARAMS, True, 0.01),
+        x0,
+        np.zeros((N, 2)),
+        np.tile(ref, (N + 1, 1)),
+        Q,
+        R,
+        Qf,
+    )
 
 
 @pytest.mark.parametrize("stages", [1, 2, 3])

@@ -21,8 +21,9 @@ def _run(read_late: bool, ticks: int = 40) -> list[dict]:
     ctrl.reset(backend.read(), targets)
     seen, pending = [], None
     for tick in range(ticks):
-        ctrl.task_params["posture"] = replace(ctrl.task_params["posture"],
-                                              enabled=tick % 7 != 3)  # inactive tasks drop out
+        ctrl.task_params["posture"] = replace(
+            ctrl.task_params["posture"], enabled=tick % 7 != 3
+        )  # inactive tasks drop out
         out = ctrl.step(backend.read(), targets)
         assert isinstance(out.diagnostics, LazyDiagnostics)
         if read_late:

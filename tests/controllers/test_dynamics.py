@@ -281,9 +281,26 @@ def _max_rel_diff(new, ref, floor: float = 1e-300) -> float:
 
 SCALAR_FLOOR = 1e-3
 COMPUTE_OUTPUTS = (
-    "A", "h", "B", "q_h", "q_body", "qd_min", "J_tf", "psi", "q1", "X0_m", "Y0_m",
-    "axle_in_world_m", "com_body_in_heading_m", "com_body_vel_in_heading", "J_com_body",
-    "com_body_drift", "theta", "theta_dot", "J_theta", "theta_drift",
+    "A",
+    "h",
+    "B",
+    "q_h",
+    "q_body",
+    "qd_min",
+    "J_tf",
+    "psi",
+    "q1",
+    "X0_m",
+    "Y0_m",
+    "axle_in_world_m",
+    "com_body_in_heading_m",
+    "com_body_vel_in_heading",
+    "J_com_body",
+    "com_body_drift",
+    "theta",
+    "theta_dot",
+    "J_theta",
+    "theta_drift",
 )
 
 
@@ -307,8 +324,9 @@ def test_compiled_compute_equals_numpy_reference(robot, wip):
             worst[name] = max(worst.get(name, 0.0), d)
         assert data.wipm.keys() == ref.wipm.keys()
         for key, value in ref.wipm.items():
-            worst[f"wipm.{key}"] = max(worst.get(f"wipm.{key}", 0.0),
-                                       _max_rel_diff(data.wipm[key], value, SCALAR_FLOOR))
+            worst[f"wipm.{key}"] = max(
+                worst.get(f"wipm.{key}", 0.0), _max_rel_diff(data.wipm[key], value, SCALAR_FLOOR)
+            )
         np.testing.assert_array_equal(data.v_body, ref.v_body_pin)
     # two rigid-body implementations (world-frame passes vs Pinocchio's local ones) agree to
     # rounding: worst 6e-12 (θ's drift, a difference of products) on these states
@@ -332,8 +350,15 @@ def test_controller_lambda_is_the_dynamics_lambda(robot_name):
         ctrl.wip.compute(ctrl.data, q, v)
         lam, p = wipm_lambda(ctrl.wip, ctrl.data), ctrl.wipm_params()
         assert (p.R, p.m_w, p.I_w, p.M, p.X_com, p.Z_com, p.I, p.L_track) == (
-            lam["R"], lam["m_w"], lam["I_w"], lam["M"], lam["X_com"], lam["Z_com"], lam["I"],
-            lam["L"])
+            lam["R"],
+            lam["m_w"],
+            lam["I_w"],
+            lam["M"],
+            lam["X_com"],
+            lam["Z_com"],
+            lam["I"],
+            lam["L"],
+        )
         half = lam["L"] / 2
         wheels = lam["m_w"] * half**2 + lam["I_w"] / 2 + lam["I_w"] * (half / lam["R"]) ** 2
         want = max(lam["I_yaw"] - wheels - lam["M"] * lam["X_com"] ** 2, 1.0)
@@ -365,13 +390,22 @@ def test_projection_loop_order_gives_the_column_sums_bit_for_bit(wip):
         q1, qd_min = rng.uniform(-0.4, 0.4), rng.normal(size=n_min)
         J = wip.transform_jacobian(q1)
         MJ, f, A, h = np.zeros((nv, n_min)), np.zeros(nv), np.zeros((n_min, n_min)), np.zeros(n_min)
-        dynamics_kernel.project_dynamics(M, nle, J, col_ptr, rows, damping, v, qd_min, q1,
-                                         wip.planar, MJ, f, A, h)
-        col = [rows[col_ptr[j]:col_ptr[j + 1]] for j in range(n_min)]
-        MJ_ref = np.array([[_dense_sum(M[i, r] * J[r, j] for r in col[j]) for j in range(n_min)]
-                           for i in range(nv)])
-        A_ref = np.array([[_dense_sum(J[r, i] * MJ_ref[r, j] for r in col[i])
-                           for j in range(n_min)] for i in range(n_min)])
+        dynamics_kernel.project_dynamics(
+            M, nle, J, col_ptr, rows, damping, v, qd_min, q1, wip.planar, MJ, f, A, h
+        )
+        col = [rows[col_ptr[j] : col_ptr[j + 1]] for j in range(n_min)]
+        MJ_ref = np.array(
+            [
+                [_dense_sum(M[i, r] * J[r, j] for r in col[j]) for j in range(n_min)]
+                for i in range(nv)
+            ]
+        )
+        A_ref = np.array(
+            [
+                [_dense_sum(J[r, i] * MJ_ref[r, j] for r in col[i]) for j in range(n_min)]
+                for i in range(n_min)
+            ]
+        )
         h_ref = np.array([_dense_sum(J[r, i] * f[r] for r in col[i]) for i in range(n_min)])
         assert MJ.tobytes() == MJ_ref.tobytes()
         assert A.tobytes() == A_ref.tobytes()

@@ -13,8 +13,13 @@ def test_all_finite_matches_numpy(bad):
         x = rng.normal(size=shape) * 1e300  # sums overflow: finite terms must still pass
         if bad is not None:
             x.flat[rng.integers(x.size)] = bad
-        for value in (x, x.T, x[..., ::2] if x.ndim > 1 else x[::2], x.tolist(),
-                      (x / 1e300).astype(np.float32)):
+        for value in (
+            x,
+            x.T,
+            x[..., ::2] if x.ndim > 1 else x[::2],
+            x.tolist(),
+            (x / 1e300).astype(np.float32),
+        ):
             assert all_finite(value) == bool(np.isfinite(np.asarray(value)).all())
 
 

@@ -84,8 +84,9 @@ def test_drive_reference_constant_v_omega_and_hold():
     np.testing.assert_allclose(dX0[1:-1], 0.8 * np.cos(ref[1:-1, wipm.SP_PSI]), atol=1e-4)
     assert ref[-1, wipm.SP_PSI] == pytest.approx(0.4 + 0.5)
     hold = mpc.drive_reference(x0, 0.0, 0.0, 100, 0.01)
-    np.testing.assert_allclose(hold, np.tile(np.where(np.arange(8) == wipm.SP_X, 0.0, x0) * 1.0,
-                                             (101, 1)))
+    np.testing.assert_allclose(
+        hold, np.tile(np.where(np.arange(8) == wipm.SP_X, 0.0, x0) * 1.0, (101, 1))
+    )
 
 
 def test_drive_mode_holds_balance_after_a_lean():

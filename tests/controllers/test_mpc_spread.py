@@ -24,8 +24,13 @@ from server.runner import prepare_scenario
 TICKS = 300
 
 
-def _run(stages: int, robot: str = "krang", scenario: str = "cup-tray", ticks: int = TICKS,
-         inline: bool = False):
+def _run(
+    stages: int,
+    robot: str = "krang",
+    scenario: str = "cup-tray",
+    ticks: int = TICKS,
+    inline: bool = False,
+):
     """Torques and MPC apply ticks of a closed loop (the product's worker thread runs the
     spread solves, or `inline` stages)."""
     rig = prepare_scenario(robot, scenario)
@@ -82,8 +87,10 @@ def test_spread_solves_apply_later_and_stay_close(at_once):
     assert np.median(diff) < 0.02 * peak, np.median(diff)  # ~1 %: the start of the plan
 
 
-@pytest.mark.skipif(not isinstance(runner_for_platform(), ThreadStages),
-                    reason="the worker runs on Linux (x86-64, arm64)")
+@pytest.mark.skipif(
+    not isinstance(runner_for_platform(), ThreadStages),
+    reason="the worker runs on Linux (x86-64, arm64)",
+)
 @pytest.mark.parametrize("robot, scenario", [("krang", "cup-tray"), ("wip7", "goal")])
 def test_worker_thread_solves_are_bit_identical_to_inline_stages(robot, scenario):
     """server/mpc_thread.py's worker: the same plans applied at the same ticks."""
@@ -96,8 +103,10 @@ def test_worker_thread_solves_are_bit_identical_to_inline_stages(robot, scenario
     assert ctrl.counters["mpc_failures"] == 0
 
 
-@pytest.mark.skipif(not isinstance(runner_for_platform(), ThreadStages),
-                    reason="the worker runs on Linux (x86-64, arm64)")
+@pytest.mark.skipif(
+    not isinstance(runner_for_platform(), ThreadStages),
+    reason="the worker runs on Linux (x86-64, arm64)",
+)
 def test_a_reset_while_the_worker_solves_changes_nothing():
     """A reset right after a spread solve starts abandons it while the worker still runs it;
     the next solve, started at once, must not load the workspace under it."""
@@ -135,8 +144,12 @@ def test_high_level_targets_sample_the_prediction_as_the_formula_says():
         s = max((t - t0) / dt, 0.0)
         j = min(int(s), N - 1)
         frac = min(s - j, 1.0)
-        assert hl.at(t) == (X[j, th] + frac * (X[j + 1, th] - X[j, th]),
-                            X[j, thd] + frac * (X[j + 1, thd] - X[j, thd]), U[j, 0], U[j, 1])
+        assert hl.at(t) == (
+            X[j, th] + frac * (X[j + 1, th] - X[j, th]),
+            X[j, thd] + frac * (X[j + 1, thd] - X[j, thd]),
+            U[j, 0],
+            U[j, 1],
+        )
     planar = HighLevelTargets.of(t0, dt, X[:, :4], U[:, :1], wipm.PL_THETA, wipm.PL_THETA_DOT)
     assert planar.at(t0 + 0.02)[2:] == (U[2, 0], 0.0)  # no τ0 in the plane
     assert HighLevelTargets().at(1.0) == (0.0, 0.0, 0.0, 0.0)  # before any solve

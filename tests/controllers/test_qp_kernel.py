@@ -34,8 +34,9 @@ def _assert_problems_match(fast, ref):
 
 
 # wip7 goal: ticks 599-946 bind a limit (PIQP runs), so its window starts at tick 500
-@pytest.mark.parametrize("robot_name, scenario, first_tick",
-                         [("krang", "cup-tray", 0), ("wip7", "goal", 500)])
+@pytest.mark.parametrize(
+    "robot_name, scenario, first_tick", [("krang", "cup-tray", 0), ("wip7", "goal", 500)]
+)
 def test_closed_loop_replay_matches_the_reference_path(robot_name, scenario, first_tick):
     """Each tick of a real closed loop (MPC, targets, pushes as in bench/loop_bench.py), the
     compiled build + solve + diagnostics against the numpy path on the same state."""
@@ -62,12 +63,18 @@ def test_closed_loop_replay_matches_the_reference_path(robot_name, scenario, fir
         # the same path (fast path or PIQP) and outcome; PIQP's iteration count may differ
         # by one across BLAS builds on problems that differ at 1e-15, so it is not compared
         assert (d["qp_status"], d["qp_iter"] > 0, d["qp_fallback"]) == (
-            sol_ref.status, sol_ref.iterations > 0, sol_ref.fallback)
-        for key, want in (("task_residuals", task_residuals(problem_ref, sol_ref)),
-                          ("task_errors", task_errors(problem_ref))):
+            sol_ref.status,
+            sol_ref.iterations > 0,
+            sol_ref.fallback,
+        )
+        for key, want in (
+            ("task_residuals", task_residuals(problem_ref, sol_ref)),
+            ("task_errors", task_errors(problem_ref)),
+        ):
             assert list(d[key]) == list(want), key
-            np.testing.assert_allclose(list(d[key].values()), list(want.values()),
-                                       rtol=1e-9, atol=1e-12, err_msg=key)
+            np.testing.assert_allclose(
+                list(d[key].values()), list(want.values()), rtol=1e-9, atol=1e-12, err_msg=key
+            )
         # the fast problem of this tick, rebuilt (the QP's buffers) against the reference one
         _assert_problems_match(ctrl.qp.build(ctrl.data, tasks, ctrl.tau0_ref), problem_ref)
         backend.write(out.tau)
@@ -100,11 +107,13 @@ def test_in_place_task_terms_equal_the_task_terms(krang_rig):
         for field in ("drift", "error", "velocity"):
             if field == "error" and isinstance(task, EeOrientationTask):
                 # the compiled log3 against pin.log3: the same map, other roundings
-                np.testing.assert_allclose(rows.error, t.error, rtol=0, atol=1e-13,
-                                           err_msg=task.name)
+                np.testing.assert_allclose(
+                    rows.error, t.error, rtol=0, atol=1e-13, err_msg=task.name
+                )
                 continue
-            np.testing.assert_array_equal(getattr(rows, field), getattr(t, field),
-                                          err_msg=f"{task.name}.{field}")
+            np.testing.assert_array_equal(
+                getattr(rows, field), getattr(t, field), err_msg=f"{task.name}.{field}"
+            )
         np.testing.assert_array_equal(rows.feedforward, task.feedforward(), err_msg=task.name)
 
 
@@ -152,9 +161,25 @@ def _solve(H, c, calA, p, g_lo, g_hi, x_lo, x_hi):
     n = len(c)
     qdd, gamma, tau = np.empty(n), np.empty(n), np.zeros(n + 1)
     code = qp_kernel.solve_unconstrained(
-        H, c, calA, p, g_lo, g_hi, x_lo, x_hi, 0.5, 0.4, False,
-        np.arange(2, n + 1, dtype=np.intp), np.array([0, 1], dtype=np.intp),
-        np.full(n + 1, 1e3), np.zeros((n, n)), qdd, gamma, tau)
+        H,
+        c,
+        calA,
+        p,
+        g_lo,
+        g_hi,
+        x_lo,
+        x_hi,
+        0.5,
+        0.4,
+        False,
+        np.arange(2, n + 1, dtype=np.intp),
+        np.array([0, 1], dtype=np.intp),
+        np.full(n + 1, 1e3),
+        np.zeros((n, n)),
+        qdd,
+        gamma,
+        tau,
+    )
     return code, qdd, gamma, tau
 
 
@@ -168,16 +193,19 @@ def test_cholesky_fast_path_equals_numpy_and_checks_every_bound():
     tau1, tau0, k = gamma[0], 0.5, 0.4
     np.testing.assert_allclose(tau, np.r_[-tau1 / 2 - k * tau0, -tau1 / 2 + k * tau0, gamma[1:]])
     g = calA @ qdd
-    excluding = {"g_lo": (g_lo, g[3] + 0.5), "g_hi": (g_hi, g[3] - 0.5),
-                 "x_lo": (x_lo, qdd[3] + 0.5), "x_hi": (x_hi, qdd[3] - 0.5)}
+    excluding = {
+        "g_lo": (g_lo, g[3] + 0.5),
+        "g_hi": (g_hi, g[3] - 0.5),
+        "x_lo": (x_lo, qdd[3] + 0.5),
+        "x_hi": (x_hi, qdd[3] - 0.5),
+    }
     for name, (bound, value) in excluding.items():  # each bound alone makes it CONSTRAINED
         saved, bound[3] = bound[3], value
         assert _solve(H, c, calA, p, g_lo, g_hi, x_lo, x_hi)[0] == qp_kernel.CONSTRAINED, name
         bound[3] = saved
     H_bad = H.copy()
     H_bad[5, 5] = -1.0
-    assert _solve(H_bad, c, calA, p, g_lo, g_hi, x_lo, x_hi)[0] == (
-        qp_kernel.NOT_POSITIVE_DEFINITE)
+    assert _solve(H_bad, c, calA, p, g_lo, g_hi, x_lo, x_hi)[0] == (qp_kernel.NOT_POSITIVE_DEFINITE)
 
 
 def test_acceleration_bounds_kernel_equals_numpy_with_infinite_and_crossed_limits(krang_rig):
@@ -193,8 +221,9 @@ def test_acceleration_bounds_kernel_equals_numpy_with_infinite_and_crossed_limit
     try:
         lo_ref, hi_ref = qp.acceleration_bounds(data)
         lo, hi = np.empty(n), np.empty(n)
-        qp_kernel.acceleration_bounds(data.q_body, data.qd_min[k:], joint_lo, joint_hi,
-                                      0.1, 0.1**2, 1e4, lo, hi)
+        qp_kernel.acceleration_bounds(
+            data.q_body, data.qd_min[k:], joint_lo, joint_hi, 0.1, 0.1**2, 1e4, lo, hi
+        )
     finally:
         data.q_body[:], data.qd_min[:] = saved
     np.testing.assert_array_equal(lo, lo_ref)
@@ -208,8 +237,16 @@ def test_body_com_theta_kernel_is_bit_identical_to_numpy(robot_name):
     robot = load_robot(robot_name, cup=False)
     wip = WipModel.from_robot(robot)
     rng = np.random.default_rng(7)
-    fields = ("J_com_body", "com_body_in_heading_m", "com_body_vel_in_heading",
-              "com_body_drift", "J_theta", "theta", "theta_dot", "theta_drift")
+    fields = (
+        "J_com_body",
+        "com_body_in_heading_m",
+        "com_body_vel_in_heading",
+        "com_body_drift",
+        "J_theta",
+        "theta",
+        "theta_dot",
+        "theta_drift",
+    )
     for _ in range(5):
         mj = robot.make_mj_data()
         q, _ = robot.mj_to_pin(mj.qpos, mj.qvel)
@@ -257,8 +294,11 @@ def test_log3_is_pinocchios_log3_and_exact_near_pi():
     for k in range(3000):
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
-        angle = (np.pi - 10 ** rng.uniform(-12, -1), 10 ** rng.uniform(-12, -2),
-                 rng.uniform(0, np.pi - 1e-2))[k % 3]
+        angle = (
+            np.pi - 10 ** rng.uniform(-12, -1),
+            10 ** rng.uniform(-12, -2),
+            rng.uniform(0, np.pi - 1e-2),
+        )[k % 3]
         R = pin.exp3(angle * axis)
         qp_kernel.log3(R.copy(), out)
         np.testing.assert_allclose(pin.exp3(out), R, rtol=0, atol=1e-14)
@@ -269,8 +309,9 @@ def test_log3_is_pinocchios_log3_and_exact_near_pi():
         np.testing.assert_allclose(pin.exp3(out), R, rtol=0, atol=1e-8)
 
 
-@pytest.mark.parametrize("robot_name, scenario, first_tick",
-                         [("krang", "cup-tray", 0), ("wip7", "goal", 550)])
+@pytest.mark.parametrize(
+    "robot_name, scenario, first_tick", [("krang", "cup-tray", 0), ("wip7", "goal", 550)]
+)
 def test_fused_tick_equals_build_then_solve_to_the_last_bit(robot_name, scenario, first_tick):
     """`build_solve` (the controller's tick: one compiled call) against `build` + `solve` on
     the same state, tick by tick of a closed loop: the task rows (`qp_kernel.task_rows` vs
@@ -298,9 +339,16 @@ def test_fused_tick_equals_build_then_solve_to_the_last_bit(robot_name, scenario
             np.testing.assert_array_equal(fused.J, problem.stack.J)
             np.testing.assert_array_equal(fused.terms, problem.stack.terms)
             q = ctrl.qp  # the fused tick's problem: the QP's buffers
-            for name, buf in (("H", q._H), ("c", q._c), ("G", q._calA), ("p", q._p),
-                              ("g_lo", q._g_lo), ("g_hi", q._g_hi), ("x_lo", q._x_lo),
-                              ("x_hi", q._x_hi)):
+            for name, buf in (
+                ("H", q._H),
+                ("c", q._c),
+                ("G", q._calA),
+                ("p", q._p),
+                ("g_lo", q._g_lo),
+                ("g_hi", q._g_hi),
+                ("x_lo", q._x_lo),
+                ("x_hi", q._x_hi),
+            ):
                 np.testing.assert_array_equal(buf, getattr(problem, name), err_msg=name)
             np.testing.assert_array_equal(out.tau, sol.tau)
             assert out.diagnostics["task_residuals"] == task_residuals(problem, sol)
@@ -330,6 +378,7 @@ def test_tick_following_the_prediction_equals_sampling_then_build_solve(robot_na
         def counted(*args):
             calls[name] += 1
             return fn(*args)
+
         return counted
 
     for name in calls:
@@ -349,9 +398,16 @@ def test_tick_following_the_prediction_equals_sampling_then_build_solve(robot_na
         problem, sol = twin.build_solve(ctrl.data, tasks, refs[3])
         assert problem.tau0 == ctrl.qp.clamp_tau0(refs[3]) == ctrl.qp._problem_of_stack.tau0
         q = ctrl.qp
-        for name, buf in (("H", q._H), ("c", q._c), ("G", q._calA), ("p", q._p),
-                          ("g_lo", q._g_lo), ("g_hi", q._g_hi), ("x_lo", q._x_lo),
-                          ("x_hi", q._x_hi)):
+        for name, buf in (
+            ("H", q._H),
+            ("c", q._c),
+            ("G", q._calA),
+            ("p", q._p),
+            ("g_lo", q._g_lo),
+            ("g_hi", q._g_hi),
+            ("x_lo", q._x_lo),
+            ("x_hi", q._x_hi),
+        ):
             np.testing.assert_array_equal(buf, getattr(problem, name), err_msg=name)
         np.testing.assert_array_equal(out.tau, sol.tau)
         backend.write(out.tau)
@@ -370,8 +426,9 @@ def test_tick_following_clamps_tau0_as_clamp_tau0(krang_rig):
     for tau0 in (1e6, -1e6, 0.3 * qp._tau0_cap, -0.0):
         rows = hl.rows.copy()
         rows[3] = tau0
-        problem, _, refs = qp.build_solve_following(ctrl.data, stack, rows, 0.5,
-                                                    list(ctrl.tasks).index("com_angle"))
+        problem, _, refs = qp.build_solve_following(
+            ctrl.data, stack, rows, 0.5, list(ctrl.tasks).index("com_angle")
+        )
         assert refs[3] == tau0
         assert problem.tau0 == qp.clamp_tau0(tau0)
         assert qp._gamma_lim[0] == qp.tau1_limit(qp.clamp_tau0(tau0))

@@ -34,7 +34,11 @@ class _Rig:
         nv, nf, nj = pm.nv, len(frame_ids), len(joint_ids)
         self.M, self.nle = np.full((nv, nv), np.nan), np.full(nv, np.nan)
         self.joint_pos, self.com, self.vcom, self.acom = (
-            np.full((nj, 3), np.nan), np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan))
+            np.full((nj, 3), np.nan),
+            np.full(3, np.nan),
+            np.full(3, np.nan),
+            np.full(3, np.nan),
+        )
         self.Jcom = np.full((3, nv), np.nan)
         self.J_f, self.v_f = np.full((nf, 6, nv), np.nan), np.full((nf, 6), np.nan)
         self.a_f, self.oMf = np.full((nf, 6), np.nan), np.full((nf, 4, 4), np.nan)
@@ -43,9 +47,21 @@ class _Rig:
         rbd_kernel.dynamics(self.rbd.arrays, self.work, q, v, self.M, self.nle)
 
     def run_kinematics(self, q, v):
-        rbd_kernel.kinematics(self.rbd.arrays, self.work, q, v, self.joint_pos, self.com,
-                              self.vcom, self.acom, self.Jcom, self.J_f, self.v_f, self.a_f,
-                              self.oMf)
+        rbd_kernel.kinematics(
+            self.rbd.arrays,
+            self.work,
+            q,
+            v,
+            self.joint_pos,
+            self.com,
+            self.vcom,
+            self.acom,
+            self.Jcom,
+            self.J_f,
+            self.v_f,
+            self.a_f,
+            self.oMf,
+        )
 
 
 def _robot_rig(name: str) -> tuple[_Rig, object]:
@@ -114,8 +130,7 @@ def _check_kinematics(rig: _Rig, q, v):
         name = pm.frames[f].name
         _close(rig.J_f[k], pin.getFrameJacobian(pm, pd, f, LWA), f"J {name}")
         _close(rig.v_f[k], pin.getFrameVelocity(pm, pd, f, LWA).vector, f"v {name}")
-        _close(rig.a_f[k], pin.getFrameClassicalAcceleration(pm, pd, f, LWA).vector,
-               f"a {name}")
+        _close(rig.a_f[k], pin.getFrameClassicalAcceleration(pm, pd, f, LWA).vector, f"a {name}")
         _close(rig.oMf[k], pd.oMf[f].homogeneous, f"oMf {name}")
     _close(rig.Jcom, pin.jacobianCenterOfMass(pm, pd, q, False), "Jcom")
 
@@ -149,8 +164,9 @@ def _random_se3(rng) -> pin.SE3:
 
 def _random_inertia(rng) -> pin.Inertia:
     A = rng.normal(size=(3, 3))
-    return pin.Inertia(float(rng.uniform(0.5, 3.0)), rng.normal(size=3) * 0.1,
-                       A @ A.T * 0.05 + 0.01 * np.eye(3))
+    return pin.Inertia(
+        float(rng.uniform(0.5, 3.0)), rng.normal(size=3) * 0.1, A @ A.T * 0.05 + 0.01 * np.eye(3)
+    )
 
 
 def _unit(rng) -> np.ndarray:
@@ -163,22 +179,31 @@ def _synthetic_model(rng) -> tuple[pin.Model, list[int], list[int]]:
     revolute RY / unaligned, prismatic PZ / unaligned, a free flyer, on two branches."""
     pm = pin.Model()
     root = pin.JointModelComposite()
-    for sub in (pin.JointModelPX(), pin.JointModelPY(), pin.JointModelRZ(), pin.JointModelRX(),
-                pin.JointModelPrismaticUnaligned(_unit(rng)),
-                pin.JointModelRevoluteUnaligned(_unit(rng))):
+    for sub in (
+        pin.JointModelPX(),
+        pin.JointModelPY(),
+        pin.JointModelRZ(),
+        pin.JointModelRX(),
+        pin.JointModelPrismaticUnaligned(_unit(rng)),
+        pin.JointModelRevoluteUnaligned(_unit(rng)),
+    ):
         root.addJoint(sub, _random_se3(rng))
     kinds = [
-        (1, pin.JointModelRY()), (2, pin.JointModelRevoluteUnaligned(_unit(rng))),
-        (3, pin.JointModelPZ()), (2, pin.JointModelPrismaticUnaligned(_unit(rng))),
-        (1, pin.JointModelFreeFlyer()), (6, pin.JointModelRX()),
+        (1, pin.JointModelRY()),
+        (2, pin.JointModelRevoluteUnaligned(_unit(rng))),
+        (3, pin.JointModelPZ()),
+        (2, pin.JointModelPrismaticUnaligned(_unit(rng))),
+        (1, pin.JointModelFreeFlyer()),
+        (6, pin.JointModelRX()),
     ]
     ids = [pm.addJoint(0, root, _random_se3(rng), "root")]
     for parent, joint in kinds:
         ids.append(pm.addJoint(parent, joint, _random_se3(rng), f"j{len(ids)}"))
     for j in ids:
         pm.appendBodyToJoint(j, _random_inertia(rng), pin.SE3.Identity())
-    frame_ids = [pm.addFrame(pin.Frame(f"site{j}", j, _random_se3(rng), pin.FrameType.OP_FRAME))
-                 for j in ids]
+    frame_ids = [
+        pm.addFrame(pin.Frame(f"site{j}", j, _random_se3(rng), pin.FrameType.OP_FRAME)) for j in ids
+    ]
     frame_ids.append(0)  # the universe frame: fixed
     return pm, frame_ids, [0, *ids]
 
@@ -220,8 +245,23 @@ def test_kernels_are_callable_from_njit_code():
     """The lead's fused tick calls both kernels from compiled code: same results."""
     rig, robot = _robot_rig("krang")
     q, v = next(_states(rig, robot, seed=6))
-    _fused(rig.rbd.arrays, rig.work, q, v, rig.M, rig.nle, rig.joint_pos, rig.com, rig.vcom,
-           rig.acom, rig.Jcom, rig.J_f, rig.v_f, rig.a_f, rig.oMf)
+    _fused(
+        rig.rbd.arrays,
+        rig.work,
+        q,
+        v,
+        rig.M,
+        rig.nle,
+        rig.joint_pos,
+        rig.com,
+        rig.vcom,
+        rig.acom,
+        rig.Jcom,
+        rig.J_f,
+        rig.v_f,
+        rig.a_f,
+        rig.oMf,
+    )
     M_fused, Jcom_fused = rig.M.copy(), rig.Jcom.copy()
     _check_dynamics(rig, q, v)  # rerun from Python: compare with Pinocchio and with the fused
     np.testing.assert_array_equal(M_fused, rig.M)
@@ -238,13 +278,45 @@ def test_kinematics_after_dynamics_reuses_the_placements_exactly(name):
     for q, v in list(_states(rig, robot, seed=8))[:5]:
         v_other = rng.normal(size=v.shape)
         rig.run_kinematics(q, v_other)
-        want = [a.copy() for a in (rig.joint_pos, rig.com, rig.vcom, rig.acom, rig.Jcom,
-                                   rig.J_f, rig.v_f, rig.a_f, rig.oMf)]
+        want = [
+            a.copy()
+            for a in (
+                rig.joint_pos,
+                rig.com,
+                rig.vcom,
+                rig.acom,
+                rig.Jcom,
+                rig.J_f,
+                rig.v_f,
+                rig.a_f,
+                rig.oMf,
+            )
+        ]
         rig.run_dynamics(q, v)
-        rbd_kernel.kinematics_same_q(rig.rbd.arrays, rig.work, v_other, rig.joint_pos, rig.com,
-                                     rig.vcom, rig.acom, rig.Jcom, rig.J_f, rig.v_f, rig.a_f,
-                                     rig.oMf)
-        got = (rig.joint_pos, rig.com, rig.vcom, rig.acom, rig.Jcom, rig.J_f, rig.v_f, rig.a_f,
-               rig.oMf)
+        rbd_kernel.kinematics_same_q(
+            rig.rbd.arrays,
+            rig.work,
+            v_other,
+            rig.joint_pos,
+            rig.com,
+            rig.vcom,
+            rig.acom,
+            rig.Jcom,
+            rig.J_f,
+            rig.v_f,
+            rig.a_f,
+            rig.oMf,
+        )
+        got = (
+            rig.joint_pos,
+            rig.com,
+            rig.vcom,
+            rig.acom,
+            rig.Jcom,
+            rig.J_f,
+            rig.v_f,
+            rig.a_f,
+            rig.oMf,
+        )
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a, b)

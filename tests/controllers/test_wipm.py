@@ -87,8 +87,12 @@ def test_yaw_dynamics_spin_damping_and_inertia():
     f = wipm.continuous_dynamics(PARAMS, X, [0.0, 0.0])
     inertia = PARAMS.yaw_inertia(0.0)
     half = PARAMS.L_track / (2 * PARAMS.R)
-    assert inertia == pytest.approx(PARAMS.I_yaw + PARAMS.m_w * (PARAMS.L_track / 2) ** 2
-                                    + PARAMS.I_w / 2 + PARAMS.I_w * half**2)
+    assert inertia == pytest.approx(
+        PARAMS.I_yaw
+        + PARAMS.m_w * (PARAMS.L_track / 2) ** 2
+        + PARAMS.I_w / 2
+        + PARAMS.I_w * half**2
+    )
     assert f[wipm.SP_PSI_DOT] == pytest.approx(-2 * PARAMS.c_wheel * half**2 / inertia)
     X[wipm.SP_X_DOT] = 0.5
     X[wipm.SP_PSI] = 0.3

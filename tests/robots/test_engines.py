@@ -34,8 +34,9 @@ def test_state_conversion_round_trips_and_matches_the_velocity_map(name):
             qpos[3:7] /= np.linalg.norm(qpos[3:7])
         qvel = rng.normal(size=robot.mj_model.nv)
         q, v = robot.mj_to_pin(qpos, qvel)
-        np.testing.assert_allclose(v, robot.velocity_map_pin_to_mj(qpos) @ qvel[: len(v)],
-                                   atol=1e-14)
+        np.testing.assert_allclose(
+            v, robot.velocity_map_pin_to_mj(qpos) @ qvel[: len(v)], atol=1e-14
+        )
         qpos_back, qvel_back = robot.pin_to_mj(q, v)
         np.testing.assert_allclose(qpos_back, qpos[: len(q)], atol=1e-15)
         np.testing.assert_allclose(qvel_back, qvel[: len(v)], atol=1e-14)

@@ -14,13 +14,28 @@ KRANG_DIR = Path(__file__).resolve().parents[2] / "robots" / "krang"
 MJCF_PATH = KRANG_DIR / "krang.xml"
 ROBOT_QPOS_SIZE = 7 + 19  # free joint + 19 hinges; the cup's free joint follows
 WHEEL_RADIUS_M = 0.25
-BODY_JOINTS = ["JWaist", "JTorso", "JKinect"] + [f"LJ{i}" for i in "123456"] + ["LJFT"] + \
-    [f"RJ{i}" for i in "123456"] + ["RJFT"]
-TORQUE_LIMIT_NM = {"JLWheel": 150.0, "JRWheel": 150.0, "JWaist": 740.0, "JTorso": 370.0,
-                   "JKinect": 10.0}
+BODY_JOINTS = (
+    ["JWaist", "JTorso", "JKinect"]
+    + [f"LJ{i}" for i in "123456"]
+    + ["LJFT"]
+    + [f"RJ{i}" for i in "123456"]
+    + ["RJFT"]
+)
+TORQUE_LIMIT_NM = {
+    "JLWheel": 150.0,
+    "JRWheel": 150.0,
+    "JWaist": 740.0,
+    "JTorso": 370.0,
+    "JKinect": 10.0,
+}
 for _side in "LR":
-    TORQUE_LIMIT_NM.update(zip([f"{_side}J{i}" for i in "123456"] + [f"{_side}JFT"],
-                               [370.0, 370.0, 175.0, 175.0, 40.0, 40.0, 9.5], strict=True))
+    TORQUE_LIMIT_NM.update(
+        zip(
+            [f"{_side}J{i}" for i in "123456"] + [f"{_side}JFT"],
+            [370.0, 370.0, 175.0, 175.0, 40.0, 40.0, 9.5],
+            strict=True,
+        )
+    )
 
 
 def _find_body(root: ET.Element, name: str) -> tuple[ET.Element, ET.Element]:
@@ -66,8 +81,15 @@ def _fixed_base_xml(slides: tuple[str, ...] = ()) -> ET.Element:
     mujoco.mju_quat2Mat(rot_wb, key[3:7])
     for i, axis in enumerate(slides):
         axis_in_base = rot_wb.reshape(3, 3).T @ {"x": [1.0, 0, 0], "z": [0, 0, 1.0]}[axis]
-        base.insert(i, ET.Element("joint", name=f"root_{axis}", type="slide",
-                                  axis=" ".join(f"{v:.12g}" for v in axis_in_base)))
+        base.insert(
+            i,
+            ET.Element(
+                "joint",
+                name=f"root_{axis}",
+                type="slide",
+                axis=" ".join(f"{v:.12g}" for v in axis_in_base),
+            ),
+        )
     for key_elem in root.iter("key"):
         values = key_elem.get("qpos").split()
         key_elem.set("qpos", " ".join(["0"] * len(slides) + values[7:]))
@@ -145,8 +167,9 @@ def test_tray_level_in_front_and_cup_on_it(mj_model):
     tray_z_axis = data.site("tray_center").xmat.reshape(3, 3)[:, 2]
     np.testing.assert_allclose(tray_z_axis, [0, 0, 1], atol=1e-9)
     assert data.site("tray_center").xpos[0] > 0.3
-    np.testing.assert_allclose(data.site("cup_bottom").xpos, data.site("tray_center").xpos,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        data.site("cup_bottom").xpos, data.site("tray_center").xpos, atol=1e-9
+    )
     assert mj_model.body("cup").id == mj_model.nbody - 1
 
 
@@ -164,8 +187,9 @@ def _pin_state(model_mj, qpos, qvel):
 def test_mujoco_and_pinocchio_agree_on_mass_matrix_and_bias(engines):
     model_mj, model_pin = engines
     data_mj, data_pin = mujoco.MjData(model_mj), model_pin.createData()
-    assert [model_pin.names[i] for i in range(2, model_pin.njoints)] == \
-        [model_mj.joint(j).name for j in range(1, model_mj.njnt)]
+    assert [model_pin.names[i] for i in range(2, model_pin.njoints)] == [
+        model_mj.joint(j).name for j in range(1, model_mj.njnt)
+    ]
     rng = np.random.default_rng(7)
     nv = model_mj.nv
     for _ in range(20):
@@ -191,8 +215,7 @@ def test_mujoco_and_pinocchio_agree_on_mass_matrix_and_bias(engines):
         mass_conv = transform.T @ mass_pin @ transform
         bias_conv = transform.T @ (nle_pin + mass_pin @ drift)
         assert np.abs(mass_conv - mass_mj).max() <= 1e-8 * np.abs(mass_mj).max()
-        assert np.abs(bias_conv - data_mj.qfrc_bias).max() <= \
-            1e-8 * np.abs(data_mj.qfrc_bias).max()
+        assert np.abs(bias_conv - data_mj.qfrc_bias).max() <= 1e-8 * np.abs(data_mj.qfrc_bias).max()
 
 
 def _hold_joints(model, data, qpos_ref, dofs, kp=400.0, kv=40.0):
@@ -240,7 +263,8 @@ def measure_slip(tmp_path: Path, wheel_torque_nm: float = 40.0, duration_s: floa
     locked at the keyframe (root x/z slides instead of the free joint, full weight on the wheels),
     body joints held, both wheels driven with `wheel_torque_nm`."""
     model = mujoco.MjModel.from_xml_path(
-        str(_write(_fixed_base_xml(("x", "z")), tmp_path, "slides.xml")))
+        str(_write(_fixed_base_xml(("x", "z")), tmp_path, "slides.xml"))
+    )
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("init").id)
     qpos_ref = data.qpos.copy()
@@ -264,4 +288,3 @@ def measure_slip(tmp_path: Path, wheel_torque_nm: float = 40.0, duration_s: floa
 def test_wheels_roll_forward_without_measurable_slip(tmp_path):
     slip = measure_slip(tmp_path)
     assert abs(slip) < 1e-3, f"slip {slip:.2e}"
-

@@ -54,8 +54,14 @@ class HoldPostureController:
             err = self._q0 - state.q[self._iq]
             tau[self._body] = p.kp * err - p.kv * state.v[self._iv]
         tau = np.clip(tau, -self.robot.torque_limits_nm, self.robot.torque_limits_nm)
-        return ControlOutput(tau, {"qp_status": "ok", "posture_err": float(np.abs(err).max())
-                                   if p.enabled else 0.0, "theta": float(state.q[2])})
+        return ControlOutput(
+            tau,
+            {
+                "qp_status": "ok",
+                "posture_err": float(np.abs(err).max()) if p.enabled else 0.0,
+                "theta": float(state.q[2]),
+            },
+        )
 
 
 def hold_factory(robot: Robot, kind: str):

@@ -26,9 +26,12 @@ def served(robot, tmp_path):
     loop.start()
     jobs = JobManager(runs_dir=tmp_path, runner="no_such_module_here:run_scenario")
     app = create_app(loop, TOKEN, jobs, runs_dir=str(tmp_path), presets_dir=tmp_path / "presets")
-    with LiveServer(app) as server, \
-            httpx.Client(base_url=server.url, timeout=10,
-                         headers={"Authorization": f"Bearer {TOKEN}"}) as client:
+    with (
+        LiveServer(app) as server,
+        httpx.Client(
+            base_url=server.url, timeout=10, headers={"Authorization": f"Bearer {TOKEN}"}
+        ) as client,
+    ):
         yield client, server.url, loop, jobs
     jobs.close()
     loop.stop()
@@ -64,8 +67,12 @@ def test_each_command_changes_what_it_should(served):
     assert client.delete("/api/drive").status_code == 202  # back to the goal
     wait_for(lambda: state(client)["targets"]["drive"] is None)
     assert state(client)["targets"]["goal"]["x"] == 3.0
-    assert client.put("/api/ee-target", json={"name": "ee", "position": [0.3, 0, 1.2],
-                                              "rpy": [0, 0, 0]}).status_code == 202
+    assert (
+        client.put(
+            "/api/ee-target", json={"name": "ee", "position": [0.3, 0, 1.2], "rpy": [0, 0, 0]}
+        ).status_code
+        == 202
+    )
     wait_for(lambda: "ee" in state(client)["targets"]["ee"])
     response = client.put("/api/gaze", json={"point": [2.0, 0.0, 1.0]})
     assert response.status_code == 422 and "no gaze site" in response.json()["message"]  # wip7
@@ -107,8 +114,14 @@ def test_push_changes_velocity(served):
             body = {"body": "torso", "force": [300.0, 0.0, 0.0], "duration_s": 0.05}
             assert client.post("/api/push", json=body).status_code == 202
         client.post("/api/step", json={"n": 50})
-        snap = wait_for(lambda: (s := state(client))["seq"] > seq and s["paused"]
-                        and abs(s["t_s"] - 0.05) < 1e-9 and s)
+        snap = wait_for(
+            lambda: (
+                (s := state(client))["seq"] > seq
+                and s["paused"]
+                and abs(s["t_s"] - 0.05) < 1e-9
+                and s
+            )
+        )
         return snap["qvel"]
 
     still, pushed = run(False), run(True)
@@ -146,15 +159,15 @@ def test_bad_requests_get_422_with_a_message_and_never_reach_the_loop(served):
     client, *_ = served
     before = state(client)
     for method, path, body, field in BAD_REQUESTS:
-        response = client.request(method, path, content=body,
-                                  headers={"Content-Type": "application/json"})
+        response = client.request(
+            method, path, content=body, headers={"Content-Type": "application/json"}
+        )
         assert response.status_code == 422, (path, body, response.text)
         assert field in response.json()["message"], (path, body, response.text)
     burst_ticks_start = state(client)["tick_count"]
     for _ in range(10):  # a burst: the loop keeps ticking through it
         for method, path, body, _field in BAD_REQUESTS[:5]:
-            client.request(method, path, content=body,
-                           headers={"Content-Type": "application/json"})
+            client.request(method, path, content=body, headers={"Content-Type": "application/json"})
     after = state(client)
     assert after["tick_count"] > burst_ticks_start > before["tick_count"]
     assert after["rejected_commands"] == before["rejected_commands"] == 0
@@ -198,8 +211,9 @@ def test_several_clients_at_once(served):
             for k in range(15):
                 codes.append(c.get("/api/state").status_code)
                 codes.append(c.put("/api/drive", json={"v": 0.01 * k, "omega": 0.0}).status_code)
-                codes.append(c.put("/api/tasks", json={"name": "posture",
-                                                       "weight": 1.0 + i}).status_code)
+                codes.append(
+                    c.put("/api/tasks", json={"name": "posture", "weight": 1.0 + i}).status_code
+                )
         return codes
 
     with concurrent.futures.ThreadPoolExecutor(6) as pool:
@@ -214,31 +228,40 @@ def test_runs_report_a_missing_runner_as_failed(served):
     response = client.post("/api/runs", json={"scenario": "goal"})
     assert response.status_code == 202
     job_id = response.json()["id"]
-    job = wait_for(lambda: (j := client.get(f"/api/runs/{job_id}").json())["status"] == "failed"
-                   and j, timeout_s=30)
+    job = wait_for(
+        lambda: (j := client.get(f"/api/runs/{job_id}").json())["status"] == "failed" and j,
+        timeout_s=30,
+    )
     assert "runner unavailable" in job["error"]
     assert client.get("/api/runs/nope").status_code == 404
 
 
 def test_runs_with_a_runner_report_progress_and_metrics(tmp_path, monkeypatch):
     """The job protocol with a stand-in runner module (the real one is server.runner)."""
-    (tmp_path / "stub_runner.py").write_text(textwrap.dedent("""
+    (tmp_path / "stub_runner.py").write_text(
+        textwrap.dedent("""
         def run_scenario(robot, scenario, controller, duration_s, out_dir, progress):
             for i in range(5):
                 progress(i / 5)
             return {"robot": robot, "scenario": scenario, "controller": controller,
                     "time_to_goal_s": 4.2}
-    """))
+    """)
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     jobs = JobManager(runs_dir=tmp_path, runner="stub_runner:run_scenario")
     try:
         job_id = jobs.submit("wip7", "goal", controller="decoupled")
-        job = wait_for(lambda: (j := jobs.get(job_id))["status"] in ("done", "failed") and j,
-                       timeout_s=60)
+        job = wait_for(
+            lambda: (j := jobs.get(job_id))["status"] in ("done", "failed") and j, timeout_s=60
+        )
         assert job["status"] == "done", job["error"]
         assert job["progress"] == 1.0
-        assert job["metrics"] == {"robot": "wip7", "scenario": "goal",
-                                  "controller": "decoupled", "time_to_goal_s": 4.2}
+        assert job["metrics"] == {
+            "robot": "wip7",
+            "scenario": "goal",
+            "controller": "decoupled",
+            "time_to_goal_s": 4.2,
+        }
     finally:
         jobs.close()
 
@@ -279,10 +302,24 @@ def test_serve_end_to_end_and_ctrl_c_stops_cleanly(tmp_path):
     from serverkit import free_port
 
     port = free_port()
-    cmd = [sys.executable, "-m", "server.cli", "serve", "--robot", "wip7", "--scenario", "goal",
-           "--api-port", str(port), "--no-ui", "--runs-dir", str(tmp_path)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=str(REPO))
+    cmd = [
+        sys.executable,
+        "-m",
+        "server.cli",
+        "serve",
+        "--robot",
+        "wip7",
+        "--scenario",
+        "goal",
+        "--api-port",
+        str(port),
+        "--no-ui",
+        "--runs-dir",
+        str(tmp_path),
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(REPO)
+    )
     try:
         url = f"http://127.0.0.1:{port}"
 
@@ -318,13 +355,17 @@ def test_put_scenario_switches_robot_and_scenario(served):
     current = client.get("/api/scenario").json()
     assert current["robot"] == "wip7" and current["scenario"] is None
     assert "krang" in current["robots"] and "goal" in current["scenarios"]
-    for body, field in ((
-            {"robot": "r2d2"}, "robot"), ({"robot": "wip7", "scenario": "cup-tray"}, "scenario"),
-            ({"robot": "wip7", "scenario": "goal", "x": 1}, "x"), ({"robot": "../krang"}, "robot")):
+    for body, field in (
+        ({"robot": "r2d2"}, "robot"),
+        ({"robot": "wip7", "scenario": "cup-tray"}, "scenario"),
+        ({"robot": "wip7", "scenario": "goal", "x": 1}, "x"),
+        ({"robot": "../krang"}, "robot"),
+    ):
         response = client.put("/api/scenario", json=body)
         assert response.status_code == 422 and field in response.json()["message"], body
-    assert client.put("/api/scenario", json={"robot": "wip7", "scenario": "goal"}).status_code \
-        == 202
+    assert (
+        client.put("/api/scenario", json={"robot": "wip7", "scenario": "goal"}).status_code == 202
+    )
     snap = wait_for(lambda: (s := state(client))["scene_version"] == 1 and s, timeout_s=30)
     assert snap["scenario"] == "goal" and snap["targets"]["goal"]["x"] == 5.0
     assert client.get("/api/scenario").json()["scenario"] == "goal"

@@ -15,8 +15,11 @@ from server.loop import SimLoop, Snapshot, rpy_to_matrix
 
 def paused_at(loop: SimLoop, t_s: float, after_seq: int = -1) -> Snapshot:
     """The first snapshot newer than after_seq that is paused at t_s."""
-    return wait_for(lambda: (s := loop.snapshot()).seq > after_seq and s.paused
-                    and abs(s.t_s - t_s) < 1e-6 and s)
+    return wait_for(
+        lambda: (
+            (s := loop.snapshot()).seq > after_seq and s.paused and abs(s.t_s - t_s) < 1e-6 and s
+        )
+    )
 
 
 def test_time_advances_and_subscribers_get_snapshots(loop):
@@ -220,8 +223,12 @@ def test_the_real_hierarchical_controller_in_the_loop():
         assert snap.targets["goal"]["x"] == scenario.goal.x_m
         name = next(iter(snap.task_params))
         loop.submit(cmds.SetTask(name=name, weight=snap.task_params[name]["weight"] + 1.0))
-        wait_for(lambda: loop.snapshot().task_params[name]["weight"]
-                 == snap.task_params[name]["weight"] + 1.0)
+        wait_for(
+            lambda: (
+                loop.snapshot().task_params[name]["weight"]
+                == snap.task_params[name]["weight"] + 1.0
+            )
+        )
         assert loop.snapshot().rejected_commands == 0
     finally:
         loop.stop()
@@ -265,8 +272,10 @@ def test_snapshot_views_of_the_real_controller_on_wip7():
         assert np.all(plan[:, 1] == 0.0)  # planar: y = 0
         assert plan[-1, 0] == pytest.approx(scenario.goal.x_m, abs=0.05)  # the plan ends at goal
         mpc = snap.mpc_pred_xy
-        assert mpc is not None and mpc.shape == (loop._main.controller.mpc_params.horizon_steps
-                                                 + 1, 2)
+        assert mpc is not None and mpc.shape == (
+            loop._main.controller.mpc_params.horizon_steps + 1,
+            2,
+        )
         np.testing.assert_allclose(mpc[:, 0], loop._main.controller.last_mpc.X_pred[:, 2])
         assert snap.x_m is not None and snap.x_plan_m is not None
         assert snap.x_m == pytest.approx(snap.x_plan_m, abs=0.05)  # 0.1 s in: on the plan
@@ -311,13 +320,15 @@ def test_a_drive_not_refreshed_brakes_to_a_stop(robot, tmp_path):
     finally:
         loop.stop()
         rec.close()
-    expired = [m[2]["command"] for m in read_recording(rec.path) if m[0] == "/commands"
-               and m[2]["command"].get("source") == "drive_timeout"]
+    expired = [
+        m[2]["command"]
+        for m in read_recording(rec.path)
+        if m[0] == "/commands" and m[2]["command"].get("source") == "drive_timeout"
+    ]
     assert expired == [{"type": "set_drive", "v": 0.0, "omega": 0.0, "source": "drive_timeout"}]
 
 
-def test_load_scenario_rebuilds_robot_backend_controller_and_rotates_the_recording(robot,
-                                                                                   tmp_path):
+def test_load_scenario_rebuilds_robot_backend_controller_and_rotates_the_recording(robot, tmp_path):
     from server.recording import Recorder, read_recording
 
     made: list[tuple[str, str]] = []
@@ -326,8 +337,9 @@ def test_load_scenario_rebuilds_robot_backend_controller_and_rotates_the_recordi
         made.append((robot_.name, kind))
         return hold_factory(robot_, kind)
 
-    first = Recorder.open_session("wip7", None, tmp_path, tray=robot.scene.tray,
-                                  cup=robot.scene.cup)
+    first = Recorder.open_session(
+        "wip7", None, tmp_path, tray=robot.scene.tray, cup=robot.scene.cup
+    )
     loop = SimLoop(robot, factory, recorder=first)
     loop.start()
     try:
@@ -360,6 +372,9 @@ def test_load_scenario_rebuilds_robot_backend_controller_and_rotates_the_recordi
     assert len(files) == 3
     metas = [next(m[2] for m in read_recording(f) if m[0] == "/meta") for f in files]
     assert [(m["robot"], m["scenario"]) for m in metas] == [
-        ("wip7", None), ("krang", "cup-tray"), ("wip7", None)]
+        ("wip7", None),
+        ("krang", "cup-tray"),
+        ("wip7", None),
+    ]
     krang_states = [m[2] for m in read_recording(files[1]) if m[0] == "/state"]
     assert krang_states and len(krang_states[0]["qpos"]) == krang_nq

@@ -26,8 +26,10 @@ from server.loop import make_controller
 from server.mpc_thread import POSTED, RUNNING, SLEEPING, ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
 
-pytestmark = pytest.mark.skipif(not isinstance(runner_for_platform(), ThreadStages),
-                                reason="the worker runs on Linux (x86-64, arm64)")
+pytestmark = pytest.mark.skipif(
+    not isinstance(runner_for_platform(), ThreadStages),
+    reason="the worker runs on Linux (x86-64, arm64)",
+)
 
 PARAMS = wipm.WipmParams.krang_like()
 
@@ -38,8 +40,15 @@ def _problem(N: int = 100, goal_x: float = 1.0):
     ref[wipm.SP_X0], ref[wipm.SP_Y0] = goal_x, 0.3
     weights = ddp.PlanWeights.default(spatial=True)
     Q, R, Qf = (np.diag(w) for w in (weights.state, weights.control, weights.terminal))
-    return (ddp.Dynamics.wipm(PARAMS, True, 0.01), x0, np.zeros((N, 2)),
-            np.tile(ref, (N + 1, 1)), Q, R, Qf)
+    return (
+        ddp.Dynamics.wipm(PARAMS, True, 0.01),
+        x0,
+        np.zeros((N, 2)),
+        np.tile(ref, (N + 1, 1)),
+        Q,
+        R,
+        Qf,
+    )
 
 
 def _stages_needed(problem) -> int:

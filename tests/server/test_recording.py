@@ -36,8 +36,14 @@ def test_round_trip_and_foxglove_readable(tmp_path):
     states = [m for m in messages if m[0] == "/state"]
     assert states[7][1] == 0.07 and states[7][2]["qpos"] == [7.0, 8.0, 9.0]
     rejected = [m[2] for m in messages if m[0] == "/commands" and not m[2]["accepted"]]
-    assert rejected == [{"t": 0.3, "accepted": False, "reason": "unknown task 'x'",
-                         "command": {"type": "set_task", "name": "x"}}]
+    assert rejected == [
+        {
+            "t": 0.3,
+            "accepted": False,
+            "reason": "unknown task 'x'",
+            "command": {"type": "set_task", "name": "x"},
+        }
+    ]
     # a finished file has its summary: mcap's seeking reader (what Foxglove uses) sees schemas
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
@@ -99,7 +105,9 @@ def test_loop_records_state_diagnostics_and_commands(robot, tmp_path):
     assert len(states[0][2]["qpos"]) == robot.mj_model.nq
     commands = [m[2] for m in messages if m[0] == "/commands"]
     assert [(c["command"]["type"], c["accepted"]) for c in commands] == [
-        ("set_drive", True), ("set_task", False)]
+        ("set_drive", True),
+        ("set_task", False),
+    ]
     assert "unknown task" in commands[1]["reason"]
     diagnostics = [m[2] for m in messages if m[0] == "/diagnostics"]
     assert diagnostics and diagnostics[-1]["qp_status"] == "ok"

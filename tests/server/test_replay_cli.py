@@ -37,11 +37,25 @@ def test_replay_cli_serves_api_and_ui_seeks_and_stops(robot, tmp_path):
     path = _make_recording(robot, tmp_path)
     api_port, ui_port = free_port(), free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "replay", str(path), "--api-port", str(api_port),
-         "--ui-port", str(ui_port)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(REPO))
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "replay",
+            str(path),
+            "--api-port",
+            str(api_port),
+            "--ui-port",
+            str(ui_port),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=str(REPO),
+    )
     api = f"http://127.0.0.1:{api_port}"
     try:
+
         def health():
             try:
                 return httpx.get(api + "/api/health", timeout=1).json()
@@ -54,13 +68,19 @@ def test_replay_cli_serves_api_and_ui_seeks_and_stops(robot, tmp_path):
         assert ui.status_code == 200 and "<html" in ui.text.lower()
         assert httpx.post(api + "/api/pause").status_code == 202
         assert httpx.post(api + "/api/seek", json={"t_s": 0.15}).status_code == 202
-        snap = wait_for(lambda: (s := httpx.get(api + "/api/state").json())["paused"]
-                        and abs(s["t_s"] - 0.15) < 1e-9 and s)
+        snap = wait_for(
+            lambda: (
+                (s := httpx.get(api + "/api/state").json())["paused"]
+                and abs(s["t_s"] - 0.15) < 1e-9
+                and s
+            )
+        )
         assert len(snap["qpos"]) == robot.mj_model.nq
         assert httpx.post(api + "/api/seek", json={"t_s": -1}).status_code == 422
         assert httpx.put(api + "/api/drive", json={"v": 0.2}).status_code == 202
-        snap = wait_for(lambda: (s := httpx.get(api + "/api/state").json())["rejected_commands"]
-                        == 1 and s)
+        snap = wait_for(
+            lambda: (s := httpx.get(api + "/api/state").json())["rejected_commands"] == 1 and s
+        )
         assert "cannot steer a recording" in snap["last_rejection"]
         assert httpx.post(api + "/api/resume").status_code == 202
         wait_for(lambda: httpx.get(api + "/api/state").json()["t_s"] > 0.15)

@@ -20,8 +20,11 @@ CASES = [  # robot, scenario, duration [s] (criteria must already hold by then)
 def test_scenario_meets_its_figures(robot, scenario, duration_s, tmp_path):
     metrics = run_scenario(robot, scenario, duration_s=duration_s, out_dir=tmp_path)
     criteria = load_scenario(robot, scenario).success
-    failed = {k: (metrics.get(k.removesuffix("_max")), bound) for k, bound in criteria.items()
-              if not _holds(metrics.get(k.removesuffix("_max")), k, bound)}
+    failed = {
+        k: (metrics.get(k.removesuffix("_max")), bound)
+        for k, bound in criteria.items()
+        if not _holds(metrics.get(k.removesuffix("_max")), k, bound)
+    }
     assert not failed, f"{robot}/{scenario}: (value, bound) {failed}"
     assert metrics["success"]
     assert metrics["qp_failures"] == 0
@@ -37,12 +40,15 @@ def test_scenario_task_tables_are_checked_and_applied():
     from server.scenarios import ScenarioError, _tasks
 
     assert _tasks({"waiter": {"enabled": True, "kp": 900}}, "s.toml", "krang") == {
-        "waiter": {"enabled": True, "kp": 900.0}}
-    for bad, match in (({"waitr": {"enabled": True}}, "no such task of krang; tasks: com_angle"),
-                       ({"waiter": {"enabled": 1}}, "enabled must be bool"),
-                       ({"waiter": {"kp": True}}, "kp must be float"),
-                       ({"waiter": {"gain": 1.0}}, "unknown key 'gain'"),
-                       ({"waiter": {"enabled": True}}, "no such task of wip7")):
+        "waiter": {"enabled": True, "kp": 900.0}
+    }
+    for bad, match in (
+        ({"waitr": {"enabled": True}}, "no such task of krang; tasks: com_angle"),
+        ({"waiter": {"enabled": 1}}, "enabled must be bool"),
+        ({"waiter": {"kp": True}}, "kp must be float"),
+        ({"waiter": {"gain": 1.0}}, "unknown key 'gain'"),
+        ({"waiter": {"enabled": True}}, "no such task of wip7"),
+    ):
         robot = "wip7" if "wip7" in match else "krang"
         with pytest.raises(ScenarioError, match=match):
             _tasks(bad, "s.toml", robot)

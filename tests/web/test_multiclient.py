@@ -41,8 +41,9 @@ def test_operator_drops_mid_drag(ui, sim_loop):
         a.drop()
         assert wait_for(lambda: ui.ui.client_ids() == [b_id], 10), ui.ui.client_ids()
         assert ui.ui.roles.operator == b_id, "the requester gets the role when the operator goes"
-        assert wait_for(lambda: not ui.ui.panels[b_id].task_handles["balance"]["weight"].disabled,
-                        5)
+        assert wait_for(
+            lambda: not ui.ui.panels[b_id].task_handles["balance"]["weight"].disabled, 5
+        )
         assert not ui.ui.gizmos._dragged("goal"), "a vanished client must not pin the gizmo"
 
         b.drag_gizmo("/gizmo/goal", (3.0, 0.0, 0.0))

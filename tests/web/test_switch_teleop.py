@@ -23,8 +23,7 @@ def test_teleop_refresh_holds_the_drive_and_a_dropped_client_stops(ui, sim_loop)
         panel = ui.ui.panels[client_id]
         assert wait_for(lambda: ui.ui.roles.operator == client_id, 5)
         wire.set_gui_value(panel.v_slider._impl.uuid, 0.3)
-        assert wait_for(lambda: sim_loop.snapshot().targets["drive"] == {"v": 0.3, "omega": 0.0},
-                        5)
+        assert wait_for(lambda: sim_loop.snapshot().targets["drive"] == {"v": 0.3, "omega": 0.0}, 5)
         time.sleep(1.5)  # three drive timeouts long: the UI's refresh keeps it alive
         snap = sim_loop.snapshot()
         assert snap.targets["drive"] == {"v": 0.3, "omega": 0.0} and snap.drive_timeouts == 0
@@ -54,8 +53,7 @@ def test_robot_dropdown_rebuilds_scene_gizmos_and_panels(ui, sim_loop):
         assert not panel.robot_dropdown.disabled  # still the operator
         # the scenario dropdown reloads the same robot with another scenario
         wire.set_gui_value(panel.scenario_dropdown._impl.uuid, "push")
-        assert wait_for(lambda: ui.ui.scene_version == 2 and sim_loop.scenario.name == "push",
-                        30)
+        assert wait_for(lambda: ui.ui.scene_version == 2 and sim_loop.scenario.name == "push", 30)
         assert sim_loop.snapshot().rejected_commands == 0, sim_loop.snapshot().last_rejection
     finally:
         wire.close()

@@ -30,8 +30,10 @@ from web.ui import diagnostics_markdown, mpc_diagonals, mpc_state_labels, mpc_we
 
 # --- presets --------------------------------------------------------------------------------
 def test_preset_round_trip_is_diffable_toml(tmp_path):
-    task_params = {"balance": {"weight": 10.0, "kp": 50.0, "kv": 100.0, "enabled": True},
-                   "posture": {"weight": 1.0, "kp": 10.0, "kv": 20.0, "enabled": False}}
+    task_params = {
+        "balance": {"weight": 10.0, "kp": 50.0, "kv": 100.0, "enabled": True},
+        "posture": {"weight": 1.0, "kp": 10.0, "kv": 20.0, "enabled": False},
+    }
     mpc = {"horizon_steps": 10, "weights": {"theta": 1.0, "x": 0.1}}
     path = presets.preset_path(tmp_path, "tuned")
     presets.save_preset(path, presets.preset_from_snapshot("wip7", task_params, mpc))
@@ -147,8 +149,12 @@ def test_plot_history_window_reset_and_nan():
     history = PlotHistory(window_s=1.0)
     limits, wheels = np.array([10.0, 100.0]), [0]
     for i in range(300):
-        diag = {"theta": 0.01 * i, "theta_ref": float("nan") if i % 2 else 0.0,
-                "tau": [5.0, 50.0], "qp_solve_us": 100.0}
+        diag = {
+            "theta": 0.01 * i,
+            "theta_ref": float("nan") if i % 2 else 0.0,
+            "tau": [5.0, 50.0],
+            "qp_solve_us": 100.0,
+        }
         history.append(0.01 * i, sample_from_diagnostics(diag, limits, wheels))
     history.append(2.99, {})  # the same time again (paused): ignored
     t, theta, theta_ref = history.data(PLOTS[0])
@@ -167,8 +173,14 @@ def test_diagnostics_markdown_survives_missing_fields(sim_loop):
 
 def test_diagnostics_markdown_says_which_physical_limits_bind(sim_loop):
     snap = sim_loop.snapshot()
-    snap = type("Snap", (), {**{k: getattr(snap, k) for k in dir(snap) if not k.startswith("_")},
-                             "diagnostics": {"limits_binding": ["lean", "base_pitch"]}})()
+    snap = type(
+        "Snap",
+        (),
+        {
+            **{k: getattr(snap, k) for k in dir(snap) if not k.startswith("_")},
+            "diagnostics": {"limits_binding": ["lean", "base_pitch"]},
+        },
+    )()
     assert "**physical limits binding** lean, base_pitch" in diagnostics_markdown(snap)
 
 
@@ -178,8 +190,14 @@ def test_mpc_weights_nested_or_flat():
 
 
 def test_mpc_diagonals_are_tunable_per_state_and_dt_is_not():
-    mpc = {"horizon_steps": 100, "dt": 0.01, "Q": [0, 10, 10, 0.1, 0.1, 0.1, 10, 10],
-           "R": [0.01, 0.01], "Qf": [1, 2, 3, 4], "max_iter": 3}
+    mpc = {
+        "horizon_steps": 100,
+        "dt": 0.01,
+        "Q": [0, 10, 10, 0.1, 0.1, 0.1, 10, 10],
+        "R": [0.01, 0.01],
+        "Qf": [1, 2, 3, 4],
+        "max_iter": 3,
+    }
     assert set(mpc_diagonals(mpc)) == {"Q", "R", "Qf"}
     assert "dt" not in mpc_weights(mpc) and mpc_weights(mpc) == {"max_iter": 3.0}
     assert mpc_state_labels("Q", 8)[2] == "θ" and mpc_state_labels("R", 2) == ("θ̈_ref", "τ0")

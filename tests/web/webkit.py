@@ -57,13 +57,26 @@ class PoseHoldController:
         tau = np.clip(tau, -self.robot.torque_limits_nm, self.robot.torque_limits_nm)
         x = float(state.q[0])
         plan = [[x + 0.05 * k, 0.0] for k in range(50)]
-        return ControlOutput(tau, {
-            "qp_status": "solved", "qp_iter": 3, "qp_solve_us": 42.0,
-            "active_limits": [], "task_residuals": {"balance": 0.01, "posture": 0.02},
-            "mpc_cost": 1.5, "mpc_solve_ms": 0.3, "theta": theta, "theta_ref": 0.0,
-            "x": x, "x_plan": x, "xdot": float(state.v[0]), "tau": tau.tolist(),
-            "ddp_plan_xy": plan, "mpc_pred_xy": plan[:10],
-        })
+        return ControlOutput(
+            tau,
+            {
+                "qp_status": "solved",
+                "qp_iter": 3,
+                "qp_solve_us": 42.0,
+                "active_limits": [],
+                "task_residuals": {"balance": 0.01, "posture": 0.02},
+                "mpc_cost": 1.5,
+                "mpc_solve_ms": 0.3,
+                "theta": theta,
+                "theta_ref": 0.0,
+                "x": x,
+                "x_plan": x,
+                "xdot": float(state.v[0]),
+                "tau": tau.tolist(),
+                "ddp_plan_xy": plan,
+                "mpc_pred_xy": plan[:10],
+            },
+        )
 
 
 def free_port() -> int:
@@ -91,15 +104,25 @@ def wait_for(predicate, timeout_s: float = 10.0, period_s: float = 0.02):
 class WireClient:
     def __init__(self, url: str):
         ws_url = url.replace("http://", "ws://")
-        self.ws = connect(ws_url, subprotocols=[f"viser-v{viser.__version__}"],
-                          max_size=None, open_timeout=10)
+        self.ws = connect(
+            ws_url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=10
+        )
         self.received_bytes = 0
         self._reader = threading.Thread(target=self._drain, daemon=True)
         self._reader.start()
         # viser counts a client as connected once its first camera message arrives.
-        self.send("ViewerCameraMessage", wxyz=[1.0, 0.0, 0.0, 0.0], position=[3.0, -3.0, 1.5],
-                  fov=1.0, near=0.01, far=1000.0, image_height=720, image_width=1280,
-                  look_at=[0.0, 0.0, 0.5], up_direction=[0.0, 0.0, 1.0])
+        self.send(
+            "ViewerCameraMessage",
+            wxyz=[1.0, 0.0, 0.0, 0.0],
+            position=[3.0, -3.0, 1.5],
+            fov=1.0,
+            near=0.01,
+            far=1000.0,
+            image_height=720,
+            image_width=1280,
+            look_at=[0.0, 0.0, 0.5],
+            up_direction=[0.0, 0.0, 1.0],
+        )
 
     def _drain(self) -> None:
         try:
@@ -114,8 +137,13 @@ class WireClient:
     def drag_gizmo(self, name: str, position, wxyz=(1.0, 0.0, 0.0, 0.0), end: bool = True):
         """What PivotControls' onDragStart / onDrag / onDragEnd send."""
         self.send("TransformControlsDragStartMessage", name=name, owner="")
-        self.send("TransformControlsUpdateMessage", name=name, wxyz=[float(c) for c in wxyz],
-                  position=[float(c) for c in position], owner="")
+        self.send(
+            "TransformControlsUpdateMessage",
+            name=name,
+            wxyz=[float(c) for c in wxyz],
+            position=[float(c) for c in position],
+            owner="",
+        )
         if end:
             self.send("TransformControlsDragEndMessage", name=name, owner="")
 
