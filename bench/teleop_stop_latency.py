@@ -83,7 +83,9 @@ def run_operator(endpoint: str, robot_id: str, hz: float) -> None:
         armed = status.latest.get("mode") == "armed" and status.latest.get("operator") == "bench"
         kind = "drive" if armed else "arm"
         body = {"v": 0.3, "omega": 0.0} if armed else {}
-        session.put(keys.cmd(kind), proto.encode_command(kind, "bench", seq, time.time(), **body))
+        session.put(
+            keys.cmd(kind, "bench"), proto.encode_command(kind, "bench", seq, time.time(), **body)
+        )
         if armed and not announced:
             print("armed", flush=True)
             announced = True

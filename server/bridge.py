@@ -52,6 +52,7 @@ from server.bridge_io import (
     CONTROL_REJECTS,
     DEFAULT_ENDPOINT,
     DEFAULT_ZENOH_CONFIG,
+    IDENTITY_ADVISORY,
     PHASES,
     REPO,
     SCALARS,
@@ -219,7 +220,7 @@ class ControlLoop:
             if telemetry is not None
             else TelemetryLayout(robot.pin_model.nq, robot.pin_model.nv, nu)
         )
-        self._texts: tuple[str, str] | None = None
+        self._texts: tuple[str, ...] | None = None
         self._rejects_seen = -1
         self._frame_countdown = 0  # the first tick writes a frame
         self.inbox: RecordReader | None = None  # set by the main thread (IoSupervisor)
@@ -486,6 +487,7 @@ class ControlLoop:
             st.controller_errors,
             st.max_applied_delay_s,
             st.io_losses,
+            s.estop_count,
         )
         f[lay.q] = state.q
         f[lay.v] = state.v
@@ -493,11 +495,11 @@ class ControlLoop:
         if s.reject_count != self._rejects_seen:  # counters change rarely: copy on change
             self._rejects_seen = s.reject_count
             f[lay.rejects] = _reject_vector(s.rejected)
-        texts = (s.operator or "", s.stop_reason)
+        texts = (s.operator or "", s.stop_reason, s.last_estop_by)
         if texts != self._texts:
             self._texts = texts
-            frame.set_text(0, texts[0])
-            frame.set_text(1, texts[1])
+            for i, text in enumerate(texts):
+                frame.set_text(i, text)
         self.telemetry.seqlock.write(frame.raw)
 
 
@@ -740,9 +742,17 @@ def main(args: argparse.Namespace) -> int:
             )
         print(
             f"wheelie bridge: {robot.name} as {args.robot_id}, boot {boot_id}, "
-            f"zenoh {io.io.zid}, io pid {io.io.pid}",
+            f"zenoh {io.io.zid}, io pid {io.io.pid}, identity {io.io.identity}",
             flush=True,
         )
+        if io.io.identity == IDENTITY_ADVISORY:
+            print(
+                "warning: identity is advisory with this Zenoh profile: any session that "
+                "reaches the bridge may command under any operator name (development only; "
+                "the secure profile binds names to credentials, docs/protocol.md)",
+                file=sys.stderr,
+                flush=True,
+            )
         _wait(args.duration_s, io.supervise)
     finally:
         io.stop()

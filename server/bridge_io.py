@@ -60,6 +60,25 @@ class BridgeIoError(Exception):
     """Base of the I/O process's errors (server package)."""
 
 
+IDENTITY_TRANSPORT = "transport"  # names in keys are vouched for by credentials + the router ACL
+IDENTITY_ADVISORY = "advisory"  # the open profile: any session may use any name
+
+
+def identity_mode(config) -> str:
+    """What an operator's name is worth with this profile: `transport` when this node shows
+    credentials (a client certificate with mutual TLS, or a user/password) to a router, whose
+    ACL then binds each identity to its own key namespace (config/zenoh/secure-router.json5);
+    `advisory` otherwise (the development profile: names are claims, not identities)."""
+
+    def get(key: str):
+        return json.loads(config.get_json(key))  # get_json answers JSON text
+
+    mtls = get("transport/link/tls/enable_mtls") is True and bool(
+        get("transport/link/tls/connect_certificate")
+    )
+    return IDENTITY_TRANSPORT if mtls or get("transport/auth/usrpwd/user") else IDENTITY_ADVISORY
+
+
 def zenoh_config(
     path: str | Path | None,
     *,
@@ -115,6 +134,7 @@ class AliveRecord:
 @dataclass(frozen=True)
 class ReadyRecord:
     zid: str
+    identity: str = ""  # identity_mode() of the child's profile
 
 
 def _opt(x) -> float:
@@ -196,7 +216,7 @@ def decode_records(buf: bytes | bytearray, out: list) -> int:
         elif rec_type == REC_ALIVE:
             out.append(AliveRecord(text, bool(kind_code), rx_s))
         elif rec_type == REC_READY:
-            out.append(ReadyRecord(text))
+            out.append(ReadyRecord(*text.split(TEXT_SEP)[:2]))
     return pos
 
 
@@ -335,6 +355,7 @@ SCALARS = (
     "controller_errors",
     "max_applied_delay_s",
     "io_losses",
+    "estops",
 )
 # the judge's reject reasons (server.safety, the bridge's unknown_task); anything else: other
 CONTROL_REJECTS = (
@@ -350,7 +371,8 @@ CONTROL_REJECTS = (
 )
 FRAME_LEAD_S = 0.0015  # request a frame this long before a publish: one tick and a margin
 TEXT_BYTES = 64  # operator names are <= 64 ASCII characters (sc.NAME_PATTERN)
-TEXTS = ("operator", "stop_reason")
+TEXTS = ("operator", "stop_reason", "estop_by")  # estop_by: the last e-stop's sender
+MAX_SENDERS_SHOWN = 8  # status lists the senders with the most rejects, this many
 
 
 class TelemetryLayout:
@@ -521,6 +543,7 @@ class IoProcess:
         self.proc: subprocess.Popen | None = None
         self.reader: RecordReader | None = None
         self.zid = ""
+        self.identity = ""
 
     def spawn(self, timeout_s: float = 60.0) -> bool:
         """Start one child and wait for its `ready` (session open, everything declared)."""
@@ -551,7 +574,7 @@ class IoProcess:
         if ready is None:
             self.kill()
             return False
-        self.zid = ready.zid
+        self.zid, self.identity = ready.zid, ready.identity
         return True
 
     @property
@@ -571,6 +594,75 @@ class IoProcess:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait()
+
+
+# --- the gate: who gets decoded --------------------------------------------------------------
+class TokenBucket:
+    """`rate_hz` commands per second on average, `burst` at once (explicit clock: testable)."""
+
+    __slots__ = ("rate_hz", "burst", "level", "t_s")
+
+    def __init__(self, rate_hz: float, burst: float, now_s: float):
+        self.rate_hz, self.burst, self.level, self.t_s = rate_hz, burst, burst, now_s
+
+    def take(self, now_s: float) -> bool:
+        self.level = min(self.burst, self.level + (now_s - self.t_s) * self.rate_hz)
+        self.t_s = now_s
+        if self.level < 1.0:
+            return False
+        self.level -= 1.0
+        return True
+
+
+class CommandGate:
+    """The I/O process's first look at a command, from its key and size alone (no JSON): the
+    flood defence of docs/protocol.md. Pure: the callback passes its receive time.
+
+    - `cmd/estop` passes always (size aside): stopping is never refused.
+    - senders without a liveliness token are dropped (`no_liveliness`): no lease without one;
+    - while someone holds the lease, everyone else's commands are dropped (`not_leaseholder`,
+      `lease_held` for an arm): the control process would refuse them anyway;
+    - then a token bucket per sender (`rate_limited`): even the leaseholder's own name (forged
+      in the open profile) cannot flood the pipe; the watchdog then stops the robot balanced.
+
+    `leaseholder` is set by the publish loop from the loop's telemetry (at most ~10 ms old):
+    a command racing a lease change is judged again, exactly, by the control process."""
+
+    def __init__(self, rate_hz: float = 500.0, burst: float = 250.0, max_senders: int = 256):
+        self.rate_hz, self.burst, self.max_senders = rate_hz, burst, max_senders
+        self.leaseholder = ""
+        self._alive: set[str] = set()
+        self._buckets: dict[str, TokenBucket] = {}
+
+    def on_token(self, operator: str, alive: bool) -> None:
+        if alive:
+            self._alive.add(operator)
+        else:
+            self._alive.discard(operator)
+            self._buckets.pop(operator, None)
+
+    def admit(self, operator: str, kind: str, n_bytes: int, now_s: float) -> str | None:
+        """None: decode it; otherwise the reject reason."""
+        try:
+            proto.check_size(kind, n_bytes)
+        except proto.ProtocolError as exc:
+            return exc.reason
+        if kind == "estop":
+            return None
+        if operator not in self._alive:
+            return "no_liveliness"
+        holder = self.leaseholder
+        if holder and holder != operator:
+            return "lease_held" if kind == "arm" else "not_leaseholder"
+        return None if self._bucket(operator, now_s).take(now_s) else "rate_limited"
+
+    def _bucket(self, operator: str, now_s: float) -> TokenBucket:
+        bucket = self._buckets.get(operator)
+        if bucket is None:
+            if len(self._buckets) >= self.max_senders:
+                del self._buckets[next(iter(self._buckets))]  # the oldest: bounded memory
+            bucket = self._buckets[operator] = TokenBucket(self.rate_hz, self.burst, now_s)
+        return bucket
 
 
 # --- the child ------------------------------------------------------------------------------
@@ -607,6 +699,7 @@ class StatusBuilder:
         lay = frame.layout
         self._encoder = proto.StateEncoder(lay.nq, lay.nv, lay.nu)
         self.decode_rejects: Counter = Counter()  # zenoh callback threads count, we read
+        self.rejects_by_sender: Counter = Counter()  # the I/O side's, per sender (bounded)
         self._rejects_lock = threading.Lock()
         self.publish_us = {"publish_state": 0.0, "publish_status": 0.0}
         self.publish_us_max = dict(self.publish_us)
@@ -616,9 +709,16 @@ class StatusBuilder:
     def _s(self, name: str) -> float:
         return self.frame.scalar(name)
 
-    def count_reject(self, reason: str) -> None:
+    def count_reject(self, reason: str, sender: str | None = None) -> None:
         with self._rejects_lock:
             self.decode_rejects[reason] += 1
+            if sender is not None:
+                by = self.rejects_by_sender
+                by[sender if sender in by or len(by) < MAX_SENDERS_SHOWN * 8 else "*"] += 1
+
+    def _top_senders(self) -> dict[str, int]:
+        with self._rejects_lock:
+            return dict(self.rejects_by_sender.most_common(MAX_SENDERS_SHOWN))
 
     def _rejected(self) -> dict[str, int]:
         control = self.frame.f[self.frame.layout.rejects]
@@ -645,6 +745,7 @@ class StatusBuilder:
             "last_cmd_rx": None if math.isnan(last_rx) else last_rx,
             "rejected": rejected,
             "rejected_total": sum(rejected.values()),
+            "rejected_by_sender": self._top_senders(),
             "accepted": int(s("accepted")),
             "stop_reason": self.frame.text(1),
             "stop_since": None if math.isnan(since) else since,
@@ -662,8 +763,10 @@ class StatusBuilder:
                     "overrun_streak_max",
                     "overrun_stops",
                     "io_losses",
+                    "estops",
                 )
             },
+            "estop_by": self.frame.text(2) or None,
             "max_late_us": s("max_late_us"),
             "tick_us_max": s("tick_us_max"),
             "max_applied_delay_ms": s("max_applied_delay_s") * 1e3,
@@ -721,6 +824,7 @@ class IoChild:
         self.parent_pid = int(spec["parent_pid"])
         self.info = spec["info"]
         self.stop = threading.Event()
+        self.gate = CommandGate()
         self._write_lock = threading.Lock()  # zenoh may call back from several threads
         self._have_frame = False
 
@@ -735,16 +839,27 @@ class IoChild:
             self.stop.set()  # the control process is gone
 
     def on_command(self, sample) -> None:
+        """Sort first, decode last: a flood from anyone but the leaseholder is dropped here
+        with a few string operations, before JSON, before the pipe (docs/protocol.md
+        "Flood")."""
         rx_s = time.monotonic()  # CLOCK_MONOTONIC, taken first: the control side judges age
         try:
-            kind = self.keys.cmd_kind_of(str(sample.key_expr))
-            cmd = proto.decode_command(kind, sample.payload.to_bytes())
-            record = encode_command_record(cmd, rx_s)
+            operator, kind = self.keys.cmd_of(str(sample.key_expr))
         except proto.ProtocolError as exc:
             self.builder.count_reject(exc.reason)
             return
+        reason = self.gate.admit(operator, kind, len(sample.payload), rx_s)
+        if reason is not None:
+            self.builder.count_reject(reason, operator)
+            return
+        try:
+            cmd = proto.decode_command(kind, sample.payload.to_bytes(), operator)
+            record = encode_command_record(cmd, rx_s)
+        except proto.ProtocolError as exc:
+            self.builder.count_reject(exc.reason, operator)
+            return
         except BridgeIoError:
-            self.builder.count_reject("too_large")
+            self.builder.count_reject("too_large", operator)
             return
         self._send(record)
 
@@ -758,6 +873,7 @@ class IoChild:
         if not proto.valid_name(name):
             return
         alive = sample.kind == zenoh.SampleKind.PUT
+        self.gate.on_token(name, alive)
         self._send(encode_record(REC_ALIVE, code=int(alive), rx_s=time.monotonic(), text=name))
 
     def on_query(self, query) -> None:
@@ -768,9 +884,9 @@ class IoChild:
         import zenoh
 
         spec, k = self.spec, self.keys
-        session = zenoh.open(
-            zenoh_config(spec["zenoh_config"], listen=spec["listen"], connect=spec["connect"])
-        )
+        config = zenoh_config(spec["zenoh_config"], listen=spec["listen"], connect=spec["connect"])
+        self.info = {**self.info, "identity": identity_mode(config)}
+        session = zenoh.open(config)
         drop = zenoh.CongestionControl.DROP
         self._status_pub = session.declare_publisher(k.status, congestion_control=drop)
         self._state_pub = session.declare_publisher(k.state, congestion_control=drop, express=True)
@@ -782,7 +898,8 @@ class IoChild:
             session.declare_queryable(k.config, self.on_query),
         ]
         token = session.liveliness().declare_token(k.alive_bridge)
-        self._send(encode_record(REC_READY, text=str(session.zid())))
+        ready = TEXT_SEP.join([str(session.zid()), self.info["identity"]])
+        self._send(encode_record(REC_READY, text=ready))
         try:
             self._publish_loop()
         finally:
@@ -809,6 +926,7 @@ class IoChild:
             _sleep_until(due)
             if self.segment.seqlock.read(self.frame.raw) is not None:
                 self._have_frame = True  # a failed read keeps the previous frame
+                self.gate.leaseholder = self.frame.text(0)
             now = time.monotonic()
             if now >= next_state:
                 next_state = max(next_state + state_period_s, now)

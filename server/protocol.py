@@ -1,10 +1,13 @@
-"""The Wheelie teleop protocol over Zenoh, version 1 (docs/protocol.md).
+"""The Wheelie teleop protocol over Zenoh, version 2 (docs/protocol.md).
 
 Key expressions live under `wheelie/<robot_id>/`:
 
-- `cmd/<kind>`: JSON commands from the operator. Each payload is an *envelope*
-  (`operator`, `seq`, `t`) plus the fields of one `server.commands` model, so the Zenoh path
-  validates exactly like the HTTP API (finite floats, ranges, no unknown fields).
+- `cmd/<operator>/<kind>`: JSON commands from the operator. The sender's identity is the
+  `<operator>` chunk of the key, not a field of the payload: the secure profile's ACL lets each
+  identity put only under its own name (`cmd/<its name>/**`), so the transport vouches for it.
+  Each payload is an *envelope* (`seq`, `t`, and optionally `operator`, which must then equal
+  the key's) plus the fields of one `server.commands` model, so the Zenoh path validates
+  exactly like the HTTP API (finite floats, ranges, no unknown fields, no coercion).
 - `status`: JSON, >= 10 Hz. `state`: binary frame, >= 100 Hz (layout below, versioned).
 - `alive/bridge`, `alive/operator/<name>`: liveliness tokens.
 - `config`: a queryable answering the bridge's configuration and capabilities (JSON).
@@ -25,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from server import commands as sc
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 KEY_ROOT = "wheelie"
 
 # --- key expressions ----------------------------------------------------------------------
@@ -68,21 +71,28 @@ class Keys:
         self.alive_bridge = f"{self.prefix}/alive/bridge"
         self.alive_operator_all = f"{self.prefix}/alive/operator/*"
 
-    def cmd(self, kind: str) -> str:
+    def cmd(self, kind: str, operator: str) -> str:
         if kind not in CMD_KINDS:
             raise ProtocolError("unknown_kind", f"command kind {kind!r}; known: {CMD_KINDS}")
-        return f"{self.prefix}/cmd/{kind}"
+        if not _valid_chunk(operator):
+            raise ProtocolError("bad_operator", f"{operator!r} must match {sc.NAME_PATTERN}")
+        return f"{self.prefix}/cmd/{operator}/{kind}"
 
     def alive_operator(self, name: str) -> str:
         return f"{self.prefix}/alive/operator/{name}"
 
-    def cmd_kind_of(self, key_expr: str) -> str:
-        """`wheelie/<id>/cmd/drive` → `drive`; raises ProtocolError for anything else."""
+    def cmd_of(self, key_expr: str) -> tuple[str, str]:
+        """`wheelie/<id>/cmd/alice/drive` → (`alice`, `drive`); ProtocolError otherwise. Cheap
+        (string ops only): the bridge's I/O process sorts a flood with it before decoding."""
         head = f"{self.prefix}/cmd/"
-        kind = key_expr[len(head) :] if key_expr.startswith(head) else ""
+        operator, _, kind = (
+            key_expr[len(head) :].partition("/") if key_expr.startswith(head) else ("", "", "")
+        )
         if kind not in CMD_KINDS:
             raise ProtocolError("unknown_kind", f"key {key_expr!r}")
-        return kind
+        if not _valid_chunk(operator):
+            raise ProtocolError("bad_operator", f"key {key_expr!r}")
+        return operator, kind
 
     def operator_of(self, key_expr: str) -> str:
         head = f"{self.prefix}/alive/operator/"
@@ -109,12 +119,17 @@ MAX_SEQ = 2**53  # exact in a JSON double
 MAX_PAYLOAD_BYTES = 16_384
 
 
+MAX_JSON_DEPTH = 32  # nesting of a command payload: ours is 3 deep (tasks → list → object)
+BARE_MAX_BYTES = 512  # an envelope alone (estop, arm, ...) is ~70 bytes
+
+
 class Envelope(BaseModel):
-    """Carried by every command: who sends it, its sequence number and the sender's clock [s]."""
+    """Carried by every command: its sequence number and the sender's clock [s]; `operator`,
+    when given, must equal the key's (the key is the identity)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
 
-    operator: sc.Name
+    operator: sc.Name | None = None
     seq: int = Field(ge=0, le=MAX_SEQ)
     t: float = Field(ge=0.0, le=1e12)
 
@@ -160,24 +175,26 @@ def encode_command(kind: str, operator: str, seq: int, t: float, **body: Any) ->
     return json.dumps({"operator": operator, "seq": seq, "t": t, **body}).encode()
 
 
-def decode_command(kind: str, payload: bytes) -> WireCommand:
-    """Validate one command payload; raises ProtocolError with the reject reason."""
+def decode_command(kind: str, payload: bytes, operator: str | None = None) -> WireCommand:
+    """Validate one command payload; raises ProtocolError with the reject reason. `operator`:
+    the sender named by the key (cmd_of); the envelope's, if any, must match it."""
     if kind not in CMD_KINDS:
         raise ProtocolError("unknown_kind", f"command kind {kind!r}")
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise ProtocolError("too_large", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
-    try:
-        # parse_constant turns NaN/Infinity literals into errors instead of floats
-        raw = json.loads(payload, parse_constant=_reject_constant)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ProtocolError("malformed", str(exc)[:200]) from exc
-    if not isinstance(raw, dict):
-        raise ProtocolError("malformed", f"payload is {type(raw).__name__}, not an object")
+    check_size(kind, len(payload))
+    raw = _parse_json(payload)
     envelope_raw = {k: raw.pop(k) for k in ENVELOPE_FIELDS if k in raw}
     try:
         envelope = Envelope.model_validate(envelope_raw)
     except ValidationError as exc:
         raise ProtocolError("invalid", sc.describe_error(exc)) from exc
+    if operator is not None:
+        if envelope.operator not in (None, operator):
+            raise ProtocolError(
+                "identity_mismatch", f"envelope operator {envelope.operator!r}, key {operator!r}"
+            )
+        envelope = envelope.model_copy(update={"operator": operator})
+    if envelope.operator is None:
+        raise ProtocolError("invalid", "no operator: neither the key nor the envelope names one")
     if kind in BARE_KINDS:
         if raw:
             raise ProtocolError("invalid", f"unknown fields {sorted(raw)} for cmd/{kind}")
@@ -187,6 +204,34 @@ def decode_command(kind: str, payload: bytes) -> WireCommand:
     except ValidationError as exc:
         raise ProtocolError("invalid", sc.describe_error(exc)) from exc
     return WireCommand(kind, envelope, body)
+
+
+def check_size(kind: str, n_bytes: int) -> None:
+    """Size limits, before anything is parsed: bare kinds are an envelope alone."""
+    limit = BARE_MAX_BYTES if kind in BARE_KINDS else MAX_PAYLOAD_BYTES
+    if n_bytes > limit:
+        raise ProtocolError("too_large", f"{n_bytes} bytes > {limit} for cmd/{kind}")
+
+
+def _parse_json(payload: bytes) -> dict[str, Any]:
+    try:
+        # parse_constant turns NaN/Infinity literals into errors instead of floats
+        raw = json.loads(payload, parse_constant=_reject_constant)
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+        raise ProtocolError("malformed", str(exc)[:200]) from exc
+    if not isinstance(raw, dict):
+        raise ProtocolError("malformed", f"payload is {type(raw).__name__}, not an object")
+    if _depth(raw, MAX_JSON_DEPTH + 1) > MAX_JSON_DEPTH:
+        raise ProtocolError("malformed", f"JSON nested deeper than {MAX_JSON_DEPTH}")
+    return raw
+
+
+def _depth(value: Any, cap: int) -> int:
+    """Nesting depth of parsed JSON, counted no further than `cap` (no deep recursion)."""
+    if cap <= 0 or not isinstance(value, dict | list):
+        return 0
+    children = value.values() if isinstance(value, dict) else value
+    return 1 + max((_depth(c, cap - 1) for c in children), default=0)
 
 
 def _reject_constant(name: str) -> float:

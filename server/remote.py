@@ -7,6 +7,10 @@ bridge's `state` and `status`, commands go over Zenoh (docs/protocol.md).
 The operator's side of the safety contract: a liveliness token
 `wheelie/<id>/alive/operator/<name>`, and while it holds the lease a `cmd/heartbeat` (or the
 current `cmd/drive`, repeated) at `heartbeat_hz` so the bridge's 200 ms watchdog stays fed.
+Commands go to `cmd/<name>/<kind>`: `<name>` must be the identity of the app's credentials in
+the secure profile (the router's ACL drops anything else). An e-stop is the one command sent
+reliably: congestion control Block at real-time priority, repeated every 20 ms from its own
+thread until the bridge's status shows `estop` (an arm cancels the repeats).
 A bridge restart is noticed by its liveliness token (`alive/bridge` DELETE then PUT) and by a new
 `boot_id` in `status`; both show in `snapshot().diagnostics["remote"]`.
 """
@@ -33,6 +37,8 @@ from server.loop import Snapshot
 log = logging.getLogger(__name__)
 STALE_STATUS_S = 0.5  # no status for this long (10 periods at 20 Hz): the link is down
 ARM_GRACE_S = 0.5
+ESTOP_REPEAT_S = 0.02  # an e-stop is re-sent this often until status shows `estop`
+ESTOP_GIVE_UP_S = 10.0  # ... or for this long (a bridge that never answers: keep the last word)
 
 
 class RemoteLoop:
@@ -62,6 +68,8 @@ class RemoteLoop:
         self._status: dict[str, Any] = {}
         self._status_rx_s: float | None = None  # our monotonic clock at the last status
         self._arm_sent_s: float | None = None
+        self._estop_until_s: float | None = None  # repeat the e-stop until then (or confirmed)
+        self._estop_wake = threading.Event()
         self._changes = 0  # bumped by every status / liveliness change: snapshot is stale
         self._frame: proto.StateFrame | None = None
         self._boot_ids: list[str] = []
@@ -101,12 +109,14 @@ class RemoteLoop:
         self._threads = [
             threading.Thread(target=self._heartbeat, daemon=True),
             threading.Thread(target=self._publish, daemon=True),
+            threading.Thread(target=self._estop_repeater, daemon=True),
         ]
         for thread in self._threads:
             thread.start()
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._stop.set()
+        self._estop_wake.set()
         for thread in self._threads:
             thread.join(timeout_s)
         if self._session is not None:
@@ -147,6 +157,7 @@ class RemoteLoop:
         if refusal is not None:
             return refusal
         self._drive = (0.0, 0.0)
+        self._estop_until_s = None  # the operator re-arms: a late e-stop repeat must not follow
         self._arm_sent_s = time.monotonic()  # heartbeats start now, before status confirms
         self._send("arm")
         return None
@@ -160,8 +171,20 @@ class RemoteLoop:
         )
 
     def estop(self) -> None:
+        """Sent at once, then repeated by `_estop_repeater` until status shows `estop`."""
         self._drive = (0.0, 0.0)
-        self._send("estop")
+        self._estop_until_s = time.monotonic() + ESTOP_GIVE_UP_S
+        self._send_estop()
+        self._estop_wake.set()
+
+    def _send_estop(self) -> None:
+        # Block + real time: under congestion the e-stop waits for room instead of being the
+        # sample Zenoh drops; express: not batched behind other samples
+        self._send(
+            "estop",
+            _congestion=zenoh.CongestionControl.BLOCK,
+            _priority=zenoh.Priority.REAL_TIME,
+        )
 
     def release(self) -> None:
         self._send("release")
@@ -213,14 +236,24 @@ class RemoteLoop:
         return None
 
     # --- zenoh callbacks ----------------------------------------------------------------------
-    def _send(self, kind: str, **body: Any) -> None:
+    def _send(
+        self,
+        kind: str,
+        _congestion=zenoh.CongestionControl.DROP,
+        _priority=zenoh.Priority.DATA,
+        **body: Any,
+    ) -> None:
         if self._session is None:
             return
         with self._lock:
             self._seq += 1
             payload = proto.encode_command(kind, self.operator, self._seq, time.time(), **body)
         self._session.put(
-            self.keys.cmd(kind), payload, congestion_control=zenoh.CongestionControl.DROP
+            self.keys.cmd(kind, self.operator),
+            payload,
+            congestion_control=_congestion,
+            priority=_priority,
+            express=_priority == zenoh.Priority.REAL_TIME,
         )
         if self._recorder is not None and kind != "heartbeat":
             t_s = self._frame.t_sim_s if self._frame is not None else 0.0
@@ -258,6 +291,17 @@ class RemoteLoop:
                 self._send("drive", v=v, omega=omega)
             else:
                 self._send("heartbeat")
+
+    def _estop_repeater(self) -> None:
+        while not self._stop.is_set():
+            until = self._estop_until_s
+            if until is None or time.monotonic() > until or self.mode() == "estop":
+                self._estop_until_s = None
+                self._estop_wake.wait()
+                self._estop_wake.clear()
+                continue
+            self._send_estop()
+            self._stop.wait(ESTOP_REPEAT_S)
 
     def _holds_lease(self) -> bool:
         """Ours per the bridge's status, or an arm just sent that status has not shown yet

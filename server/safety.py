@@ -9,16 +9,23 @@ so the rules are testable without sleeping:
 - Watchdog: while `armed`, no accepted command (any kind, `cmd/heartbeat` included) from the
   leaseholder for `watchdog_s` (200 ms) → balanced stop: mode `stopping`, then `stopped` once
   the measured speed stays near zero; latched until the leaseholder sends `cmd/arm`.
-- E-stop: the same balanced stop, latched in `estop` until `cmd/arm`.
+- E-stop: the same balanced stop, latched in `estop` until the leaseholder's `cmd/arm`. It is
+  never refused: from any sender the transport let through (leaseholder or not, with or
+  without a liveliness token), whatever its seq or age. Counted per sender (`estops_by`).
 - Fall: the bridge reports it (`on_fall`); torques are zeroed, mode `fallen`, latched until
   `cmd/reset` (sim twin) or a bridge restart.
 - I/O lost: the bridge's I/O process (Zenoh) died (`on_io_lost`): every operator is out of
   reach, as if all tokens went: balanced stop (`io_lost`), latched; token events from the next
   I/O process re-announce the operators, the leaseholder must re-arm.
-- Stale commands: `seq` must increase per operator; a command whose one-way delay
-  (bridge receive time − sender's `t`) exceeds the smallest delay seen in this lease by more
+- Stale commands: `seq` must increase per sender; a command whose one-way delay
+  (bridge receive time − sender's `t`) exceeds the smallest delay seen from that sender by more
   than `max_delay_s` was stuck in a buffer and is rejected (`stale_time`). Clock offsets between
-  machines cancel out: only the delay *variation* is judged.
+  machines cancel out: only the delay *variation* is judged. Each sender's record starts afresh
+  with its liveliness token (a restarted operator counts from 0 again), and nobody's seq or
+  delay can touch another sender's: a forged seq jump under one name blocks only that name.
+
+`operator` everywhere is the identity the transport vouches for (the key's `<operator>` chunk,
+server.protocol), never a field of the payload.
 
 A balanced stop is `Drive(0, 0)` with the goal cleared: the controller's MPC decelerates to zero
 velocity and holds while balancing (a WIP cannot just cut torque). `effective_targets` swaps the
@@ -62,8 +69,17 @@ class Decision:
 class _Lease:
     operator: str
     last_rx_s: float
+
+
+@dataclass
+class _Sender:
+    """What freshness is judged against, per sender."""
+
     last_seq: int = -1
     min_delay_s: float = float("inf")
+
+
+MAX_SENDERS = 256  # senders tracked for freshness; more: the oldest unleased one is forgotten
 
 
 @dataclass
@@ -79,7 +95,11 @@ class SafetySupervisor:
     accepted: int = 0
     last_rx_s: float | None = None  # bridge clock of the last accepted command
     targets: Targets = field(default_factory=Targets)
+    estops_by: Counter = field(default_factory=Counter)  # accepted e-stops per sender
+    estop_count: int = 0
+    last_estop_by: str = ""
     _lease: _Lease | None = None
+    _senders: dict[str, _Sender] = field(default_factory=dict)
     _alive: set[str] = field(default_factory=set)
     _slow_since_s: float | None = None
     _frozen_ee: dict[str, PoseTarget] = field(default_factory=dict)
@@ -91,8 +111,8 @@ class SafetySupervisor:
         return None if self._lease is None else self._lease.operator
 
     def lease_min_delay_s(self) -> float | None:
-        """The smallest one-way delay seen in this lease (None: no lease)."""
-        return None if self._lease is None else self._lease.min_delay_s
+        """The smallest one-way delay seen from the leaseholder (None: no lease)."""
+        return None if self._lease is None else self._sender(self._lease.operator).min_delay_s
 
     def last_cmd_age_s(self, now_s: float) -> float | None:
         return None if self.last_rx_s is None else now_s - self.last_rx_s
@@ -124,6 +144,9 @@ class SafetySupervisor:
 
     # --- inputs -----------------------------------------------------------------------------
     def on_liveliness(self, operator: str, alive: bool, now_s: float) -> None:
+        """A token PUT or DELETE: either way the sender's seq/delay record starts afresh (a new
+        token is a new session of that operator, counting from 0)."""
+        self._senders.pop(operator, None)
         if alive:
             self._alive.add(operator)
             return
@@ -143,6 +166,8 @@ class SafetySupervisor:
     ) -> Decision:
         """Judge one validated command. `apply(targets) -> Targets` updates the operator's
         targets when the command is accepted and may act (drive, goal, ee, tasks)."""
+        if kind == "estop":
+            return self._estop(operator, now_s)
         if self.mode == FALLEN and kind not in ("reset", "arm"):
             return self.on_reject("fallen")
         if kind == "arm":
@@ -150,13 +175,14 @@ class SafetySupervisor:
         elif self._lease is None or operator != self._lease.operator:
             decision = Decision(False, "not_leaseholder")
         else:
-            decision = self._check_fresh(seq, t_sender_s, now_s)
+            decision = self._check_fresh(operator, seq, t_sender_s, now_s)
         if not decision.accepted:
             return self.on_reject(decision.reason)
         lease = self._lease
         assert lease is not None
-        lease.last_seq, lease.last_rx_s, self.last_rx_s = seq, now_s, now_s
-        lease.min_delay_s = min(lease.min_delay_s, now_s - t_sender_s)
+        sender = self._sender(operator)
+        sender.last_seq, lease.last_rx_s, self.last_rx_s = seq, now_s, now_s
+        sender.min_delay_s = min(sender.min_delay_s, now_s - t_sender_s)
         self.accepted += 1
         return self._act(kind, now_s, apply)
 
@@ -189,22 +215,46 @@ class SafetySupervisor:
         return self.mode
 
     # --- internals --------------------------------------------------------------------------
+    def _estop(self, operator: str, now_s: float) -> Decision:
+        """Never refused (module docstring): no lease, seq, age or liveliness test. Fallen
+        stays fallen (its torques are already zero)."""
+        self.estops_by[operator] += 1
+        self.estop_count += 1
+        self.last_estop_by = operator
+        self.accepted += 1
+        self._halt(ESTOP, "estop", now_s)
+        return Decision(True)
+
     def _arm(self, operator: str, seq: int, t_sender_s: float, now_s: float) -> Decision:
         if operator not in self._alive:
             return Decision(False, "no_liveliness")
         if self._lease is not None and self._lease.operator != operator:
             return Decision(False, "lease_held")
-        if self._lease is not None:
-            return self._check_fresh(seq, t_sender_s, now_s)  # a replayed arm must not re-arm
-        self._lease = _Lease(operator, now_s)
-        return Decision(True)
+        fresh = self._check_fresh(operator, seq, t_sender_s, now_s)
+        if fresh.accepted and self._lease is None:
+            self._lease = _Lease(operator, now_s)
+        return fresh  # a replayed arm must not re-arm
 
-    def _check_fresh(self, seq: int, t_sender_s: float, now_s: float) -> Decision:
-        lease = self._lease
-        assert lease is not None
-        if seq <= lease.last_seq:
+    def _sender(self, operator: str) -> _Sender:
+        sender = self._senders.get(operator)
+        if sender is None:
+            if len(self._senders) >= MAX_SENDERS:
+                self._forget_one()
+            sender = self._senders[operator] = _Sender()
+        return sender
+
+    def _forget_one(self) -> None:
+        leaseholder = self.operator
+        for name in self._senders:
+            if name != leaseholder:
+                del self._senders[name]
+                return
+
+    def _check_fresh(self, operator: str, seq: int, t_sender_s: float, now_s: float) -> Decision:
+        sender = self._sender(operator)
+        if seq <= sender.last_seq:
             return Decision(False, "stale_seq")
-        if now_s - t_sender_s - lease.min_delay_s > self.params.max_delay_s:
+        if now_s - t_sender_s - sender.min_delay_s > self.params.max_delay_s:
             return Decision(False, "stale_time")
         return Decision(True)
 
@@ -215,9 +265,6 @@ class SafetySupervisor:
                 self.targets = replace(self.targets, drive=Drive(0.0, 0.0), goal=None)
                 self.mode, self.stop_reason, self.stop_since_s = ARMED, "", None
                 self._frozen_ee = {}
-            return Decision(True)
-        if kind == "estop":
-            self._halt(ESTOP, "estop", now_s)
             return Decision(True)
         if kind == "release":
             self._end_lease("released", now_s)

@@ -2,7 +2,7 @@
 # Generate TEST certificates for the secure Zenoh profile (docs/protocol.md, "Security").
 #   tools/gen_test_certs.sh DIR
 # Writes into DIR: ca.pem/ca-key.pem, and for each identity (router, bridge, operator,
-# observer) <name>.pem + <name>-key.pem (CN=<name>; the router's cert also names localhost and
+# operator2, observer) <name>.pem + <name>-key.pem (CN=<name>; the router's cert also names localhost and
 # 127.0.0.1), plus credentials.txt (user:password lines for the router's usrpwd dictionary).
 # Test material only: keys are unencrypted and passwords are fixed. Real deployments use their
 # own CA and secrets.
@@ -14,7 +14,7 @@ days=30
 openssl req -x509 -newkey rsa:2048 -nodes -keyout ca-key.pem -out ca.pem -days "$days" \
   -subj "/CN=wheelie-test-ca" -addext "basicConstraints=critical,CA:TRUE" \
   -addext "keyUsage=critical,keyCertSign,cRLSign" 2>/dev/null
-for name in router bridge operator observer; do
+for name in router bridge operator operator2 observer; do
   openssl req -newkey rsa:2048 -nodes -keyout "$name-key.pem" -out "$name.csr" \
     -subj "/CN=$name" 2>/dev/null
   {
@@ -30,6 +30,7 @@ done
 cat > credentials.txt <<CREDS
 bridge:bridge-test-password
 operator:operator-test-password
+operator2:operator2-test-password
 observer:observer-test-password
 CREDS
 rm -f ca.srl

@@ -4,6 +4,7 @@ and a pausable TCP relay that plays the network (drop the link, stall it)."""
 from __future__ import annotations
 
 import contextlib
+import json
 import signal
 import socket
 import subprocess
@@ -21,6 +22,7 @@ from server.bridge import zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
 DEV_CONTROLLER = "tests.bridge.dev_controller:HoldController"
+CONFIG_DIR = REPO / "config" / "zenoh"
 
 
 def hierarchical_available() -> bool:
@@ -118,6 +120,26 @@ def stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
+def secure_config(
+    who: str, certs_dir, endpoint: str, profile: str | None = None, **overrides
+) -> zenoh.Config:
+    """The shipped profile `profile` (default `who`'s) with `who`'s certificate and password
+    (tools/gen_test_certs.sh), absolute cert paths and the test's endpoint."""
+    config = zenoh.Config.from_file(str(CONFIG_DIR / f"secure-{profile or who}.json5"))
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    tls = {
+        "root_ca_certificate": str(certs_dir / "ca.pem"),
+        "connect_private_key": str(certs_dir / f"{who}-key.pem"),
+        "connect_certificate": str(certs_dir / f"{who}.pem"),
+    }
+    for key, value in {**tls, **overrides}.items():
+        config.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    if profile not in (None, who):
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(who))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(f"{who}-test-password"))
+    return config
+
+
 class Watcher:
     """A client session (or a given config) that keeps the bridge's latest status."""
 
@@ -152,12 +174,22 @@ class Watcher:
             time.sleep(0.005)
         raise AssertionError(f"status never matched; last: {self.status}")
 
-    def put(self, kind: str, payload: bytes) -> None:
-        self.session.put(self.keys.cmd(kind), payload)
+    def put(self, kind: str, payload: bytes, operator: str | None = None) -> None:
+        """Put under `cmd/<operator>/<kind>`; `operator` defaults to the payload's envelope
+        name (or `op` for a payload that is not JSON)."""
+        self.session.put(self.keys.cmd(kind, operator or _envelope_name(payload)), payload)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self.session.close()
+
+
+def _envelope_name(payload: bytes) -> str:
+    try:
+        name = json.loads(payload).get("operator")
+    except (ValueError, AttributeError):
+        return "op"
+    return name if isinstance(name, str) and proto.valid_name(name) else "op"
 
 
 class Relay:
@@ -214,3 +246,61 @@ class Relay:
     def close(self) -> None:
         self.drop()
         self.server.close()
+
+
+class Peer:
+    """An operator in this process: its own session, its name in the keys, its own seq. While
+    `drive_v` is set (after `arm()`) a thread keeps the lease fed at `hz` like the app does."""
+
+    def __init__(
+        self,
+        robot_id: str,
+        name: str,
+        endpoint: str | None = None,
+        config: zenoh.Config | None = None,
+        token: bool = True,
+        hz: float = 50.0,
+    ):
+        self.keys, self.name, self.seq = proto.Keys(robot_id), name, 0
+        if config is None:
+            config = zenoh_config(None, mode="client", listen=[], connect=[endpoint])
+        self.session = zenoh.open(config)
+        self.token = (
+            self.session.liveliness().declare_token(self.keys.alive_operator(name))
+            if token
+            else None
+        )
+        self.drive_v: float | None = None
+        self._period_s, self._stop = 1.0 / hz, threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._feed, daemon=True)
+        self._thread.start()
+
+    def send(self, kind: str, *, seq: int | None = None, key_name: str | None = None, **body):
+        """One command; `seq` forges the sequence number, `key_name` the key's identity."""
+        with self._lock:
+            self.seq += 1
+            n = self.seq if seq is None else seq
+            payload = proto.encode_command(kind, self.name, n, time.time(), **body)
+        estop = kind == "estop"
+        self.session.put(
+            self.keys.cmd(kind, key_name or self.name),
+            payload,
+            congestion_control=zenoh.CongestionControl.BLOCK
+            if estop
+            else zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME if estop else zenoh.Priority.DATA,
+            express=estop,
+        )
+
+    def _feed(self) -> None:
+        while not self._stop.wait(self._period_s):
+            v = self.drive_v
+            if v is not None:
+                self.send("drive", v=v, omega=0.0)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        with contextlib.suppress(Exception):
+            self.session.close()

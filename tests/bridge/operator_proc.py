@@ -52,7 +52,10 @@ def main() -> int:
     def send(kind: str, **body) -> None:
         nonlocal seq
         seq += 1
-        session.put(keys.cmd(kind), proto.encode_command(kind, args.name, seq, time.time(), **body))
+        session.put(
+            keys.cmd(kind, args.name),
+            proto.encode_command(kind, args.name, seq, time.time(), **body),
+        )
 
     time.sleep(0.2)  # let the bridge see the token before arming
     announced = False

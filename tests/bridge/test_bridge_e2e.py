@@ -114,7 +114,7 @@ def test_bad_payloads_are_rejected_counted_and_never_applied(bridge):
         ]
         for payload in bad:
             w.put("drive", payload)
-        w.session.put(f"wheelie/{ROBOT_ID}/cmd/warp", b"{}")
+        w.session.put(f"wheelie/{ROBOT_ID}/cmd/op/warp", b"{}")
         after = w.wait(lambda s: s["rejected_total"] >= before["rejected_total"] + len(bad) + 1)
         assert rejected(after, "malformed") - rejected(before, "malformed") == 4
         assert rejected(after, "invalid") - rejected(before, "invalid") == 3
@@ -133,13 +133,14 @@ def test_second_operator_is_rejected(bridge):
         time.sleep(0.2)
         w.put("arm", proto.encode_command("arm", "mallory", 1, time.time()))
         w.put("drive", proto.encode_command("drive", "mallory", 2, time.time(), v=1.0, omega=0))
-        w.put("estop", proto.encode_command("estop", "mallory", 3, time.time()))
+        w.put("heartbeat", proto.encode_command("heartbeat", "mallory", 3, time.time()))
         after = w.wait(
             lambda s: (
                 rejected(s, "not_leaseholder") >= rejected(before, "not_leaseholder") + 2
                 and rejected(s, "lease_held") > rejected(before, "lease_held")
             )
         )
+        assert after["rejected_by_sender"].get("mallory", 0) >= 3
         assert after["operator"] == "alice" and after["mode"] == "armed"
         token.undeclare()
     finally:

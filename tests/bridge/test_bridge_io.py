@@ -229,7 +229,7 @@ def _io_pid(proc) -> int:
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if "wheelie bridge:" in line:
-            return int(line.rsplit("io pid", 1)[1])
+            return int(line.rsplit("io pid", 1)[1].split(",")[0])
     raise AssertionError("bridge never printed its banner")
 
 

@@ -56,15 +56,73 @@ def test_bad_payloads_are_rejected_with_a_reason(kind, raw, reason):
     assert info.value.reason == reason
 
 
+def _nested(depth: int):
+    value: object = 0
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
 def test_keys_round_trip():
     keys = proto.Keys("krang-01")
-    assert keys.cmd("drive") == "wheelie/krang-01/cmd/drive"
-    assert keys.cmd_kind_of("wheelie/krang-01/cmd/ee-target") == "ee-target"
+    assert keys.cmd("drive", "alice") == "wheelie/krang-01/cmd/alice/drive"
+    assert keys.cmd_of("wheelie/krang-01/cmd/bob/ee-target") == ("bob", "ee-target")
     assert keys.operator_of(keys.alive_operator("alice")) == "alice"
+    for bad in (
+        "wheelie/krang-02/cmd/alice/drive",
+        "wheelie/krang-01/cmd/drive",
+        "wheelie/krang-01/cmd/alice/warp",
+        "wheelie/krang-01/cmd/a$b/drive",
+        "wheelie/krang-01/cmd/alice/drive/more",
+    ):
+        with pytest.raises(proto.ProtocolError):
+            keys.cmd_of(bad)
     with pytest.raises(proto.ProtocolError):
-        keys.cmd_kind_of("wheelie/krang-02/cmd/drive")
+        keys.cmd("drive", "a/b")
     with pytest.raises(proto.ProtocolError):
         proto.Keys("a/b")
+
+
+def test_the_key_is_the_identity():
+    """The envelope's name is optional and must match the key's: a forged one is refused."""
+    forged = proto.encode_command("drive", "alice", 1, 1.0, v=0.1, omega=0.0)
+    with pytest.raises(proto.ProtocolError) as info:
+        proto.decode_command("drive", forged, operator="mallory")
+    assert info.value.reason == "identity_mismatch"
+    bare = json.dumps({"seq": 1, "t": 1.0, "v": 0.1, "omega": 0.0}).encode()
+    assert proto.decode_command("drive", bare, operator="bob").envelope.operator == "bob"
+    with pytest.raises(proto.ProtocolError):
+        proto.decode_command("drive", bare)  # no name anywhere
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b"[" * 5000 + b"]" * 5000,
+        json.dumps({"operator": "op", "seq": 1, "t": 1.0, "x": _nested(40)}).encode(),
+    ],
+    ids=["5000-deep", "40-deep"],
+)
+def test_deep_json_is_malformed_not_a_crash(raw):
+    with pytest.raises(proto.ProtocolError) as info:
+        proto.decode_command("goal", raw)
+    assert info.value.reason == "malformed"
+
+
+@pytest.mark.parametrize("field", ["seq", "t"])
+@pytest.mark.parametrize("value", [True, "1"])
+def test_envelope_numbers_are_not_coerced(field, value):
+    env = {"operator": "op", "seq": 1, "t": 1.0, field: value}
+    with pytest.raises(proto.ProtocolError) as info:
+        proto.decode_command("heartbeat", json.dumps(env).encode())
+    assert info.value.reason == "invalid"
+
+
+def test_bare_commands_are_small():
+    big = json.dumps({"operator": "op", "seq": 1, "t": 1.0, "pad": "x" * 600}).encode()
+    with pytest.raises(proto.ProtocolError) as info:
+        proto.decode_command("estop", big)
+    assert info.value.reason == "too_large"
 
 
 def test_state_frame_round_trips_bit_exactly():

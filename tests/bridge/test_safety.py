@@ -95,9 +95,51 @@ def test_second_operator_is_rejected_and_counted():
     mallory = Operator(sup, "mallory")
     assert mallory.send("arm", 0.01).reason == "lease_held"
     assert mallory.send("drive", 0.02, apply_drive(1.0, 0.0)).reason == "not_leaseholder"
-    assert mallory.send("estop", 0.03).reason == "not_leaseholder"
     assert sup.mode == "armed" and sup.operator == "alice"
-    assert sup.rejected == {"lease_held": 1, "not_leaseholder": 2}
+    assert sup.rejected == {"lease_held": 1, "not_leaseholder": 1}
+
+
+def test_anyones_estop_stops_whatever_its_seq_or_age():
+    """Stopping is always possible: no lease, seq, age or liveliness test for cmd/estop."""
+    sup, alice = armed()
+    alice.send("drive", 0.01, apply_drive(0.6, 0.0))
+    stranger = Operator(sup, "stranger")  # no liveliness token, no lease
+    assert stranger.send("estop", 0.02, seq=0, delay_s=30.0).accepted
+    assert sup.mode == "estop" and sup.operator == "alice"
+    assert sup.effective_targets().drive == Drive(0.0, 0.0)
+    # the leaseholder's own e-stop after a forged seq jump and 300 ms late: accepted too
+    assert alice.send("estop", 0.03, seq=0, delay_s=0.3).accepted
+    assert sup.estops_by == {"stranger": 1, "alice": 1} and not sup.rejected
+    # only the leaseholder re-arms; the stranger cannot
+    assert stranger.send("arm", 0.04).reason == "no_liveliness"
+    assert alice.send("arm", 0.05).accepted and sup.mode == "armed"
+
+
+def test_estop_while_fallen_keeps_zero_torque():
+    sup, op = armed()
+    sup.on_fall(0.5)
+    assert op.send("estop", 0.6).accepted
+    assert sup.mode == "fallen" and sup.zero_torque
+
+
+def test_seq_and_delay_are_judged_per_sender():
+    """A seq jump or a huge delay under one name never blocks another name."""
+    sup, alice = armed()
+    sup.on_liveliness("mallory", True, 0.0)
+    mallory = Operator(sup, "mallory")
+    assert mallory.send("heartbeat", 0.01, seq=10**12).reason == "not_leaseholder"
+    assert mallory.send("arm", 0.02, seq=10**12).reason == "lease_held"
+    assert alice.send("drive", 0.03, apply_drive(0.2, 0.0)).accepted
+    assert sup.effective_targets().drive == Drive(0.2, 0.0)
+
+
+def test_a_new_token_restarts_the_senders_seq():
+    sup, op = armed()
+    op.send("heartbeat", 0.01, seq=500)
+    sup.on_liveliness("alice", False, 0.02)  # the app restarts: token gone, lease lost
+    sup.on_liveliness("alice", True, 0.03)
+    assert Operator(sup).send("arm", 0.04).accepted  # seq 1 again
+    assert sup.operator == "alice"
 
 
 def test_release_frees_the_lease_for_another_operator():

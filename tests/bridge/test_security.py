@@ -16,21 +16,8 @@ import zenoh
 from server import protocol as proto
 
 ROBOT_ID = "wip-secure"
-CONFIG_DIR = h.REPO / "config" / "zenoh"
-
-
-def secure_config(who: str, certs_dir, endpoint: str, **overrides) -> zenoh.Config:
-    """The shipped profile of `who`, with absolute cert paths and the test's endpoint."""
-    config = zenoh.Config.from_file(str(CONFIG_DIR / f"secure-{who}.json5"))
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    tls = {
-        "root_ca_certificate": str(certs_dir / "ca.pem"),
-        "connect_private_key": str(certs_dir / f"{who}-key.pem"),
-        "connect_certificate": str(certs_dir / f"{who}.pem"),
-    }
-    for key, value in {**tls, **overrides}.items():
-        config.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
-    return config
+CONFIG_DIR = h.CONFIG_DIR
+secure_config = h.secure_config
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +131,7 @@ def test_only_the_operator_identity_can_command(secure):
         "--robot-id",
         ROBOT_ID,
         "--name",
-        "op",
+        "operator",
         "--zenoh-config",
         str(CONFIG_DIR / "secure-operator.json5"),
         "--connect",
@@ -155,7 +142,7 @@ def test_only_the_operator_identity_can_command(secure):
     try:
         h.wait_line(op, "armed")
         status = observer.wait(lambda s: s["mode"] == "armed")
-        assert status["operator"] == "op"
+        assert status["operator"] == "operator"
     finally:
         op.kill()
         op.wait()
