@@ -26,6 +26,7 @@ from server.bridge_io import (
     REC_ALIVE,
     REC_READY,
     AliveRecord,
+    CommandGate,
     CommandRecord,
     ReadyRecord,
     RecordReader,
@@ -33,6 +34,7 @@ from server.bridge_io import (
     TelemetryFrame,
     TelemetryLayout,
     TelemetrySegment,
+    TokenBucket,
     decode_records,
     encode_command_record,
     encode_record,
@@ -310,3 +312,48 @@ def test_records_before_ready_are_kept_for_the_loop():
     ]
     assert reader.drain() == []
     os.close(w)
+
+
+def test_gate_passes_estops_and_the_leaseholder_only():
+    """The flood defence, from the key and the size alone (docs/protocol.md "Flood")."""
+    gate = CommandGate()
+    assert gate.admit("ghost", "estop", 80, 0.0) is None  # no token, no lease: still passes
+    assert gate.admit("ghost", "drive", 80, 0.0) == "no_liveliness"
+    gate.on_token("alice", True)
+    gate.on_token("bob", True)
+    assert gate.admit("alice", "arm", 80, 0.0) is None  # lease free: the control side judges
+    gate.leaseholder = "alice"
+    assert gate.admit("alice", "drive", 80, 0.0) is None
+    assert gate.admit("bob", "drive", 80, 0.0) == "not_leaseholder"
+    assert gate.admit("bob", "arm", 80, 0.0) == "lease_held"
+    assert gate.admit("bob", "estop", 80, 0.0) is None
+    assert gate.admit("alice", "drive", proto.MAX_PAYLOAD_BYTES + 1, 0.0) == "too_large"
+    assert gate.admit("bob", "estop", proto.BARE_MAX_BYTES + 1, 0.0) == "too_large"
+    gate.on_token("alice", False)
+    assert gate.admit("alice", "drive", 80, 0.0) == "no_liveliness"
+
+
+def test_gate_rate_limits_each_sender_on_its_own():
+    gate = CommandGate(rate_hz=100.0, burst=10.0)
+    for name in ("alice", "bob"):
+        gate.on_token(name, True)
+    passed = [gate.admit("bob", "heartbeat", 80, 0.0) for _ in range(50)]
+    assert passed.count(None) == 10 and passed.count("rate_limited") == 40
+    assert gate.admit("alice", "heartbeat", 80, 0.0) is None  # bob's flood is bob's alone
+    assert gate.admit("bob", "estop", 80, 0.0) is None  # e-stops are never rate-limited
+    assert gate.admit("bob", "heartbeat", 80, 0.05) is None  # 0.05 s refills 5
+
+
+def test_token_bucket_refills_at_its_rate_up_to_its_burst():
+    bucket = TokenBucket(rate_hz=10.0, burst=3.0, now_s=0.0)
+    assert [bucket.take(0.0) for _ in range(4)] == [True, True, True, False]
+    assert bucket.take(0.1) and not bucket.take(0.1)
+    assert [bucket.take(100.0) for _ in range(4)] == [True, True, True, False]
+
+
+def test_gate_memory_is_bounded():
+    gate = CommandGate(max_senders=16)
+    for i in range(1000):
+        gate.on_token(f"op{i}", True)
+        gate.admit(f"op{i}", "heartbeat", 80, 0.0)
+    assert len(gate._buckets) <= 16  # noqa: SLF001
