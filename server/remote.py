@@ -245,16 +245,18 @@ class RemoteLoop:
     ) -> None:
         if self._session is None:
             return
+        # seq and put under one lock: the API's, the UI's, the heartbeat's and the e-stop's
+        # threads all send, and the bridge rejects a seq that arrives after a higher one
         with self._lock:
             self._seq += 1
             payload = proto.encode_command(kind, self.operator, self._seq, time.time(), **body)
-        self._session.put(
-            self.keys.cmd(kind, self.operator),
-            payload,
-            congestion_control=_congestion,
-            priority=_priority,
-            express=_priority == zenoh.Priority.REAL_TIME,
-        )
+            self._session.put(
+                self.keys.cmd(kind, self.operator),
+                payload,
+                congestion_control=_congestion,
+                priority=_priority,
+                express=_priority == zenoh.Priority.REAL_TIME,
+            )
         if self._recorder is not None and kind != "heartbeat":
             t_s = self._frame.t_sim_s if self._frame is not None else 0.0
             self._recorder.record_command(t_s, {"type": f"remote/{kind}", **body}, None)
