@@ -14,6 +14,7 @@ COPY . /app
 RUN make setup
 
 EXPOSE 8080 8000
-# A non-loopback bind requires a token; viser (the UI) has no authentication of its own:
-# put the UI port behind a VPN or an authenticating proxy.
+# A non-loopback bind requires a token, and with it every API call (reads too) and the UI (it
+# asks for the token) need it. Bound to 0.0.0.0 any Host is served; a browser's mutating
+# request must come from the page's own origin (add others with --allow-origin ORIGIN).
 CMD ["sh", "-c", ".venv/bin/wheelie serve --host 0.0.0.0 --ui-port 8080 --api-port 8000 --token \"${WHEELIE_TOKEN:?set WHEELIE_TOKEN}\""]

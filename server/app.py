@@ -1,13 +1,16 @@
 """`wheelie serve`: the sim loop, the HTTP API (FastAPI on uvicorn) and the browser UI (viser).
 
     wheelie serve [--robot krang] [--scenario cup-tray] [--host 127.0.0.1] [--ui-port 8080]
-                  [--api-port 8000] [--token T]
+                  [--api-port 8000] [--token T] [--allow-origin ORIGIN ...]
                   [--remote ROBOT_ID [--zenoh-config FILE] [--zenoh-connect EP] [--operator NAME]]
 
 Binding is loopback by default. A non-loopback --host needs --token (or WHEELIE_TOKEN): every
-mutating API call then needs `Authorization: Bearer <token>`. viser itself has no
-authentication, so the UI is open to whoever reaches its port (a warning says so); viser's
-share-URL feature is never enabled. Every session is recorded under runs/ (MCAP).
+mutating API call then needs `Authorization: Bearer <token>`, and so do the API's reads and the
+browser UI (it asks for the token). Both answer only to the Host names they serve under and,
+for a browser's mutating requests, to allowed Origins (server.guard.AccessPolicy: the served
+host's own, plus each --allow-origin); a wildcard bind (0.0.0.0) accepts any Host and checks
+the Origin against it. viser's share-URL feature is never enabled. Every session is recorded
+under runs/ (MCAP).
 
 With --remote the app drives a robot bridge (`wheelie bridge`, docs/protocol.md) instead of its
 local sim: server.remote.RemoteLoop takes SimLoop's place behind the same UI and API (commands
@@ -19,12 +22,14 @@ the app loads the robot with its default scene, as the bridge does.
 from __future__ import annotations
 
 import argparse
-import ipaddress
 import os
 import signal
 import sys
 import threading
 from typing import Any
+from urllib.parse import urlsplit
+
+from server.guard import AccessPolicy, is_loopback
 
 DEFAULT_SCENARIO = "cup-tray"
 
@@ -43,7 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--token",
         default=os.environ.get("WHEELIE_TOKEN"),
-        help="bearer token for mutating API calls (default: $WHEELIE_TOKEN)",
+        help="bearer token of the API's mutating calls (of every call and of the UI when "
+        "--host is not loopback; default: $WHEELIE_TOKEN)",
+    )
+    parser.add_argument(
+        "--allow-origin",
+        action="append",
+        default=None,
+        metavar="ORIGIN",
+        help="a browser origin (scheme://host[:port]) allowed to send mutating requests, "
+        "besides the served host's own; repeatable",
     )
     parser.add_argument(
         "--remote",
@@ -66,15 +80,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs-dir", default="runs", help="where recordings and runs go")
     parser.add_argument("--no-record", action="store_true", help="do not record the session")
     parser.add_argument("--no-ui", action="store_true", help="serve the API only")
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False  # a host name: assume it is reachable from elsewhere
 
 
 def main(args: argparse.Namespace) -> int:
@@ -104,6 +109,7 @@ def _build(args: argparse.Namespace) -> dict[str, Any]:
     from server.recording import Recorder
     from server.scenarios import ScenarioError, load_scenario
 
+    policy = access_policy(args)  # before anything is opened: a usage error leaks nothing
     if args.robot not in list_robots():
         raise _UsageError(f"unknown robot {args.robot!r}; known: {', '.join(list_robots())}")
     scenario = None if args.remote else _pick_scenario(args.scenario, list_scenarios(args.robot))
@@ -130,12 +136,34 @@ def _build(args: argparse.Namespace) -> dict[str, Any]:
     )
     loop = _make_loop(args, robot, scenario, recorder)
     jobs = JobManager(args.runs_dir)
-    app = create_app(loop, args.token, jobs, runs_dir=args.runs_dir)
+    app = create_app(loop, policy.token, jobs, runs_dir=args.runs_dir, policy=policy)
     if args.remote:
         from server.api_teleop import create_teleop_router
 
-        app.include_router(create_teleop_router(loop, args.token))
-    return {"loop": loop, "app": app, "jobs": jobs, "recorder": recorder}
+        app.include_router(create_teleop_router(loop, policy=policy))
+    return {"loop": loop, "app": app, "jobs": jobs, "recorder": recorder, "policy": policy}
+
+
+def access_policy(args: argparse.Namespace) -> AccessPolicy:
+    """Who may call the API and the UI: from --host, --token and --allow-origin."""
+    origins = tuple(args.allow_origin or ())
+    for origin in origins:
+        if not _is_origin(origin):
+            raise _UsageError(
+                f"--allow-origin {origin!r} is not an origin (scheme://host[:port], "
+                "e.g. http://robot.local:8080)"
+            )
+    ports = (args.api_port, args.ui_port)
+    return AccessPolicy.for_bind(args.host, args.token, origins, ports)
+
+
+def _is_origin(text: str) -> bool:
+    try:
+        parts = urlsplit(text)
+        _ = parts.port  # raises for a port that is no number
+    except ValueError:
+        return False
+    return parts.scheme in ("http", "https") and bool(parts.hostname) and not parts.path.strip("/")
 
 
 def _pick_scenario(requested: str | None, known: list[str]) -> str | None:
@@ -204,8 +232,11 @@ def _start_api(
     return server, thread
 
 
-def _start_ui(loop: Any, host: str, port: int) -> Any:
+def _start_ui(loop: Any, host: str, port: int, policy: AccessPolicy | None = None) -> Any:
+    """The browser UI, or None (said why) with the API served alone: viser missing, or its
+    access guard not installable (web.guard: never an unguarded UI)."""
     try:
+        from web import WebError
         from web.ui import start_ui
     except ImportError as exc:
         print(
@@ -213,7 +244,11 @@ def _start_ui(loop: Any, host: str, port: int) -> Any:
             file=sys.stderr,
         )
         return None
-    return start_ui(loop, host, port)
+    try:
+        return start_ui(loop, host, port, policy=policy)
+    except WebError as exc:
+        print(f"error: browser UI not started: {exc}; serving the API only", file=sys.stderr)
+        return None
 
 
 def _check_bridge(remote: Any, timeout_s: float = 2.0) -> None:
@@ -243,7 +278,9 @@ def _url(host: str, port: int) -> str:
     return f"http://{shown}:{port}"
 
 
-def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: Any) -> int:
+def _serve(
+    args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: Any, policy: AccessPolicy
+) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -258,14 +295,9 @@ def _serve(args: argparse.Namespace, loop: Any, app: Any, jobs: Any, recorder: A
     loop.start()
     if args.remote:
         _check_bridge(loop)
-    ui = None if args.no_ui else _start_ui(loop, args.host, args.ui_port)
-    if not is_loopback(args.host):
-        ui_url = ui.url if ui else _url(args.host, args.ui_port)
-        print(
-            "warning: the browser UI (viser) has no authentication: anyone who reaches "
-            f"{ui_url} can operate the robot",
-            file=sys.stderr,
-        )
+    ui = None if args.no_ui else _start_ui(loop, args.host, args.ui_port, policy)
+    if ui is not None and not is_loopback(args.host):
+        print(f"the browser UI at {ui.url} asks for the token before it shows the robot")
     if ui is not None:
         print(f"UI:  {ui.url}")
     print(

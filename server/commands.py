@@ -3,8 +3,11 @@
 Every client builds one of these objects and hands it to `loop.submit(cmd)`; nothing else touches
 the controller or the sim (docs/architecture.md, "Server command path"). Validation happens here,
 at construction: only finite floats (pydantic's `float` accepts NaN/∞ by default — field notes),
-range checks, no unknown fields. A `pydantic.ValidationError` names the field (`loc`) and the
-value (`input`); `describe_error` turns it into one readable line.
+range checks, no unknown fields, and no coercion (strict mode): `true` or `"0.3"` where a number
+is expected is an error, not 1.0 / 0.3 (an integer for a float field is fine; JSON arrays still
+fill the tuple fields). `SetMpc.weights` entries that name a known MPC setting (horizon_steps,
+max_iter, ...) get that setting's range. A `pydantic.ValidationError` names the field (`loc`)
+and the value (`input`); `describe_error` turns it into one readable line.
 
 What the models cannot know (task names, end-effector names, body names, MPC parameter names) is
 checked by the loop when it drains its mailbox: such commands are rejected and counted there.
@@ -18,7 +21,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator
 
 NAME_PATTERN = r"^[A-Za-z0-9_.\-]{1,64}$"
 Name = Annotated[str, Field(pattern=NAME_PATTERN, description="an identifier, 1-64 chars")]
@@ -33,19 +36,21 @@ MAX_EE_OFFSET_M = 5.0  # end-effector targets in the heading frame: well beyond 
 MAX_GAZE_DISTANCE_M = 1000.0
 MAX_GAIN = 1e6
 MAX_STEP_TICKS = 100_000
+MAX_HORIZON_STEPS = 500  # 5 s of 10 ms steps; a longer horizon stalls the 10 ms MPC period
 
 
 class _Command(BaseModel):
-    """Base: immutable, finite floats only, unknown fields rejected."""
+    """Base: immutable, finite floats only, unknown fields rejected, no type coercion."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
 
     @classmethod
     def type_name(cls) -> str:
         return COMMAND_NAMES[cls]
 
 
-Vec3 = tuple[float, float, float]
+# Strict(False) on the tuple only: a JSON array (a list) fills it; its items stay strict floats.
+Vec3 = Annotated[tuple[float, float, float], Strict(False)]
 
 
 def _check_norm(name: str, vec: Vec3, limit: float) -> Vec3:
@@ -124,17 +129,51 @@ class ClearDrive(_Command):
 
 Weight = Annotated[float, Field(ge=0.0, le=MAX_GAIN)]
 
+# `weights` entries that name a setting of controllers.mpc.MpcParams rather than a cost weight:
+# name -> (integer?, min, max). The same range as the top-level field where there is one, so that
+# `{"weights": {"horizon_steps": 0}}` cannot do what `{"horizon_steps": 0}` may not.
+MPC_SETTING_RANGES: dict[str, tuple[bool, float, float]] = {
+    "horizon_steps": (True, 1, MAX_HORIZON_STEPS),
+    "max_iter": (True, 1, 50),  # DDP iterations per re-solve
+    "stages_per_tick": (True, 0, 1000),
+    "tol_rel": (False, 0.0, 1.0),
+}
+MPC_FIXED = {"dt": "dt is fixed by the MPC period; not tunable", "lean": "lean is not tunable"}
+
 
 class SetMpc(_Command):
     """MPC parameters (paper eq 4/7): horizon in 10 ms steps and named cost weights, written as
-    attributes of `controller.mpc_params`; unknown weight names are rejected by the loop."""
+    attributes of `controller.mpc_params`; unknown weight names are rejected by the loop (and by
+    the API against the live controller's names)."""
 
-    horizon_steps: int | None = Field(None, ge=1, le=2000)
+    horizon_steps: int | None = Field(None, ge=1, le=MAX_HORIZON_STEPS)
     weights: dict[Name, Weight | Annotated[list[Weight], Field(max_length=64)]] = Field(
         default_factory=dict,
         max_length=32,
-        description="name -> scalar, or a list for a diagonal (same length as the current one)",
+        description="name -> scalar, or a list for a diagonal (same length as the current one); "
+        f"settings have their own range: {MPC_SETTING_RANGES}; {sorted(MPC_FIXED)} are fixed",
     )
+
+    @field_validator("weights")
+    @classmethod
+    def _settings_in_range(cls, weights: dict[str, Any]) -> dict[str, Any]:
+        for name, value in weights.items():
+            if name in MPC_FIXED:
+                raise ValueError(MPC_FIXED[name])
+            if name in MPC_SETTING_RANGES:
+                _check_setting(name, value, *MPC_SETTING_RANGES[name])
+        return weights
+
+
+def _check_setting(name: str, value: Any, integer: bool, lo: float, hi: float) -> None:
+    """A scalar MPC setting within [lo, hi]; an integer one may come as 3.0 (the UI sends
+    floats) but not 3.5."""
+    if isinstance(value, list):
+        raise ValueError(f"{name} is a scalar; got a list")
+    if integer and value != int(value):
+        raise ValueError(f"{name} = {value!r} is not an integer")
+    if not lo <= value <= hi:
+        raise ValueError(f"{name} = {value!r} outside [{lo:g}, {hi:g}]")
 
 
 # --- sim control ----------------------------------------------------------------------------

@@ -41,6 +41,17 @@ class UnknownJobError(JobError):
         self.job_id = job_id
 
 
+class JobQueueFullError(JobError):
+    """Too many runs queued or running: each one is minutes of a CPU; the API answers 429."""
+
+    def __init__(self, pending: int, max_pending: int):
+        super().__init__(
+            f"{pending} runs already queued or running (at most {max_pending}); "
+            "wait for one to finish"
+        )
+        self.pending, self.max_pending = pending, max_pending
+
+
 class BadJobError(JobError):
     """A run request naming a robot, scenario or controller that does not exist."""
 
@@ -75,11 +86,14 @@ class JobManager:
         runs_dir: Path | str = "runs",
         max_wall_s: float = 3600.0,
         runner: str = DEFAULT_RUNNER,
+        max_pending: int = 8,
     ):
-        """`runner`: "module:function" the child process calls (tests pass their own)."""
+        """`runner`: "module:function" the child process calls (tests pass their own).
+        `max_pending`: at most this many jobs queued or running; `submit` refuses more."""
         self.runs_dir = Path(runs_dir)
         self.runner = runner
         self.max_wall_s = max_wall_s
+        self.max_pending = max_pending
         self._jobs: dict[str, Job] = {}
         self._lock = threading.Lock()
         self._queue: queue.SimpleQueue[str | None] = queue.SimpleQueue()
@@ -97,11 +111,15 @@ class JobManager:
         controller: str = "hierarchical",
         duration_s: float | None = None,
     ) -> str:
+        """Queue a run; raises BadJobError (unknown names) or JobQueueFullError."""
         self._check(robot, scenario, controller)
         job_id = f"{datetime.now():%Y%m%d-%H%M%S}-{next(self._ids)}"
         out_dir = self.runs_dir / f"{job_id}-{robot}-{scenario}"
         job = Job(job_id, robot, scenario, controller, duration_s, str(out_dir))
-        with self._lock:
+        with self._lock:  # count and insert under one lock: concurrent submits can't overshoot
+            pending = sum(j.status in ("queued", "running") for j in self._jobs.values())
+            if pending >= self.max_pending:
+                raise JobQueueFullError(pending, self.max_pending)
             self._jobs[job_id] = job
         self._queue.put(job_id)
         return job_id

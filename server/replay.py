@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import os
 import queue
 import signal
 import sys
@@ -258,20 +259,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--api-port", type=int, default=8000, help="read-only state API of the replay (0: off)"
     )
+    parser.add_argument(
+        "--token",
+        default=os.environ.get("WHEELIE_TOKEN"),
+        help="token of the UI and the API (needed when --host is not loopback; default: "
+        "$WHEELIE_TOKEN)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     """Serve the recording: the UI (timeline) and, unless --api-port 0, the API (its timeline
     commands: pause, resume, speed, step, reset, seek). SIGINT / SIGTERM stop it (exit 0)."""
-    from server.app import ApiStartError, _start_api, _start_ui, _url, is_loopback
+    from server.app import ApiStartError, _start_api, _start_ui, _url
+    from server.guard import AccessPolicy, is_loopback
 
+    if not is_loopback(args.host) and not args.token:
+        print(
+            f"wheelie replay: --host {args.host} is not loopback; pass --token T (or set "
+            "WHEELIE_TOKEN): the UI and the API then ask for it",
+            file=sys.stderr,
+        )
+        return 2
     try:
         loop = ReplayLoop(Recording(args.file))
     except (ReplayError, OSError) as exc:
         print(f"wheelie replay: {exc}", file=sys.stderr)
         return 2
-    if not is_loopback(args.host):
-        print("warning: the browser UI (viser) has no authentication", file=sys.stderr)
+    policy = AccessPolicy.for_bind(args.host, args.token, (), (args.api_port, args.ui_port))
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -281,13 +295,14 @@ def main(args: argparse.Namespace) -> int:
         from server.api import create_app
 
         try:
-            api = _start_api(create_app(loop, token=None, jobs=None), args.host, args.api_port)
+            app = create_app(loop, policy.token, jobs=None, policy=policy)
+            api = _start_api(app, args.host, args.api_port)
         except ApiStartError as exc:
             print(f"wheelie replay: {exc}", file=sys.stderr)
             loop.stop()
             return 2
         print(f"API: {_url(args.host, args.api_port)}/api/state")
-    ui = _start_ui(loop, args.host, args.ui_port)
+    ui = _start_ui(loop, args.host, args.ui_port, policy)
     if ui is not None:
         print(f"UI:  {ui.url}")  # the port viser bound (it moves on when the one asked is busy)
     print(f"replaying {args.file}: {loop.duration_s:.2f} s; Ctrl-C to stop.", flush=True)

@@ -46,7 +46,7 @@ class Preset:
 
 
 def preset_path(folder: Path, name: str) -> Path:
-    if not PRESET_NAME_PATTERN.match(name or ""):
+    if not PRESET_NAME_PATTERN.fullmatch(name or ""):  # match() with $ lets "x\n" through
         raise PresetError(
             f"preset name {name!r} must match {PRESET_NAME_PATTERN.pattern} (no paths)"
         )

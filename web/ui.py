@@ -34,6 +34,12 @@ push) are built disabled and without a callback: the bridge owns its clock and i
 Teleop: while this client's operator holds a non-zero speed, the render thread re-sends it every
 `TELEOP_REFRESH_S` (12.5 Hz): the loop brakes to a stop when a drive is not refreshed within
 its timeout (0.5 s), so a closed tab or a lost connection stops the robot.
+
+Access (web/guard.py, `policy`: server.guard.AccessPolicy): every HTTP request and the websocket
+handshake must carry a `Host` the UI serves under and no foreign `Origin` (else 403), so a web
+page the user opens cannot drive the robot, DNS rebinding included. Off loopback with a token,
+the UI needs it: `?token=T` sets an HttpOnly, SameSite=Strict cookie, the websocket needs that
+cookie, anything else gets a login page (401).
 """
 
 from __future__ import annotations
@@ -52,7 +58,9 @@ from pydantic import ValidationError
 
 from robots import list_robots, list_scenarios
 from server import commands as cmds
+from server.guard import AccessPolicy
 from web import WebError, presets
+from web.guard import UiGate, start_guarded_viser
 from web.plots import PLOTS, PlotHistory, sample_from_diagnostics, uplot_kwargs
 from web.roles import RoleManager
 from web.scene import (
@@ -123,13 +131,17 @@ def start_ui(
     presets_dir: Path | None = None,
     scene_hz: float = 60.0,
     strict_port: bool = False,
+    policy: AccessPolicy | None = None,
 ) -> UiHandle:
     """Serve the UI of `loop` (a `server.loop.SimLoop`) on host:port (no share URL).
 
     viser moves on to the next free port when `port` is busy: the handle's `url` and `port` say
     where it really listens (a warning is logged). `strict_port=True` raises UiPortBusyError
-    instead. port 0: any free port."""
-    ui = WheelieUi(loop, host, port, presets_dir or DEFAULT_PRESETS_DIR, scene_hz)
+    instead. port 0: any free port. `policy` says which Host / Origin / token the UI accepts
+    (web/guard.py); None: `AccessPolicy.for_bind(host)` (no token). Raises UiGuardError when
+    the guard cannot be put in front of viser (the UI is then not served)."""
+    policy = policy or AccessPolicy.for_bind(host)
+    ui = WheelieUi(loop, host, port, presets_dir or DEFAULT_PRESETS_DIR, scene_hz, policy)
     bound = int(ui.server.get_port())
     if port and bound != port:
         if strict_port:
@@ -259,14 +271,25 @@ def _link_problem(view: dict[str, Any]) -> str:
 class WheelieUi:
     """Owns the viser server, the shared scene, the gizmos, the roles and the client panels."""
 
-    def __init__(self, loop: Any, host: str, port: int, presets_dir: Path, scene_hz: float):
+    def __init__(
+        self,
+        loop: Any,
+        host: str,
+        port: int,
+        presets_dir: Path,
+        scene_hz: float,
+        policy: AccessPolicy | None = None,
+    ):
         self.loop = loop
         self.robot = loop.robot
         self.presets_dir = Path(presets_dir)
         self.remote = hasattr(loop, "teleop_status")  # a server.remote.RemoteLoop
         self.remote_watch = RemoteWatch()
         self.scene_period_s = 1.0 / scene_hz
-        self.server = viser.ViserServer(host=host, port=port, label="Wheelie", verbose=False)
+        self.policy = policy or AccessPolicy.for_bind(host)
+        self.server = start_guarded_viser(
+            UiGate(self.policy), host=host, port=port, label="Wheelie", verbose=False
+        )
         self.server.gui.configure_theme(
             control_layout="floating",
             control_width="large",

@@ -112,3 +112,28 @@ def wait_for(predicate, timeout_s: float = 5.0, interval_s: float = 0.01):
             return value
         time.sleep(interval_s)
     raise AssertionError(f"condition not met within {timeout_s} s")
+
+
+class FakeRemote:
+    """Just enough of server.remote.RemoteLoop: a real SimLoop's snapshots, and the lease."""
+
+    def __init__(self, loop):
+        self.loop, self.robot, self.estops, self.alive = loop, loop.robot, 0, False
+
+    def snapshot(self):
+        return self.loop.snapshot()
+
+    def submit(self, cmd):
+        self.loop.submit(cmd)
+
+    def estop(self):
+        self.estops += 1
+
+    def arm(self):
+        return None if self.alive else "bridge 'x' is not reachable"
+
+    def release(self):
+        pass
+
+    def teleop_status(self):
+        return {"bridge_alive": self.alive, "estops": self.estops}

@@ -97,3 +97,42 @@ def test_defaults():
     assert cmds.Step().n == 1
     assert cmds.SetGoal(x=1.0).heading is None
     assert cmds.SetEeTarget(name="ee", position=(0.1, 0.0, 1.0)).rpy == (0.0, 0.0, 0.0)
+
+
+def test_no_coercion_but_ints_for_floats_and_arrays_for_vectors():
+    """Strict models (the Zenoh decoder uses them too): `true` / "0.3" are not numbers."""
+    for bad in ({"v": True}, {"v": "0.3"}, {"v": 0.1, "omega": None}):
+        with pytest.raises(ValidationError):
+            cmds.SetDrive.model_validate(bad)
+    for bad in ({"n": True}, {"n": "3"}, {"n": 3.0}):
+        with pytest.raises(ValidationError):
+            cmds.Step.model_validate(bad)
+    with pytest.raises(ValidationError):
+        cmds.SetTask.model_validate({"name": "balance", "enabled": 1})
+    assert cmds.SetDrive.model_validate({"v": 1}).v == 1.0
+    ee = cmds.SetEeTarget.model_validate({"name": "ee", "position": [0, 0, 1]})
+    assert ee.position == (0.0, 0.0, 1.0)
+    with pytest.raises(ValidationError):
+        cmds.SetEeTarget.model_validate({"name": "ee", "position": [0, "0", 1]})
+
+
+def test_mpc_weights_that_name_settings_get_their_ranges():
+    good = cmds.SetMpc.model_validate({"weights": {"horizon_steps": 40.0, "max_iter": 3}})
+    assert good.weights == {"horizon_steps": 40.0, "max_iter": 3.0}
+    for weights in (
+        {"horizon_steps": 0},
+        {"horizon_steps": cmds.MAX_HORIZON_STEPS + 1},
+        {"horizon_steps": 1e6},
+        {"horizon_steps": 7.5},
+        {"horizon_steps": [10.0]},
+        {"max_iter": 0},
+        {"stages_per_tick": 1e5},
+        {"tol_rel": 1.5},
+        {"dt": 0.02},
+        {"lean": 1.0},
+    ):
+        with pytest.raises(ValidationError) as info:
+            cmds.SetMpc.model_validate({"weights": weights})
+        assert next(iter(weights)) in cmds.describe_error(info.value), weights
+    with pytest.raises(ValidationError):
+        cmds.SetMpc.model_validate({"horizon_steps": cmds.MAX_HORIZON_STEPS + 1})

@@ -117,7 +117,8 @@ def test_targets_task_and_mpc_params(loop):
         (cmds.SetMpc(weights={"w_nope": 1.0}), "unknown MPC parameter"),
         (cmds.SetMpc(weights={"Q": [1.0, 2.0, 3.0]}), "shape [3] != [2]"),
         (cmds.SetMpc(weights={"w_x": [1.0]}), "is a scalar"),
-        (cmds.SetMpc(weights={"dt": 0.02}), "dt is fixed"),
+        # the model refuses dt too; model_construct skips it to reach the loop's own check
+        (cmds.SetMpc.model_construct(weights={"dt": 0.02}), "dt is fixed"),
         (cmds.Seek(t_s=1.0), "not supported"),
         ("not a command", "not a server.commands command"),
     ],
