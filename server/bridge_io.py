@@ -634,12 +634,17 @@ class CommandGate:
         self._alive: set[str] = set()
         self._buckets: dict[str, TokenBucket] = {}
 
-    def on_token(self, operator: str, alive: bool) -> None:
-        if alive:
-            self._alive.add(operator)
-        else:
+    def on_token(self, operator: str, alive: bool) -> bool:
+        """False: a new token beyond `max_senders` live ones, ignored (bounded memory here and
+        in the control process, which is not told)."""
+        if not alive:
             self._alive.discard(operator)
             self._buckets.pop(operator, None)
+            return True
+        if operator not in self._alive and len(self._alive) >= self.max_senders:
+            return False
+        self._alive.add(operator)
+        return True
 
     def admit(self, operator: str, kind: str, n_bytes: int, now_s: float) -> str | None:
         """None: decode it; otherwise the reject reason."""
@@ -825,6 +830,9 @@ class IoChild:
         self.info = spec["info"]
         self.stop = threading.Event()
         self.gate = CommandGate()
+        # the robot's end-effectors: a target for any other name is refused here (never a new
+        # entry in the controller's targets)
+        self.ee_names = sorted(self.builder.robot.frames.get("end_effectors", {}))
         self._write_lock = threading.Lock()  # zenoh may call back from several threads
         self._have_frame = False
 
@@ -854,6 +862,8 @@ class IoChild:
             return
         try:
             cmd = proto.decode_command(kind, sample.payload.to_bytes(), operator)
+            if kind == "ee-target" and cmd.body.name not in self.ee_names:
+                raise proto.ProtocolError("unknown_ee", f"{cmd.body.name!r}: {self.ee_names}")
             record = encode_command_record(cmd, rx_s)
         except proto.ProtocolError as exc:
             self.builder.count_reject(exc.reason, operator)
@@ -873,7 +883,9 @@ class IoChild:
         if not proto.valid_name(name):
             return
         alive = sample.kind == zenoh.SampleKind.PUT
-        self.gate.on_token(name, alive)
+        if not self.gate.on_token(name, alive):
+            self.builder.count_reject("too_many_senders", name)
+            return
         self._send(encode_record(REC_ALIVE, code=int(alive), rx_s=time.monotonic(), text=name))
 
     def on_query(self, query) -> None:

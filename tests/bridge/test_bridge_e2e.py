@@ -115,7 +115,12 @@ def test_bad_payloads_are_rejected_counted_and_never_applied(bridge):
         for payload in bad:
             w.put("drive", payload)
         w.session.put(f"wheelie/{ROBOT_ID}/cmd/op/warp", b"{}")
-        after = w.wait(lambda s: s["rejected_total"] >= before["rejected_total"] + len(bad) + 1)
+        pose = {"position": [0.3, 0.0, 0.5], "rpy": [0.0, 0.0, 0.0]}
+        w.put(
+            "ee-target", proto.encode_command("ee-target", "op", 999999, 1.0, name="nope", **pose)
+        )
+        after = w.wait(lambda s: s["rejected_total"] >= before["rejected_total"] + len(bad) + 2)
+        assert rejected(after, "unknown_ee") - rejected(before, "unknown_ee") == 1
         assert rejected(after, "malformed") - rejected(before, "malformed") == 4
         assert rejected(after, "invalid") - rejected(before, "invalid") == 3
         assert rejected(after, "unknown_kind") - rejected(before, "unknown_kind") == 1

@@ -353,7 +353,10 @@ def test_token_bucket_refills_at_its_rate_up_to_its_burst():
 
 def test_gate_memory_is_bounded():
     gate = CommandGate(max_senders=16)
+    accepted = [gate.on_token(f"op{i}", True) for i in range(1000)]
+    assert accepted.count(True) == 16  # later tokens ignored: they cannot command
     for i in range(1000):
-        gate.on_token(f"op{i}", True)
         gate.admit(f"op{i}", "heartbeat", 80, 0.0)
     assert len(gate._buckets) <= 16  # noqa: SLF001
+    gate.on_token("op0", False)
+    assert gate.on_token("late", True)  # room again
