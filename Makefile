@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test lint bench clean
+.PHONY: setup run test test-fast lint bench clean
 
 setup: $(STAMP)
 
@@ -18,9 +18,13 @@ $(STAMP): pyproject.toml
 run: setup
 	$(BIN)/wheelie serve
 
-test: setup
-	$(BIN)/ruff check .
+test: setup lint
+	tools/ensure_chromium.sh
 	$(BIN)/python -m pytest -q
+
+# the unit tier (tests/conftest.py): no servers, subprocesses or browser, about a minute
+test-fast: setup lint
+	$(BIN)/python -m pytest -q -m unit
 
 lint: setup
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -10,8 +10,12 @@ import json
 import math
 import os
 
+import pytest
+
 from bench import ab_pairs
 from bench.loop_bench import LOOPS
+
+pytestmark = pytest.mark.e2e
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

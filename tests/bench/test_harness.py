@@ -9,7 +9,11 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
+
 from server.cli import main as cli_main
+
+pytestmark = pytest.mark.e2e
 
 PER_ROBOT = {"realtime_factor", "tick_us_p50", "tick_us_p99", "mjstep_us_p50", "tick_over_mjstep"}
 TOP = {

@@ -3,10 +3,14 @@ more than the tick, and the timing wrappers are gone afterwards (no timing asser
 
 from __future__ import annotations
 
+import pytest
+
 from bench.tick_profile import STAGES, tick_profile
 from controllers.dynamics import WipModel
 from controllers.hierarchical import HierarchicalController
 from controllers.qp import WeightedTaskQp
+
+pytestmark = pytest.mark.e2e
 
 
 def test_profile_covers_every_stage_and_restores_the_methods():

@@ -20,6 +20,8 @@ from server import commands as sc
 from server import protocol as proto
 from server.remote import RemoteLoop
 
+pytestmark = pytest.mark.e2e
+
 ROBOT_ID = "wip-e2e"
 
 

@@ -125,6 +125,7 @@ def test_seqlock_never_returns_a_torn_or_unfinished_frame():
         assert lock.try_read(out) == seq + 2 and (out == new).all()
 
 
+@pytest.mark.e2e
 def test_seqlock_frames_read_while_another_process_writes_are_never_torn():
     payload_bytes = 256 * 1024
     shm = shared_memory.SharedMemory(create=True, size=Seqlock.nbytes(payload_bytes))
@@ -236,6 +237,7 @@ def _io_pid(proc) -> int:
 
 
 @pytest.mark.skipif(not h.hierarchical_available(), reason="needs controllers.hierarchical")
+@pytest.mark.e2e
 def test_sigkill_of_the_io_process_mid_drive_stops_balanced_and_respawns():
     port = h.free_port()
     robot_id = "wip-io"

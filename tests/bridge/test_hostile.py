@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 from hostile_rig import LEASEHOLDER, OBSERVER, OTHER
 
+pytestmark = pytest.mark.e2e
+
 FLOOD_S = 12.0
 ESTOP_P99_MS = 50.0
 

@@ -15,9 +15,12 @@ import httpx
 import pytest
 
 HIERARCHICAL = "controllers.hierarchical:HierarchicalController"
-pytestmark = pytest.mark.skipif(
-    not h.hierarchical_available(), reason="needs controllers.hierarchical (balancing)"
-)
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.skipif(
+        not h.hierarchical_available(), reason="needs controllers.hierarchical (balancing)"
+    ),
+]
 
 
 def start_app(

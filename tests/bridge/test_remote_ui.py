@@ -26,6 +26,8 @@ from test_remote_app import poll, start_app
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "web"))
 from webkit import WireClient  # noqa: E402
 
+pytestmark = pytest.mark.e2e
+
 SIM_ONLY = (
     "Play",
     "Pause",

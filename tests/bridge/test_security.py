@@ -15,6 +15,8 @@ import zenoh
 
 from server import protocol as proto
 
+pytestmark = pytest.mark.e2e
+
 ROBOT_ID = "wip-secure"
 CONFIG_DIR = h.CONFIG_DIR
 secure_config = h.secure_config

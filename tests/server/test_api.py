@@ -15,6 +15,8 @@ from server.jobs import JobManager
 from server.loop import SimLoop
 from server.recording import Recorder
 
+pytestmark = pytest.mark.e2e
+
 TOKEN = "s3cret"
 REPO = Path(__file__).resolve().parents[2]
 

@@ -233,6 +233,8 @@ def test_teleop_router_applies_the_same_policy(sim):
 SLOW_RUNNER = """
 import time
 
+pytestmark = pytest.mark.e2e
+
 def run_scenario(robot, scenario, controller, duration_s, out_dir, progress):
     time.sleep(60)
     return {}

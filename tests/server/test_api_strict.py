@@ -14,6 +14,8 @@ from server.api import MAX_ECHO_CHARS, create_app
 from server.jobs import JobManager
 from server.loop import SimLoop
 
+pytestmark = pytest.mark.e2e
+
 JSON = {"Content-Type": "application/json"}
 
 

@@ -12,6 +12,8 @@ from serverkit import HoldPostureController, hold_factory, wait_for
 from server import commands as cmds
 from server.loop import SimLoop, Snapshot, rpy_to_matrix
 
+pytestmark = pytest.mark.e2e
+
 
 def paused_at(loop: SimLoop, t_s: float, after_seq: int = -1) -> Snapshot:
     """The first snapshot newer than after_seq that is paused at t_s."""

@@ -26,10 +26,13 @@ from server.loop import make_controller
 from server.mpc_thread import POSTED, RUNNING, SLEEPING, ThreadStages, runner_for_platform
 from server.runner import prepare_scenario
 
-pytestmark = pytest.mark.skipif(
-    not isinstance(runner_for_platform(), ThreadStages),
-    reason="the worker runs on Linux (x86-64, arm64)",
-)
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.skipif(
+        not isinstance(runner_for_platform(), ThreadStages),
+        reason="the worker runs on Linux (x86-64, arm64)",
+    ),
+]
 
 PARAMS = wipm.WipmParams.krang_like()
 

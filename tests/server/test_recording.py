@@ -11,6 +11,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 from serverkit import hold_factory, wait_for
 
@@ -18,6 +19,8 @@ from server import commands as cmds
 from server.loop import SimLoop
 from server.recording import Recorder, list_recordings, read_recording, session_path
 from server.replay import Recording, ReplayLoop
+
+pytestmark = pytest.mark.e2e
 
 REPO = Path(__file__).resolve().parents[2]
 

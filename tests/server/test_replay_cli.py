@@ -9,11 +9,14 @@ import sys
 from pathlib import Path
 
 import httpx
+import pytest
 from serverkit import free_port, hold_factory, wait_for
 
 from server import commands as cmds
 from server.loop import SimLoop
 from server.recording import Recorder
+
+pytestmark = pytest.mark.e2e
 
 REPO = Path(__file__).resolve().parents[2]
 

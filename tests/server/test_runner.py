@@ -9,6 +9,8 @@ import pytest
 from server.cli import main as cli_main
 from server.runner import run_scenario, success
 
+pytestmark = pytest.mark.e2e
+
 METRIC_KEYS = {
     "robot",
     "scenario",

@@ -8,6 +8,8 @@ import pytest
 from server.runner import prepare_scenario, run_scenario
 from server.scenarios import load_scenario
 
+pytestmark = pytest.mark.e2e
+
 CASES = [  # robot, scenario, duration [s] (criteria must already hold by then)
     ("wip7", "goal", 8.0),
     ("krang", "cup-tray", 8.5),

@@ -27,6 +27,8 @@ from server.guard import AccessPolicy
 from server.jobs import JobManager
 from server.loop import SimLoop
 
+pytestmark = pytest.mark.e2e
+
 TOKEN = "s3cret"
 POLICY = AccessPolicy.for_bind("0.0.0.0", TOKEN)
 EXAMPLES_PER_OPERATION = 12

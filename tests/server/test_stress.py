@@ -17,6 +17,8 @@ from server.cli import main as cli_main
 from server.runner import Overrides, apply_overrides, prepare_scenario
 from server.stress import PLANS, Evaluator, Plan, doubling, search
 
+pytestmark = pytest.mark.e2e
+
 REPO = Path(__file__).resolve().parents[2]
 REPORT_KEYS = {
     "robot",

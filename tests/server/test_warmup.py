@@ -3,7 +3,11 @@ Pinocchio, PIQP, numba) without an error, and refuses an unknown robot."""
 
 from __future__ import annotations
 
+import pytest
+
 from server.cli import main as cli_main
+
+pytestmark = pytest.mark.e2e
 
 
 def test_warmup_ticks_every_controller_of_a_robot(capsys):

@@ -20,6 +20,8 @@ from webkit import WireClient, wait_for
 
 from server import commands as cmds
 
+pytestmark = pytest.mark.browser
+
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
 CHROMIUM_ARGS = [

@@ -10,9 +10,12 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 from webkit import WireClient, wait_for
 
 from server import commands as cmds
+
+pytestmark = pytest.mark.e2e
 
 
 def _connect(ui, n_before: int) -> tuple[WireClient, int]:

@@ -10,6 +10,8 @@ import time
 import pytest
 from webkit import WireClient, free_port, wait_for
 
+pytestmark = pytest.mark.e2e
+
 
 def _connect(ui) -> tuple[WireClient, int]:
     client = WireClient(ui.url)

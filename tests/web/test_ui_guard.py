@@ -30,6 +30,8 @@ from server.guard import TOKEN_COOKIE, AccessPolicy
 from web import guard
 from web.guard import UiGate, UiGuardError, start_guarded_viser
 
+pytestmark = pytest.mark.browser
+
 TOKEN = "s3cret-T0ken"
 SUBPROTOCOL = f"viser-v{viser.__version__}"
 LOGIN_SHOT = Path("/tmp/wheelie-ui-login.png")
