@@ -1,9 +1,13 @@
 """Build robots/krang/krang.xml (MJCF) from the authors' Krang URDF.
 
-Reproducible conversion: `.venv/bin/python tools/build_krang_mjcf.py` reads
-/work/shared/reference/krang/urdf/Krang-Software__experiments_common_Krang.urdf and the
-initial pose of 13b_defaultInit.txt, and writes the committed krang.xml. The conventions and
-every modelling choice are documented in robots/krang/README.md.
+Reproducible conversion:
+
+    .venv/bin/python tools/build_krang_mjcf.py [--urdf URDF] [--init INIT] [--out XML]
+
+reads the authors' URDF and the initial pose (13b_defaultInit.txt), by default from the
+reference folder beside the repository (../shared/reference/krang/), and writes the committed
+robots/krang/krang.xml (tests/robots/test_krang_model.py rebuilds it and compares). The
+conventions and every modelling choice are documented in robots/krang/README.md.
 
 Frames: the URDF is y-up with x lateral (x_urdf = robot right, z_urdf = robot backward). The MJCF
 "Base" body frame is world-aligned at zero base pitch (x forward, y left, z up) with its origin on
@@ -23,7 +27,7 @@ import mujoco
 import numpy as np
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-REFERENCE_DIR = Path("/work/shared/reference/krang")
+REFERENCE_DIR = REPO_ROOT.parent / "shared" / "reference" / "krang"
 URDF_PATH = REFERENCE_DIR / "urdf" / "Krang-Software__experiments_common_Krang.urdf"
 INIT_PATH = REFERENCE_DIR / "cfg" / "13b_defaultInit.txt"
 OUTPUT_PATH = REPO_ROOT / "robots" / "krang" / "krang.xml"
@@ -657,13 +661,20 @@ def render_png(mjcf_path: Path, png_path: Path) -> None:
     plt.imsave(png_path, np.concatenate(views, axis=1))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--urdf", type=Path, default=URDF_PATH, help="the robot's URDF")
+    parser.add_argument(
+        "--init", type=Path, default=INIT_PATH, help="initial pose (13b_defaultInit.txt format)"
+    )
     parser.add_argument("--out", type=Path, default=OUTPUT_PATH)
     parser.add_argument("--render", type=Path, help="also write a PNG of the keyframe here")
-    args = parser.parse_args()
-    robot = parse_urdf(URDF_PATH)
-    pose = read_init_pose(INIT_PATH)
+    args = parser.parse_args(argv)
+    for flag, path in (("--urdf", args.urdf), ("--init", args.init)):
+        if not path.is_file():
+            parser.error(f"{flag} {path}: no such file")
+    robot = parse_urdf(args.urdf)
+    pose = read_init_pose(args.init)
     mount, qpos = solve_initial_state(robot, pose)
     root = build_xml(robot, mount, qpos)
     write_mjcf(root, args.out)

@@ -288,3 +288,16 @@ def measure_slip(tmp_path: Path, wheel_torque_nm: float = 40.0, duration_s: floa
 def test_wheels_roll_forward_without_measurable_slip(tmp_path):
     slip = measure_slip(tmp_path)
     assert abs(slip) < 1e-3, f"slip {slip:.2e}"
+
+
+def test_the_converter_rebuilds_the_committed_mjcf(tmp_path, capsys):
+    """tools/build_krang_mjcf.py from the reference URDF writes krang.xml byte for byte (where
+    the reference folder is present: it lives beside the repository, not in it)."""
+    import tools.build_krang_mjcf as build
+
+    if not (build.URDF_PATH.is_file() and build.INIT_PATH.is_file()):
+        pytest.skip(f"no reference URDF at {build.URDF_PATH}")
+    out = tmp_path / "krang.xml"
+    build.main(["--urdf", str(build.URDF_PATH), "--init", str(build.INIT_PATH), "--out", str(out)])
+    assert out.read_bytes() == build.OUTPUT_PATH.read_bytes()
+    assert "nu=19" in capsys.readouterr().out
