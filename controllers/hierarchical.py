@@ -189,6 +189,7 @@ class HierarchicalController:
         self.last_mpc: mpc.MpcResult | None = None
         self.last_tau = np.zeros(self.wip.n_act)  # held when a tick fails
         self.axle_accel = AxleAcceleration()
+        self.hold_anchor: np.ndarray | None = None  # WIPM state a zero drive holds (_held)
 
     # --- setup ---------------------------------------------------------------------------
     def _make_tasks(self) -> dict:
@@ -255,6 +256,7 @@ class HierarchicalController:
         self.t_last_mpc = -math.inf
         self.hl = HighLevelTargets()
         self.plan, self.plan_goal = None, None
+        self.hold_anchor = None
         if targets.goal is not None and targets.drive is None:
             self._plan(state.t_s, targets.goal)
 
@@ -426,7 +428,14 @@ class HierarchicalController:
         N = int(self.mpc_params.horizon_steps)
         if targets.drive is not None or targets.goal is None:
             drive = targets.drive or _HOLD
-            return mpc.drive_reference(x0, drive.v_mps, drive.omega_radps, N, self.mpc_params.dt)
+            moving = drive.v_mps != 0.0 or drive.omega_radps != 0.0
+            anchor = self._held(x0) if not moving else x0
+            if moving:
+                self.hold_anchor = None
+            return mpc.drive_reference(
+                anchor, drive.v_mps, drive.omega_radps, N, self.mpc_params.dt
+            )
+        self.hold_anchor = None
         if self.plan is None or (
             targets.goal is not self.plan_goal and targets.goal != self.plan_goal
         ):  # (by value)
@@ -435,6 +444,19 @@ class HierarchicalController:
             return mpc.drive_reference(x0, 0.0, 0.0, N, self.mpc_params.dt)
         start = int(round((t_s - self.plan_t0) / PLAN_DT_S))
         return mpc.plan_window(self.plan.X, start, N)
+
+    def _held(self, x0: np.ndarray) -> np.ndarray:
+        """The state a zero drive holds: fixed once the robot is slow (|ẋ|, |ψ̇| below
+        HOLD_SLOW), so the reference stops following it (re-centred on the current position at
+        every re-solve, the hold's small tracking errors add up: Krang crept ~5 mm/s); until
+        then the current state, so a robot still braking is not pulled back to where the
+        command found it."""
+        if self.hold_anchor is None:
+            xd = x0[wipm.SP_X_DOT if self.spatial else wipm.PL_X_DOT]
+            psid = x0[wipm.SP_PSI_DOT] if self.spatial else 0.0
+            if abs(xd) < HOLD_SLOW_MPS and abs(psid) < HOLD_SLOW_RADPS:
+                self.hold_anchor = x0.copy()
+        return x0 if self.hold_anchor is None else self.hold_anchor
 
     def _run_mpc(self, t_s: float, targets: Targets) -> None:
         """Start a re-solve from this tick's state (§IV). `mpc_params.stages_per_tick` = 0
@@ -596,6 +618,7 @@ class HierarchicalController:
 
 
 _HOLD = type("Hold", (), {"v_mps": 0.0, "omega_radps": 0.0})()
+HOLD_SLOW_MPS, HOLD_SLOW_RADPS = 0.02, 0.02  # slow enough to fix where a hold holds
 
 
 def _lean_binding(res: mpc.MpcResult, lean: ddp.LeanLimits | None, spatial: bool) -> list[str]:
