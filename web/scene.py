@@ -137,6 +137,7 @@ class Kinematics:
             return  # a malformed snapshot keeps the last pose rather than breaking the view
         self.data.qpos[:] = qpos
         mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)  # subtree_com: mj_kinematics leaves it at zero
 
     def heading_frame(self) -> HeadingFrame:
         """From the base body: its origin is the axle midpoint (MJCF convention)."""

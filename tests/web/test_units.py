@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 import viser
@@ -142,6 +143,25 @@ def test_scene_has_a_frame_per_body_posed_like_mujoco(name):
         np.testing.assert_allclose(scene.body_frames[base].position, kin.data.xpos[base])
     finally:
         server.stop()
+
+
+@pytest.mark.parametrize("name", ["wip7", "krang"])
+def test_the_views_com_is_the_robots_wherever_it_stands(name):
+    """The camera aims at this CoM: it must follow the robot (mj_kinematics alone leaves
+    subtree_com at zero, and the view looked at the world origin)."""
+    from robots import load_robot
+
+    robot = load_robot(name)
+    kin = Kinematics(robot)
+    qpos = robot.initial_qpos()
+    qpos[0] += 3.0  # 3 m along world x (root_x / the free joint's x)
+    kin.update(qpos)
+    data = mujoco.MjData(robot.mj_model)
+    data.qpos[:] = qpos
+    mujoco.mj_forward(robot.mj_model, data)
+    base = kin.body_id(robot.frames["base_body"])
+    np.testing.assert_allclose(kin.com_world_m(), data.subtree_com[base], atol=1e-12)
+    assert abs(kin.com_world_m()[0] - kin.data.xpos[base][0]) < 0.5
 
 
 # --- plots and text -------------------------------------------------------------------------
