@@ -253,6 +253,13 @@ def _start_ui(loop: Any, host: str, port: int, policy: AccessPolicy | None = Non
 
 def _check_bridge(remote: Any, timeout_s: float = 2.0) -> None:
     """Say which bridge answered (or that none did yet: the app keeps waiting for it)."""
+    if not remote.session_open:  # no router / bridge reachable: RemoteLoop keeps trying
+        print(
+            f"warning: bridge {remote.keys.robot_id!r} not reachable yet "
+            f"({remote.connect_error}); the app keeps connecting and shows it once it answers",
+            file=sys.stderr,
+        )
+        return
     config = remote.query_config(timeout_s)
     if config is None:
         print(

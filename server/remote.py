@@ -6,13 +6,35 @@ bridge's `state` and `status`, commands go over Zenoh (docs/protocol.md).
 
 The operator's side of the safety contract: a liveliness token
 `wheelie/<id>/alive/operator/<name>`, and while it holds the lease a `cmd/heartbeat` (or the
-current `cmd/drive`, repeated) at `heartbeat_hz` so the bridge's 200 ms watchdog stays fed.
+current `cmd/drive`, repeated) at `heartbeat_hz` so the bridge's 200 ms watchdog stays fed —
+but only while the client that last commanded (the *owner*, see "Deadman") is alive.
 Commands go to `cmd/<name>/<kind>`: `<name>` must be the identity of the app's credentials in
 the secure profile (the router's ACL drops anything else). An e-stop is the one command sent
 reliably: congestion control Block at real-time priority, repeated every 20 ms from its own
 thread until the bridge's status shows `estop` (an arm cancels the repeats).
 A bridge restart is noticed by its liveliness token (`alive/bridge` DELETE then PUT) and by a new
 `boot_id` in `status`; both show in `snapshot().diagnostics["remote"]`.
+
+Deadman. The app must not keep a robot moving for a person who is gone, so every command and
+arm names its *source* (`submit(cmd, source=...)`, `arm(source=...)`; default `api`), and the
+last source to command owns the robot's motion. A browser tab is a *watched* source: the UI
+registers it with `watch_client(source, silence_s)`, a function giving the seconds since that
+browser last proved alive (its websocket pong) or None once it is gone; `forget_client` when it
+disconnects. While a watched owner is silent for more than `BROWSER_FRESH_S` (or gone) the
+heartbeat thread sends nothing at all, and commands (or an arm) naming a silent source are
+dropped (`stale_dropped`: the UI re-sends a held drive on a tab's behalf): the bridge's own
+watchdog then brings the robot to a balanced stop within 200 ms (reason `watchdog`; no release
+is sent, so the lease stays ours and Arm resumes). The lapse is kept
+(`teleop_status()["deadman"]["lapse"]`) until the next arm, so the UI can say why the robot
+stopped. The API has no connection to watch: its motion is bounded
+by the drive expiry instead, as in the local sim (server/loop.py): a non-zero drive not
+refreshed within `DRIVE_TIMEOUT_S` becomes Drive(0, 0) (sent once, counted in
+`drive_timeouts`), whatever its source. E-stops are never held back by any of this.
+
+Connecting. The session is opened in client mode with Zenoh's own retries off the critical
+path: when the bridge (or router) is not reachable yet, `start()` returns anyway and a thread
+retries every `CONNECT_RETRY_S` until it is; the UI and the API serve meanwhile and say the
+bridge is not reachable. Once open, Zenoh's client reconnects by itself after a bridge restart.
 """
 
 from __future__ import annotations
@@ -21,6 +43,7 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -32,13 +55,20 @@ from robots import Robot
 from server import commands as sc
 from server import protocol as proto
 from server.bridge import DEFAULT_ENDPOINT, zenoh_config
-from server.loop import Snapshot
+from server.loop import DRIVE_TIMEOUT_S, Snapshot
 
 log = logging.getLogger(__name__)
 STALE_STATUS_S = 0.5  # no status for this long (10 periods at 20 Hz): the link is down
 ARM_GRACE_S = 0.5
 ESTOP_REPEAT_S = 0.02  # an e-stop is re-sent this often until status shows `estop`
 ESTOP_GIVE_UP_S = 10.0  # ... or for this long (a bridge that never answers: keep the last word)
+API_SOURCE = "api"  # commands from the HTTP API: no connection to watch, bounded by expiry
+BROWSER_FRESH_S = 0.3  # a watched source silent for longer no longer keeps the robot armed
+CONNECT_RETRY_S = 1.0  # zenoh.open retried this often while the bridge is not reachable
+RTF_WINDOW_S = 0.5  # the real-time factor is measured over this much bridge time
+
+
+SilenceProbe = Callable[[], float | None]  # seconds since the client proved alive; None: gone
 
 
 class RemoteLoop:
@@ -65,6 +95,13 @@ class RemoteLoop:
         self._lock = threading.Lock()
         self._seq = 0
         self._drive: tuple[float, float] = (0.0, 0.0)
+        self._drive_deadline_s: float | None = None  # a non-zero drive lapses then (our clock)
+        self.drive_timeouts = 0
+        self._owner: str | None = None  # the source that commanded last (module docstring)
+        self._probes: dict[str, SilenceProbe] = {}  # watched sources (browser tabs)
+        self._lapse: dict[str, Any] | None = None  # why the heartbeat stopped, until an arm
+        self.lapses = 0
+        self.stale_dropped = 0
         self._status: dict[str, Any] = {}
         self._status_rx_s: float | None = None  # our monotonic clock at the last status
         self._arm_sent_s: float | None = None
@@ -72,10 +109,13 @@ class RemoteLoop:
         self._estop_wake = threading.Event()
         self._changes = 0  # bumped by every status / liveliness change: snapshot is stale
         self._frame: proto.StateFrame | None = None
+        self._frame_times: deque[tuple[float, float]] = deque(maxlen=256)  # (t_bridge, t_sim)
         self._boot_ids: list[str] = []
         self.bridge_alive = False
         self.local_rejected = 0
         self.last_rejection: str | None = None
+        self.connect_attempts = 0
+        self.connect_error: str | None = None
         self._snap_seq = 0
         self._subscribers: list[Callable[[Snapshot], None]] = []
         self._stop = threading.Event()
@@ -87,30 +127,17 @@ class RemoteLoop:
 
     # --- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
-        connect = (
-            self._connect
-            if self._connect is not None
-            else (None if self._config_path else [DEFAULT_ENDPOINT])
-        )
-        config = zenoh_config(
-            self._config_path,
-            mode="client",
-            listen=[] if self._config_path is None else None,
-            connect=connect,
-        )
-        self._session = s = zenoh.open(config)
-        k = self.keys
-        self._entities = [
-            s.liveliness().declare_token(k.alive_operator(self.operator)),
-            s.liveliness().declare_subscriber(k.alive_bridge, self._on_bridge_token, history=True),
-            s.declare_subscriber(k.status, self._on_status),
-            s.declare_subscriber(k.state, self._on_state),
-        ]
+        """Open the session now if the bridge is reachable, else keep trying in the background
+        (never raises for an unreachable bridge: the app serves and says so)."""
         self._threads = [
-            threading.Thread(target=self._heartbeat, daemon=True),
-            threading.Thread(target=self._publish, daemon=True),
-            threading.Thread(target=self._estop_repeater, daemon=True),
+            threading.Thread(target=self._heartbeat, name="remote-heartbeat", daemon=True),
+            threading.Thread(target=self._publish, name="remote-publish", daemon=True),
+            threading.Thread(target=self._estop_repeater, name="remote-estop", daemon=True),
         ]
+        if not self._try_open():
+            self._threads.append(
+                threading.Thread(target=self._keep_connecting, name="remote-connect", daemon=True)
+            )
         for thread in self._threads:
             thread.start()
 
@@ -119,23 +146,87 @@ class RemoteLoop:
         self._estop_wake.set()
         for thread in self._threads:
             thread.join(timeout_s)
-        if self._session is not None:
-            self._session.close()
+        with self._lock:  # no put may race the close
+            session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+    @property
+    def session_open(self) -> bool:
+        return self._session is not None
+
+    def _zenoh_config(self) -> zenoh.Config:
+        connect = (
+            self._connect
+            if self._connect is not None
+            else (None if self._config_path else [DEFAULT_ENDPOINT])
+        )
+        return zenoh_config(
+            self._config_path,
+            mode="client",
+            listen=[] if self._config_path is None else None,
+            connect=connect,
+        )
+
+    def _try_open(self) -> bool:
+        """One attempt to open the session and declare the app's entities; False if the
+        bridge / router is not reachable (zenoh.open raises for a client with no router)."""
+        self.connect_attempts += 1
+        try:
+            session = zenoh.open(self._zenoh_config())
+        except zenoh.ZError as exc:
+            if self.connect_error is None:
+                log.warning("bridge %r not reachable yet (%s); retrying", self.keys.robot_id, exc)
+            self.connect_error = str(exc)
+            return False
+        if self._stop.is_set():  # stop() came while this attempt was under way
+            session.close()
+            return True
+        k = self.keys
+        self._entities = [
+            session.liveliness().declare_token(k.alive_operator(self.operator)),
+            session.liveliness().declare_subscriber(
+                k.alive_bridge, self._on_bridge_token, history=True
+            ),
+            session.declare_subscriber(k.status, self._on_status),
+            session.declare_subscriber(k.state, self._on_state),
+        ]
+        self._session, self.connect_error = session, None
+        self._changes += 1
+        log.info("zenoh session open for bridge %r", self.keys.robot_id)
+        return True
+
+    def _keep_connecting(self) -> None:
+        while not self._stop.wait(CONNECT_RETRY_S):
+            if self._try_open():
+                return
 
     # --- SimLoop interface --------------------------------------------------------------------
-    def submit(self, cmd: sc.Command) -> None:
-        """Send a command (never raises): commands without a remote twin are counted rejected."""
+    def submit(self, cmd: sc.Command, source: str = API_SOURCE) -> None:
+        """Send a command (never raises): commands without a remote twin are counted rejected.
+        `source` becomes the owner of the robot's motion (module docstring, "Deadman")."""
         try:
             kind, body = proto.wire_from_server_command(cmd)
         except proto.ProtocolError as exc:
             self.local_rejected += 1
             self.last_rejection = str(exc)
             return
+        if not self._fresh(source):
+            # a silent tab's commands (the UI's drive refresh on its behalf) must not keep the
+            # robot going: dropped, counted, the owner unchanged
+            self.stale_dropped += 1
+            return
+        self._owner = source
         if kind == "drive":
-            self._drive = (body["v"], body["omega"])
+            self._set_drive(body["v"], body["omega"])
             if self.auto_arm and self.mode() != "armed":
-                self.arm()
+                self.arm(source)
         self._send(kind, **body)
+
+    def _set_drive(self, v_mps: float, omega_radps: float) -> None:
+        moving = bool(v_mps or omega_radps)
+        self._drive_deadline_s = time.monotonic() + DRIVE_TIMEOUT_S if moving else None
+        self._drive = (v_mps, omega_radps)
 
     def snapshot(self) -> Snapshot:
         return self._snapshot
@@ -148,15 +239,62 @@ class RemoteLoop:
         self._subscribers.append(callback)
         return lambda: self._subscribers.remove(callback) if callback in self._subscribers else None
 
+    # --- deadman sources ----------------------------------------------------------------------
+    def watch_client(self, source: str, silence_s: SilenceProbe) -> None:
+        """A client whose liveness the app can see (a browser tab): while it owns the robot's
+        motion, the app feeds the bridge only while `silence_s()` <= BROWSER_FRESH_S."""
+        self._probes[source] = silence_s
+
+    def forget_client(self, source: str) -> None:
+        """The client is gone (its tab closed): if it owned the motion, the heartbeat stops at
+        its next period. Its name stays known as gone (one small entry per connection ever
+        made): a late command naming it must be dropped, not taken for an unwatched source."""
+        self._probes[source] = _gone
+
+    def _silence_s(self, source: str | None) -> float | None:
+        """Seconds `source` has been silent (0.0: an unwatched source, the API), None: gone."""
+        probe = self._probes.get(source) if source is not None else None
+        if probe is None:
+            # unwatched: the API (bounded by the drive expiry) or nobody yet; a watched source
+            # that left keeps its _gone probe, so it never lands here
+            return 0.0
+        try:
+            return probe()
+        except Exception:  # noqa: BLE001 — a probe that fails proves nothing: treat as gone
+            log.exception("liveness probe of %s failed", source)
+            return None
+
+    def _fresh(self, source: str | None) -> bool:
+        silence = self._silence_s(source)
+        return silence is not None and silence <= BROWSER_FRESH_S
+
+    def _owner_alive(self) -> bool:
+        silence = self._silence_s(self._owner)
+        alive = silence is not None and silence <= BROWSER_FRESH_S
+        if not alive and self._lapse is None:
+            self._lapse = {"source": self._owner, "silence_s": silence, "at_s": time.monotonic()}
+            self.lapses += 1
+            self._drive, self._drive_deadline_s = (0.0, 0.0), None  # an arm starts from a hold
+            self._changes += 1
+            log.warning(
+                "deadman: %s silent (%s s): no more heartbeats, the bridge's watchdog stops it",
+                self._owner,
+                "gone" if silence is None else f"{silence:.3f}",
+            )
+        return alive
+
     # --- operator actions ---------------------------------------------------------------------
-    def arm(self) -> str | None:
+    def arm(self, source: str = API_SOURCE) -> str | None:
         """Ask the bridge for the lease; None when sent, else why not (`unreachable()`, with
         nothing sent: the one refusal the API's 503 and the UI's notice both show; returned,
         not asked again, since the liveliness callback may change it in between)."""
         refusal = self.unreachable()
         if refusal is not None:
             return refusal
-        self._drive = (0.0, 0.0)
+        if not self._fresh(source):
+            return f"{source} is silent (no heartbeat for {BROWSER_FRESH_S * 1e3:.0f} ms)"
+        self._owner, self._lapse = source, None
+        self._drive, self._drive_deadline_s = (0.0, 0.0), None
         self._estop_until_s = None  # the operator re-arms: a late e-stop repeat must not follow
         self._arm_sent_s = time.monotonic()  # heartbeats start now, before status confirms
         self._send("arm")
@@ -172,7 +310,7 @@ class RemoteLoop:
 
     def estop(self) -> None:
         """Sent at once, then repeated by `_estop_repeater` until status shows `estop`."""
-        self._drive = (0.0, 0.0)
+        self._drive, self._drive_deadline_s = (0.0, 0.0), None
         self._estop_until_s = time.monotonic() + ESTOP_GIVE_UP_S
         self._send_estop()
         self._estop_wake.set()
@@ -204,33 +342,78 @@ class RemoteLoop:
         """Seconds since the bridge's last status (our clock); None before the first."""
         return None if self._status_rx_s is None else time.monotonic() - self._status_rx_s
 
+    def connected(self) -> bool:
+        age_s = self.status_age_s()
+        return self.bridge_alive and age_s is not None and age_s < STALE_STATUS_S
+
+    def realtime_factor(self) -> float | None:
+        """Bridge sim time / bridge wall time over the last RTF_WINDOW_S of state frames; None
+        when not measured (no frames, or the link is down)."""
+        times = list(self._frame_times)
+        if len(times) < 2 or not self.connected():
+            return None
+        t_end, sim_end = times[-1]
+        window = [(t, s) for t, s in times if t >= t_end - RTF_WINDOW_S]
+        t_start, sim_start = window[0]
+        return (sim_end - sim_start) / (t_end - t_start) if t_end > t_start else None
+
     def teleop_status(self) -> dict[str, Any]:
         """The operator's view of the link and the lease (GET /api/teleop/status)."""
         status, age_s = self._status, self.status_age_s()
         return {
             "robot_id": self.keys.robot_id,
             "app_operator": self.operator,
+            "session_open": self.session_open,
             "bridge_alive": self.bridge_alive,
             "bridge_restarts": self.bridge_restarts,
             "boot_id": status.get("boot_id"),
-            "connected": self.bridge_alive and age_s is not None and age_s < STALE_STATUS_S,
+            "connected": self.connected(),
             "status_age_ms": None if age_s is None else age_s * 1e3,
             "mode": status.get("mode"),
             "operator": status.get("operator"),  # the leaseholder
             "we_hold_lease": status.get("operator") == self.operator,
             "stop_reason": status.get("stop_reason"),
+            "estop_by": status.get("estop_by"),
             "last_cmd_age_ms": status.get("last_cmd_age_ms"),
             "rejected": status.get("rejected", {}),
             "rejected_total": status.get("rejected_total", 0),
             "local_rejected": self.local_rejected,
             "last_rejection": self.last_rejection,
-            "deadline_misses": status.get("deadline_misses"),
             "ticks": status.get("ticks"),
+            # the bridge's loop figures, each under its own name (docs/protocol.md "Deadline")
+            "overruns": status.get("overruns"),
+            "deadline_misses": status.get("deadline_misses"),
+            "resyncs": status.get("resyncs"),
+            "realtime_factor": self.realtime_factor(),
             "drive": {"v": self._drive[0], "omega": self._drive[1]},
+            "drive_timeouts": self.drive_timeouts,
+            "deadman": self._deadman_view(),
+        }
+
+    def _deadman_view(self) -> dict[str, Any]:
+        silence = self._silence_s(self._owner)
+        lapse = self._lapse
+        return {
+            "owner": self._owner,
+            "watched": self._owner in self._probes,
+            "silence_ms": None if silence is None else silence * 1e3,
+            "fresh_ms": BROWSER_FRESH_S * 1e3,
+            "lapses": self.lapses,
+            "stale_dropped": self.stale_dropped,  # commands of silent sources, not sent
+            "lapse": None
+            if lapse is None
+            else {
+                "source": lapse["source"],
+                "gone": lapse["silence_s"] is None,
+                "age_ms": (time.monotonic() - lapse["at_s"]) * 1e3,
+            },
         }
 
     def query_config(self, timeout_s: float = 2.0) -> dict[str, Any] | None:
-        for reply in self._session.get(self.keys.config, timeout=timeout_s):
+        session = self._session
+        if session is None:
+            return None
+        for reply in session.get(self.keys.config, timeout=timeout_s):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
         return None
@@ -243,11 +426,12 @@ class RemoteLoop:
         _priority=zenoh.Priority.DATA,
         **body: Any,
     ) -> None:
-        if self._session is None:
-            return
         # seq and put under one lock: the API's, the UI's, the heartbeat's and the e-stop's
-        # threads all send, and the bridge rejects a seq that arrives after a higher one
+        # threads all send, and the bridge rejects a seq that arrives after a higher one. Every
+        # command the app sends goes through here (tests/bridge/test_remote_stream.py).
         with self._lock:
+            if self._session is None:
+                return
             self._seq += 1
             payload = proto.encode_command(kind, self.operator, self._seq, time.time(), **body)
             self._session.put(
@@ -273,26 +457,43 @@ class RemoteLoop:
         boot = status.get("boot_id")
         if boot and (not self._boot_ids or self._boot_ids[-1] != boot):
             self._boot_ids.append(boot)
+            self._frame_times.clear()  # a new bridge's clocks start afresh
         self._status = status
         self._status_rx_s = time.monotonic()
         self._changes += 1
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         try:
-            self._frame = proto.decode_state(sample.payload.to_bytes())
+            frame = proto.decode_state(sample.payload.to_bytes())
         except proto.ProtocolError:
             return
+        self._frame = frame
+        self._frame_times.append((frame.t_bridge_s, frame.t_sim_s))
 
     # --- threads ------------------------------------------------------------------------------
     def _heartbeat(self) -> None:
         while not self._stop.wait(self._heartbeat_period_s):
             if not self._holds_lease():
                 continue  # not our lease: heartbeats would only be rejected and counted
+            if not self._owner_alive():
+                continue  # deadman: silence lets the bridge's watchdog stop the robot
+            self._expire_drive()
             v, omega = self._drive
-            if v or omega:
+            if (v or omega) and self.mode() == "armed":
                 self._send("drive", v=v, omega=omega)
-            else:
+            else:  # a halted bridge would count a drive `not_armed`; a heartbeat is accepted
                 self._send("heartbeat")
+
+    def _expire_drive(self) -> None:
+        """A non-zero drive not refreshed within DRIVE_TIMEOUT_S brakes to Drive(0, 0), as in
+        the local sim (server/loop.py): one drive (0, 0) is sent, heartbeats follow."""
+        deadline = self._drive_deadline_s
+        if deadline is None or time.monotonic() <= deadline:
+            return
+        self._drive, self._drive_deadline_s = (0.0, 0.0), None
+        self.drive_timeouts += 1
+        self._changes += 1
+        self._send("drive", v=0.0, omega=0.0)
 
     def _estop_repeater(self) -> None:
         while not self._stop.is_set():
@@ -348,7 +549,8 @@ class RemoteLoop:
             qpos_r, qvel_r = robot.pin_to_mj(frame.q, frame.v)
             qpos[: len(qpos_r)], qvel[: len(qvel_r)] = qpos_r, qvel_r
             diag = {k: (v if np.isfinite(v) else None) for k, v in frame.diag_dict().items()}
-        diag["remote"] = self.teleop_status()
+        remote = self.teleop_status()
+        diag["remote"] = remote
         self._snap_seq += 1
         qpos.setflags(write=False)
         qvel.setflags(write=False)
@@ -359,9 +561,9 @@ class RemoteLoop:
             qpos=qpos,
             qvel=qvel,
             paused=False,
-            speed=1.0,
-            realtime_factor=1.0 if frame else 0.0,
-            tick_us_p50=diag.get("tick_us") or 0.0,
+            speed=None,  # the bridge runs its own clock: no speed factor to claim
+            realtime_factor=remote["realtime_factor"],  # measured from state frames, or None
+            tick_us_p50=_tick_p50_us(status),
             fallen=status.get("mode") == "fallen",
             targets={"goal": None, "drive": {"v": v, "omega": omega}, "ee": {}, "gaze": None},
             task_params={},
@@ -371,7 +573,21 @@ class RemoteLoop:
             rejected_commands=int(status.get("rejected_total", 0)) + self.local_rejected,
             robot=robot.name,
             tick_count=int(status.get("ticks", 0)),
-            overruns=int(status.get("deadline_misses", 0)),
+            overruns=int(status.get("overruns") or 0),  # ticks whose compute exceeded 1 ms
             accepted_commands=int(status.get("accepted", 0)),
             last_rejection=self.last_rejection,
+            drive_timeouts=self.drive_timeouts,
+            drive_timeout_s=DRIVE_TIMEOUT_S,
         )
+
+
+def _gone() -> None:
+    """The probe of a client that disconnected."""
+    return None
+
+
+def _tick_p50_us(status: dict[str, Any]) -> float | None:
+    """The bridge's median tick time over its last 1000 ticks (status `tick_profile_us`)."""
+    tick = (status.get("tick_profile_us") or {}).get("tick") or {}
+    p50 = tick.get("p50")
+    return float(p50) if isinstance(p50, int | float) else None

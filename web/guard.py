@@ -23,9 +23,12 @@ waits for the bind. `start_guarded_viser` replaces that `serve` only while it bu
 ViserServer (under a lock), and the replacement takes only a call from viser's module
 (`ws_handler.__module__`) on the first thread that makes one: every other caller, before,
 during and after, gets websockets' own `serve` untouched. It puts `UiGate` in front of viser's
-`process_request`. Afterwards it checks that the server listening on the bound port runs our
-`process_request`; if viser's internals moved so that it does not, it stops the server and
-raises `UiGuardError`: the UI is never served unguarded without a loud failure.
+`process_request`, and any websocket options the caller asks for (the remote UI's keepalive:
+`ping_interval` / `ping_timeout`, websockets' defaults 20 s / 20 s being far too slow to notice
+a cut network under a moving robot). Afterwards it checks that the server listening on the
+bound port runs our `process_request`; if viser's internals moved so that it does not, it
+stops the server and raises `UiGuardError`: the UI is never served unguarded without a loud
+failure.
 """
 
 from __future__ import annotations
@@ -213,6 +216,7 @@ class _Claim:
     """The `serve` calls of the one ViserServer being built (port retries included)."""
 
     gate: UiGate
+    websocket_options: dict[str, Any] = field(default_factory=dict)  # for `serve`, e.g. pings
     open: bool = True
     thread: threading.Thread | None = None
     served: list[tuple[Any, ProcessRequest]] = field(default_factory=list)  # (Server, ours)
@@ -228,12 +232,16 @@ class _Claim:
 _INSTALL_LOCK = threading.Lock()  # one guarded ViserServer built at a time
 
 
-def start_guarded_viser(gate: UiGate, **viser_kwargs: Any) -> viser.ViserServer:
+def start_guarded_viser(
+    gate: UiGate, websocket_options: dict[str, Any] | None = None, **viser_kwargs: Any
+) -> viser.ViserServer:
     """`viser.ViserServer(**viser_kwargs)` with `gate` in front of every request it answers.
-    Raises UiGuardError (the server stopped) when the gate could not be installed."""
+    `websocket_options`: extra keyword arguments of websockets' `serve` (only `ping_interval`
+    and `ping_timeout` [s] are meant). Raises UiGuardError (the server stopped) when the gate
+    could not be installed."""
     with _INSTALL_LOCK:
         original = ws_server.serve
-        claim = _Claim(gate)
+        claim = _Claim(gate, dict(websocket_options or {}))
         wrapper = _guarding_serve(original, claim)
         ws_server.serve = wrapper  # type: ignore[misc, assignment]
         try:
@@ -258,6 +266,7 @@ def _guarding_serve(original: Any, claim: _Claim) -> Callable[..., Any]:
             if claim.takes(handler):
                 ours = _chain(claim.gate, kwargs.get("process_request"))
                 kwargs["process_request"] = ours
+                kwargs.update(claim.websocket_options)
                 served = original(handler, *args, **kwargs)
                 claim.served.append((served.server, ours))
                 return served

@@ -27,13 +27,28 @@ too: safety) calling `loop.arm()`, `loop.release()`, `loop.estop()` — the call
 /api/teleop router makes, so UI and API share one path. The render thread shows the bridge's
 mode, leaseholder, stop reason, command age and rejects at 10 Hz (read live from
 `teleop_status()`, not from the last snapshot: a dead bridge sends no snapshots), a banner while
-the link is down or after a bridge restart ("re-arm"), and notifies every client once per such
-event. Sim-only controls (play/pause/reset/step, speed, controller, compare, robot / scenario,
-push) are built disabled and without a callback: the bridge owns its clock and its body.
+the link is down, while the robot is halted (why, in words: "stopped: the operator's connection
+was lost — press Arm to resume") or after a bridge restart ("re-arm"), and notifies every client
+once per such event. Sim-only controls (play/pause/reset/step, speed, controller, compare,
+robot / scenario, push) are built disabled and without a callback: the bridge owns its clock
+and its body.
 
 Teleop: while this client's operator holds a non-zero speed, the render thread re-sends it every
 `TELEOP_REFRESH_S` (12.5 Hz): the loop brakes to a stop when a drive is not refreshed within
 its timeout (0.5 s), so a closed tab or a lost connection stops the robot.
+
+Deadman (remote): the server pings every browser's websocket every `PING_INTERVAL_S`; the
+browser's network stack answers while the page is open, so the answer is the tab's heartbeat.
+Each client is registered with the RemoteLoop as its own source (`ui:<client id>`, through
+`watch_client` with `client_silence_s`) and every command it gives names that source; when the
+owner's tab closes (viser's disconnect callback: `forget_client` first thing) or stops answering
+for server.remote.BROWSER_FRESH_S (300 ms), the app stops feeding the bridge and the bridge's
+watchdog stops the robot (server/remote.py, "Deadman"). A socket whose ping stays unanswered for
+`PING_TIMEOUT_S` is closed, so the role moves on: longer than the deadman's 300 ms, because a
+tab that has just loaded its scene can lag that long (seen on the 2-core VM with software GL),
+and a socket closed for it would reset the tab's GUI and its role, not only stop the robot. The
+page's visibility is not watched: a hidden tab that still answers its pings keeps the robot
+armed.
 
 Access (web/guard.py, `policy`: server.guard.AccessPolicy): every HTTP request and the websocket
 handshake must carry a `Host` the UI serves under and no foreign `Origin` (else 403), so a web
@@ -55,6 +70,7 @@ from typing import Any
 import numpy as np
 import viser
 from pydantic import ValidationError
+from websockets.protocol import State as WsState
 
 from robots import list_robots, list_scenarios
 from server import commands as cmds
@@ -88,6 +104,18 @@ TELEOP_DV_MPS, TELEOP_DOMEGA_RADPS = 0.1, 0.2
 TELEOP_REFRESH_S = 0.08  # re-send a held drive at 12.5 Hz (the loop's drive timeout is 0.5 s)
 TELEOP_TAKEOVER_S = 0.5  # the loop's drive differs this long (API, timeout): stop refreshing
 REMOTE_ACTIONS = ("arm", "release", "estop")  # RemoteLoop methods, as /api/teleop calls them
+PING_INTERVAL_S = 0.1  # remote UI: websocket keepalive period; the pong is the tab's heartbeat
+PING_TIMEOUT_S = 3.0  # unanswered this long: the socket is closed (the deadman acted long before)
+HALTED_MODES = ("stopping", "stopped", "estop", "fallen")
+STOP_CAUSES = {  # the bridge's stop reasons (docs/protocol.md "Modes and safety rules") in words
+    "watchdog": "the bridge heard nothing from this app for 200 ms (app or link stalled)",
+    "lease_lost": "the app holding the lease went away (its liveliness token is gone)",
+    "released": "the lease was released",
+    "io_lost": "the bridge's network process died",
+    "overrun": "the bridge's control loop fell behind its deadline",
+    "fall": "the robot fell: torques are off",
+    "controller_failed": "the controller failed again and again: torques are off",
+}
 NO_SCENARIO = "(none)"
 DEFAULT_SCENARIO = "cup-tray"
 CONTROLLER_KINDS = ("hierarchical", "decoupled")
@@ -153,6 +181,11 @@ def start_ui(
     return UiHandle(ui.server, f"http://{shown}:{bound}", ui, bound, port)
 
 
+def client_source(client_id: int) -> str:
+    """A browser tab's name as a command source of the RemoteLoop (its deadman)."""
+    return f"ui:{client_id}"
+
+
 def _fmt(value: Any, spec: str = ".3g") -> str:
     if value is None:
         return "–"
@@ -174,8 +207,9 @@ def diagnostics_markdown(snap: Any) -> str:
     active = d.get("active_limits") or []
     binding = d.get("limits_binding") or []
     lines = [
-        f"**t** {snap.t_s:.3f} s · **RTF** {snap.realtime_factor:.2f} · "
-        f"**tick** {snap.tick_us_p50:.0f} µs · {'**paused**' if snap.paused else 'running'}",
+        f"**t** {snap.t_s:.3f} s · **RTF** {_fmt(snap.realtime_factor, '.2f')} · "
+        f"**tick** {_fmt(snap.tick_us_p50, '.0f')} µs · "
+        f"{'**paused**' if snap.paused else 'running'}",
         f"**robot** {getattr(snap, 'robot', '?')} · **scenario** "
         f"{getattr(snap, 'scenario', None) or NO_SCENARIO} · "
         f"**controller** {getattr(snap, 'controller_kind', '?')}"
@@ -204,13 +238,26 @@ def remote_markdown(view: dict[str, Any]) -> str:
     rejected = view.get("rejected") or {}
     by_reason = ", ".join(f"{k} {v}" for k, v in sorted(rejected.items()) if v)
     leaseholder = view.get("operator")
+    deadman = view.get("deadman") or {}
     lines = [
         f"**{view.get('robot_id', '?')}** · mode **{_fmt(view.get('mode'))}** · "
         f"{'connected' if view.get('connected') else '**not connected**'}",
         f"**leaseholder** {_fmt(leaseholder)}"
         + (" (this app)" if view.get("we_hold_lease") else "")
         + f" · app operator {_fmt(view.get('app_operator'))}",
-        f"**stop reason** {_fmt(view.get('stop_reason'))}",
+        f"**stop reason** {_fmt(view.get('stop_reason'))}"
+        + (f" — {words}" if (words := stop_words(view)) else ""),
+        f"**commanded by** {_fmt(deadman.get('owner'))}"
+        + (
+            f" · silent {_fmt(deadman.get('silence_ms'), '.0f')} ms "
+            f"(stops past {_fmt(deadman.get('fresh_ms'), '.0f')})"
+            if deadman.get("watched")
+            else ""
+        )
+        + f" · drive timeouts {_fmt(view.get('drive_timeouts', 0))}",
+        f"**bridge loop** RTF {_fmt(view.get('realtime_factor'), '.2f')} · "
+        f"overruns {_fmt(view.get('overruns'))} · deadline misses "
+        f"{_fmt(view.get('deadline_misses'))} · resyncs {_fmt(view.get('resyncs'))}",
         f"**last command** {_fmt(view.get('last_cmd_age_ms'), '.0f')} ms ago · "
         f"**status age** {_fmt(view.get('status_age_ms'), '.0f')} ms",
         f"**rejected** bridge {_fmt(view.get('rejected_total', 0))}"
@@ -222,6 +269,24 @@ def remote_markdown(view: dict[str, Any]) -> str:
     return "  \n".join(lines)
 
 
+def stop_words(view: dict[str, Any]) -> str | None:
+    """Why the remote robot is halted and what brings it back, in words; None unless halted."""
+    mode = view.get("mode")
+    if mode not in HALTED_MODES:
+        return None
+    reason = view.get("stop_reason") or ""
+    lapse = (view.get("deadman") or {}).get("lapse")
+    if reason == "watchdog" and lapse is not None:
+        cause = "the operator's connection was lost"
+    elif reason == "estop":
+        by = view.get("estop_by")
+        cause = "e-stop" + (f" by {by}" if by else "")
+    else:
+        cause = STOP_CAUSES.get(reason, reason or "no reason given")
+    action = "reset the twin or restart the bridge" if mode == "fallen" else "press Arm to resume"
+    return f"{mode}: {cause} — {action}"
+
+
 @dataclass
 class RemoteWatch:
     """What the render thread remembers of the bridge between frames: the link (up / down)
@@ -231,6 +296,7 @@ class RemoteWatch:
     connected: bool | None = None
     restarts: int = 0
     rearm_needed: bool = False
+    stop_shown: str | None = None  # the halted state last notified (its words)
 
     def update(self, view: dict[str, Any]) -> list[tuple[str, str, str]]:
         """The notifications (title, body, color) this view's changes call for."""
@@ -248,6 +314,11 @@ class RemoteWatch:
             )
         if connected is False and self.connected is not False:
             events.append(("Bridge not connected", _link_problem(view), "red"))
+        words = stop_words(view) if connected else None
+        if words is not None and _stop_key(words) != _stop_key(self.stop_shown):
+            events.append(("Robot stopped", words, "red"))
+        if connected:
+            self.stop_shown = words
         if view.get("mode") == "armed" and view.get("we_hold_lease"):
             self.rearm_needed = False
         self.connected, self.restarts = connected, restarts
@@ -256,12 +327,28 @@ class RemoteWatch:
     def banner(self, view: dict[str, Any]) -> str:
         if not view.get("connected"):
             return f"⚠️ **Bridge not connected** — {_link_problem(view)}"
+        words = stop_words(view)
+        if words is not None:
+            return f"⛔ **{words}**"
         if self.rearm_needed:
             return "⚠️ **Bridge restarted: re-arm** — it came back idle; press Arm to drive."
         return ""
 
 
+def _stop_key(words: str | None) -> str | None:
+    """Halted states differ by cause, not by stopping → stopped (one notice per stop)."""
+    if words is None:
+        return None
+    mode, _, rest = words.partition(": ")
+    return rest if mode in ("stopping", "stopped") else words
+
+
 def _link_problem(view: dict[str, Any]) -> str:
+    if view.get("session_open") is False:
+        return (
+            f"the app cannot reach bridge {view.get('robot_id')!r} (or its router) yet; "
+            "retrying every second"
+        )
     if not view.get("bridge_alive"):
         return f"no liveliness token from bridge {view.get('robot_id')!r}"
     age = view.get("status_age_ms")
@@ -284,12 +371,26 @@ class WheelieUi:
         self.robot = loop.robot
         self.presets_dir = Path(presets_dir)
         self.remote = hasattr(loop, "teleop_status")  # a server.remote.RemoteLoop
+        self.deadman = self.remote and hasattr(loop, "watch_client")  # per-client sources
         self.remote_watch = RemoteWatch()
         self.scene_period_s = 1.0 / scene_hz
         self.policy = policy or AccessPolicy.for_bind(host)
+        pings = {"ping_interval": PING_INTERVAL_S, "ping_timeout": PING_TIMEOUT_S}
         self.server = start_guarded_viser(
-            UiGate(self.policy), host=host, port=port, label="Wheelie", verbose=False
+            UiGate(self.policy),
+            websocket_options=pings if self.remote else None,
+            host=host,
+            port=port,
+            label="Wheelie",
+            verbose=False,
         )
+        if self.deadman and self._live_connections() is None:
+            self.server.stop()
+            raise WebError(
+                f"viser {viser.__version__} no longer exposes its client connections "
+                "(_websock_server._live_connections): the remote UI cannot watch its tabs' "
+                "heartbeats (web/ui.py client_silence_s); not served"
+            )
         self.server.gui.configure_theme(
             control_layout="floating",
             control_width="large",
@@ -380,6 +481,10 @@ class WheelieUi:
 
     # --- clients and roles --------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:
+        client_id = client.client_id
+        if self.deadman:
+            source = client_source(client_id)
+            self.loop.watch_client(source, lambda: self.client_silence_s(client_id))
         panel = ClientPanel(self, client, self._latest)
         with self._panels_lock:
             self.panels[client.client_id] = panel
@@ -387,6 +492,8 @@ class WheelieUi:
         panel.set_operator(self.roles.is_operator(client.client_id))
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        if self.deadman:  # first: the tab that commanded is gone, the robot must not wait
+            self.loop.forget_client(client_source(client.client_id))
         with self._panels_lock:
             panel = self.panels.pop(client.client_id, None)
         if panel is not None:
@@ -408,6 +515,33 @@ class WheelieUi:
         with self._panels_lock:
             return sorted(self.panels)
 
+    # --- the tabs' heartbeats (remote deadman) ---------------------------------------------
+    def _live_connections(self) -> dict[int, Any] | None:
+        """viser's websocket connection of each live client (viser 1.1.1 internals)."""
+        live = getattr(getattr(self.server, "_websock_server", None), "_live_connections", None)
+        return live if isinstance(live, dict) else None
+
+    def client_silence_s(self, client_id: int) -> float | None:
+        """At most how long ago this client's browser answered a keepalive ping [s]; None once
+        its socket is closed (tab closed, browser killed) or not open. The browser answers
+        pings while the page's socket lives; websockets keeps each ping's send time in
+        `pending_pings` until its pong, and pings every PING_INTERVAL_S, so silence is bounded
+        by the oldest unanswered ping's wait plus one interval."""
+        connection = (self._live_connections() or {}).get(client_id)
+        if connection is None or connection.state is not WsState.OPEN:
+            return None
+        sent_s = [sent for _, sent in list(connection.pending_pings.values())]
+        waited_s = time.monotonic() - min(sent_s) if sent_s else 0.0
+        return waited_s + PING_INTERVAL_S
+
+    def loop_submit(self, client_id: int | None, cmd: Any) -> None:
+        """Hand `cmd` to the loop, naming the client as its source where the loop watches
+        sources (a RemoteLoop: the deadman)."""
+        if self.deadman and client_id is not None:
+            self.loop.submit(cmd, source=client_source(client_id))
+        else:
+            self.loop.submit(cmd)
+
     # --- the command path ----------------------------------------------------------------
     def submit(self, client_id: int | None, build: Callable[[], Any]) -> bool:
         """Build a command (pydantic validates) and hand it to the loop; operator only."""
@@ -426,7 +560,7 @@ class WheelieUi:
             if panel is not None:
                 panel.notify("Command rejected", str(exc), "red")
             return False
-        self.loop.submit(cmd)
+        self.loop_submit(client_id, cmd)
         return True
 
     def remote_action(self, client_id: int | None, action: str) -> bool:
@@ -443,7 +577,10 @@ class WheelieUi:
         for other in self._panel_list():
             other.hold_drive()
         # estop is sent even when the bridge looks gone; arm is refused then (as the API's 503)
-        refusal = getattr(self.loop, action)()  # arm's reason, or None (estop, release: None)
+        if action == "arm" and self.deadman:
+            refusal = self.loop.arm(source=client_source(client_id))  # this tab owns the motion
+        else:
+            refusal = getattr(self.loop, action)()  # arm's reason, or None (estop, release)
         if refusal is not None:
             if panel is not None:
                 panel.notify("Not armed", refusal, "red")
@@ -961,7 +1098,7 @@ class ClientPanel:
                 self.gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT), self._on_step
             )
             self.speed = self._sim_control(
-                self.gui.add_slider("Speed ×", 0.05, 4.0, 0.05, float(snap.speed)),
+                self.gui.add_slider("Speed ×", 0.05, 4.0, 0.05, float(snap.speed or 1.0)),
                 lambda e: self._submit(e, lambda: cmds.SetSpeed(factor=float(e.target.value))),
             )
             self.controller = self._sim_control(
@@ -1222,7 +1359,7 @@ class ClientPanel:
         if not self.ui.roles.is_operator(self.client_id):
             self.teleop_active = False
             return
-        self.ui.loop.submit(cmds.SetDrive(v=self.drive_v, omega=self.drive_omega))
+        self.ui.loop_submit(self.client_id, cmds.SetDrive(v=self.drive_v, omega=self.drive_omega))
 
     def _sync_drive(self, snap: Any) -> None:
         """Sliders show the loop's drive; while teleoperating, this client's drive is the
@@ -1327,7 +1464,7 @@ class ClientPanel:
             for key, handle in handles.items():
                 value = params.get(key)
                 self._sync(handle, None if value is None else type(handle.value)(value))
-        self._sync(self.speed, float(snap.speed))
+        self._sync(self.speed, None if snap.speed is None else float(snap.speed))
         if self.timeline is not None:
             self._sync(
                 self.timeline, float(np.clip(snap.t_s, self.timeline.min, self.timeline.max))

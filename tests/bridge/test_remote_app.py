@@ -1,13 +1,15 @@
 """`wheelie serve --remote` end to end: a bridge subprocess (MuJoCo twin, the hierarchical
 controller on wip7) and the app as its own subprocess, real Zenoh and real HTTP on free loopback
-ports. The app's API drives the twin, killing the app stops the robot balanced, and a bridge
-restart shows in the app's API."""
+ports. The app's API drives the twin (refreshing its drive, which otherwise expires after 0.5 s
+as in the local sim), `/api/state` shows only figures the bridge measured, killing the app stops
+the robot balanced, and a bridge restart shows in the app's API."""
 
 from __future__ import annotations
 
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import bridge_harness as h
@@ -70,13 +72,48 @@ def remote_view(state: dict) -> dict:
     return state["diagnostics"]["remote"]
 
 
-def arm_and_drive(api: httpx.Client, v_mps: float) -> dict:
+def arm(api: httpx.Client) -> dict:
     poll(api, "/api/teleop/status", lambda s: s["connected"])
     assert api.post("/api/teleop/arm").status_code == 202
     poll(api, "/api/teleop/status", lambda s: s["mode"] == "armed" and s["we_hold_lease"])
-    start = poll(api, "/api/state", lambda s: remote_view(s)["mode"] == "armed")
-    assert api.put("/api/drive", json={"v": v_mps, "omega": 0.0}).status_code == 202
-    return start
+    return poll(api, "/api/state", lambda s: remote_view(s)["mode"] == "armed")
+
+
+class DriveRefresher:
+    """An API client holding a speed: PUT /api/drive every `period_s` (an API drive expires
+    0.5 s after its last refresh, docs/protocol.md "The app side")."""
+
+    def __init__(self, api: httpx.Client, v_mps: float, period_s: float = 0.1):
+        self._api, self._v_mps, self._period_s = api, v_mps, period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._api.put("/api/drive", json={"v": self._v_mps, "omega": 0.0})
+            except httpx.HTTPError:
+                return  # the app went away (the test kills it)
+            self._stop.wait(self._period_s)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+
+def check_measured_figures(state: dict, bridge_status: dict) -> None:
+    """`/api/state` claims no speed or real-time factor it did not measure, and shows the
+    bridge's loop counters under their own names."""
+    remote = remote_view(state)
+    assert state["speed"] is None  # the bridge runs its own clock: no speed factor
+    rtf = state["realtime_factor"]
+    assert rtf == remote["realtime_factor"]
+    assert rtf is None or 0.05 < rtf < 20.0, rtf  # measured from the state frames
+    for name in ("overruns", "deadline_misses", "resyncs"):
+        assert isinstance(remote[name], int), (name, remote[name])
+        assert remote[name] <= bridge_status[name] + 1000, name  # the same counter, a bit older
+    assert state["overruns"] == remote["overruns"]
 
 
 @pytest.fixture
@@ -94,18 +131,22 @@ def test_app_drives_the_twin_and_dying_app_stops_it_balanced(ports, tmp_path):
         h.wait_line(app, "API:", timeout_s=60.0)
         api = httpx.Client(base_url=f"http://127.0.0.1:{ports['api']}", timeout=5.0)
         assert httpx.get(f"http://127.0.0.1:{ports['ui']}", timeout=5.0).status_code == 200
-        start = arm_and_drive(api, 0.3)
+        start = arm(api)
+        refresher = DriveRefresher(api, 0.3)
         # the twin moves: the bridge's status and the app's snapshot (its telemetry) agree
         moving = watcher.wait(
             lambda s: (s["v"] or 0.0) > 0.1 and s["mode"] == "armed", timeout_s=20.0
         )
         state = poll(api, "/api/state", lambda s: s["qpos"][0] > start["qpos"][0] + 0.05)
         assert state["robot"] == "wip7" and remote_view(state)["operator"] == "pilot"
+        check_measured_figures(state, watcher.status)
+        assert remote_view(state)["drive_timeouts"] == 0  # refreshed: never expired
         assert api.post("/api/pause").status_code == 202  # no remote twin: counted locally
         poll(api, "/api/teleop/status", lambda s: s["local_rejected"] >= 1)
         # the app dies mid-drive: its token goes, the bridge stops the robot balanced
         app.send_signal(signal.SIGKILL)
         app.wait()
+        refresher.stop()
         stopping = watcher.wait(lambda s: s["mode"] in ("stopping", "stopped", "fallen"))
         assert stopping["stop_reason"] in ("lease_lost", "watchdog")
         stopped = watcher.wait(lambda s: s["mode"] in ("stopped", "fallen"), timeout_s=20.0)
@@ -128,7 +169,14 @@ def test_bridge_restart_shows_in_the_app(ports, tmp_path):
         api = httpx.Client(base_url=f"http://127.0.0.1:{ports['api']}", timeout=5.0)
         first = poll(api, "/api/teleop/status", lambda s: s["connected"] and s["boot_id"])
         assert api.post("/api/teleop/arm").status_code == 202
-        poll(api, "/api/teleop/status", lambda s: s["we_hold_lease"])
+        poll(api, "/api/teleop/status", lambda s: s["we_hold_lease"] and s["mode"] == "armed")
+        # one PUT /api/drive and no refresh: it expires after 0.5 s, the robot stays armed
+        assert api.put("/api/drive", json={"v": 0.2, "omega": 0.0}).status_code == 202
+        sent_s = time.monotonic()
+        expired = poll(api, "/api/teleop/status", lambda s: s["drive_timeouts"] == 1)
+        assert time.monotonic() - sent_s >= 0.5 and expired["drive"] == {"v": 0.0, "omega": 0.0}
+        time.sleep(0.5)
+        assert api.get("/api/teleop/status").json()["mode"] == "armed"
         bridge.send_signal(signal.SIGKILL)
         bridge.wait()
         gone = poll(api, "/api/state", lambda s: not remote_view(s)["bridge_alive"])
