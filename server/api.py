@@ -19,6 +19,9 @@ What is checked, in order:
    fields, known names → 422 `{"message": "field=value: why; ...", "detail": [...]}`. An error
    echoes at most 200 characters of an input, never the whole body. Malformed Unicode (invalid
    UTF-8, lone surrogates) → 400/422. `POST /api/runs` beyond the job queue's bound → 429.
+   `POST /api/sweeps`: the body is a sweep spec (server/sweep.py, docs/sweeps.md) as JSON, its
+   keys checked against the robot and scenario too (422 naming the bad key); 429 beyond the
+   sweep queue's bound.
 
 `POST /api/estop` is refused by nothing but steps 1-2. OpenAPI at /docs.
 """
@@ -45,6 +48,13 @@ from server import commands as cmds
 from server.guard import AccessPolicy, GuardError
 from server.jobs import BadJobError, JobManager, JobQueueFullError, UnknownJobError
 from server.recording import RUNS_DIR, list_recordings
+from server.sweep import (
+    SpecError,
+    SweepManager,
+    SweepQueueFullError,
+    SweepRequest,
+    UnknownSweepError,
+)
 from web import presets
 
 MAX_BODY_BYTES = 64 * 1024  # the largest command is well under 2 KiB
@@ -112,9 +122,12 @@ def create_app(
     runs_dir: str = str(RUNS_DIR),
     presets_dir: str | Path = "presets",
     policy: AccessPolicy | None = None,
+    sweeps: SweepManager | None = None,
 ) -> FastAPI:
     """`loop`: anything with submit(cmd), snapshot() and robot (SimLoop, RemoteLoop, ReplayLoop).
     `presets_dir`: where the task presets live (the UI's folder: web.ui.DEFAULT_PRESETS_DIR).
+    `sweeps`: the background sweeps' manager (default: one made at the first POST /api/sweeps,
+    writing under runs_dir/sweeps).
     `policy`: who may call (default: a loopback server's, with `token`); its token is the one
     checked, so `token` must be None or the same."""
     policy = resolve_policy(policy, token)
@@ -361,6 +374,46 @@ def create_app(
         try:
             return jobs.get(job_id)
         except UnknownJobError as exc:
+            raise HTTPException(404, _text(str(exc))) from exc
+
+    # --- sweeps (`wheelie sweep` as a background job) ----------------------------------
+    made: list[SweepManager] = [sweeps] if sweeps is not None else []
+
+    def sweep_manager() -> SweepManager:
+        if not made:  # made on first use: an app that never sweeps starts no thread for it
+            made.append(SweepManager(Path(runs_dir) / "sweeps"))
+        return made[0]
+
+    @route(
+        "post",
+        "/api/sweeps",
+        status_code=202,
+        responses={429: problem("too many sweeps queued")},
+    )
+    def post_sweep(req: SweepRequest) -> dict[str, Any]:
+        """Queue a sweep: its points run in worker processes; progress in GET /api/sweeps/{id}."""
+        manager = sweep_manager()
+        try:
+            sweep_id = manager.submit(req)
+        except SpecError as exc:  # the handler of body errors: loc kept whole, value echoed short
+            err = {"loc": ("body", *exc.loc), "msg": exc.why, "type": "value_error"}
+            raise RequestValidationError([{**err, "input": exc.value}]) from exc
+        except SweepQueueFullError as exc:
+            raise HTTPException(429, str(exc)) from exc
+        return {"id": sweep_id, **manager.get(sweep_id)}
+
+    @route("get", "/api/sweeps")
+    def list_sweeps() -> list[dict[str, Any]]:
+        return sweep_manager().list() if made else []
+
+    @route("get", "/api/sweeps/{sweep_id}", responses={404: problem("no such sweep")})
+    def get_sweep(sweep_id: str) -> dict[str, Any]:
+        """A sweep's status, points done and failed, progress, ETA, and at the end its summary."""
+        try:
+            if not made:
+                raise UnknownSweepError(sweep_id)
+            return made[0].get(sweep_id)
+        except UnknownSweepError as exc:
             raise HTTPException(404, _text(str(exc))) from exc
 
     @route("get", "/api/recordings")

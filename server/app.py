@@ -80,6 +80,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs-dir", default="runs", help="where recordings and runs go")
     parser.add_argument("--no-record", action="store_true", help="do not record the session")
     parser.add_argument("--no-ui", action="store_true", help="serve the API only")
+    from server.recording import DEFAULT_RATE_HZ, record_rate_hz
+
+    parser.add_argument(
+        "--record-rate",
+        type=record_rate_hz,
+        default=DEFAULT_RATE_HZ,
+        metavar="HZ",
+        help="state channels of the session recording per second of sim time (default "
+        f"{DEFAULT_RATE_HZ:g}; the live loop samples its state at 100 Hz: docs/recordings.md)",
+    )
+    parser.add_argument(
+        "--foxglove-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the session live to Foxglove (WebSocket, loopback only: docs/recordings.md)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -300,6 +317,9 @@ def _serve(
             recorder.close()
         return 2
     loop.start()
+    from server import foxglove_live
+
+    foxglove = foxglove_live.start(args, loop, recorder)  # recording extras, live Foxglove
     if args.remote:
         _check_bridge(loop)
     ui = None if args.no_ui else _start_ui(loop, args.host, args.ui_port, policy)
@@ -318,6 +338,7 @@ def _serve(
     code = 0 if stop.is_set() else 1
     if code:
         print("wheelie serve: the API server stopped unexpectedly", file=sys.stderr)
+    foxglove.stop()
     _shutdown(ui, api_server, api_thread, loop, jobs, recorder)
     return code
 

@@ -14,9 +14,12 @@ SUBCOMMANDS = {
     "run": ("server.runner", "run a scenario headless and write metrics, plots, recording"),
     "serve": ("server.app", "start the app: sim loop, browser UI and HTTP API"),
     "replay": ("server.replay", "open a recording in the UI with a timeline"),
+    "recover": ("server.recording_recover", "rewrite a killed recording with its summary"),
     "bridge": ("server.bridge", "run the robot bridge (controller + backend) on Zenoh"),
     "bench": ("bench.harness", "benchmark the control loop and its parts"),
     "stress": ("server.stress", "bisect a controller's push, friction or payload margin"),
+    "sweep": ("server.sweep", "run a scenario over a grid or sample of parameters"),
+    "tune": ("server.tune", "optimise parameters of a scenario (Optuna) into a task preset"),
     "warmup": ("server.warmup", "compile the controllers' numba kernels into the cache"),
 }
 

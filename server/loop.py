@@ -985,8 +985,9 @@ class SimLoop:
         data = self._main.backend.data
         if data.time + 1e-9 < self._next_record_t_s:
             return
-        self._next_record_t_s = data.time + 1.0 / RECORD_HZ
-        self._recorder.record_state(float(data.time), data.qpos, data.qvel)
+        # the recorder's own rate (`--record-rate`, up to the control rate) paces it
+        self._next_record_t_s = data.time + 1.0 / getattr(self._recorder, "rate_hz", RECORD_HZ)
+        self._recorder.record_state(float(data.time), data.qpos, data.qvel, self._main.last_tau)
         diag = dict(self._main.last_output.diagnostics) if self._main.last_output else {}
         diag.update(self._diag_extra)
         diag["drive_timeouts"] = self._drive_timeouts

@@ -19,17 +19,19 @@ import mujoco
 import numpy as np
 
 from controllers.errors import ModelError
-from controllers.interface import Targets
+from controllers.interface import Goal, Targets
 from robots import RobotError, list_robots, load_robot
 from server.backends import SimBackend, SimDivergedError
 from server.loop import ControllerUnavailableError, FallDetector, jsonable, make_controller
 from server.monitors import CupWatch, cup_in_tray_m
+from server.recording import record_rate_hz
 from server.scenarios import Push, Scenario, ScenarioError, load_scenario
 
 FALL_THETA_RAD = 1.0
 GOAL_TOL_M = 0.05
 GOAL_SPEED_TOL_MPS = 0.05
-RECORD_EVERY = 10  # ticks: 100 Hz recording and metrics sampling
+RECORD_EVERY = 10  # ticks: 100 Hz metrics sampling and diagnostics / views recording
+RUN_RECORD_RATE_HZ = 100.0  # --record-rate 1000 for the control rate: docs/recordings.md
 
 
 def add_arguments(parser) -> None:
@@ -41,6 +43,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="override [s]")
     parser.add_argument("--out", default=None, help="output folder (default runs/<...>)")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--record-rate",
+        type=record_rate_hz,
+        default=RUN_RECORD_RATE_HZ,
+        metavar="HZ",
+        help="state channels of run.mcap per second of sim time, at most the 1 kHz control "
+        f"rate (default {RUN_RECORD_RATE_HZ:g}; docs/recordings.md has the sizes)",
+    )
 
 
 @dataclass
@@ -74,6 +84,7 @@ def main(args) -> int:
             args.duration,
             args.out,
             progress=None if args.no_progress else _bar(),
+            record_rate_hz=args.record_rate,
         )
     except (RobotError, ScenarioError, ControllerUnavailableError, ModelError, ValueError) as exc:
         print(f"wheelie run: {exc}", file=sys.stderr)
@@ -102,8 +113,10 @@ def run_scenario(
     duration_s: float | None = None,
     out_dir: str | Path | None = None,
     progress: Callable[[float], None] | None = None,
+    record_rate_hz: float = RUN_RECORD_RATE_HZ,
 ) -> dict:
-    """Run one scenario; returns the metrics (also written to out_dir/metrics.json)."""
+    """Run one scenario; returns the metrics (also written to out_dir/metrics.json and, as the
+    `wheelie.metrics` metadata, to the recording)."""
     rig = prepare_scenario(robot_name, scenario_name, controller)
     scenario, robot, backend, ctrl = rig.scenario, rig.robot, rig.backend, rig.controller
     out = (
@@ -115,30 +128,33 @@ def run_scenario(
     out.mkdir(parents=True, exist_ok=True)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
     monitor = RunMonitor(robot, scenario, backend)
-    from server.recording import Recorder
+    from server import commands as cmds
+    from server.recording import ControllerViews, Recorder, controller_parameters, targets_summary
 
-    with Recorder(
-        out / "run.mcap",
-        meta={"robot": robot_name, "scenario": scenario_name, "controller": controller},
-    ) as rec:
-        rec.record_command(
-            0.0,
-            {
-                "type": "SetGoal",
-                "x": scenario.goal.x_m,
-                "y": scenario.goal.y_m,
-                "heading": scenario.goal.heading_rad,
-            },
-            None,
-        )
+    meta = {"robot": robot_name, "scenario": scenario_name, "controller": controller}
+    with Recorder(out / "run.mcap", meta, robot=robot, rate_hz=record_rate_hz) as rec:
+        goal = scenario.goal
+        set_goal = cmds.SetGoal(x=goal.x_m, y=goal.y_m, heading=goal.heading_rad)
+        rec.record_command(0.0, cmds.command_to_dict(set_goal), None)  # the name live uses
+        rec.record_parameters(controller_parameters(ctrl))
+        views = ControllerViews()
+
+        def record_tick(output) -> None:  # every tick: the recorder keeps its rate's share
+            rec.record_state(backend.t_s, backend.data.qpos, backend.data.qvel, output.tau)
 
         def record(output) -> None:
-            rec.record_state(backend.t_s, backend.data.qpos, backend.data.qvel)
             rec.record_diagnostics(backend.t_s, jsonable(output.diagnostics))
+            if views.due(backend.t_s):  # at the MPC path's 10 Hz: each update costs ~50 µs
+                views.update(ctrl)
+                summary = targets_summary(rig.targets)
+                rec.record_views(backend.t_s, summary, views.plan_xy, views.mpc_pred_xy)
 
-        wall = _run_loop(rig, monitor, duration, on_sample=record, progress=progress)
-    metrics = monitor.metrics(controller, wall)
-    metrics["success"] = success(metrics, scenario.success)
+        wall = _run_loop(
+            rig, monitor, duration, on_sample=record, progress=progress, on_tick=record_tick
+        )
+        metrics = monitor.metrics(controller, wall)
+        metrics["success"] = success(metrics, scenario.success)
+        rec.record_metrics(metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     from server.plots import write_plots
 
@@ -152,9 +168,11 @@ def _run_loop(
     duration_s: float,
     on_sample: Callable[[object], None] | None = None,
     progress: Callable[[float], None] | None = None,
+    on_tick: Callable[[object], None] | None = None,
 ) -> float:
     """Reset the controller and step the closed loop for duration_s (or until a fall); every
-    RECORD_EVERY ticks the monitor observes and `on_sample(output)` runs. Returns wall time [s]."""
+    RECORD_EVERY ticks the monitor observes and `on_sample(output)` runs, every tick
+    `on_tick(output)` (the recording's state). Returns wall time [s]."""
     backend, ctrl, scenario, targets = rig.backend, rig.controller, rig.scenario, rig.targets
     wall0 = time.perf_counter()
     ctrl.reset(backend.read(), targets)
@@ -171,6 +189,8 @@ def _run_loop(
         except SimDivergedError:
             monitor.fell = True
             break
+        if on_tick is not None:
+            on_tick(output)
         if i % RECORD_EVERY == 0:  # metrics at 100 Hz: per-tick checks cost as much as
             monitor.observe(ctrl, output)  # the controller itself
             if on_sample is not None:
@@ -188,11 +208,18 @@ class Overrides:
 
     pushes replaces the scenario's pushes when not None; sliding_friction sets column 0 of
     `geom_friction` of every geom of each named body; body_mass_kg sets each named body's mass,
-    its inertia scaled by the same factor (a body's shape, so its inertia ellipsoid, is kept)."""
+    its inertia scaled by the same factor (a body's shape, so its inertia ellipsoid, is kept).
+    tasks: task name -> {weight, kp, kv, enabled} over the scenario's task settings (as the API's
+    SetTask edits them); mpc: `controller.mpc_params` attribute -> value (a scalar fills an array
+    attribute, a tuple replaces it whole, as the API's SetMpc); goal replaces the scenario's goal
+    (the plan's and the metrics' alike). A sweep point's (server/sweep.py)."""
 
     pushes: tuple[Push, ...] | None = None
     sliding_friction: dict[str, float] = field(default_factory=dict)
     body_mass_kg: dict[str, float] = field(default_factory=dict)
+    tasks: dict[str, dict[str, float | bool]] = field(default_factory=dict)
+    mpc: dict[str, float | int | tuple[float, ...]] = field(default_factory=dict)
+    goal: Goal | None = None
 
 
 def apply_overrides(rig: ScenarioRig, overrides: Overrides) -> ScenarioRig:
@@ -208,9 +235,44 @@ def apply_overrides(rig: ScenarioRig, overrides: Overrides) -> ScenarioRig:
     if overrides.body_mass_kg:
         mujoco.mj_setConst(m, rig.backend.data)  # subtree masses, constraint inverse weights
     rig.backend.reset()
+    _override_tasks(rig.controller, overrides.tasks)
+    _override_mpc(rig.controller, overrides.mpc)
+    if overrides.goal is not None:  # the plan (targets) and the metrics (scenario) see one goal
+        goal = replace(overrides.goal)
+        rig = replace(rig, scenario=replace(rig.scenario, goal=goal), targets=Targets(goal=goal))
     if overrides.pushes is None:
         return rig
     return replace(rig, scenario=replace(rig.scenario, pushes=tuple(overrides.pushes)))
+
+
+def _override_tasks(ctrl, tasks: dict[str, dict[str, float | bool]]) -> None:
+    """New TaskParams objects (the QP rederives its gains when they differ by value)."""
+    params = getattr(ctrl, "task_params", {})
+    for name, values in tasks.items():
+        if name not in params:
+            raise ValueError(f"no task {name!r}; tasks: {', '.join(params)}")
+        params[name] = replace(params[name], **values)
+
+
+def _override_mpc(ctrl, values: dict[str, float | int | tuple[float, ...]]) -> None:
+    """Attributes of `ctrl.mpc_params` in the type and shape of the current ones."""
+    if not values:
+        return
+    mpc = getattr(ctrl, "mpc_params", None)
+    if mpc is None:
+        raise ValueError(f"the {type(ctrl).__name__} has no MPC parameters")
+    for name, value in values.items():
+        if name.startswith("_") or not hasattr(mpc, name):
+            raise ValueError(f"no MPC parameter {name!r}")
+        current = getattr(mpc, name)
+        if isinstance(current, np.ndarray):
+            new = np.asarray(value, dtype=float)
+            new = np.full(current.shape, float(new)) if new.ndim == 0 else new
+            if new.shape != current.shape:
+                raise ValueError(f"MPC {name}: shape {new.shape} != {current.shape}")
+        else:
+            new = int(value) if isinstance(current, int) else float(value)
+        setattr(mpc, name, new)
 
 
 def simulate(
@@ -219,10 +281,18 @@ def simulate(
     controller: str = "hierarchical",
     overrides: Overrides | None = None,
     duration_s: float | None = None,
+    mpc_thread: bool = True,
 ) -> dict:
     """One headless run as `wheelie run` makes it, without recording or plots: the metrics
-    (`success` per the scenario's criteria). duration_s overrides the scenario's."""
+    (`success` per the scenario's criteria). duration_s overrides the scenario's. mpc_thread
+    False: the MPC's stages run inline in the ticks, not on a worker thread (the same plans at
+    the same ticks, bit for bit: server/mpc_thread.py), for callers that give each run one core
+    (a sweep's worker per core, where the thread would only take a core from another run)."""
     rig = prepare_scenario(robot_name, scenario_name, controller)
+    if not mpc_thread and hasattr(rig.controller, "stage_runner"):
+        from controllers.ddp import InlineStages
+
+        rig.controller.stage_runner = InlineStages()  # the controller's own default
     if overrides is not None:
         rig = apply_overrides(rig, overrides)
     duration = rig.scenario.duration_s if duration_s is None else float(duration_s)

@@ -14,19 +14,19 @@ happen to excite less than a weaker one); where it is not, the search still retu
 saw pass next to one it saw fail, closer than tol, but possibly not the only such boundary. The
 search first brackets the boundary (from an untested anchor assumed to pass or fail, outward over
 a list of candidates), then narrows the bracket; with --jobs N it evaluates N points a round in
-parallel processes (a k-ary search: the bracket split into N + 1 parts).
+parallel processes (a k-ary search: the bracket split into N + 1 parts). The runs go through the
+sweep engine (server/sweep.py `ProcessEngine`: worker processes, a dead one replaced).
 
-Exit status 0 when a margin was measured, 2 on bad usage.
+Exit status 0 when a margin was measured, 1 when a trial run failed (raised or crashed: no
+verdict to bisect on), 2 on bad usage.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import sys
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -36,6 +36,7 @@ from robots import RobotError, list_robots, load_robot
 from server.loop import ControllerUnavailableError
 from server.runner import Overrides, simulate, success
 from server.scenarios import Push, Scenario, ScenarioError, load_scenario
+from server.sweep import Outcome, ProcessEngine, start_heading_rad
 
 PUSH_T_S = 2.0  # when the scenario has no push of its own
 PUSH_DURATION_S = 0.2
@@ -178,26 +179,33 @@ def run_trial(trial: Trial, value: float) -> dict:
     return {"value": value, "ok": trial.passed(metrics), **{k: metrics[k] for k in keys}}
 
 
+class TrialFailedError(Exception):
+    """A trial run raised or its worker died: it has no pass/fail to bisect on (exit 1)."""
+
+    def __init__(self, value: float, outcome: Outcome):
+        super().__init__(f"the trial at {value:.6g} {outcome.status}: {outcome.error}")
+        self.value, self.outcome = value, outcome
+
+
 class Evaluator:
-    """evaluate(points) for `search`: run_one(value) → a record with "value" and "ok" (picklable
-    when jobs > 1: the runs go to a process pool); keeps the records and counts them on a bar."""
+    """evaluate(points) for `search`: run_one(value) → a record with "value" and "ok"
+    (picklable: the runs go to `jobs` worker processes of the sweep engine); keeps the records
+    and counts them on a bar."""
 
     def __init__(
         self, run_one: Callable[[float], dict], jobs: int = 1, progress: str | None = None
     ):
         self.run_one = run_one
         self.records: list[dict] = []
-        self.pool = _start_pool(jobs) if jobs > 1 else None
+        self.engine = ProcessEngine(jobs)
         self.bar = _bar(progress) if progress else None  # after the fork: tqdm has a thread
 
     def __call__(self, points: list[float]) -> list[bool]:
-        if self.pool is None:
-            records = [self._done(self.run_one(x)) for x in points]
-        else:
-            futures = [self.pool.submit(self.run_one, x) for x in points]
-            for future in as_completed(futures):
-                self._done(future.result())
-            records = [f.result() for f in futures]
+        records: list[dict] = [{}] * len(points)
+        for outcome in self.engine.run(self.run_one, enumerate(points)):
+            if outcome.status != "ok":
+                raise TrialFailedError(points[outcome.index], outcome)
+            records[outcome.index] = self._done(outcome.value)
         self.records.extend(records)
         return [r["ok"] for r in records]
 
@@ -209,25 +217,15 @@ class Evaluator:
         return record
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(cancel_futures=True)
+        self.engine.close()
         if self.bar is not None:
             self.bar.close()
-
-
-def _start_pool(jobs: int) -> ProcessPoolExecutor:
-    """jobs worker processes, started now: forked on Linux (they inherit the loaded modules;
-    the parent has started no controller thread to lose), the platform's default elsewhere."""
-    linux = sys.platform.startswith("linux")
-    context = multiprocessing.get_context("fork" if linux else None)
-    pool = ProcessPoolExecutor(jobs, mp_context=context)
-    pool.submit(int).result()  # a fork context starts all the workers at the first submit
-    return pool
 
 
 def _bar(desc: str):
     from tqdm import tqdm
 
+    tqdm.monitor_interval = 0  # no thread: the engine may fork a worker to replace one
     return tqdm(desc=desc, unit="run", file=sys.stderr, leave=False)
 
 
@@ -278,6 +276,9 @@ def main(args) -> int:
     evaluate = Evaluator(partial(run_trial, trial), args.jobs, progress)
     try:
         result = search(evaluate, plan, tol, args.jobs)
+    except TrialFailedError as exc:
+        print(f"wheelie stress: {exc}", file=sys.stderr)
+        return 1
     finally:
         evaluate.close()
     report = make_report(trial, plan, result, evaluate.records, args.direction)
@@ -345,14 +346,6 @@ def _check_body(m: mujoco.MjModel, body: str, robot_name: str) -> None:
 
 def _push_t_s(scenario: Scenario) -> float:
     return scenario.pushes[0].t_s if scenario.pushes else PUSH_T_S
-
-
-def start_heading_rad(robot) -> float:
-    """The base's heading at the initial keyframe (as `RunMonitor` measures it)."""
-    d = robot.make_mj_data()
-    base = mujoco.mj_name2id(robot.mj_model, mujoco.mjtObj.mjOBJ_BODY, robot.frames["base_body"])
-    R = d.xmat[base].reshape(3, 3)
-    return math.atan2(-R[0, 1], R[1, 1])
 
 
 def make_report(

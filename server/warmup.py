@@ -38,6 +38,11 @@ def main(args) -> int:
         for kind in CONTROLLER_KINDS:
             seconds = warm(robot, kind)
             print(f"warmup: {robot} / {kind}: {seconds:.1f} s", file=sys.stderr)
+    from server.foxglove_messages import warm_kernels  # the recorder's kernels, once
+
+    t0 = time.perf_counter()
+    warm_kernels()
+    print(f"warmup: recording kernels: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0
 
 

@@ -17,7 +17,13 @@ from serverkit import hold_factory, wait_for
 
 from server import commands as cmds
 from server.loop import SimLoop
-from server.recording import Recorder, list_recordings, read_recording, session_path
+from server.recording import (
+    Recorder,
+    list_recordings,
+    read_file,
+    read_recording,
+    session_path,
+)
 from server.replay import Recording, ReplayLoop
 
 pytestmark = pytest.mark.e2e
@@ -29,19 +35,20 @@ def test_round_trip_and_foxglove_readable(tmp_path):
     path = tmp_path / "a.mcap"
     with Recorder(path, {"robot": "wip7"}) as rec:
         for i in range(50):
-            rec.record_state(i * 0.01, np.arange(3.0) + i, np.zeros(3))
+            rec.record_state(i * 0.01, np.arange(3.0) + i, np.zeros(3))  # not wip7's: /state only
         rec.record_command(0.2, {"type": "pause"}, None)
         rec.record_command(0.3, {"type": "set_task", "name": "x"}, "unknown task 'x'")
         rec.record_diagnostics(0.3, {"qp_status": "ok", "qp_iter": 7})
     messages = list(read_recording(path))
     topics = [m[0] for m in messages]
     assert topics.count("/state") == 50 and topics[0] == "/meta"
+    assert messages[0][2]["robot"] == "wip7"  # the wheelie.run metadata record
     states = [m for m in messages if m[0] == "/state"]
     assert states[7][1] == 0.07 and states[7][2]["qpos"] == [7.0, 8.0, 9.0]
     rejected = [m[2] for m in messages if m[0] == "/commands" and not m[2]["accepted"]]
     assert rejected == [
         {
-            "t": 0.3,
+            "sim_time_s": 0.3,
             "accepted": False,
             "reason": "unknown task 'x'",
             "command": {"type": "set_task", "name": "x"},
@@ -50,8 +57,8 @@ def test_round_trip_and_foxglove_readable(tmp_path):
     # a finished file has its summary: mcap's seeking reader (what Foxglove uses) sees schemas
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
-    assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
-    assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+    assert {s.encoding for s in summary.schemas.values()} == {"protobuf", "jsonschema"}
+    assert {c.message_encoding for c in summary.channels.values()} >= {"protobuf", "json"}
     assert list_recordings(tmp_path)[0]["name"] == "a.mcap"
     assert session_path("krang", "cup-tray", tmp_path).name.endswith("-krang-cup-tray.mcap")
 
@@ -76,6 +83,7 @@ def test_a_killed_writer_leaves_a_readable_file(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "recording"
+        wait_for(lambda: read_file(path).counts.get("/state", 0) > 20, timeout_s=20)  # flushed
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
