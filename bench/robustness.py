@@ -2,6 +2,7 @@
 docs/reproduction.md ("Robustness").
 
     python -m bench.robustness [--out DIR] [--jobs N]      # runs every search (~10 min, 2 cores)
+    python -m bench.robustness --push-duration 20           # pushes: back within 0.1 m by 20 s
     python -m bench.robustness --plot-only DIR/robustness.json
 
 Each margin is one `wheelie stress` search (server/stress.py) in a subprocess, as a user runs
@@ -40,8 +41,11 @@ def _stress(args: list[str]) -> dict:
     return json.loads(out)
 
 
-def run_all(jobs: int) -> list[dict]:
+def run_all(jobs: int, push_duration_s: float | None = None) -> list[dict]:
+    """Every search; push_duration_s: the push runs' length instead of the scenario's 10 s
+    (survived = not fallen and back within 0.1 m of the start by then)."""
     reports = []
+    duration = [] if push_duration_s is None else ["--duration", f"{push_duration_s:g}"]
     for controller in CONTROLLERS:
         for body, direction in PUSHES:
             reports.append(
@@ -59,6 +63,7 @@ def run_all(jobs: int) -> list[dict]:
                         direction,
                         "--jobs",
                         str(jobs),
+                        *duration,
                     ]
                 )
             )
@@ -153,11 +158,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="runs/robustness")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--plot-only", default=None, help="a robustness.json to draw again")
+    parser.add_argument("--push-duration", type=float, default=None, help="push runs' length [s]")
     args = parser.parse_args(argv)
     if args.plot_only:
         reports, out = json.loads(Path(args.plot_only).read_text()), Path(args.plot_only).parent
     else:
-        reports, out = run_all(args.jobs), Path(args.out)
+        reports, out = run_all(args.jobs, args.push_duration), Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "robustness.json").write_text(json.dumps(reports, indent=1) + "\n")
     (out / "robustness.md").write_text(table(reports))

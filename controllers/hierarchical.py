@@ -35,6 +35,7 @@ from controllers.planning import PLAN_DT_S, Planner
 from controllers.qp import ACC_BOUND_BIG, WeightedTaskQp, task_norms
 from controllers.tasks import (
     ComAngleTask,
+    ComRadiusTask,
     EeOrientationTask,
     EePositionTask,
     GazeTask,
@@ -53,6 +54,7 @@ MIN_STAGES_ASKED = 2
 
 DEFAULT_TASKS = {
     "com_angle": TaskParams(weight=100.0, kp=400.0, kv=40.0),
+    "com_radius": TaskParams(weight=30.0, kp=100.0, kv=20.0, enabled=False),
     "ee_position": TaskParams(weight=10.0, kp=400.0, kv=40.0),
     "ee_orientation": TaskParams(weight=10.0, kp=400.0, kv=40.0),
     "gaze": TaskParams(weight=0.5, kp=50.0, kv=14.0, enabled=False),
@@ -185,16 +187,17 @@ class HierarchicalController:
         # and the tick it is applied at are the same with any runner
         self.stage_runner: ddp.StageRunner = ddp.InlineStages()
         self.psi_unwrapped = 0.0
-        self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0}
+        self.counters = {"qp_failures": 0, "mpc_failures": 0, "plan_failures": 0, "replans": 0}
         self.last_mpc: mpc.MpcResult | None = None
         self.last_tau = np.zeros(self.wip.n_act)  # held when a tick fails
         self.axle_accel = AxleAcceleration()
         self.hold_anchor: np.ndarray | None = None  # WIPM state a zero drive holds (_held)
+        self.slow_since_s: float | None = None  # since when the robot is slow (_off_plan)
 
     # --- setup ---------------------------------------------------------------------------
     def _make_tasks(self) -> dict:
         wip, frames = self.wip, self.robot.frames
-        tasks = {"com_angle": ComAngleTask()}
+        tasks = {"com_angle": ComAngleTask(), "com_radius": ComRadiusTask()}
         for key, site in frames.get("end_effectors", {}).items():
             tasks[f"ee_{key}_position"] = EePositionTask(wip, site, f"ee_{key}_position")
             tasks[f"ee_{key}_orientation"] = EeOrientationTask(wip, site, f"ee_{key}_orientation")
@@ -248,7 +251,9 @@ class HierarchicalController:
         if "waiter" in self.tasks:
             self.tasks["waiter"].level_rotation = self.tasks["waiter"].target_rotation.copy()
         self.tasks["posture"].q_ref = self.data.q_body[1:].copy()
-        self.qp.prev_qdd[:] = 0.0
+        X, _, Z = self.data.com_body_in_heading_m
+        self.tasks["com_radius"].radius_ref_m = math.hypot(X, Z)
+        self.qp.reset_warm_start()
         self.axle_accel = AxleAcceleration()
         self._mpc_job = None
         self.stage_runner.warm(self.mpc.nx, self.mpc.nu)
@@ -256,7 +261,7 @@ class HierarchicalController:
         self.t_last_mpc = -math.inf
         self.hl = HighLevelTargets()
         self.plan, self.plan_goal = None, None
-        self.hold_anchor = None
+        self.hold_anchor = self.slow_since_s = None
         if targets.goal is not None and targets.drive is None:
             self._plan(state.t_s, targets.goal)
 
@@ -436,14 +441,38 @@ class HierarchicalController:
                 anchor, drive.v_mps, drive.omega_radps, N, self.mpc_params.dt
             )
         self.hold_anchor = None
-        if self.plan is None or (
-            targets.goal is not self.plan_goal and targets.goal != self.plan_goal
-        ):  # (by value)
+        if (
+            self.plan is None
+            or (targets.goal is not self.plan_goal and targets.goal != self.plan_goal)  # (by value)
+            or self._off_plan(t_s, x0)
+        ):
+            self.counters["replans"] += self.plan is not None and targets.goal == self.plan_goal
             self._plan(t_s, targets.goal)
         if self.plan is None:
             return mpc.drive_reference(x0, 0.0, 0.0, N, self.mpc_params.dt)
         start = int(round((t_s - self.plan_t0) / PLAN_DT_S))
         return mpc.plan_window(self.plan.X, start, N)
+
+    def _off_plan(self, t_s: float, x0: np.ndarray) -> bool:
+        """The robot is away from its plan (III-B-3's plan is one solve from the start) after
+        a push it rolled with, or a yaw it took while the wheels were saturated: REPLAN_FAR_M
+        or more off and no longer getting farther (the turnaround of a roll), or at rest
+        REPLAN_OFF_M off. Tracking the old plan from there, the MPC runs back as fast as its
+        horizon asks and brakes beyond the lean limits, and its 1 s horizon does not find the
+        turn-drive-turn a lateral offset needs; so the goal is planned again from here."""
+        if not self.spatial or self.plan is None or t_s - self.plan_t0 < REPLAN_MIN_S:
+            return False
+        ref = self.plan_state_at(t_s)
+        e = x0[[wipm.SP_X0, wipm.SP_Y0]] - ref[[wipm.SP_X0, wipm.SP_Y0]]
+        off = math.hypot(e[0], e[1])
+        if off >= REPLAN_FAR_M and e @ (_ground_velocity(x0) - _ground_velocity(ref)) <= 0.0:
+            return True
+        if abs(x0[wipm.SP_X_DOT]) > HOLD_SLOW_MPS or abs(x0[wipm.SP_PSI_DOT]) > HOLD_SLOW_RADPS:
+            self.slow_since_s = None
+            return False
+        if self.slow_since_s is None:
+            self.slow_since_s = t_s
+        return t_s - self.slow_since_s >= REPLAN_REST_S and off >= REPLAN_OFF_M
 
     def _held(self, x0: np.ndarray) -> np.ndarray:
         """The state a zero drive holds: fixed once the robot is slow (|ẋ|, |ψ̇| below
@@ -544,7 +573,7 @@ class HierarchicalController:
     def _diagnostics(self, problem, sol) -> LazyDiagnostics:
         """This tick's diagnostics, built when read (`_diagnostics_dict`); the snapshot copies
         what the next tick overwrites (the task norms in the QP's buffers, the counters)."""
-        theta_ref, _, theta_ddot_ref, _ = self.refs_now  # (the task's references, as floats)
+        theta_ref, _, theta_ddot_ref, tau0_mpc = self.refs_now  # (the references, as floats)
         return LazyDiagnostics(
             self._diagnostics_dict,
             sol,
@@ -556,6 +585,7 @@ class HierarchicalController:
             theta_ddot_ref,
             dict(self.counters),
             self._bound_coordinates(problem, sol),
+            abs(problem.tau0) < abs(tau0_mpc),
         )
 
     def _bound_coordinates(self, problem, sol) -> tuple[int, ...]:
@@ -568,18 +598,31 @@ class HierarchicalController:
         hit = (sol.qdd <= problem.x_lo + tol) | (sol.qdd >= problem.x_hi - tol)
         return tuple(np.flatnonzero(hit & (np.abs(problem.x_lo) < ACC_BOUND_BIG)).tolist())
 
-    def limits_binding(self, res, bound_coordinates) -> list[str]:
+    def limits_binding(self, res, bound_coordinates, yaw_clamped: bool = False) -> list[str]:
         """Which physical limits bind: "lean", "lean_rate", "lean_accel" where the MPC's
-        prediction reaches them, "base_pitch" and joint names where the QP holds a coordinate
-        at its position limit (controllers/limits.py)."""
+        prediction reaches them, "wheel_torque_yaw" where the wheel limits cut the MPC's τ0
+        (balance first: `qp_kernel.yaw_cap`), "base_pitch" and joint names where the QP holds
+        a coordinate at its position limit (controllers/limits.py)."""
         names = []
         if res is not None:
             names += _lean_binding(res, self.mpc_params.lean, self.spatial)
+        if yaw_clamped:
+            names.append("wheel_torque_yaw")
         labels = ["base_pitch", *self.robot.body_joints]
         return names + [labels[i] for i in bound_coordinates]
 
     def _diagnostics_dict(
-        self, sol, tau0, norms, res, theta, theta_ref, theta_ddot_ref, counters, bound_coordinates
+        self,
+        sol,
+        tau0,
+        norms,
+        res,
+        theta,
+        theta_ref,
+        theta_ddot_ref,
+        counters,
+        bound_coordinates,
+        yaw_clamped,
     ) -> dict:
         return {
             "qp_status": sol.status,
@@ -587,7 +630,7 @@ class HierarchicalController:
             "qp_solve_us": sol.solve_us,
             "qp_fallback": sol.fallback,
             "active_limits": self.qp.active_limits(sol.tau, self.robot.actuator_names),
-            "limits_binding": self.limits_binding(res, bound_coordinates),
+            "limits_binding": self.limits_binding(res, bound_coordinates, yaw_clamped),
             "task_residuals": norms.residual_dict(),
             "task_errors": norms.error_dict(),
             "mpc_cost": None if res is None else res.cost,
@@ -617,8 +660,20 @@ class HierarchicalController:
         return self.plan.X[i]
 
 
+def _ground_velocity(x: np.ndarray) -> np.ndarray:
+    """(Ẋ0, Ẏ0) of a 3D WIPM state [m/s]."""
+    v, psi = x[wipm.SP_X_DOT], x[wipm.SP_PSI]
+    return np.array([v * math.cos(psi), v * math.sin(psi)])
+
+
 _HOLD = type("Hold", (), {"v_mps": 0.0, "omega_radps": 0.0})()
 HOLD_SLOW_MPS, HOLD_SLOW_RADPS = 0.02, 0.02  # slow enough to fix where a hold holds
+# At rest this far from the plan's point of the moment, the goal is planned again (scenarios'
+# goal criteria are 0.1 m; the MPC's own tracking error at rest is millimetres).
+REPLAN_OFF_M = 0.05
+REPLAN_MIN_S = 1.0  # a robot held back (an obstacle, a hand) re-plans at most this often
+REPLAN_REST_S = 0.3  # slow for this long is at rest (a turnaround is slow for a few ticks)
+REPLAN_FAR_M = 0.5  # (a goal run's tracking lag is centimetres)
 
 
 def _lean_binding(res: mpc.MpcResult, lean: ddp.LeanLimits | None, spatial: bool) -> list[str]:

@@ -34,6 +34,9 @@ TIKHONOV = 1e-6
 LIMIT_LOOKAHEAD_S = 0.1  # joint limits: stop within this horizon (acceleration bounds)
 ACTIVE_TOL = 1e-3  # a torque within 0.1 % of its limit counts as active
 ACC_BOUND_BIG = 1e4  # |q̈| box of unlimited joints (and of q1)
+# Balance before yaw (`qp_kernel.yaw_cap`): the share of the wheel limit that τ0 always leaves
+# to τ1 beyond the previous tick's |τ1|/2, so a saturating τ1 claims the whole limit in ~10 ticks.
+YAW_YIELD_RESERVE = 0.1
 _INACTIVE = (0.0, 0.0, 0.0, 0.0)  # a disabled task's gains row
 # PIQP's settings for the low-level QP (bench/qp_bench.py measures them on recorded problems).
 # One Ruiz pass, computed at setup and reused by every `update`: the problems of consecutive
@@ -194,6 +197,8 @@ class WeightedTaskQp:
             self._r_over_l,
             self._tau0_cap,
             self._wheel_lim_min,
+            YAW_YIELD_RESERVE * self._wheel_lim_min,
+            0.0,  # |τ1| of the previous solution (`_keep`)
         ]
         arena = Arena(
             [
@@ -221,7 +226,7 @@ class WeightedTaskQp:
             self.joint_lo,
             self.joint_hi,
             self._tau_lim,
-            _,
+            self._consts,
         ) = arena.views
         self._c, self._p, self._g_lo, self._g_hi, self._x_lo, self._x_hi = self._vec
         self._bounds = self._vec[2:]
@@ -308,7 +313,7 @@ class WeightedTaskQp:
         problem = self._problem(tau0, stack)
         if code == qp_kernel.SOLVED:
             sol = QpSolution(*out, "solved", 0, 1e6 * (time.perf_counter() - t0), False, True)
-            self.prev_qdd = sol.qdd
+            self._keep(sol.qdd, sol.gamma)
             return problem, sol
         return problem, self._solve_after(problem, code, t0)
 
@@ -420,9 +425,20 @@ class WeightedTaskQp:
         return QpProblem(H, c, calA, g_lo, g_hi, x_lo, x_hi, p, tau0, rows)
 
     def clamp_tau0(self, tau0: float) -> float:
-        """|τ0| must leave room for τ1 within the wheel limits (eq 5: `qp_kernel.clamp_tau0`,
-        which the compiled tick calls too)."""
-        return qp_kernel.clamp_tau0(float(tau0), self.wip.planar, self._tau0_cap)
+        """|τ0| must leave room for τ1 within the wheel limits, balance first (eq 5:
+        `qp_kernel.clamp_tau0` with `qp_kernel.yaw_cap`, as the compiled tick does)."""
+        c = self._consts
+        cap = qp_kernel.yaw_cap(self._tau0_cap, self._wheel_lim_min, c[9], c[8], self._r_over_l)
+        return qp_kernel.clamp_tau0(float(tau0), self.wip.planar, cap)
+
+    def _keep(self, qdd: np.ndarray, gamma: np.ndarray) -> None:
+        """The solution the next tick starts from: q̈ (the fallback's) and |τ1| (`yaw_cap`)."""
+        self.prev_qdd = qdd
+        self._consts[9] = abs(gamma[0])
+
+    def reset_warm_start(self) -> None:
+        self.prev_qdd[:] = 0.0
+        self._consts[9] = 0.0
 
     def tau1_limit(self, tau0: float) -> float:
         """Largest |τ1| with both wheel torques -τ1/2 ∓ (R/L)τ0 within their limits (eq 5:
@@ -466,7 +482,7 @@ class WeightedTaskQp:
             if status == "solved":
                 gamma = pb.G @ qdd + pb.p
                 tau = self.actuator_torques(gamma, pb.tau0)
-                self.prev_qdd = qdd
+                self._keep(qdd, gamma)
                 return QpSolution(
                     qdd, gamma, tau, status, iterations, 1e6 * (time.perf_counter() - t0), False
                 )
@@ -483,7 +499,7 @@ class WeightedTaskQp:
             qdd = 0.5 * self.prev_qdd  # the previous solution, damped
         gamma = problem.G @ qdd + problem.p
         tau = self.actuator_torques(gamma, problem.tau0)
-        self.prev_qdd = qdd
+        self._keep(qdd, gamma)
         return QpSolution(
             qdd, gamma, tau, status, iterations, 1e6 * (time.perf_counter() - t0), fallback
         )
@@ -515,7 +531,7 @@ class WeightedTaskQp:
         )
         if code != qp_kernel.SOLVED:
             return self._solve_after(pb, code, t0)
-        self.prev_qdd = qdd
+        self._keep(qdd, gamma)
         return QpSolution(qdd, gamma, tau, "solved", 0, 1e6 * (time.perf_counter() - t0), False)
 
     def _unconstrained(self, pb: QpProblem) -> tuple[str, int, np.ndarray]:

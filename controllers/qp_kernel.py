@@ -49,7 +49,8 @@ DRIFT, ERROR, VELOCITY, FEEDFORWARD, TARGET = 0, 1, 2, 3, 4  # rows of `terms`
     TASK_EE_ORIENTATION,
     TASK_POSTURE,
     TASK_REGULARIZATION,
-) = range(6)
+    TASK_COM_RADIUS,
+) = range(7)
 
 
 @njit(cache=True, error_model="numpy")
@@ -489,6 +490,21 @@ def empty_rows(m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, error_model="numpy")
+def com_radius_rows(J_com_body, com, vel, acc, target, rows, drift, error, velocity):
+    """`tasks.ComRadiusTask`'s row: L = hypot(X, Z) of the body CoM in the heading frame,
+    J_L = (X J_X + Z J_Z) / L, L̇ = (X Ẋ + Z Ż) / L, J̇_L q̇ = (X a_X + Z a_Z + Ẋ² + Ż² - L̇²) / L
+    (a = J̇_com q̇), error L - target[0]."""
+    X, Z, Xd, Zd = com[0], com[2], vel[0], vel[2]
+    L = math.sqrt(X * X + Z * Z)
+    L_dot = (X * Xd + Z * Zd) / L
+    for j in range(rows.shape[1]):
+        rows[0, j] = (X * J_com_body[0, j] + Z * J_com_body[2, j]) / L
+    drift[0] = (X * acc[0] + Z * acc[2] + Xd * Xd + Zd * Zd - L_dot * L_dot) / L
+    error[0] = L - target[0]
+    velocity[0] = L_dot
+
+
+@njit(cache=True, error_model="numpy")
 def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scratch):
     """The rows of every active task of a compiled kind, as its `Task.write_terms` writes them
     (the same operations: tests/controllers/test_qp_kernel.py checks them bit-equal).
@@ -506,6 +522,10 @@ def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scr
         theta_terms,
         q_body,
         qd_min,
+        J_com_body,
+        com_body,
+        com_vel,
+        com_drift,
     ) = kin
     for t in range(kinds.shape[0]):
         if gains[4 * t] == 0.0:
@@ -522,6 +542,10 @@ def task_rows(kinds, slots, targets, gains, meta, J, terms, kin, pattern, k, scr
             error[0] = theta_terms[0] - tg[0]
             velocity[0] = theta_terms[1] - tg[1]
             terms[FEEDFORWARD, off] = tg[2]
+        elif kind == TASK_COM_RADIUS:
+            com_radius_rows(
+                J_com_body, com_body, com_vel, com_drift, tg, rows, drift, error, velocity
+            )
         elif kind == TASK_EE_POSITION:
             f = slots[t]
             position_task_rows(
@@ -734,6 +758,19 @@ def clamp_tau0(tau0, planar, cap):
 
 
 @njit(cache=True, error_model="numpy")
+def yaw_cap(tau0_cap, wheel_lim_min, tau1_prev, reserve, r_over_l):
+    """Balance before yaw (eq 5): τ0's cap shrinks to what the previous tick's |τ1| leaves of
+    the wheel limits, less `reserve` [N m] per wheel, never above `tau0_cap`. Both terms share
+    each wheel's torque (-τ1/2 ∓ (R/L)τ0); when a push saturates τ1, balance claims the whole
+    limit within a few ticks and the yaw waits, as clamping each wheel's torque does in the
+    decoupled baseline. 0 on a planar robot (r_over_l = 0)."""
+    if r_over_l == 0.0:
+        return 0.0
+    room = (wheel_lim_min - 0.5 * abs(tau1_prev) - reserve) / r_over_l
+    return min(tau0_cap, max(room, 0.0))
+
+
+@njit(cache=True, error_model="numpy")
 def tau1_limit(tau0, planar, r_over_l, wheel_lim_min):
     """Largest |τ1| with both wheel torques -τ1/2 ∓ (R/L)τ0 within their limits (eq 5)."""
     if planar:
@@ -767,8 +804,10 @@ def low_level_tick_following(
     theta, theta_dot, theta_ddot, tau0_ref = sample_rows(rows, steps)
     com_target[0], com_target[1], com_target[2] = theta, theta_dot, theta_ddot
     planar, consts = view1(qp_ints, qp_ints_layout, 0)[1] != 0, view1(qp_buf, qp_layout, 10)
-    r_over_l, tau0_cap, wheel_lim_min = consts[5], consts[6], consts[7]
-    tau0 = clamp_tau0(tau0_ref, planar, tau0_cap)
+    r_over_l, wheel_lim_min = consts[5], consts[7]
+    tau0 = clamp_tau0(
+        tau0_ref, planar, yaw_cap(consts[6], wheel_lim_min, consts[9], consts[8], r_over_l)
+    )
     # gamma_lim[0]: |τ1|'s limit
     view1(qp_buf, qp_layout, 6)[0] = tau1_limit(tau0, planar, r_over_l, wheel_lim_min)
     code = low_level_tick(

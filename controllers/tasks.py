@@ -134,6 +134,55 @@ class ComAngleTask(Task):
         out.feedforward[0] = self.theta_ddot_ref
 
 
+class ComRadiusTask(Task):
+    """L, the body CoM's distance from the wheel axle in the sagittal plane (the WIPM's
+    pendulum length, §III-B: L = hypot(X_com, Z_com)), held at its initial value. The CoM-angle
+    task sets only the CoM's direction; without this one the QP reaches a fast lean by folding
+    the body, and the CoM then falls faster than g: in a hard catch the wheels left the floor.
+    With the heading-frame CoM (X, Z), its rates and drift (J̇q̇):
+        J_L = (X J_X + Z J_Z) / L,   L̇ = (X Ẋ + Z Ż) / L,
+        J̇_L q̇ = (X a_X + Z a_Z + Ẋ² + Ż² - L̇²) / L."""
+
+    name, dim, kind = "com_radius", 1, qp_kernel.TASK_COM_RADIUS
+
+    def __init__(self):
+        self.target_vector = np.zeros(1)  # L^d [m]
+
+    @property
+    def radius_ref_m(self) -> float:
+        return float(self.target_vector[0])
+
+    @radius_ref_m.setter
+    def radius_ref_m(self, value: float) -> None:
+        self.target_vector[0] = value
+
+    def terms(self, wip, data):
+        X, _, Z = data.com_body_in_heading_m
+        Xd, _, Zd = data.com_body_vel_in_heading
+        ax, _, az = data.com_body_drift
+        L = math.hypot(X, Z)
+        L_dot = (X * Xd + Z * Zd) / L
+        J = (X * data.J_com_body[0] + Z * data.J_com_body[2]) / L
+        drift = (X * ax + Z * az + Xd * Xd + Zd * Zd - L_dot * L_dot) / L
+        return TaskTerms(
+            J[None, :], np.array([drift]), np.array([L - self.radius_ref_m]), np.array([L_dot])
+        )
+
+    def write_terms(self, wip, data, out):
+        qp_kernel.com_radius_rows(
+            data.J_com_body,
+            data.com_body_in_heading_m,
+            data.com_body_vel_in_heading,
+            data.com_body_drift,
+            self.target_vector,
+            out.J,
+            out.drift,
+            out.error,
+            out.velocity,
+        )
+        out.feedforward[0] = 0.0
+
+
 class _FrameTask(Task):
     """Shared kinematics of a MuJoCo site seen by Pinocchio as a frame (heading frame): its
     terms are those `WipModel.compute` filled in `data.frame_*[slot]`."""

@@ -136,7 +136,7 @@ REQUIRED_SECTIONS = ("geometry", "frames", "joints")
 
 def task_names(frames: dict[str, Any]) -> list[str]:
     """The hierarchical controller's tasks for these frames (`HierarchicalController`)."""
-    names = ["com_angle"]
+    names = ["com_angle", "com_radius"]
     ees = frames.get("end_effectors", {})
     for key in ees if isinstance(ees, dict) else ():
         names += [f"ee_{key}_position", f"ee_{key}_orientation"]

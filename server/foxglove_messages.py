@@ -93,6 +93,7 @@ KNOWN_DIAGNOSTICS: dict[str, str] = {
     "qp_failures": "number",
     "mpc_failures": "number",
     "plan_failures": "number",
+    "replans": "number",  # goal planned again after the robot came to rest off its plan
     "drive_timeouts": "number",
     "cup_on_tray": "boolean",
 }

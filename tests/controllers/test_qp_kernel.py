@@ -426,9 +426,29 @@ def test_tick_following_clamps_tau0_as_clamp_tau0(krang_rig):
     for tau0 in (1e6, -1e6, 0.3 * qp._tau0_cap, -0.0):
         rows = hl.rows.copy()
         rows[3] = tau0
+        clamped = qp.clamp_tau0(tau0)  # (from the previous solution's |τ1|, as the tick's)
         problem, _, refs = qp.build_solve_following(
             ctrl.data, stack, rows, 0.5, list(ctrl.tasks).index("com_angle")
         )
         assert refs[3] == tau0
-        assert problem.tau0 == qp.clamp_tau0(tau0)
-        assert qp._gamma_lim[0] == qp.tau1_limit(qp.clamp_tau0(tau0))
+        assert problem.tau0 == clamped
+        assert qp._gamma_lim[0] == qp.tau1_limit(clamped)
+
+
+@pytest.mark.parametrize("reserve_frac", [0.0, 0.1])
+def test_yaw_cap_gives_balance_the_wheels_first(reserve_frac):
+    """Eq 5 shares each wheel's torque between τ1 (balance) and τ0 (yaw): τ0's cap is the
+    whole cap while |τ1| is small, shrinks to zero as the previous |τ1| takes the wheel limit,
+    and leaves τ1 the reserve to grow into."""
+    lim, r_over_l = 150.0, 0.25 / 0.68
+    cap, reserve = 0.5 * lim / r_over_l, reserve_frac * lim
+    caps = [
+        qp_kernel.yaw_cap(cap, lim, t1, reserve, r_over_l) for t1 in np.linspace(0, 2 * lim, 61)
+    ]
+    assert caps[0] == cap
+    assert np.all(np.diff(caps) <= 0.0)
+    assert caps[-1] == 0.0
+    for t1, c in zip(np.linspace(0, 2 * lim, 61), caps, strict=True):
+        if c > 0.0:  # τ1 keeps its room
+            assert qp_kernel.tau1_limit(c, False, r_over_l, lim) >= t1 + 2 * reserve - 1e-9
+    assert qp_kernel.yaw_cap(cap, lim, 0.0, reserve, 0.0) == 0.0  # planar

@@ -14,6 +14,7 @@ from controllers.hierarchical import HierarchicalController
 from controllers.interface import RobotState, Targets, TaskParams
 from controllers.tasks import (
     ComAngleTask,
+    ComRadiusTask,
     EeOrientationTask,
     EePositionTask,
     GazeTask,
@@ -40,7 +41,7 @@ def _state(robot, rng, moving=True):
 
 
 def _tasks(wip, robot):
-    tasks = [ComAngleTask(), PostureTask(wip)]
+    tasks = [ComAngleTask(), ComRadiusTask(), PostureTask(wip)]
     for key, site in robot.frames["end_effectors"].items():
         tasks += [EePositionTask(wip, site, f"{key}_pos"), EeOrientationTask(wip, site, key)]
     if robot.frames.get("gaze_site"):
