@@ -10,6 +10,10 @@ Figures (docs/performance.md explains each and records dated runs):
   ticks; krang_mpc_one_tick.*: with each re-solve inside one tick (the paper's timing,
   `stages_per_tick = 0`); all measured in the same run.
 - qp_*: PIQP (the controller's path) vs scipy SLSQP on QPs recorded from a Krang cup-tray run.
+- qp_peers.*: the controller's QP path vs DAQP, ProxQP, OSQP and PIQP cold/warm on QPs recorded
+  from Krang cup-tray-fast and wip7 goal, limits binding in some (bench/qp_peers.py).
+- ocp_peers.*: the DDP vs Crocoddyl's FDDP on the MPC's LQ problem (8 states, 2 controls,
+  100 steps; bench/ocp_peers.py). Peer packages not installed are listed in `missing`.
 - mpc_resolve_ms_p50/p99: the MPC's warm re-solves (8-state WIPM, 1 s horizon) in the
   one-tick Krang run.
 - ddp_full_ms: the controller's 20 s / 2000-step plan; ddp_speedup_vs_ipopt, ddp_cost_rel_diff:
@@ -40,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import floor, loop_bench, ocp_bench, qp_bench, tick_profile
+from bench import floor, loop_bench, ocp_bench, ocp_peers, qp_bench, qp_peers, tick_profile
 from controllers.hierarchical import HierarchicalController
 from controllers.interface import Targets
 from server.loop import jsonable
@@ -61,6 +65,9 @@ FULL = {
     "floor_settle_s": 1.0,
     "floor_calls": 2000,
     "jitter_calls": 5000,
+    "qp_peer_record_s": 3.0,
+    "qp_peer_passes": 3,
+    "ocp_peer_repeats": 200,
 }
 QUICK = {
     "krang_s": 0.5,
@@ -75,6 +82,9 @@ QUICK = {
     "floor_settle_s": 0.2,
     "floor_calls": 200,
     "jitter_calls": 200,
+    "qp_peer_record_s": 0.2,
+    "qp_peer_passes": 1,
+    "ocp_peer_repeats": 5,
 }
 
 # (key, target, "min" | "max") of the issue's table; ratios are checked against their figure.
@@ -88,6 +98,15 @@ TARGETS = [
     ("qp_max_abs_diff", 1e-6, "max"),
     ("ddp_speedup_vs_ipopt", 20.0, "min"),
     ("ddp_cost_rel_diff", 1e-3, "max"),
+    # issue 23: the controller's QP path and its DDP against the strongest peers (ratios >= 1
+    # are the controller faster; `None` where a peer package is missing)
+    ("qp_peers.krang.speedup_vs_fastest_peer", 1.0, "min"),
+    ("qp_peers.krang.constrained_speedup_vs_fastest_peer", 1.0, "min"),
+    ("qp_peers.krang.controller_max_abs_diff", 1e-6, "max"),
+    ("qp_peers.wip7.speedup_vs_fastest_peer", 1.0, "min"),
+    ("qp_peers.wip7.constrained_speedup_vs_fastest_peer", 1.0, "min"),
+    ("qp_peers.wip7.controller_max_abs_diff", 1e-6, "max"),
+    ("ocp_peers.ddp_speedup_vs_crocoddyl_per_iteration", 1.0, "min"),
 ]
 
 
@@ -155,6 +174,10 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
     plan_ms = ocp_bench.time_full_plan(ctrl, goal, cfg["ddp_repeats"])
     out["ddp_full_ms"] = float(np.median(plan_ms))
     out.update(ocp_bench.compare(ocp_bench.controller_ocp(ctrl, goal, cfg["ocp_t_f"])))
+    log("QP peers (DAQP, ProxQP, OSQP, PIQP) on recorded Krang and wip7 QPs ...")
+    out["qp_peers"] = qp_peers.run(cfg["qp_peer_passes"], cfg["qp_peer_record_s"])
+    log("the MPC's OCP: DDP vs Crocoddyl FDDP ...")
+    out["ocp_peers"] = ocp_peers.compare(*_krang_controller(), cfg["ocp_peer_repeats"])
     out["targets"] = check_targets(out)
     out["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
     return out
@@ -234,7 +257,7 @@ def table(results: dict) -> str:
         f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, load "
         f"{results['machine']['load_avg_1m_start']:.2f} → "
         f"{results['machine'].get('load_avg_1m_end', float('nan')):.2f}",
-        f"{'figure':32s} {'value':>14s}  target",
+        f"{'figure':52s} {'value':>14s}  target",
     ]
     targets = results["targets"]
     for key in _flat_keys(results):
@@ -245,22 +268,28 @@ def table(results: dict) -> str:
             if t is None
             else (
                 f"{'>=' if t['kind'] == 'min' else '<='} {t['target']:.3g}"
-                f"  {'ok' if t['met'] else 'MISSED'}"
+                f"  {'n/a' if t['met'] is None else 'ok' if t['met'] else 'MISSED'}"
             )
         )
-        rows.append(f"{key:32s} {_fmt(value):>14s}  {mark}")
+        rows.append(f"{key:52s} {_fmt(value):>14s}  {mark}")
+    if "qp_peers" in results:
+        rows.append(qp_peers.table(results["qp_peers"]))
     return "\n".join(rows)
 
 
-def _flat_keys(results: dict) -> list[str]:
+def _flat_keys(results: dict, prefix: str = "") -> list[str]:
+    """Dotted keys of every figure (nested dicts flattened; `qp_peers`' per-solver rows are
+    the table's own section, `qp_peers.table`)."""
     keys = []
     for k, v in results.items():
-        if k in ("targets", "machine", "date", "quick"):
+        if not prefix and k in ("targets", "machine", "date", "quick"):
+            continue
+        if k == "solvers" and prefix.startswith("qp_peers."):
             continue
         if isinstance(v, dict):
-            keys += [f"{k}.{kk}" for kk in v]
+            keys += _flat_keys(v, f"{prefix}{k}.")
         else:
-            keys.append(k)
+            keys.append(f"{prefix}{k}")
     return keys
 
 

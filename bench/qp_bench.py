@@ -5,8 +5,9 @@ between problems, `update` then `solve`, `controllers.qp.PIQP_SETTINGS`). SLSQP 
 algorithm the paper's authors used (through NLopt), warm-started from its previous optimum as
 they did; its tolerance is tightened (ftol 1e-12) so that both optima can be compared at 1e-6,
 and its cost is taken relative to the warm start (`_centered_cost`) so that ftol is not below
-the cost's rounding. A third solve of each problem at 1e-12 says which optimum the difference
-comes from (SLSQP's: PIQP is within ~1e-9).
+the cost's rounding. Each problem's exact optimum (`reference_solutions`: a 1e-12 PIQP solve,
+then the KKT system of its active set solved and verified) says which optimum the difference
+comes from (SLSQP's). bench/qp_peers.py compares the same path with DAQP, ProxQP and OSQP.
 """
 
 from __future__ import annotations
@@ -91,13 +92,22 @@ def _centered_cost(H: np.ndarray, g0: np.ndarray, dx: np.ndarray) -> float:
     return 0.5 * dx @ H @ dx + g0 @ dx
 
 
-def reference_solutions(records: list[dict]) -> np.ndarray:
-    """Each optimum to ~1e-12 (a fresh PIQP at eps_abs 1e-12): which side of the PIQP-SLSQP
-    difference is the inaccurate one."""
-    xs = []
-    for rec in records:
+def reference_solutions(
+    records: list[dict], stats: dict | None = None, candidates: list | None = None
+) -> np.ndarray:
+    """Each optimum to rounding: a fresh PIQP at eps_abs 1e-12, then the KKT system of the
+    constraints active there solved exactly and verified (`kkt_polish`). An interior point's
+    1e-12 is on its scaled residuals: on these problems its x was up to 4e-5 from the exact
+    optimum (an active bound left at a slack of 4e-7, an unconstrained minimizer missed with a
+    cost 2e-9 higher). Where that active set does not verify, each of `candidates` (other
+    solvers' x per problem) is tried. `stats["reference_unverified"]`: the problems none
+    verified (the PIQP solve stands there)."""
+    xs, unverified = [], 0
+    for i, rec in enumerate(records):
         solver = piqp.DenseSolver()
         solver.settings.eps_abs, solver.settings.eps_rel = 1e-12, 1e-13
+        # PIQP also stops on its duality gap, relative by default (1e-9 × |cost| ~3e4 here)
+        solver.settings.eps_duality_gap_abs, solver.settings.eps_duality_gap_rel = 1e-12, 0.0
         solver.settings.max_iter = 500
         solver.setup(
             np.asfortranarray(rec["H"]),
@@ -111,8 +121,66 @@ def reference_solutions(records: list[dict]) -> np.ndarray:
             rec["x_hi"],
         )
         solver.solve()
-        xs.append(np.array(solver.result.x))
+        r = solver.result
+        x = np.array(r.x)
+        duals = (np.array(r.z_bl), np.array(r.z_bu), np.array(r.z_l), np.array(r.z_u))
+        exact = kkt_polish(rec, x, duals)
+        for other in candidates or []:
+            if exact is None and np.all(np.isfinite(other[i])):
+                exact = kkt_polish(rec, other[i])
+        unverified += exact is None
+        xs.append(x if exact is None else exact)
+    if stats is not None:
+        stats["reference_unverified"] = unverified
     return np.array(xs)
+
+
+ACTIVE_SLACK = 1e-8  # a constraint within this slack (relative to its bound) is active
+KKT_TOL = 1e-9  # feasibility and multiplier-sign tolerance of a polished optimum (relative)
+
+
+def kkt_polish(rec: dict, x: np.ndarray, duals: tuple | None = None) -> np.ndarray | None:
+    """The exact minimizer on the constraints active at x: [H Aᵀ; A 0][x; λ] = [-c; b] with
+    A, b the active rows (bounds of x, rows of G) at their bound. Active: a slack within
+    ACTIVE_SLACK, or (`duals` = PIQP's z_bl, z_bu, z_l, z_u) a multiplier above the slack
+    (an interior point leaves z·s ~1e-7 > 0 on both sides: the larger of the two says which).
+    None unless the result is feasible and every multiplier has an optimum's sign: then it is
+    the QP's optimum (strictly convex: the only one) to rounding, whoever found the set."""
+    H, c, G = rec["H"], rec["c"], rec["G"]
+    n = len(c)
+    rows, rhs, sign = [], [], []
+    z_lo_x, z_hi_x, z_lo_g, z_hi_g = duals if duals is not None else (None,) * 4
+    g = G @ x
+    for a, value, lo, hi, z_lo, z_hi in (
+        (np.eye(n), x, rec["x_lo"], rec["x_hi"], z_lo_x, z_hi_x),
+        (G, g, rec["g_lo"], rec["g_hi"], z_lo_g, z_hi_g),
+    ):
+        for i in range(len(value)):
+            for bound, s, z in ((lo[i], -1.0, z_lo), (hi[i], 1.0, z_hi)):
+                slack = abs(value[i] - bound)
+                if slack <= ACTIVE_SLACK * (1.0 + abs(bound)) or (z is not None and z[i] > slack):
+                    rows.append(a[i])
+                    rhs.append(bound)
+                    sign.append(s)
+    k = len(rows)
+    A = np.array(rows).reshape(k, n)
+    K = np.block([[H, A.T], [A, np.zeros((k, k))]])
+    try:
+        sol = np.linalg.solve(K, np.concatenate([-c, rhs]))
+    except np.linalg.LinAlgError:
+        return None
+    x_new, lam = sol[:n], sol[n:]
+    # H x + c = -Aᵀλ: an upper bound's λ >= 0, a lower bound's <= 0
+    scale = 1.0 + float(np.max(np.abs(H @ x_new + c), initial=0.0))
+    if not np.all(np.isfinite(sol)) or np.any(np.asarray(sign) * lam < -KKT_TOL * scale):
+        return None
+    g_new = G @ x_new
+    for value, lo, hi in ((x_new, rec["x_lo"], rec["x_hi"]), (g_new, rec["g_lo"], rec["g_hi"])):
+        if np.any(value < lo - KKT_TOL * (1.0 + np.abs(lo))) or np.any(
+            value > hi + KKT_TOL * (1.0 + np.abs(hi))
+        ):
+            return None
+    return x_new
 
 
 def compare(qp: WeightedTaskQp, records: list[dict]) -> dict:

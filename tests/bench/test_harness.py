@@ -47,3 +47,11 @@ def test_quick_bench_reports_every_figure(capsys):
     assert results["ddp_cost_rel_diff"] < 1e-2
     assert results["ocp_casadi_model_check_max_abs"] < 1e-12
     assert set(results["targets"]) >= {"krang.realtime_factor", "ddp_full_ms"}
+    # the strongest peers (issue 23): reported, a missing peer package listed, not fatal
+    for robot in ("krang", "wip7"):
+        peers = results["qp_peers"][robot]
+        assert peers["problems"] == 20 and peers["reference_unverified"] == 0
+        assert {"controller", "piqp_warm", "piqp_cold"} <= set(peers["solvers"])
+        assert peers["solvers"]["controller"]["failures"] == 0
+    assert results["ocp_peers"]["ddp_u_max_abs_diff_to_optimum"] < 1e-8
+    assert "ocp_peers.ddp_speedup_vs_crocoddyl_per_iteration" in results["targets"]
