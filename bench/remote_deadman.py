@@ -1,7 +1,7 @@
 """Remote deadman: the operator's browser goes away → the bridge `stopping`, p50/p95/max.
 
     .venv/bin/python -m bench.remote_deadman [--trials 20] [--kill-trials 5]
-        [--freeze-trials 5] [--v 0.2]
+        [--freeze-trials 5] [--hide-trials 10] [--link-s 20] [--v 0.2]
 
 A bridge subprocess (the wip7 twin with the stand-in controller, tests/bridge/dev_controller.py),
 the app's RemoteLoop and its browser UI in this process (what `wheelie serve --remote` builds),
@@ -11,7 +11,14 @@ presses W twice (0.2 m/s), drives for `--drive-s`, then the fault:
 - `close`: the page is closed (its websocket closes; viser's disconnect callback fires);
 - `kill`: SIGKILL of a Chromium of its own (process group), connected over CDP;
 - `freeze`: SIGSTOP of that Chromium: the socket stays up and nothing answers the pings, so
-  only the tab's heartbeat going silent (web/ui.py client_silence_s) can tell.
+  only the tab's heartbeat going silent (web/ui.py client_silence_s) can tell;
+- `hide`: the page becomes hidden (`document.visibilityState` 'hidden' and a
+  `visibilitychange` event, what a browser does when another tab comes to the front: headless
+  Chromium never hides a page itself); the page's own heartbeat (web/liveness.py) says so.
+
+`--link-s`: then one tab drives for that long, pressing W / S in turn every 0.5 s, and the
+figures of the Remote robot panel are sampled (server/remote.py "Figures"): the app↔bridge
+round trip and the key→bridge ack of each key (app→ack, and the tab's websocket ping).
 
 latency = the bridge's `stop_since` − the fault's time (both CLOCK_MONOTONIC on this host).
 The app never sends `release` for any of these: the bridge's 200 ms watchdog stops the robot
@@ -54,6 +61,7 @@ OPERATOR = "pilot"
 LIVE_TEXT = "your controls are live"  # the operator's role line (web/ui.py set_operator)
 KEY_FASTER = "w"  # the teleop hotkey "Drive faster": +0.1 m/s
 PAGE_TIMEOUT_MS = 30_000
+CLICK_TIMEOUT_MS = 30_000  # a renderer starved on 2 cores (load average 8-10) took 4-10 s
 BRIDGE_ARGS = ["--wait", "sleep"]
 QUIET_SILENCE_S = 0.15  # a settled tab answers within one ping period and a bit
 
@@ -198,7 +206,7 @@ def arm_from_page(rig: Rig, page: Any, tries: int = 3) -> None:
     a busy renderer, or the tab lag past 300 ms right then (the deadman drops the arm)."""
     for _ in range(tries):
         try:
-            page.get_by_role("button", name="Arm", exact=True).click(timeout=10_000)
+            page.get_by_role("button", name="Arm", exact=True).click(timeout=CLICK_TIMEOUT_MS)
             rig.watcher.wait(lambda s: s["mode"] == "armed" and s["operator"] == OPERATOR, 5.0)
             return
         except (AssertionError, PlaywrightError):
@@ -216,13 +224,23 @@ def arm_and_drive(rig: Rig, page: Any, v_mps: float, drive_s: float) -> dict[str
     time.sleep(drive_s)
     armed = rig.watcher.wait(lambda s: True)
     if armed["mode"] != "armed":
-        raise RuntimeError(f"the robot stopped while the tab was alive: {armed['stop_reason']}")
+        lapse = rig.loop.teleop_status()["deadman"]["lapse"]  # which liveness signal lagged
+        raise RuntimeError(
+            f"the robot stopped while the tab was alive: {armed['stop_reason']} "
+            f"({(lapse or {}).get('why', 'no deadman lapse: the app or the link stalled')})"
+        )
     return armed
 
 
 def measure_stop(rig: Rig, fault_s: float, timeout_s: float = 10.0) -> dict[str, Any]:
     """The bridge's first halted status after the fault: latency, reason, lease."""
     halted = rig.watcher.wait(lambda s: s["mode"] in ("stopping", "stopped"), timeout_s)
+    if halted["stop_since"] < fault_s:  # a stop of its own just before: no trial
+        lapse = rig.loop.teleop_status()["deadman"]["lapse"]
+        raise RuntimeError(
+            f"the robot stopped {(fault_s - halted['stop_since']) * 1e3:.0f} ms before the "
+            f"fault: {halted['stop_reason']} ({(lapse or {}).get('why', 'no deadman lapse')})"
+        )
     return {
         "latency_s": halted["stop_since"] - fault_s,
         "reason": halted["stop_reason"],
@@ -263,9 +281,87 @@ def trial_own_browser(
             browser.close()
 
 
+VISIBILITY_JS = """(state) => {
+  for (const [name, value] of [["visibilityState", state], ["hidden", state !== "visible"]]) {
+    Object.defineProperty(document, name, { configurable: true, get: () => value });
+  }
+  const at = Date.now();
+  document.dispatchEvent(new Event("visibilitychange"));
+  return at;
+}"""
+
+
+def set_visibility(page: Any, state: str) -> float:
+    """What the browser does when the tab goes behind another one (or comes back); the time
+    the page dispatched the event, on this host's CLOCK_MONOTONIC [s] (the page's wall clock
+    read back through this process's: one host, one clock)."""
+    page_wall_s = page.evaluate(VISIBILITY_JS, state) / 1e3
+    return time.monotonic() - (time.time() - page_wall_s)
+
+
+def trial_hide(rig: Rig, v_mps: float = 0.2, drive_s: float = 1.0) -> dict[str, Any]:
+    """latency: from the page's `visibilitychange` (a starved renderer runs the evaluate late:
+    `call_latency_s` counts from the call instead)."""
+    page = open_operator_page(rig, rig.browser)
+    try:
+        arm_and_drive(rig, page, v_mps, drive_s)
+        call_s = time.monotonic()
+        event_s = set_visibility(page, "hidden")
+        result = measure_stop(rig, event_s)
+        return {"fault": "hide", **result, "call_latency_s": result["latency_s"] + event_s - call_s}
+    finally:
+        page.close()
+
+
+def measure_link(rig: Rig, duration_s: float, key_period_s: float = 0.5) -> dict[str, Any]:
+    """One tab drives for duration_s, W / S in turn; each key's ack and the round trips."""
+    page = open_operator_page(rig, rig.browser)
+    acks, rtts, seen = [], [], set()
+    try:
+        arm_from_page(rig, page)
+        deadline = time.monotonic() + duration_s
+        for i in range(int(duration_s / key_period_s)):
+            page.keyboard.press(KEY_FASTER if i % 2 == 0 else "s")
+            time.sleep(key_period_s)
+            link = rig.loop.teleop_status()["link"]
+            last = link["last_command"]
+            if last is not None and last["seq"] not in seen and last["kind"] == "drive":
+                seen.add(last["seq"])
+                acks.append(last)
+            if link["rtt_ms"] is not None:
+                rtts.append(link["rtt_ms"])
+            if time.monotonic() > deadline:
+                break
+    finally:
+        page.close()
+    return {"acks": acks, "rtts_ms": rtts}
+
+
+def link_summary(link: dict[str, Any]) -> str:
+    def stats(values: list[float]) -> str:
+        if not values:
+            return "none"
+        a = np.array(values)
+        return (
+            f"p50 {np.percentile(a, 50):.0f} / p95 {np.percentile(a, 95):.0f} / max {a.max():.0f}"
+            f" ms (n={len(a)})"
+        )
+
+    acks = link["acks"]
+    return "\n".join(
+        [
+            f"round trip app↔bridge (sampled every key): {stats(link['rtts_ms'])}",
+            f"key→bridge ack (app→ack + ½ tab ping): {stats([a['key_to_ack_ms'] for a in acks])}",
+            f"  app→ack: {stats([a['app_to_ack_ms'] for a in acks])}",
+            "  tab ping: "
+            + stats([a["link_rtt_ms"] for a in acks if a["link_rtt_ms"] is not None]),
+        ]
+    )
+
+
 def summary(results: list[dict[str, Any]]) -> str:
     lines = []
-    for fault in ("close", "kill", "freeze"):
+    for fault in ("close", "kill", "freeze", "hide"):
         rows = [r for r in results if r["fault"] == fault]
         if not rows:
             continue
@@ -285,19 +381,24 @@ def main() -> int:
     parser.add_argument("--trials", type=int, default=20, help="tab-close trials")
     parser.add_argument("--kill-trials", type=int, default=5)
     parser.add_argument("--freeze-trials", type=int, default=5)
+    parser.add_argument("--hide-trials", type=int, default=10)
+    parser.add_argument("--link-s", type=float, default=20.0, help="0: no link figures")
     parser.add_argument("--v", type=float, default=0.2, help="drive speed [m/s]")
     parser.add_argument("--drive-s", type=float, default=1.0)
     args = parser.parse_args()
     rig = Rig().start()
     results: list[dict[str, Any]] = []
     failed: list[str] = []
+    link = None
     try:
         plan = ["close"] * args.trials + ["kill"] * args.kill_trials
-        plan += ["freeze"] * args.freeze_trials
+        plan += ["freeze"] * args.freeze_trials + ["hide"] * args.hide_trials
         for i, fault in enumerate(plan):
             try:
                 if fault == "close":
                     result = trial_close(rig, args.v, args.drive_s)
+                elif fault == "hide":
+                    result = trial_hide(rig, args.v, args.drive_s)
                 else:
                     result = trial_own_browser(rig, fault, args.v, args.drive_s)
             except (TimeoutError, PlaywrightError, RuntimeError) as exc:
@@ -310,9 +411,14 @@ def main() -> int:
                 f"{i + 1:3d} {fault:6s} {result['latency_s'] * 1e3:7.1f} ms  {result['reason']}",
                 flush=True,
             )
+        link = measure_link(rig, args.link_s) if args.link_s > 0 else None
     finally:
         rig.close()
     print(summary(results))
+    if link is not None:
+        print(link_summary(link))
+    load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    print(f"load average (1/5/15 min) at the end: {load}")
     print(f"set-up failures (no fault injected): {len(failed)}", *failed, sep="\n  ")
     return 0
 

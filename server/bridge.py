@@ -167,6 +167,7 @@ class LoopStats:
     tick_us: float = 0.0
     tick_us_max: float = 0.0
     max_applied_delay_s: float = 0.0  # largest one-way delay excess of an applied command
+    last_seq: int | None = None  # seq of the command behind safety.last_rx_s (status echoes it)
 
 
 @dataclass
@@ -416,6 +417,8 @@ class ControlLoop:
         )
         if not decision.accepted:
             return
+        if rec.kind != "estop":  # an e-stop does not feed the watchdog (last_rx_s) either
+            self.stats.last_seq = rec.seq
         lease = safety.lease_min_delay_s()
         if lease is not None:
             excess = rec.rx_s - rec.t_sender_s - lease
@@ -488,6 +491,7 @@ class ControlLoop:
             st.max_applied_delay_s,
             st.io_losses,
             s.estop_count,
+            _number(st.last_seq),
         )
         f[lay.q] = state.q
         f[lay.v] = state.v

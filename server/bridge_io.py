@@ -356,6 +356,7 @@ SCALARS = (
     "max_applied_delay_s",
     "io_losses",
     "estops",
+    "last_seq",
 )
 # the judge's reject reasons (server.safety, the bridge's unknown_task); anything else: other
 CONTROL_REJECTS = (
@@ -748,6 +749,9 @@ class StatusBuilder:
             "operator": op or None,
             "last_cmd_age_ms": None if math.isnan(last_rx) else (now_s - last_rx) * 1e3,
             "last_cmd_rx": None if math.isnan(last_rx) else last_rx,
+            # the seq of that command (the leaseholder's): with last_cmd_age_ms, a sender can
+            # time its own round trip on its own clock (server/remote.py, "Figures")
+            "last_cmd_seq": None if math.isnan(last_seq := s("last_seq")) else int(last_seq),
             "rejected": rejected,
             "rejected_total": sum(rejected.values()),
             "rejected_by_sender": self._top_senders(),

@@ -19,10 +19,11 @@ Deadman. The app must not keep a robot moving for a person who is gone, so every
 arm names its *source* (`submit(cmd, source=...)`, `arm(source=...)`; default `api`), and the
 last source to command owns the robot's motion. A browser tab is a *watched* source: the UI
 registers it with `watch_client(source, silence_s)`, a function giving the seconds since that
-browser last proved alive (its websocket pong) or None once it is gone; `forget_client` when it
-disconnects. While a watched owner is silent for more than `BROWSER_FRESH_S` (or gone) the
-heartbeat thread sends nothing at all, and commands (or an arm) naming a silent source are
-dropped (`stale_dropped`: the UI re-sends a held drive on a tab's behalf): the bridge's own
+browser last proved alive (its websocket pong and its visible page's heartbeat,
+web/liveness.py) or None once it is gone or hidden; `forget_client` when it disconnects.
+While a watched owner is silent for more than `BROWSER_FRESH_S` (or gone) the heartbeat
+thread sends nothing at all, and commands (or an arm) naming a silent source are dropped
+(`stale_dropped`: the UI re-sends a held drive on a tab's behalf): the bridge's own
 watchdog then brings the robot to a balanced stop within 200 ms (reason `watchdog`; no release
 is sent, so the lease stays ours and Arm resumes). The lapse is kept
 (`teleop_status()["deadman"]["lapse"]`) until the next arm, so the UI can say why the robot
@@ -30,6 +31,16 @@ stopped. The API has no connection to watch: its motion is bounded
 by the drive expiry instead, as in the local sim (server/loop.py): a non-zero drive not
 refreshed within `DRIVE_TIMEOUT_S` becomes Drive(0, 0) (sent once, counted in
 `drive_timeouts`), whatever its source. E-stops are never held back by any of this.
+
+Figures. Two latencies, each measured on the app's monotonic clock alone (the two hosts'
+clocks are never compared): the *round trip* app↔bridge: the bridge's status echoes the seq of
+the last command it accepted (`last_cmd_seq`) and how long ago it received it on its own clock
+(`last_cmd_age_ms`), so status receipt − that command's send − that age is the network's two
+legs without the bridge's hold; and the *ack* of the operator's last command (a change, not
+a held drive's refresh): from `submit`/`arm`/`estop` to the first status showing the bridge took
+it (`last_cmd_seq` at or past its seq; for an e-stop, mode `estop`). A watched source may say
+its own link's round trip (`watch_client(..., rtt_s=)`: the tab's websocket ping), so the key's
+way from the browser to the app is shown next to it (half of it is an estimate of that leg).
 
 Connecting. The session is opened in client mode with Zenoh's own retries off the critical
 path: when the bridge (or router) is not reachable yet, `start()` returns anyway and a thread
@@ -66,6 +77,8 @@ API_SOURCE = "api"  # commands from the HTTP API: no connection to watch, bounde
 BROWSER_FRESH_S = 0.3  # a watched source silent for longer no longer keeps the robot armed
 CONNECT_RETRY_S = 1.0  # zenoh.open retried this often while the bridge is not reachable
 RTF_WINDOW_S = 0.5  # the real-time factor is measured over this much bridge time
+SENT_KEPT = 512  # (seq, send time) of the last sends, for the round trip (~10 s at 50 Hz)
+RTT_KEPT = 200  # round trips kept for the median / max (10 s of 20 Hz status)
 
 
 SilenceProbe = Callable[[], float | None]  # seconds since the client proved alive; None: gone
@@ -99,6 +112,15 @@ class RemoteLoop:
         self.drive_timeouts = 0
         self._owner: str | None = None  # the source that commanded last (module docstring)
         self._probes: dict[str, SilenceProbe] = {}  # watched sources (browser tabs)
+        self._whys: dict[str, Callable[[], str]] = {}  # why a watched source is silent
+        self._rtt_probes: dict[str, Callable[[], float | None]] = {}  # a source's own link
+        self._sent: deque[tuple[int, float]] = deque(maxlen=SENT_KEPT)  # (seq, our clock)
+        self._sent_lock = threading.Lock()  # not self._lock: that one is held across a put
+        self._rtts_s: deque[float] = deque(maxlen=RTT_KEPT)
+        self._rtt_seq = -1  # the last seq a round trip was taken from (one sample per seq)
+        self._last_submit: tuple[str, Any] | None = None  # (kind, body) last submitted
+        self._pending_ack: dict[str, Any] | None = None  # the operator's command in flight
+        self._last_ack: dict[str, Any] | None = None  # ... and the last one acknowledged
         self._lapse: dict[str, Any] | None = None  # why the heartbeat stopped, until an arm
         self.lapses = 0
         self.stale_dropped = 0
@@ -221,7 +243,10 @@ class RemoteLoop:
             self._set_drive(body["v"], body["omega"])
             if self.auto_arm and self.mode() != "armed":
                 self.arm(source)
-        self._send(kind, **body)
+        seq = self._send(kind, **body)
+        if (kind, body) != self._last_submit:  # a change: a held drive's refresh is not timed
+            self._last_submit = (kind, body)
+            self._await_ack(seq, kind, source)
 
     def _set_drive(self, v_mps: float, omega_radps: float) -> None:
         moving = bool(v_mps or omega_radps)
@@ -240,16 +265,30 @@ class RemoteLoop:
         return lambda: self._subscribers.remove(callback) if callback in self._subscribers else None
 
     # --- deadman sources ----------------------------------------------------------------------
-    def watch_client(self, source: str, silence_s: SilenceProbe) -> None:
+    def watch_client(
+        self,
+        source: str,
+        silence_s: SilenceProbe,
+        why: Callable[[], str] | None = None,
+        rtt_s: Callable[[], float | None] | None = None,
+    ) -> None:
         """A client whose liveness the app can see (a browser tab): while it owns the robot's
-        motion, the app feeds the bridge only while `silence_s()` <= BROWSER_FRESH_S."""
+        motion, the app feeds the bridge only while `silence_s()` <= BROWSER_FRESH_S. `why()`:
+        why it is silent, in words (kept with the lapse, for the operator); `rtt_s()`: its
+        link's round trip [s] or None (module docstring, "Figures")."""
         self._probes[source] = silence_s
+        if why is not None:
+            self._whys[source] = why
+        if rtt_s is not None:
+            self._rtt_probes[source] = rtt_s
 
     def forget_client(self, source: str) -> None:
         """The client is gone (its tab closed): if it owned the motion, the heartbeat stops at
         its next period. Its name stays known as gone (one small entry per connection ever
         made): a late command naming it must be dropped, not taken for an unwatched source."""
         self._probes[source] = _gone
+        self._whys.pop(source, None)
+        self._rtt_probes.pop(source, None)
 
     def _silence_s(self, source: str | None) -> float | None:
         """Seconds `source` has been silent (0.0: an unwatched source, the API), None: gone."""
@@ -264,6 +303,15 @@ class RemoteLoop:
             log.exception("liveness probe of %s failed", source)
             return None
 
+    def _why(self, source: str | None, silence: float | None) -> str:
+        why = self._whys.get(source) if source is not None else None
+        if why is not None:
+            try:
+                return why()
+            except Exception:  # noqa: BLE001 — the words are for the operator, not the stop
+                log.exception("liveness words of %s failed", source)
+        return "connection closed" if silence is None else "silent"
+
     def _fresh(self, source: str | None) -> bool:
         silence = self._silence_s(source)
         return silence is not None and silence <= BROWSER_FRESH_S
@@ -272,7 +320,12 @@ class RemoteLoop:
         silence = self._silence_s(self._owner)
         alive = silence is not None and silence <= BROWSER_FRESH_S
         if not alive and self._lapse is None:
-            self._lapse = {"source": self._owner, "silence_s": silence, "at_s": time.monotonic()}
+            self._lapse = {
+                "source": self._owner,
+                "silence_s": silence,
+                "at_s": time.monotonic(),
+                "why": self._why(self._owner, silence),
+            }
             self.lapses += 1
             self._drive, self._drive_deadline_s = (0.0, 0.0), None  # an arm starts from a hold
             self._changes += 1
@@ -297,7 +350,8 @@ class RemoteLoop:
         self._drive, self._drive_deadline_s = (0.0, 0.0), None
         self._estop_until_s = None  # the operator re-arms: a late e-stop repeat must not follow
         self._arm_sent_s = time.monotonic()  # heartbeats start now, before status confirms
-        self._send("arm")
+        self._last_submit = None  # the first drive after an arm is a change
+        self._await_ack(self._send("arm"), "arm", source)
         return None
 
     def unreachable(self) -> str | None:
@@ -312,13 +366,13 @@ class RemoteLoop:
         """Sent at once, then repeated by `_estop_repeater` until status shows `estop`."""
         self._drive, self._drive_deadline_s = (0.0, 0.0), None
         self._estop_until_s = time.monotonic() + ESTOP_GIVE_UP_S
-        self._send_estop()
+        self._await_ack(self._send_estop(), "estop", None)
         self._estop_wake.set()
 
-    def _send_estop(self) -> None:
+    def _send_estop(self) -> int | None:
         # Block + real time: under congestion the e-stop waits for room instead of being the
         # sample Zenoh drops; express: not batched behind other samples
-        self._send(
+        return self._send(
             "estop",
             _congestion=zenoh.CongestionControl.BLOCK,
             _priority=zenoh.Priority.REAL_TIME,
@@ -388,6 +442,7 @@ class RemoteLoop:
             "drive": {"v": self._drive[0], "omega": self._drive[1]},
             "drive_timeouts": self.drive_timeouts,
             "deadman": self._deadman_view(),
+            "link": self._figures_view(),  # round trip and ack (module docstring, "Figures")
         }
 
     def _deadman_view(self) -> dict[str, Any]:
@@ -405,6 +460,7 @@ class RemoteLoop:
             else {
                 "source": lapse["source"],
                 "gone": lapse["silence_s"] is None,
+                "why": lapse["why"],
                 "age_ms": (time.monotonic() - lapse["at_s"]) * 1e3,
             },
         }
@@ -425,15 +481,19 @@ class RemoteLoop:
         _congestion=zenoh.CongestionControl.DROP,
         _priority=zenoh.Priority.DATA,
         **body: Any,
-    ) -> None:
+    ) -> int | None:
+        """Send one command; its seq, or None when there is no session (nothing sent)."""
         # seq and put under one lock: the API's, the UI's, the heartbeat's and the e-stop's
         # threads all send, and the bridge rejects a seq that arrives after a higher one. Every
         # command the app sends goes through here (tests/bridge/test_remote_stream.py).
         with self._lock:
             if self._session is None:
-                return
+                return None
             self._seq += 1
-            payload = proto.encode_command(kind, self.operator, self._seq, time.time(), **body)
+            seq = self._seq
+            payload = proto.encode_command(kind, self.operator, seq, time.time(), **body)
+            with self._sent_lock:
+                self._sent.append((seq, time.monotonic()))
             self._session.put(
                 self.keys.cmd(kind, self.operator),
                 payload,
@@ -444,6 +504,74 @@ class RemoteLoop:
         if self._recorder is not None and kind != "heartbeat":
             t_s = self._frame.t_sim_s if self._frame is not None else 0.0
             self._recorder.record_command(t_s, {"type": f"remote/{kind}", **body}, None)
+        return seq
+
+    # --- figures: round trip and ack (module docstring, "Figures") ----------------------------
+    def _await_ack(self, seq: int | None, kind: str, source: str | None) -> None:
+        if seq is None:
+            return
+        probe = self._rtt_probes.get(source) if source is not None else None
+        try:
+            link_rtt_s = probe() if probe is not None else None
+        except Exception:  # noqa: BLE001 — a figure, never a reason to drop the command
+            link_rtt_s = None
+        self._pending_ack = {
+            "seq": seq,
+            "kind": kind,
+            "source": source,
+            "sent_s": time.monotonic(),
+            "link_rtt_s": link_rtt_s,
+        }
+
+    def _take_figures(self, status: dict[str, Any], rx_s: float) -> None:
+        """Round trip and ack from one status, received at `rx_s` (our clock)."""
+        ours = status.get("operator") == self.operator
+        last_seq, age_ms = status.get("last_cmd_seq"), status.get("last_cmd_age_ms")
+        seq_ok = type(last_seq) is int  # JSON: an int, never a bool or a float
+        if ours and seq_ok and type(age_ms) in (int, float) and last_seq != self._rtt_seq:
+            with self._sent_lock:  # the senders append meanwhile
+                sent = list(self._sent)
+            sent_s = next((t for q, t in reversed(sent) if q == last_seq), None)
+            if sent_s is not None:
+                self._rtt_seq = last_seq
+                self._rtts_s.append(rx_s - sent_s - age_ms * 1e-3)
+        pending = self._pending_ack
+        if pending is None:
+            return
+        if pending["kind"] == "estop":
+            acked = status.get("mode") == "estop"
+        else:
+            acked = ours and seq_ok and last_seq >= pending["seq"]
+        if acked:
+            self._pending_ack = None
+            self._last_ack = {**pending, "ack_s": rx_s - pending["sent_s"], "at_s": rx_s}
+
+    def _figures_view(self) -> dict[str, Any]:
+        rtts_ms = np.array(self._rtts_s) * 1e3
+        ack = self._last_ack
+        last_command = None
+        if ack is not None:
+            link_ms = None if ack["link_rtt_s"] is None else ack["link_rtt_s"] * 1e3
+            app_ms = ack["ack_s"] * 1e3
+            last_command = {
+                "kind": ack["kind"],
+                "source": ack["source"],
+                "seq": ack["seq"],
+                "app_to_ack_ms": app_ms,  # the app got it → a status showed the bridge took it
+                "link_rtt_ms": link_ms,  # the source's own link (a tab's websocket ping)
+                # + half the tab's ping: an estimate of the key's way to the app
+                "key_to_ack_ms": app_ms + (link_ms / 2 if link_ms is not None else 0.0),
+                "age_ms": (time.monotonic() - ack["at_s"]) * 1e3,
+            }
+        pending = self._pending_ack
+        return {
+            "rtt_ms": float(rtts_ms[-1]) if len(rtts_ms) else None,
+            "rtt_p50_ms": float(np.median(rtts_ms)) if len(rtts_ms) else None,
+            "rtt_max_ms": float(rtts_ms.max()) if len(rtts_ms) else None,
+            "rtt_samples": len(rtts_ms),
+            "last_command": last_command,
+            "unacked_ms": None if pending is None else (time.monotonic() - pending["sent_s"]) * 1e3,
+        }
 
     def _on_bridge_token(self, sample: zenoh.Sample) -> None:
         self.bridge_alive = sample.kind == zenoh.SampleKind.PUT
@@ -458,8 +586,10 @@ class RemoteLoop:
         if boot and (not self._boot_ids or self._boot_ids[-1] != boot):
             self._boot_ids.append(boot)
             self._frame_times.clear()  # a new bridge's clocks start afresh
+        rx_s = time.monotonic()
+        self._take_figures(status, rx_s)
         self._status = status
-        self._status_rx_s = time.monotonic()
+        self._status_rx_s = rx_s
         self._changes += 1
 
     def _on_state(self, sample: zenoh.Sample) -> None:

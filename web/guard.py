@@ -29,15 +29,24 @@ a cut network under a moving robot). Afterwards it checks that the server listen
 bound port runs our `process_request`; if viser's internals moved so that it does not, it
 stops the server and raises `UiGuardError`: the UI is never served unguarded without a loud
 failure.
+
+Two optional additions for the remote UI (web/liveness.py): `page_script` is put right after
+`<head>` of viser's index page (served uncompressed then; viser's index has no other script
+that could run first), and `sockets` maps a path to a websocket handler of ours, so a
+websocket opened on that path (after the same checks) is not viser's client. Without a
+`<head>` in viser's index the server is not started (UiGuardError): a page without its
+script could never prove its tab alive.
 """
 
 from __future__ import annotations
 
+import gzip
 import http
 import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, quote, unquote, urlencode, urlsplit
 
@@ -57,6 +66,9 @@ NO_FRAMING = {"Content-Security-Policy": "frame-ancestors 'none'", "X-Frame-Opti
 NO_CACHE = {"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"}
 
 ProcessRequest = Callable[[Any, Request], Any]
+SocketHandler = Callable[[Any], Any]  # an async websocket handler: `await handler(connection)`
+HEAD_MARKER = b"<head>"  # page_script goes right after it
+VISER_INDEX = Path(viser.__file__).parent / "client" / "build" / "index.html"
 
 
 class UiGuardError(WebError):
@@ -192,9 +204,12 @@ def _response(
     return Response(status.value, status.phrase, headers, body)
 
 
-def _chain(gate: UiGate, viser_process_request: ProcessRequest | None) -> ProcessRequest:
+def _chain(
+    gate: UiGate, viser_process_request: ProcessRequest | None, page_script: bytes | None = None
+) -> ProcessRequest:
     """`gate` first; what it lets through goes to viser's own handler (the static client, or
-    None: accept the websocket), its pages marked as not to be framed."""
+    None: accept the websocket), its pages marked as not to be framed, its index page with
+    `page_script` in its head."""
 
     def process_request(connection: Any, request: Request) -> Any:
         refusal = gate(connection, request)
@@ -202,10 +217,48 @@ def _chain(gate: UiGate, viser_process_request: ProcessRequest | None) -> Proces
             return refusal
         response = viser_process_request(connection, request)
         if isinstance(response, Response):
+            if page_script is not None and _is_index(request.path, response):
+                response = _with_script(response, page_script)
             response.headers.update(NO_FRAMING)
         return response
 
     return process_request
+
+
+def _is_index(path: str, response: Response) -> bool:
+    """viser answers `/` and `/index.html` (any query) with its index page."""
+    segments = [s for s in unquote(urlsplit(path).path).split("/") if s and s != "."]
+    return response.status_code == http.HTTPStatus.OK and segments in ([], ["index.html"])
+
+
+def _with_script(response: Response, script: bytes) -> Response:
+    body = bytes(response.body)
+    if response.headers.get("Content-Encoding") == "gzip":
+        body = gzip.decompress(body)
+    at = body.find(HEAD_MARKER)
+    if at < 0:  # checked at start (start_guarded_viser); never serve a page without it
+        raise UiGuardError(f"viser's index page has no {HEAD_MARKER!r}: cannot add the script")
+    at += len(HEAD_MARKER)
+    body = body[:at] + script + body[at:]
+    headers = Headers(
+        [
+            (k, v)
+            for k, v in response.headers.raw_items()
+            if k.lower() not in ("content-length", "content-encoding")
+        ]
+    )
+    headers["Content-Length"] = str(len(body))
+    return Response(response.status_code, response.reason_phrase, headers, body)
+
+
+def _routed(viser_handler: SocketHandler, sockets: dict[str, SocketHandler]) -> SocketHandler:
+    """Websockets on one of `sockets`' paths go to their handler; the rest are viser's."""
+
+    async def handler(connection: Any) -> None:
+        own = sockets.get(urlsplit(connection.request.path).path)
+        await (own or viser_handler)(connection)
+
+    return handler
 
 
 # --- putting the gate in front of viser ----------------------------------------------------------
@@ -217,6 +270,8 @@ class _Claim:
 
     gate: UiGate
     websocket_options: dict[str, Any] = field(default_factory=dict)  # for `serve`, e.g. pings
+    page_script: bytes | None = None  # into viser's index page (web/liveness.py)
+    sockets: dict[str, SocketHandler] = field(default_factory=dict)  # path -> our handler
     open: bool = True
     thread: threading.Thread | None = None
     served: list[tuple[Any, ProcessRequest]] = field(default_factory=list)  # (Server, ours)
@@ -233,15 +288,32 @@ _INSTALL_LOCK = threading.Lock()  # one guarded ViserServer built at a time
 
 
 def start_guarded_viser(
-    gate: UiGate, websocket_options: dict[str, Any] | None = None, **viser_kwargs: Any
+    gate: UiGate,
+    websocket_options: dict[str, Any] | None = None,
+    page_script: str | None = None,
+    sockets: dict[str, SocketHandler] | None = None,
+    **viser_kwargs: Any,
 ) -> viser.ViserServer:
     """`viser.ViserServer(**viser_kwargs)` with `gate` in front of every request it answers.
     `websocket_options`: extra keyword arguments of websockets' `serve` (only `ping_interval`
-    and `ping_timeout` [s] are meant). Raises UiGuardError (the server stopped) when the gate
-    could not be installed."""
+    and `ping_timeout` [s] are meant). `page_script`: HTML put after `<head>` of viser's index
+    page; `sockets`: websocket handlers of ours by path (module docstring). Raises
+    UiGuardError (the server stopped, or never started) when the gate or the script could not
+    be installed."""
+    script = None
+    if page_script is not None:
+        script = page_script.encode()
+        if HEAD_MARKER not in VISER_INDEX.read_bytes():
+            raise UiGuardError(
+                f"viser {viser.__version__}'s index page ({VISER_INDEX}) has no "
+                f"{HEAD_MARKER!r}: the page script cannot be added; the UI is not served"
+            )
+    for path in sockets or {}:
+        if not path.startswith("/") or path in ("/", "/index.html"):
+            raise ValueError(f"socket path {path!r} must be an absolute path other than viser's")
     with _INSTALL_LOCK:
         original = ws_server.serve
-        claim = _Claim(gate, dict(websocket_options or {}))
+        claim = _Claim(gate, dict(websocket_options or {}), script, dict(sockets or {}))
         wrapper = _guarding_serve(original, claim)
         ws_server.serve = wrapper  # type: ignore[misc, assignment]
         try:
@@ -264,9 +336,11 @@ def _guarding_serve(original: Any, claim: _Claim) -> Callable[..., Any]:
         # reported by _verify instead.
         try:
             if claim.takes(handler):
-                ours = _chain(claim.gate, kwargs.get("process_request"))
+                ours = _chain(claim.gate, kwargs.get("process_request"), claim.page_script)
                 kwargs["process_request"] = ours
                 kwargs.update(claim.websocket_options)
+                if claim.sockets:
+                    handler = _routed(handler, claim.sockets)
                 served = original(handler, *args, **kwargs)
                 claim.served.append((served.server, ours))
                 return served

@@ -304,3 +304,41 @@ class Peer:
         self._thread.join(1.0)
         with contextlib.suppress(Exception):
             self.session.close()
+
+
+class PageBeat:
+    """What the remote UI's page script does for a tab (web/liveness.py), for a wire-level
+    client: a page id for viser's socket URL (`url_for_viser`) and a heartbeat socket sending
+    `visible` every BEAT_PERIOD_S from a thread until `close()` (or `hidden` once `hide()`)."""
+
+    def __init__(self, ui_url: str):
+        import secrets
+
+        from websockets.sync.client import connect
+
+        from web.liveness import BEAT_PERIOD_S, LIVENESS_PATH, PAGE_QUERY
+
+        self.page = secrets.token_hex(16)
+        base = ui_url.rstrip("/")
+        self.url_for_viser = f"{base}/?{PAGE_QUERY}={self.page}"
+        ws_url = base.replace("http://", "ws://") + f"{LIVENESS_PATH}?{PAGE_QUERY}={self.page}"
+        self.ws = connect(ws_url, open_timeout=10)
+        self.visible = True
+        self._period_s = BEAT_PERIOD_S
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        with contextlib.suppress(Exception):  # the socket closed: the page went away
+            while not self._stop.wait(self._period_s):
+                self.ws.send("visible" if self.visible else "hidden")
+
+    def hide(self) -> None:
+        self.visible = False
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        with contextlib.suppress(Exception):
+            self.ws.close()

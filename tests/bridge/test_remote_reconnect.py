@@ -57,7 +57,7 @@ def arm_from_page(page, watcher: h.Watcher, tries: int = 3) -> None:
 
     for _ in range(tries):
         try:
-            page.get_by_role("button", name="Arm", exact=True).click(timeout=10_000)
+            page.get_by_role("button", name="Arm", exact=True).click(timeout=rd.CLICK_TIMEOUT_MS)
             watcher.wait(lambda s: s["mode"] == "armed", 5.0)
             return
         except (AssertionError, PlaywrightError):

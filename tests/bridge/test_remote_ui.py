@@ -50,7 +50,12 @@ class GuiMirror(WireClient):
         self.components: dict[str, dict[str, Any]] = {}
         self.notifications: list[dict[str, Any]] = []
         self._lock = threading.RLock()
-        super().__init__(url)
+        self.beat = h.PageBeat(url)  # a tab is alive only while its page beats visible
+        super().__init__(self.beat.url_for_viser)
+
+    def close(self) -> None:
+        self.beat.close()
+        super().close()
 
     def _drain(self) -> None:
         try:
