@@ -159,6 +159,10 @@ class Snapshot:
     mpc_pred_xy: np.ndarray | None = None  # (N+1, 2) MPC prediction ground path [m]
     x_m: float | None = None  # WIPM path coordinate x (paper eq 3) [m]
     x_plan_m: float | None = None  # the DDP plan's x at t_s [m]
+    x_world_m: float | None = None  # the WIPM's world x (X0; planar: its x) [m]
+    x_plan_world_m: float | None = None  # the DDP plan's world x at t_s [m]
+    # the pushes acting now (scenario, API, UI): (body, force [N, world]), for viewers to draw
+    pushes_world_n: tuple[tuple[str, tuple[float, float, float]], ...] = ()
     tau_nm: np.ndarray | None = None  # last torques written, MJCF actuator order [N·m]
     tau_limit_nm: np.ndarray | None = None
     com_world_m: np.ndarray | None = None  # whole-robot CoM in the world [m]
@@ -373,6 +377,19 @@ def x_and_plan_m(controller: Any, t_s: float) -> tuple[float | None, float | Non
         return None, None
     x_now = np.asarray(wipm_state(), dtype=float)
     index = wipm.SP_X if len(x_now) == 8 else wipm.PL_X
+    plan_at = getattr(controller, "plan_state_at", None)
+    plan = plan_at(t_s) if callable(plan_at) else None
+    return _finite(x_now[index]), None if plan is None else _finite(plan[index])
+
+
+def world_x_and_plan_m(controller: Any, t_s: float) -> tuple[float | None, float | None]:
+    """The WIPM's world x (spatial SP_X0; planar PL_X, which is world x) now and in the DDP
+    plan at t_s: one frame and unit for both, unlike the path coordinate x of a spatial plan."""
+    wipm_state = getattr(controller, "wipm_state", None)
+    if not callable(wipm_state):
+        return None, None
+    x_now = np.asarray(wipm_state(), dtype=float)
+    index = wipm.SP_X0 if len(x_now) == 8 else wipm.PL_X
     plan_at = getattr(controller, "plan_state_at", None)
     plan = plan_at(t_s) if callable(plan_at) else None
     return _finite(x_now[index]), None if plan is None else _finite(plan[index])
@@ -914,6 +931,7 @@ class SimLoop:
         self._seq += 1
         self._views.update(controller)
         x_m, x_plan_m = x_and_plan_m(controller, float(data.time))
+        x_world_m, x_plan_world_m = world_x_and_plan_m(controller, float(data.time))
         diagnostics = dict(self._main.last_output.diagnostics) if self._main.last_output else {}
         diagnostics.update(self._diag_extra)
         if self._ghost is not None and self._ghost.last_output is not None:
@@ -949,6 +967,11 @@ class SimLoop:
             mpc_pred_xy=self._views.mpc_pred_xy,
             x_m=x_m,
             x_plan_m=x_plan_m,
+            x_world_m=x_world_m,
+            x_plan_world_m=x_plan_world_m,
+            pushes_world_n=tuple(
+                (p.body, tuple(float(f) for f in p.force_world_n)) for p in self._pushes
+            ),
             tau_nm=_frozen_or_none(self._main.last_tau),
             tau_limit_nm=self._tau_limit_nm,
             com_world_m=_frozen(self._fall.com_world_m(data)),

@@ -23,14 +23,24 @@ class PlotSpec:
     key: str
     title: str
     series: tuple[tuple[str, str, str], ...]  # (channel, label, colour)
+    min_span: float = 1e-3  # the y axis spans at least this (a flat line gets readable ticks)
+    fmt: str = ".3g"  # the legend's current values
 
 
 PLOTS: tuple[PlotSpec, ...] = (
     PlotSpec(
-        "theta", "θ vs θ_ref [rad]", (("theta", "θ", "#1f77b4"), ("theta_ref", "θ_ref", "#ff7f0e"))
+        "theta",
+        "body pitch θ vs reference θ_ref [rad]",
+        (("theta", "θ", "#1f77b4"), ("theta_ref", "θ_ref", "#ff7f0e")),
+        min_span=0.02,
     ),
-    PlotSpec("x", "x vs plan [m]", (("x", "x", "#1f77b4"), ("x_plan", "plan", "#2ca02c"))),
-    PlotSpec("xdot", "ẋ [m/s]", (("xdot", "ẋ", "#9467bd"),)),
+    PlotSpec(
+        "x",
+        "world x: robot vs DDP plan [m]",
+        (("x", "robot", "#1f77b4"), ("x_plan", "plan", "#2ca02c")),
+        min_span=0.1,
+    ),
+    PlotSpec("xdot", "forward speed ẋ [m/s]", (("xdot", "ẋ", "#9467bd"),), min_span=0.1),
     PlotSpec(
         "tau",
         "|τ| / τ_lim [%]",
@@ -39,9 +49,15 @@ PLOTS: tuple[PlotSpec, ...] = (
             ("tau_body_pct", "body max", "#8c564b"),
             ("limit_pct", "limit", "#7f7f7f"),
         ),
+        min_span=10.0,
+        fmt=".0f",
     ),
     PlotSpec(
-        "solve", "solve time [ms]", (("qp_ms", "QP", "#17becf"), ("mpc_ms", "MPC", "#e377c2"))
+        "solve",
+        "solve time [ms]",
+        (("qp_ms", "QP", "#17becf"), ("mpc_ms", "MPC", "#e377c2")),
+        min_span=0.5,
+        fmt=".2f",
     ),
 )
 CHANNELS = tuple(ch for spec in PLOTS for ch, _, _ in spec.series)
@@ -140,16 +156,66 @@ class PlotHistory:
         return (t, *ys)
 
 
-def uplot_kwargs(spec: PlotSpec, data_fn: Callable[[PlotSpec], tuple]) -> dict:
-    """Arguments of `gui.add_uplot` for one chart."""
-    series = ({"label": "t [s]"},) + tuple(
+def nice_step(span: float) -> float:
+    """The 1-2-5 step that cuts `span` into 4 to 10 ticks."""
+    raw = max(span, 1e-12) / 10.0
+    decade = 10.0 ** math.floor(math.log10(raw))
+    return next(m * decade for m in (1.0, 2.0, 5.0, 10.0) if m * decade >= raw)
+
+
+def y_range(ys: tuple[np.ndarray, ...], min_span: float) -> tuple[float, float]:
+    """A y axis for these series: the data with 10 % margins, at least `min_span` wide, its
+    ends on tick steps, so it changes only when the data leaves it. uPlot's own autoscale
+    runs once, on the first (empty) window: the ẋ axis stayed a few mm/s wide and every tick
+    read 0.004."""
+    finite = [y[np.isfinite(y)] for y in ys]
+    values = np.concatenate(finite) if finite else np.zeros(0)
+    lo, hi = (float(values.min()), float(values.max())) if values.size else (0.0, 0.0)
+    mid, half = (lo + hi) / 2.0, max(hi - lo, min_span) * 0.55
+    step = nice_step(2.0 * half)
+    return math.floor((mid - half) / step) * step, math.ceil((mid + half) / step) * step
+
+
+def series_config(spec: PlotSpec) -> tuple[dict, ...]:
+    """uPlot series: time, then each channel (the legend shows values under the cursor)."""
+    return ({"label": "t [s]"},) + tuple(
         {"label": label, "stroke": colour, "width": 1.5} for _, label, colour in spec.series
     )
+
+
+def readout_markdown(data: dict[str, tuple[np.ndarray, ...]]) -> str:
+    """The plots' current values, one line per chart: a readout that needs no hovering. Kept
+    out of the charts' own labels: a changed label is a new chart in the browser (its x range
+    then stuck at an old window)."""
+    lines = []
+    for spec in PLOTS:
+        values = data.get(spec.key)
+        if values is None:
+            continue
+        parts = [
+            f"{label} **{format(float(y[-1]), spec.fmt)}**" if len(y) else f"{label} –"
+            for (_, label, _), y in zip(spec.series, values[1:], strict=True)
+        ]
+        lines.append(f"{spec.title}: " + " · ".join(parts))
+    return "  \n".join(lines)
+
+
+def uplot_kwargs(spec: PlotSpec, data_fn: Callable[[PlotSpec], tuple]) -> dict:
+    """Arguments of `gui.add_uplot` for one chart."""
+    data = data_fn(spec)
     return {
-        "data": data_fn(spec),
-        "series": series,
+        "data": data,
+        "series": series_config(spec),
         "title": spec.title,
-        "scales": {"x": {"time": False, "auto": True}, "y": {"auto": True}},
-        "legend": {"show": True},
+        "scales": scales_config(data, spec),
+        "legend": {"show": True, "live": False},  # labels; the values are in the readout
         "aspect": 2.0,
     }
+
+
+def scales_config(data: tuple[np.ndarray, ...], spec: PlotSpec) -> dict:
+    lo, hi = y_range(tuple(data[1:]), spec.min_span)
+    # x: [None, None] is viser's "the data's own extent" (the 10 s window). With auto, viser
+    # keeps the x range relative to the first window, the two-point placeholder: the axis
+    # then ran to ~8 s with 3 s of data.
+    return {"x": {"time": False, "range": [None, None]}, "y": {"auto": False, "range": [lo, hi]}}

@@ -24,6 +24,7 @@ PLAN_COLOR = (40, 120, 230)
 MPC_COLOR = (240, 120, 20)
 COM_COLOR = (230, 30, 30)
 GHOST_COLOR = (90, 170, 255)
+LIMIT_COLOR = (255, 60, 30)  # a link whose joint's torque is at its limit
 PATH_Z_M = 0.01  # lift ground paths a little above the grid so they are not z-fighting
 
 
@@ -117,6 +118,7 @@ class Kinematics:
         self.data = mujoco.MjData(self.model)
         self.data.qpos[:] = robot.initial_qpos()
         mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)  # the initial camera aims at this CoM
         self._base_id = self.body_id(robot.frames["base_body"])
 
     def body_id(self, name: str) -> int:
@@ -189,6 +191,9 @@ class RobotScene:
         # scene can be rebuilt for another robot.
         self.root_frame = scene.add_frame(root, show_axes=False)
         self.body_frames: dict[int, viser.FrameHandle] = {}
+        self.geom_handles: dict[int, list] = {}  # body id → its clickable primitives
+        self._colors: dict[int, tuple] = {}  # id(handle) → its own colour
+        self._highlighted: frozenset[int] = frozenset()
         for body_id in range(1, model.nbody):
             self.body_frames[body_id] = scene.add_frame(f"{root}/b{body_id}", show_axes=False)
         for geom_id in range(model.ngeom):
@@ -207,28 +212,39 @@ class RobotScene:
         pose = {"position": model.geom_pos[gid].copy(), "wxyz": model.geom_quat[gid].copy()}
         common = {"color": color, "opacity": opacity, **pose}
         g = mujoco.mjtGeom
+        added = []
         if gtype == g.mjGEOM_BOX:
-            scene.add_box(name, dimensions=2.0 * size, **common)
+            added.append(scene.add_box(name, dimensions=2.0 * size, **common))
         elif gtype == g.mjGEOM_SPHERE:
-            scene.add_icosphere(name, radius=float(size[0]), **common)
+            added.append(scene.add_icosphere(name, radius=float(size[0]), **common))
         elif gtype == g.mjGEOM_ELLIPSOID:
-            scene.add_icosphere(name, radius=1.0, scale=tuple(size), **common)
+            added.append(scene.add_icosphere(name, radius=1.0, scale=tuple(size), **common))
         elif gtype == g.mjGEOM_CYLINDER:
-            scene.add_cylinder(name, radius=float(size[0]), height=2.0 * float(size[1]), **common)
+            added.append(
+                scene.add_cylinder(
+                    name, radius=float(size[0]), height=2.0 * float(size[1]), **common
+                )
+            )
         elif gtype == g.mjGEOM_CAPSULE:
             (radius, height), ends = capsule_parts(float(size[0]), float(size[1]))
             scene.add_frame(name, show_axes=False, **pose)
-            scene.add_cylinder(
-                f"{name}/c", radius=radius, height=height, color=color, opacity=opacity
+            added.append(
+                scene.add_cylinder(
+                    f"{name}/c", radius=radius, height=height, color=color, opacity=opacity
+                )
             )
             for i, end in enumerate(ends):
-                scene.add_icosphere(
-                    f"{name}/s{i}", radius=radius, color=color, opacity=opacity, position=end
+                added.append(
+                    scene.add_icosphere(
+                        f"{name}/s{i}", radius=radius, color=color, opacity=opacity, position=end
+                    )
                 )
         elif gtype == g.mjGEOM_MESH:
             vertices, faces = mesh_arrays(model, int(model.geom_dataid[gid]))
-            scene.add_mesh_simple(name, vertices, faces, **common)
+            added.append(scene.add_mesh_simple(name, vertices, faces, **common))
         # planes are drawn as the ground grid; heightfields/SDFs are not part of our robots
+        self.geom_handles.setdefault(int(model.geom_bodyid[gid]), []).extend(added)
+        self._colors.update({id(h): color for h in added})
 
     def update(self) -> None:
         """Pose every body frame from the kinematics' current data (call inside atomic())."""
@@ -237,13 +253,24 @@ class RobotScene:
             frame.position = data.xpos[body_id]
             frame.wxyz = data.xquat[body_id]
 
+    def highlight(self, body_ids: set[int] | frozenset[int]) -> None:
+        """Tint these bodies LIMIT_COLOR (e.g. the links whose joint is at its torque limit),
+        the others their own colour; only what changed is sent."""
+        body_ids = frozenset(body_ids)
+        if body_ids == self._highlighted:
+            return
+        for body_id in body_ids ^ self._highlighted:
+            for handle in self.geom_handles.get(body_id, []):
+                handle.color = LIMIT_COLOR if body_id in body_ids else self._colors[id(handle)]
+        self._highlighted = body_ids
+
     def set_visible(self, visible: bool) -> None:
         if self.root_frame.visible != visible:
             self.root_frame.visible = visible
 
     def remove(self) -> None:
         self.root_frame.remove()
-        self.body_frames = {}
+        self.body_frames, self.geom_handles = {}, {}
 
 
 def mesh_arrays(model: mujoco.MjModel, mesh_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -287,6 +314,26 @@ class PathLine:
         self._source = xy
         self.set(ground_path(xy))
 
+    def set_segments(self, segments: np.ndarray) -> None:
+        """(N, 2, 3) segments drawn as they are (not a polyline)."""
+        segments = np.asarray(segments, dtype=np.float32)
+        if (
+            self._last is not None
+            and self._last.shape == segments.shape
+            and np.allclose(self._last, segments, atol=1e-4)
+        ):
+            if not self.handle.visible:
+                self.handle.visible = True
+            return
+        self._last = segments
+        if self.handle is None:
+            self.handle = self.scene.add_line_segments(
+                self.name, segments, colors=self.color, thickness=self.thickness_m
+            )
+        else:
+            self.handle.points = segments
+            self.handle.visible = True
+
     def set(self, points: np.ndarray | None) -> None:
         if points is None:
             if self.handle is not None and self.handle.visible:
@@ -311,6 +358,44 @@ class PathLine:
             self.handle.visible = True
 
 
+PUSH_COLOR = (220, 40, 160)
+SPRING_COLOR = (250, 170, 0)
+PUSH_ARROW_M_PER_N = 1.0 / 200.0  # a 200 N push is drawn 1 m long
+
+
+def arrow_segments(tail_m: np.ndarray, head_m: np.ndarray) -> np.ndarray:
+    """(3, 2, 3) segments: the shaft and two barbs of an arrow from tail to head [m, world]."""
+    tail, head = np.asarray(tail_m, float), np.asarray(head_m, float)
+    shaft = head - tail
+    length = float(np.linalg.norm(shaft))
+    if length < 1e-6 or not np.isfinite(shaft).all():
+        return np.zeros((0, 2, 3), dtype=np.float32)
+    direction = shaft / length
+    side = np.cross(direction, [0.0, 0.0, 1.0])
+    if np.linalg.norm(side) < 1e-6:  # a vertical arrow: barbs in the x-z plane
+        side = np.array([1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    barb = min(0.25 * length, 0.12)
+    left = head - barb * direction + 0.5 * barb * side
+    right = head - barb * direction - 0.5 * barb * side
+    return np.array([[tail, head], [head, left], [head, right]], dtype=np.float32)
+
+
+class ArrowSet:
+    """Arrows drawn as one line-segments node; hidden when there are none."""
+
+    def __init__(self, scene: viser.SceneApi, name: str, color, thickness_m: float):
+        self.line = PathLine(scene, name, color, thickness_m)
+
+    def set(self, arrows: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        segments = [arrow_segments(tail, head) for tail, head in arrows]
+        segments = [s for s in segments if len(s)]
+        if not segments:
+            self.line.set(None)
+            return
+        self.line.set_segments(np.concatenate(segments))
+
+
 class Overlays:
     """CoM marker + ground projection, DDP plan and MPC prediction paths."""
 
@@ -330,6 +415,151 @@ class Overlays:
             self.com_ground.position = (com_world_m[0], com_world_m[1], 0.003)
         self.plan.set_xy(plan_xy)
         self.mpc.set_xy(mpc_pred_xy)
+
+
+CONTACT_COLOR = (20, 150, 220)
+SUPPORT_COLOR = (60, 60, 60)
+EE_ERROR_COLOR = (230, 60, 60)
+CONTACT_ARROW_M_PER_N = 1.0 / 400.0  # a 400 N normal force is drawn 1 m long
+
+
+class PhysicsOverlays:
+    """What MuJoCo's simulate shows and a snapshot's qpos alone does not: contact points with
+    their normal forces (mj_forward on the view's private MjData with the snapshot's qvel and
+    torques: the sim's own data is never touched), the CoM's drop line to the ground, the
+    wheel-axle support line on the ground, and each end-effector's actual site against its
+    target. Each part can be shown or hidden (`set_visible`)."""
+
+    PARTS = ("contacts", "support", "ee_error")
+
+    def __init__(self, scene: viser.SceneApi, kin: Kinematics, root: str = "/overlay/physics"):
+        self.kin = kin
+        robot = kin.robot
+        self.root = scene.add_frame(root, show_axes=False)
+        self.contacts = ArrowSet(scene, f"{root}/contacts", CONTACT_COLOR, 0.012)
+        self.contact_points = None
+        self.support = PathLine(scene, f"{root}/support", SUPPORT_COLOR, 0.02)
+        self.com_drop = PathLine(scene, f"{root}/com_drop", COM_COLOR, 0.008)
+        self.ee_error = PathLine(scene, f"{root}/ee_error", EE_ERROR_COLOR, 0.008)
+        self.ee_sites = [
+            kin.site_id(site) for site in robot.frames.get("end_effectors", {}).values()
+        ]
+        self.ee_actual = [
+            scene.add_icosphere(f"{root}/ee_actual{i}", radius=0.018, color=(60, 60, 60))
+            for i in range(len(self.ee_sites))
+        ]
+        self._wheel_bodies = [
+            int(kin.model.jnt_bodyid[kin.model.joint(name).id]) for name in robot.wheel_joints
+        ]
+        self.shown = {"contacts": False, "support": True, "ee_error": True}
+        self._data = mujoco.MjData(kin.model)  # contacts: its own data, forward-simulated
+
+    def set_visible(self, part: str, visible: bool) -> None:
+        self.shown[part] = bool(visible)
+        if part == "contacts" and not visible:
+            self.contacts.set([])
+        if part == "support" and not visible:
+            self.support.set(None)
+            self.com_drop.set(None)
+        if part == "ee_error" and not visible:
+            self.ee_error.set(None)
+            for sphere in self.ee_actual:
+                sphere.visible = False
+
+    def update(self, snap, com_world_m: np.ndarray, ee_targets_world_m: list[np.ndarray]) -> None:
+        """Call inside atomic(), after the kinematics took the snapshot's qpos."""
+        data = self.kin.data
+        if self.shown["support"]:
+            wheels = np.array([data.xpos[b] for b in self._wheel_bodies])
+            if len(wheels) >= 2:
+                wheels[:, 2] = PATH_Z_M
+                self.support.set(wheels)
+            if np.isfinite(com_world_m).all():
+                foot = np.array([com_world_m[0], com_world_m[1], PATH_Z_M])
+                self.com_drop.set(np.array([com_world_m, foot]))
+        if self.shown["ee_error"]:
+            segments = []
+            for sid, sphere, target in zip(
+                self.ee_sites, self.ee_actual, ee_targets_world_m, strict=False
+            ):
+                actual = data.site_xpos[sid].copy()
+                sphere.position = actual
+                if not sphere.visible:
+                    sphere.visible = True
+                segments.append([actual, np.asarray(target, dtype=float)])
+            if segments:
+                self.ee_error.set_segments(np.array(segments))
+        if self.shown["contacts"]:
+            self.contacts.set(self._contact_arrows(snap))
+
+    def _contact_arrows(self, snap) -> list[tuple[np.ndarray, np.ndarray]]:
+        model, d = self.kin.model, self._data
+        qpos, qvel = np.asarray(snap.qpos, float), np.asarray(snap.qvel, float)
+        if qpos.shape != (model.nq,) or qvel.shape != (model.nv,):
+            return []
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        tau = getattr(snap, "tau_nm", None)
+        if tau is not None and np.shape(tau) == (model.nu,):
+            d.ctrl[:] = tau
+        mujoco.mj_forward(model, d)
+        arrows, wrench = [], np.zeros(6)
+        for i in range(d.ncon):
+            contact = d.contact[i]
+            mujoco.mj_contactForce(model, d, i, wrench)
+            normal = np.asarray(contact.frame[:3])
+            # the force on geom2 from geom1 along the normal (which points geom1 → geom2)
+            tip = contact.pos + CONTACT_ARROW_M_PER_N * float(wrench[0]) * normal
+            arrows.append((contact.pos.copy(), tip))
+        return arrows
+
+    def remove(self) -> None:
+        self.root.remove()
+
+
+GOAL_COLOR = (30, 170, 80)
+GOAL_GIZMO_PX = 120.0  # handles sized in screen pixels (viser's `fixed`): graspable at any zoom
+GOAL_POLE_M = 1.2  # the marker's pole: its top stands clear of the robots (wip7, Krang)
+
+
+def goal_gizmo_options(planar: bool) -> dict:
+    """The ground goal's handles: only those that apply. x (and y on the ground plane unless
+    the robot is planar), the heading ring about z where the planner takes a heading (the
+    8-state WIPM: not planar). Drawn over the robot (no depth test) so it is never hidden."""
+    return {
+        "fixed": True,
+        "scale": GOAL_GIZMO_PX,
+        "line_width": 3.0,
+        "active_axes": (True, not planar, False),
+        "disable_sliders": planar,
+        "disable_rotations": planar,
+        "depth_test": False,
+    }
+
+
+def add_goal_marker(scene: viser.SceneApi, parent: str) -> None:
+    """What the goal looks like under its handles: a disc on the ground, a pole and a ball
+    above the robot's height and a label, so it reads as a goal from any view."""
+    scene.add_cylinder(
+        f"{parent}/disc",
+        radius=0.22,
+        height=0.01,
+        color=GOAL_COLOR,
+        opacity=0.75,
+        position=(0.0, 0.0, 0.008),
+    )
+    scene.add_cylinder(
+        f"{parent}/pole",
+        radius=0.012,
+        height=GOAL_POLE_M,
+        color=GOAL_COLOR,
+        position=(0.0, 0.0, GOAL_POLE_M / 2),
+    )
+    scene.add_icosphere(
+        f"{parent}/top", radius=0.05, color=GOAL_COLOR, position=(0.0, 0.0, GOAL_POLE_M)
+    )
+    scene.add_label(
+        f"{parent}/label", "goal: drag the arrows", position=(0.0, 0.0, GOAL_POLE_M + 0.12)
+    )
 
 
 def add_environment(server: viser.ViserServer, look_at_m: np.ndarray) -> None:
@@ -354,14 +584,47 @@ def add_environment(server: viser.ViserServer, look_at_m: np.ndarray) -> None:
     aim_initial_camera(server, look_at_m)
 
 
-CAMERA_LOOK_OFFSET_M = np.array([0.9, 0.0, -0.35])  # look a little ahead of the robot, lower
-CAMERA_EYE_OFFSET_M = np.array([0.3, -3.3, 1.25])  # from its right-front, a little above
+CAMERA_VIEW_DIR = np.array([-0.25, -1.0, 0.42])  # from the right, a little behind and above
+CAMERA_FOV_RAD = np.radians(55.0)  # vertical; viser's 75° left the robot small in empty floor
+CAMERA_MIN_DISTANCE_M = 4.0  # the whole of a 1.7 m robot in view, with margin
+CAMERA_GOAL_RANGE_M = 8.0  # a goal this close is framed with the robot, a farther one is not
 
 
-def aim_initial_camera(server: viser.ViserServer, robot_point_m: np.ndarray) -> None:
-    """The camera new clients start with (and "Reset View" returns to): the robot and the
-    ground ahead of it, where goals and plans are, both in view."""
-    look_at = np.asarray(robot_point_m, dtype=float) + CAMERA_LOOK_OFFSET_M
+def aim_initial_camera(
+    server: viser.ViserServer, robot_point_m: np.ndarray, goal_xy_m: Sequence[float] | None = None
+) -> None:
+    """The camera new clients start with (and "Reset View" returns to): the robot, and the
+    goal when it is near, both in view."""
+    look_at, eye = framing_camera(robot_point_m, goal_xy_m=goal_xy_m)
+    if not np.isclose(server.initial_camera.fov, CAMERA_FOV_RAD):
+        server.initial_camera.fov = CAMERA_FOV_RAD
     server.initial_camera.look_at = tuple(look_at)
-    server.initial_camera.position = tuple(look_at + CAMERA_EYE_OFFSET_M)
+    server.initial_camera.position = tuple(eye)
     server.initial_camera.up = (0.0, 0.0, 1.0)
+
+
+def framing_camera(
+    robot_point_m: np.ndarray,
+    view_dir_m: np.ndarray | None = None,
+    goal_xy_m: Sequence[float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(look_at, eye) [m, world] with the robot (its CoM `robot_point_m`) in view, and the goal
+    on the ground at `goal_xy_m` too when it is within CAMERA_GOAL_RANGE_M. `view_dir_m`
+    (eye - look_at of the user's current view) keeps the side the user looks from, at the
+    default elevation."""
+    robot = np.asarray(robot_point_m, dtype=float)
+    look_at = np.array([robot[0], robot[1], 0.75 * robot[2]])
+    distance_m = CAMERA_MIN_DISTANCE_M
+    if goal_xy_m is not None and np.isfinite(goal_xy_m).all():
+        gap = np.asarray(goal_xy_m, dtype=float)[:2] - robot[:2]
+        if 0.3 < np.linalg.norm(gap) < CAMERA_GOAL_RANGE_M:
+            look_at[:2] += 0.38 * gap  # a little toward the robot: it is nearer, so larger
+            distance_m = max(distance_m, 0.85 * float(np.linalg.norm(gap)) + 1.6)
+    direction = CAMERA_VIEW_DIR
+    if view_dir_m is not None and np.isfinite(view_dir_m).all():
+        ground = np.asarray(view_dir_m, dtype=float)[:2]
+        if np.linalg.norm(ground) > 1e-6:
+            ground = ground / np.linalg.norm(ground) * np.linalg.norm(CAMERA_VIEW_DIR[:2])
+            direction = np.array([ground[0], ground[1], CAMERA_VIEW_DIR[2]])
+    direction = direction / np.linalg.norm(direction)
+    return look_at, look_at + distance_m * direction

@@ -17,6 +17,16 @@ observer's controls can be disabled while the operator's stay live (web/roles.py
 client sends are not re-checked by viser against slider bounds (field notes): every command is
 built through pydantic and a ValidationError becomes a notification, never an exception.
 
+View (issue 19): the panel is docked right, so the canvas is sized around it; the initial
+camera frames the robot and a near goal (web/scene.py `framing_camera`), "Frame robot" (F) and
+a robot switch aim each client's camera again; follow mode shifts a camera by the robot's
+displacement, but never while its user orbits or drags (it catches up after). Gizmos send
+their target once, on release (a goal sent mid-drag moved the robot and the followed camera
+under the cursor). Keys: web/keys.py keeps W/A/S/D for teleop and arrow keys for panel inputs
+(viser's camera also listens to both). Ctrl+drag on a body: `MousePerturb`, a spring sent as
+the API's `Push`. Pushes acting and the PhysicsOverlays (contacts, support line, hands vs
+targets) are drawn in the shared scene.
+
 Robot / scenario switch: the Run folder's dropdowns send `LoadScenario`; when the snapshot's
 `scene_version` moves on, the render thread rebuilds the robot's scene and gizmos, and every
 client's panel (also rebuilt when the controller's task or MPC parameter names change).
@@ -46,9 +56,11 @@ for server.remote.BROWSER_FRESH_S (300 ms), the app stops feeding the bridge and
 watchdog stops the robot (server/remote.py, "Deadman"). A socket whose ping stays unanswered for
 `PING_TIMEOUT_S` is closed, so the role moves on: longer than the deadman's 300 ms, because a
 tab that has just loaded its scene can lag that long (seen on the 2-core VM with software GL),
-and a socket closed for it would reset the tab's GUI and its role, not only stop the robot. The
-page's visibility is not watched: a hidden tab that still answers its pings keeps the robot
-armed.
+and a socket closed for it would reset the tab's GUI and its role, not only stop the robot.
+The pong alone would keep a hidden tab alive (the network stack answers it), so the page also
+beats while it is visible (web/liveness.py: a script of ours in viser's page, its own socket):
+a tab is alive only while both are fresh, and a hidden one stops the robot at once. The same
+script shows a banner when the tab's link to the app is lost.
 
 Access (web/guard.py, `policy`: server.guard.AccessPolicy): every HTTP request and the websocket
 handshake must carry a `Host` the UI serves under and no foreign `Origin` (else 403), so a web
@@ -77,15 +89,32 @@ from server import commands as cmds
 from server.guard import AccessPolicy
 from web import WebError, presets
 from web.guard import UiGate, start_guarded_viser
-from web.plots import PLOTS, PlotHistory, sample_from_diagnostics, uplot_kwargs
+from web.keys import keys_script
+from web.liveness import LIVENESS_PATH, PAGE_SILENCE_MAX_S, PageBeats, page_id, page_script
+from web.plots import (
+    PLOTS,
+    PlotHistory,
+    readout_markdown,
+    sample_from_diagnostics,
+    scales_config,
+    uplot_kwargs,
+)
 from web.roles import RoleManager
 from web.scene import (
     GHOST_COLOR,
+    PUSH_ARROW_M_PER_N,
+    PUSH_COLOR,
+    SPRING_COLOR,
+    ArrowSet,
     Kinematics,
     Overlays,
+    PhysicsOverlays,
     RobotScene,
     add_environment,
+    add_goal_marker,
     aim_initial_camera,
+    framing_camera,
+    goal_gizmo_options,
     matrix_from_wxyz,
     rpy_from_matrix,
     wxyz_from_matrix,
@@ -97,7 +126,8 @@ log = logging.getLogger(__name__)
 
 GUI_PERIOD_S = 0.1
 PLOT_PERIOD_S = 0.25
-GOAL_SUBMIT_PERIOD_S = 0.3  # while dragging the goal: a replan (DDP) at most this often
+EE_GIZMO_PX = 55.0  # end-effector and gaze handles, screen pixels (smaller than the goal's)
+RELEASE_HOLD_S = 0.5  # after a gizmo is let go, the snapshot does not move it for this long
 CAMERA_REAIM_M = 0.25
 EDIT_HOLD_S = 2.0  # after a client edits a control, the snapshot does not overwrite it for this
 TELEOP_DV_MPS, TELEOP_DOMEGA_RADPS = 0.1, 0.2
@@ -116,6 +146,24 @@ STOP_CAUSES = {  # the bridge's stop reasons (docs/protocol.md "Modes and safety
     "fall": "the robot fell: torques are off",
     "controller_failed": "the controller failed again and again: torques are off",
 }
+PANEL_WIDTH_PX = 360.0
+TORQUE_LIMIT_SHOWN = 0.995  # |τ| / τ_lim from which a link is drawn at its limit
+PERTURB_REFRESH_S = 0.05  # a mouse perturbation is re-sent as a push of this (sim) length
+PERTURB_STIFFNESS_N_PER_M_PER_KG = 20.0  # spring per kg of robot: Krang, 0.2 m → ~150 N
+OVERLAY_TOGGLES = (  # PhysicsOverlays parts: (part, label, hint); shared by every viewer
+    ("contacts", "Contacts & forces", "contact points, normal force arrows (all viewers)"),
+    ("support", "Support line & CoM", "wheel-axle line on the ground, CoM drop (all viewers)"),
+    ("ee_error", "Hands: actual vs target", "end-effector sites against their targets"),
+)
+CAMERA_ECHO_S = 0.25  # a camera update this soon after our own write is its echo
+CAMERA_USER_HOLD_S = 0.6  # after the user's last camera move, follow mode waits this long
+START_HINT = (
+    "**Start here** — drag the green **goal** marker's arrows to send the robot there; "
+    "▶ **Play** in *Run*. Keys (operator): **W/S** faster/slower · **A/D** turn · "
+    "**X** stop and hold · **G** back to the goal · **F** frame robot. "
+    "Mouse: drag to orbit, right-drag to pan, wheel to zoom; **Ctrl+drag** a body to pull it "
+    "with a spring (as in MuJoCo's simulate)."
+)
 NO_SCENARIO = "(none)"
 DEFAULT_SCENARIO = "cup-tray"
 CONTROLLER_KINDS = ("hierarchical", "decoupled")
@@ -260,6 +308,7 @@ def remote_markdown(view: dict[str, Any]) -> str:
         f"{_fmt(view.get('deadline_misses'))} · resyncs {_fmt(view.get('resyncs'))}",
         f"**last command** {_fmt(view.get('last_cmd_age_ms'), '.0f')} ms ago · "
         f"**status age** {_fmt(view.get('status_age_ms'), '.0f')} ms",
+        link_words(view.get("link") or {}),
         f"**rejected** bridge {_fmt(view.get('rejected_total', 0))}"
         + (f" ({by_reason})" if by_reason else "")
         + f" · app {_fmt(view.get('local_rejected', 0))}",
@@ -267,6 +316,27 @@ def remote_markdown(view: dict[str, Any]) -> str:
         f"{_fmt(view.get('boot_id'))}",
     ]
     return "  \n".join(lines)
+
+
+def link_words(link: dict[str, Any]) -> str:
+    """The round trip app↔bridge and the ack of the operator's last command (server/remote.py
+    "Figures"), one line."""
+    text = (
+        f"**round trip** app↔bridge {_fmt(link.get('rtt_ms'), '.0f')} ms "
+        f"(median {_fmt(link.get('rtt_p50_ms'), '.0f')}, max {_fmt(link.get('rtt_max_ms'), '.0f')}"
+        f" of {_fmt(link.get('rtt_samples', 0))})"
+    )
+    last = link.get("last_command")
+    if last is not None:
+        text += (
+            f" · **operator's last command** {last['kind']}: key→bridge ack "
+            f"≈ {_fmt(last.get('key_to_ack_ms'), '.0f')} ms (app→ack "
+            f"{_fmt(last.get('app_to_ack_ms'), '.0f')}, "
+            f"tab ping {_fmt(last.get('link_rtt_ms'), '.0f')})"
+        )
+    if link.get("unacked_ms") is not None:
+        text += f" · **not yet acknowledged** for {link['unacked_ms']:.0f} ms"
+    return text
 
 
 def stop_words(view: dict[str, Any]) -> str | None:
@@ -277,7 +347,8 @@ def stop_words(view: dict[str, Any]) -> str | None:
     reason = view.get("stop_reason") or ""
     lapse = (view.get("deadman") or {}).get("lapse")
     if reason == "watchdog" and lapse is not None:
-        cause = "the operator's connection was lost"
+        why = lapse.get("why")
+        cause = "the operator's connection was lost" + (f" ({why})" if why else "")
     elif reason == "estop":
         by = view.get("estop_by")
         cause = "e-stop" + (f" by {by}" if by else "")
@@ -376,9 +447,12 @@ class WheelieUi:
         self.scene_period_s = 1.0 / scene_hz
         self.policy = policy or AccessPolicy.for_bind(host)
         pings = {"ping_interval": PING_INTERVAL_S, "ping_timeout": PING_TIMEOUT_S}
+        self.page_beats = PageBeats() if self.deadman else None  # tabs' visible heartbeats
         self.server = start_guarded_viser(
             UiGate(self.policy),
             websocket_options=pings if self.remote else None,
+            page_script=page_script() if self.page_beats else None,
+            sockets={LIVENESS_PATH: self.page_beats.handler} if self.page_beats else None,
             host=host,
             port=port,
             label="Wheelie",
@@ -398,11 +472,22 @@ class WheelieUi:
             brand_color=(40, 120, 230),
             titlebar_content=None,
         )
+        # Docked, the panel takes its column and the canvas is sized to the rest (floating, it
+        # covered the right quarter of the view, gizmos included); the dock collapses to a rail.
+        main_panel = getattr(self.server.gui, "main_panel", None)
+        if main_panel is not None:
+            main_panel.dock_right()
+            main_panel.set_width(PANEL_WIDTH_PX)
         self._latest = loop.snapshot()
         self.scene_version = getattr(self._latest, "scene_version", 0)
+        self.overlay_shown = {"contacts": False, "support": True, "ee_error": True}
         self._build_robot_views()
+        self.kin.update(self._latest.qpos)
         add_environment(self.server, self.kin.com_world_m())
+        aim_initial_camera(self.server, self.kin.com_world_m(), goal_xy(self._latest))
         self.overlays = Overlays(self.server.scene)
+        self.push_arrows = ArrowSet(self.server.scene, "/overlay/pushes", PUSH_COLOR, 0.025)
+        self.spring_line = ArrowSet(self.server.scene, "/overlay/spring", SPRING_COLOR, 0.012)
         self.history = PlotHistory()
         self.roles = RoleManager()
         self.roles.on_change(self._on_role_change)
@@ -430,6 +515,10 @@ class WheelieUi:
         )
         self.ghost_scene.set_visible(False)
         self.gizmos = Gizmos(self)
+        self.perturb = MousePerturb(self)
+        self.physics = PhysicsOverlays(self.server.scene, self.kin)
+        for part, shown in getattr(self, "overlay_shown", {}).items():
+            self.physics.set_visible(part, shown)
 
     def _rebuild_for_new_robot(self, snap: Any) -> bool:
         """The loop switched robot / scenario: rebuild scene, gizmos and every panel. False
@@ -441,13 +530,17 @@ class WheelieUi:
             self.robot_scene.remove()
             self.ghost_scene.remove()
             self.gizmos.remove()
+            self.physics.remove()
             self.robot = robot
             self._build_robot_views()
         self.scene_version = snap.scene_version
         self.history.clear()
-        aim_initial_camera(self.server, self.kin.com_world_m())
+        self.kin.update(snap.qpos)
+        aim_initial_camera(self.server, self.kin.com_world_m(), goal_xy(snap))
         for panel in self._panel_list():
             self._rebuild_panel(panel, snap)
+        for panel in self._panel_list():
+            panel.frame_robot()  # another robot, another place: every view starts on it
         return True
 
     def _rebuild_panel(self, panel: ClientPanel, snap: Any) -> None:
@@ -484,7 +577,12 @@ class WheelieUi:
         client_id = client.client_id
         if self.deadman:
             source = client_source(client_id)
-            self.loop.watch_client(source, lambda: self.client_silence_s(client_id))
+            self.loop.watch_client(
+                source,
+                lambda: self.client_silence_s(client_id),
+                why=lambda: self.client_silence_why(client_id),
+                rtt_s=lambda: self.client_rtt_s(client_id),
+            )
         panel = ClientPanel(self, client, self._latest)
         with self._panels_lock:
             self.panels[client.client_id] = panel
@@ -499,6 +597,7 @@ class WheelieUi:
         if panel is not None:
             panel.closed = True
         self.gizmos.forget_client(client.client_id)
+        self.perturb.forget_client(client.client_id)
         self.roles.disconnect(client.client_id)
 
     def _on_role_change(self, old: int | None, new: int | None) -> None:
@@ -522,17 +621,51 @@ class WheelieUi:
         return live if isinstance(live, dict) else None
 
     def client_silence_s(self, client_id: int) -> float | None:
-        """At most how long ago this client's browser answered a keepalive ping [s]; None once
-        its socket is closed (tab closed, browser killed) or not open. The browser answers
-        pings while the page's socket lives; websockets keeps each ping's send time in
-        `pending_pings` until its pong, and pings every PING_INTERVAL_S, so silence is bounded
-        by the oldest unanswered ping's wait plus one interval."""
+        """At most how long ago this client's browser answered a keepalive ping AND its page
+        said it is visible [s]; None once its socket is closed (tab closed, browser killed) or
+        not open, or while its page is hidden or has not said it is visible for
+        PAGE_SILENCE_MAX_S (web/liveness.py). The
+        browser answers pings while the page's socket lives; websockets keeps each ping's
+        send time in `pending_pings` until its pong, and pings every PING_INTERVAL_S, so the
+        pong's silence is bounded by the oldest unanswered ping's wait plus one interval."""
         connection = (self._live_connections() or {}).get(client_id)
         if connection is None or connection.state is not WsState.OPEN:
             return None
         sent_s = [sent for _, sent in list(connection.pending_pings.values())]
         waited_s = time.monotonic() - min(sent_s) if sent_s else 0.0
-        return waited_s + PING_INTERVAL_S
+        pong_silence_s = waited_s + PING_INTERVAL_S
+        if self.page_beats is None:
+            return pong_silence_s
+        page_silence_s = self.page_beats.silence_s(page_id(connection.request.path))
+        if page_silence_s is None or page_silence_s > PAGE_SILENCE_MAX_S:
+            return None  # hidden, or its page has stopped saying it is visible
+        return pong_silence_s
+
+    def client_rtt_s(self, client_id: int) -> float | None:
+        """The round trip of this client's websocket [s]: websockets times each ping to its
+        pong (`latency`, 0 before the first); None when not measured or not open."""
+        connection = (self._live_connections() or {}).get(client_id)
+        if connection is None or connection.state is not WsState.OPEN:
+            return None
+        latency_s = getattr(connection, "latency", None)
+        return float(latency_s) if isinstance(latency_s, int | float) and latency_s > 0 else None
+
+    def client_silence_why(self, client_id: int) -> str:
+        """Why `client_silence_s` says the tab is not a live operator, in words."""
+        connection = (self._live_connections() or {}).get(client_id)
+        if connection is None or connection.state is not WsState.OPEN:
+            return "tab's connection closed"
+        from server.remote import BROWSER_FRESH_S  # remote mode only: zenoh is loaded there
+
+        silence_s = self.client_silence_s(client_id)
+        if silence_s is not None and silence_s <= BROWSER_FRESH_S:
+            return "tab is alive"
+        if self.page_beats is not None:
+            page = page_id(connection.request.path)
+            page_s = self.page_beats.silence_s(page)
+            if page_s is None or page_s > PAGE_SILENCE_MAX_S:
+                return self.page_beats.why_silent(page)
+        return "tab stopped answering its pings"
 
     def loop_submit(self, client_id: int | None, cmd: Any) -> None:
         """Hand `cmd` to the loop, naming the client as its source where the loop watches
@@ -595,6 +728,7 @@ class WheelieUi:
     # --- rendering ------------------------------------------------------------------------
     def _render_loop(self) -> None:
         last_seq, last_gui, last_plot, last_teleop = None, 0.0, 0.0, 0.0
+        last_perturb = 0.0
         while not self._stop.is_set():
             self._wake.wait(GUI_PERIOD_S)  # a dead bridge sends no snapshots: still 10 Hz
             self._wake.clear()
@@ -614,6 +748,9 @@ class WheelieUi:
                 if t0 - last_teleop >= TELEOP_REFRESH_S:
                     last_teleop = t0
                     self._refresh_teleop()
+                if t0 - last_perturb >= PERTURB_REFRESH_S:
+                    last_perturb = t0
+                    self.perturb.refresh(snap)
             except Exception:  # noqa: BLE001 — the view must survive anything a snapshot holds
                 log.exception("web render failed at t=%s", getattr(snap, "t_s", "?"))
             self._stop.wait(max(0.0, self.scene_period_s - (time.perf_counter() - t0)))
@@ -644,6 +781,38 @@ class WheelieUi:
             else:
                 self.ghost_scene.set_visible(False)
             self.gizmos.refresh(snap)
+            self.push_arrows.set(self._push_arrows(snap))
+            self.spring_line.set(self.perturb.spring())
+            self.physics.update(snap, com, [h.position for h in self.gizmos.ee.values()])
+            self.robot_scene.highlight(self._bodies_at_torque_limit(snap))
+
+    def _bodies_at_torque_limit(self, snap: Any) -> set[int]:
+        """The links driven by an actuator whose last torque is at its limit (|τ| ≥ 99.5 %
+        of τ_lim), from the snapshot's torques: any controller, the same rule everywhere."""
+        tau, limits = getattr(snap, "tau_nm", None), getattr(snap, "tau_limit_nm", None)
+        model = self.robot.mj_model
+        if tau is None or limits is None or np.shape(tau) != (model.nu,):
+            return set()
+        at_limit = np.abs(np.asarray(tau)) >= TORQUE_LIMIT_SHOWN * np.asarray(limits)
+        return {int(model.jnt_bodyid[model.actuator_trnid[i, 0]]) for i in np.flatnonzero(at_limit)}
+
+    def set_overlay(self, part: str, shown: bool) -> None:
+        """Show / hide one of PhysicsOverlays.PARTS (the scene is shared: for every viewer)."""
+        self.overlay_shown[part] = bool(shown)
+        with self.server.atomic():
+            self.physics.set_visible(part, shown)
+
+    def _push_arrows(self, snap: Any) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Each push acting now (scenario, API, panel, mouse) as an arrow into its body's CoM,
+        PUSH_ARROW_M_PER_N long per newton."""
+        arrows = []
+        for body, force in getattr(snap, "pushes_world_n", None) or ():
+            try:
+                com = self.kin.data.xipos[self.kin.body_id(body)]
+            except KeyError:
+                continue
+            arrows.append((com - PUSH_ARROW_M_PER_N * np.asarray(force), com.copy()))
+        return arrows
 
     def _plot_sample(self, snap: Any, diag: dict) -> dict[str, float | None]:
         """The plots' channels: the snapshot's views (x, plan x, torques vs limits) first, the
@@ -654,11 +823,14 @@ class WheelieUi:
         sample = sample_from_diagnostics(
             diag if tau is None else {**diag, "tau": tau}, limits, self.gizmos.wheel_idx
         )
-        for key, attr in (("x", "x_m"), ("x_plan", "x_plan_m")):
-            if getattr(snap, attr, None) is not None:
-                sample[key] = float(getattr(snap, attr))
-        if sample.get("x") is None:  # not every controller reports x, ẋ: take them from the state
+        # world x for both (the path coordinate x_m of a spatial WIPM is not world x); where
+        # the loop has no WIPM view, the controller's own pair, else the state's x alone
+        if getattr(snap, "x_world_m", None) is not None:
+            sample["x"] = float(snap.x_world_m)
+            sample["x_plan"] = getattr(snap, "x_plan_world_m", None)
+        if sample.get("x") is None:
             sample["x"] = float(self.kin.base_ground_xy_m()[0])
+            sample["x_plan"] = None
         if sample.get("xdot") is None and len(snap.qvel) == self.robot.mj_model.nv:
             sample["xdot"] = self.kin.forward_speed_mps(snap.qvel)
         return sample
@@ -675,7 +847,7 @@ class WheelieUi:
         self._last_rejected = snap.rejected_commands
         remote = self._remote_view()
         for panel in self._panel_list():
-            if panel.layout_key != layout_key(snap):
+            if panel.layout_key != layout_key(snap) or panel.failed:
                 self._rebuild_panel(panel, snap)
                 continue
             try:
@@ -684,8 +856,8 @@ class WheelieUi:
                     panel.update_remote(*remote)
                 if rejected_now and self.roles.is_operator(panel.client_id):
                     panel.notify("Command rejected by the loop", str(snap.last_rejection), "red")
-            except Exception:  # noqa: BLE001 — a client that just left: its panel goes next
-                log.debug("panel %s update failed", panel.client_id, exc_info=True)
+            except Exception:  # noqa: BLE001 — one panel's failure must not stop the others
+                self._panel_failed(panel, "update")
 
     def _remote_view(self) -> tuple[str, str, list[tuple[str, str, str]]] | None:
         """(status text, banner, new notifications) of the remote bridge; None for a sim."""
@@ -699,7 +871,7 @@ class WheelieUi:
         base_xy = self.kin.base_ground_xy_m()
         if np.linalg.norm(base_xy - self.camera_aim_xy_m) > CAMERA_REAIM_M:
             self.camera_aim_xy_m = base_xy
-            aim_initial_camera(self.server, self.kin.com_world_m())
+            aim_initial_camera(self.server, self.kin.com_world_m(), goal_xy(self._latest))
 
     def _render_plots(self) -> None:
         if len(self.history) == 0:
@@ -709,7 +881,20 @@ class WheelieUi:
             try:
                 panel.update_plots(data)
             except Exception:  # noqa: BLE001
-                log.debug("panel %s plot update failed", panel.client_id, exc_info=True)
+                self._panel_failed(panel, "plot update")
+
+    def _panel_failed(self, panel: ClientPanel, what: str) -> None:
+        """A panel's update raised. A client that just left is not news (its panel goes with
+        it). Anything else is a bug that used to freeze the panel silently: logged at WARNING
+        with its traceback, and the panel is rebuilt at the next GUI update, from the loop's
+        state, so it recovers whatever was left half-set."""
+        if panel.closed or panel.client_id not in self.server.get_clients():
+            log.debug("panel %s %s failed (client gone)", panel.client_id, what, exc_info=True)
+            return
+        panel.failed = True
+        log.warning(
+            "panel of client %s: %s failed; rebuilding it", panel.client_id, what, exc_info=True
+        )
 
 
 class Gizmos:
@@ -724,48 +909,53 @@ class Gizmos:
         scene = ui.server.scene
         self.wheel_idx = [i for i, n in enumerate(robot.actuator_names) if n in robot.wheel_joints]
         self._dragging: dict[str, set[int]] = {}
-        self._last_goal_submit_s = 0.0
+        self._released_s: dict[str, float] = {}
         self._goal_yaw_shown = 0.0
         self.root = scene.add_frame("/gizmo", show_axes=False)  # remove() takes every gizmo
-        planar = robot.planar
-        self.goal = scene.add_transform_controls(
-            "/gizmo/goal",
-            scale=0.7,
-            line_width=3.0,
-            active_axes=(True, not planar, True),
-            disable_rotations=planar,
-            translation_limits=((-1000.0, 1000.0), (-1000.0, 1000.0), (0.0, 0.0)),
-            rotation_limits=((0.0, 0.0), (0.0, 0.0), (-1000.0, 1000.0)),
-        )
-        scene.add_cylinder(
-            "/gizmo/goal/disc", radius=0.18, height=0.01, color=(40, 200, 90), opacity=0.7
-        )
-        scene.add_label("/gizmo/goal/label", "goal", position=(0.0, 0.0, 0.25))
+        goal_options = goal_gizmo_options(robot.planar)
+        self.goal_px = float(goal_options["scale"])  # the handles' length on screen
+        self.goal = scene.add_transform_controls("/gizmo/goal", **goal_options)
+        add_goal_marker(scene, "/gizmo/goal")
         self._wire(self.goal, "goal", self._on_goal)
         self.ee: dict[str, viser.TransformControlsHandle] = {}
         for name, site in robot.frames.get("end_effectors", {}).items():
-            handle = scene.add_transform_controls(f"/gizmo/ee_{name}", scale=0.22, line_width=2.0)
+            handle = scene.add_transform_controls(
+                f"/gizmo/ee_{name}",
+                fixed=True,
+                scale=EE_GIZMO_PX,
+                line_width=2.0,
+                disable_sliders=True,  # arrows and rings are enough at the hand; planes crowd it
+                opacity=0.85,
+            )
             scene.add_icosphere(f"/gizmo/ee_{name}/dot", radius=0.025, color=(230, 60, 60))
             self.ee[name] = handle
             self._wire(handle, f"ee_{name}", self._ee_callback(name, site))
         self.gaze: viser.TransformControlsHandle | None = None
         if robot.frames.get("gaze_site"):
             self.gaze = scene.add_transform_controls(
-                "/gizmo/gaze", scale=0.25, disable_rotations=True
+                "/gizmo/gaze",
+                fixed=True,
+                scale=EE_GIZMO_PX,
+                disable_rotations=True,
+                disable_sliders=True,
+                opacity=0.85,
             )
             scene.add_icosphere("/gizmo/gaze/dot", radius=0.04, color=(40, 80, 230))
             self._wire(self.gaze, "gaze", self._on_gaze)
 
     def remove(self) -> None:
         self.root.remove()
-        self.ee, self.gaze, self._dragging = {}, None, {}
+        self.ee, self.gaze, self._dragging, self._released_s = {}, None, {}, {}
 
     # --- drag bookkeeping ---------------------------------------------------------------
     def _wire(self, handle, key: str, on_pose: Callable[[Any], None]) -> None:
         """One callback for the drag phases: start / update / end (viser's `event.phase`)."""
         self._dragging[key] = set()
 
-        def on_event(event) -> None:
+        # async: viser awaits it on its event loop, so start / update / end run in the order
+        # the browser sent them (sync callbacks go to a thread pool, where a late update could
+        # overtake the end). The work is short: a pydantic model and a non-blocking submit.
+        async def on_event(event) -> None:
             if event.phase == "start":
                 if event.client_id is not None:
                     self._dragging[key].add(event.client_id)
@@ -773,6 +963,9 @@ class Gizmos:
             on_pose(event)
             if event.phase == "end":
                 self._dragging[key].discard(event.client_id)
+                # the loop applies the command within a tick or two: until then the snapshot
+                # still has the old target, which would snap the gizmo back for a frame
+                self._released_s[key] = time.perf_counter()
 
         handle.on_update(on_event)
 
@@ -782,7 +975,12 @@ class Gizmos:
             clients.discard(client_id)
 
     def _dragged(self, key: str) -> bool:
-        return bool(self._dragging.get(key))
+        released_s = self._released_s.get(key, -1e9)
+        return bool(self._dragging.get(key)) or time.perf_counter() - released_s < RELEASE_HOLD_S
+
+    def dragged_by(self, client_id: int) -> bool:
+        """This client holds some gizmo: its camera must not move under the cursor."""
+        return any(client_id in clients for clients in list(self._dragging.values()))
 
     def _allowed(self, event) -> bool:
         if self.ui.roles.is_operator(event.client_id):
@@ -796,17 +994,13 @@ class Gizmos:
 
     # --- gizmo → command ------------------------------------------------------------------
     def _on_goal(self, event) -> None:
+        """The goal is sent once, where the user lets go: a goal sent while dragging moved the
+        robot, the camera following it, and so the point under the cursor (the goal chased
+        the cursor). An update outside a drag (a client that sends no drag phases) is sent."""
         if event.client_id is None or not self._allowed(event):
             return
-        now = time.perf_counter()
-        dragging = event.client_id in self._dragging["goal"]
-        if (
-            event.phase == "update"
-            and dragging
-            and (now - self._last_goal_submit_s < GOAL_SUBMIT_PERIOD_S)
-        ):
+        if event.phase == "update" and event.client_id in self._dragging["goal"]:
             return
-        self._last_goal_submit_s = now
         pos = event.target.position
         heading = self._goal_heading(event.target.wxyz)
         self.ui.submit(
@@ -880,6 +1074,115 @@ class Gizmos:
             _set_pose(self.gaze, point, (1.0, 0.0, 0.0, 0.0))
 
 
+@dataclass
+class _Grab:
+    client_id: int
+    body: str
+    body_id: int
+    anchor_body_m: np.ndarray  # the grabbed point in the body's frame
+    cursor_world_m: np.ndarray  # the mouse on viser's camera-facing drag plane
+
+
+class MousePerturb:
+    """Ctrl+drag on a robot body pulls it with a spring, as Ctrl+right-drag in MuJoCo's
+    simulate: force = k (cursor - grabbed point), k per kg of robot. It goes through the API's
+    own command: the render thread re-sends `Push(body, force, PERTURB_REFRESH_S)` while the
+    drag lasts (never while paused: pushes last sim time, they would pile up), so letting go
+    ends it within one refresh. Push acts at the body's CoM (its force only: no torque about
+    the grabbed point). Operator only; the spring is drawn from the point to the cursor."""
+
+    def __init__(self, ui: WheelieUi):
+        self.ui = ui
+        model = ui.robot.mj_model
+        base = ui.kin.body_id(ui.robot.frames["base_body"])
+        self.stiffness_n_per_m = PERTURB_STIFFNESS_N_PER_M_PER_KG * float(
+            model.body_subtreemass[base]
+        )
+        self.grab: _Grab | None = None
+        self.body_names: list[str] = []
+        import mujoco
+
+        for body_id, handles in ui.robot_scene.geom_handles.items():
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body_id)
+            self.body_names.append(name)
+            for handle in handles:
+                handle.on_drag("left", modifier="cmd/ctrl")(self._callback(name, body_id))
+
+    def _callback(self, body: str, body_id: int):
+        async def on_drag(event) -> None:  # async: phases in order (see Gizmos._wire)
+            if event.phase == "start":
+                if not self.ui.roles.is_operator(event.client_id):
+                    panel = self.ui.panels.get(event.client_id)
+                    if panel is not None:
+                        panel.notify("Read-only", "Request the operator role to push.")
+                    return
+                pos, rot = self._body_pose(body_id)
+                anchor = rot.T @ (np.asarray(event.start_position, dtype=float) - pos)
+                self.grab = _Grab(
+                    event.client_id, body, body_id, anchor, np.asarray(event.end_position, float)
+                )
+                return
+            grab = self.grab
+            if grab is None or grab.client_id != event.client_id:
+                return
+            if event.phase == "end":
+                self.grab = None
+            else:
+                grab.cursor_world_m = np.asarray(event.end_position, dtype=float)
+
+        return on_drag
+
+    def _body_pose(self, body_id: int) -> tuple[np.ndarray, np.ndarray]:
+        data = self.ui.kin.data
+        return data.xpos[body_id].copy(), data.xmat[body_id].reshape(3, 3).copy()
+
+    def dragging(self, client_id: int) -> bool:
+        grab = self.grab
+        return grab is not None and grab.client_id == client_id
+
+    def forget_client(self, client_id: int) -> None:
+        if self.dragging(client_id):
+            self.grab = None
+
+    def _anchor_world_m(self, grab: _Grab) -> np.ndarray:
+        pos, rot = self._body_pose(grab.body_id)
+        return pos + rot @ grab.anchor_body_m
+
+    def spring(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The spring to draw: grabbed point → cursor; none while nothing is grabbed."""
+        grab = self.grab
+        return [] if grab is None else [(self._anchor_world_m(grab), grab.cursor_world_m)]
+
+    def force_world_n(self) -> np.ndarray | None:
+        grab = self.grab
+        if grab is None:
+            return None
+        force = self.stiffness_n_per_m * (grab.cursor_world_m - self._anchor_world_m(grab))
+        norm = float(np.linalg.norm(force))
+        if not np.isfinite(norm):
+            return None
+        cap = 0.999 * cmds.MAX_PUSH_FORCE_N
+        return force if norm <= cap else force * (cap / norm)
+
+    def refresh(self, snap: Any) -> None:
+        """Render thread, every PERTURB_REFRESH_S: the spring's force as a short push."""
+        grab, force = self.grab, self.force_world_n()
+        if grab is None or force is None or snap.paused:
+            return
+        if not self.ui.roles.is_operator(grab.client_id):
+            self.grab = None
+            return
+        duration_s = PERTURB_REFRESH_S * float(snap.speed or 1.0)
+        self.ui.submit(
+            grab.client_id,
+            lambda: cmds.Push(
+                body=grab.body,
+                force=tuple(float(f) for f in force),
+                duration_s=min(duration_s, cmds.MAX_PUSH_DURATION_S),
+            ),
+        )
+
+
 def _set_pose(handle, position, wxyz) -> None:
     """Send a pose only when it changed (each assignment is a websocket message)."""
     position, wxyz = np.asarray(position, dtype=float), np.asarray(wxyz, dtype=float)
@@ -898,6 +1201,7 @@ class ClientPanel:
         self.ui, self.client, self.gui = ui, client, client.gui
         self.client_id = client.client_id
         self.closed = False
+        self.failed = False  # an update raised: the render thread rebuilds this panel
         self.controls: list[Any] = []  # disabled while this client observes
         self._edited_s: dict[int, float] = {}
         self._notified_s: dict[str, float] = {}
@@ -909,13 +1213,14 @@ class ClientPanel:
         self.teleop_active = False  # this client holds a non-zero drive: refresh it
         self._drive_mismatch_s: float | None = None
         self.camera_anchor_xy: np.ndarray | None = ui.camera_aim_xy_m.copy()
+        self._camera_user_s = -1e9  # when this client's user last moved the camera
+        self._camera_written_s = -1e9  # when the server last moved it (its echo is not the user)
         with client.atomic():
             self._build_role()
+            self.gui.add_markdown(START_HINT)
             if ui.remote:
                 self._build_remote()
-            self.follow = self.gui.add_checkbox(
-                "Camera follows robot", True, hint="view only: shifts your camera with the robot"
-            )
+            self._build_view()
             self._build_run(snap)
             self._build_tasks(snap)
             self._build_mpc(snap)
@@ -999,6 +1304,7 @@ class ClientPanel:
             for handle in self.controls:
                 handle.disabled = not is_operator
             self.role_button.label = "Release control" if is_operator else "Request control"
+            self.install_keys(is_operator)
             self.role_md.content = (
                 "**Operator** — your controls are live."
                 if is_operator
@@ -1178,14 +1484,38 @@ class ClientPanel:
                 ),
             )
         }
-        for key, floor in (("weight", 100.0), ("kp", 1000.0), ("kv", 500.0)):
+        for key in ("weight", "kp", "kv"):
             value = float(params.get(key) or 0.0)
-            top = max(floor, 4.0 * value)
             handles[key] = self._control(
-                self.gui.add_slider(key, 0.0, top, top / 1000.0, value),
+                self.gui.add_number(key, value, min=0.0, max=cmds.MAX_GAIN, step=1e-3),
                 self._task_setter(name, key),
             )
+            lo, hi = LOG_RANGES[key]
+            handles[f"{key}_log10"] = self._control(
+                self.gui.add_slider(
+                    f"{key} (log)",
+                    lo,
+                    hi,
+                    LOG_STEP,
+                    log10_clipped(value, lo, hi),
+                    marks=log_marks(lo, hi),
+                    hint=f"{key} = 10^slider; type the exact value above (0 allowed there)",
+                ),
+                self._task_log_setter(name, key),
+            )
         return handles
+
+    def _task_log_setter(self, name: str, key: str) -> Callable[[Any], None]:
+        def on_update(event) -> bool:
+            value = float(10.0 ** float(event.target.value))
+            value = float(f"{value:.3g}")  # the slider's precision: no 12.589254117941675
+            if self._submit(event, lambda: cmds.SetTask(name=name, **{key: value})):
+                self._edited_s[id(self.task_handles[name][key])] = time.perf_counter()
+                self.task_handles[name][key].value = value
+                return True
+            return False
+
+        return on_update
 
     def _task_setter(self, name: str, key: str) -> Callable[[Any], None]:
         def on_update(event) -> bool:
@@ -1430,6 +1760,7 @@ class ClientPanel:
     def _build_plots(self) -> None:
         self.plots: dict[str, Any] = {}
         with self.gui.add_folder("Live plots (10 s)", expand_by_default=False):
+            self.plot_readout = self.gui.add_markdown("")
             for spec in PLOTS:
                 self.plots[spec.key] = self.gui.add_uplot(
                     **uplot_kwargs(spec, self.ui.history.data)
@@ -1445,23 +1776,99 @@ class ClientPanel:
             self._follow_robot(self.ui.kin.base_ground_xy_m())
 
     def _follow_robot(self, base_xy_m: np.ndarray) -> None:
-        """Translate this client's camera by the robot's ground displacement (orbit kept)."""
-        anchor, self.camera_anchor_xy = self.camera_anchor_xy, base_xy_m
+        """Translate this client's camera by the robot's ground displacement (orbit kept).
+        Not while the user orbits / pans / zooms or drags a gizmo: a write then would fight
+        the gesture (and shift the point under the cursor); the displacement is caught up
+        once the user lets go."""
+        anchor = self.camera_anchor_xy
         if anchor is None or not self.follow.value:
+            self.camera_anchor_xy = base_xy_m
             return
+        if (
+            self._user_moving_camera()
+            or self.ui.gizmos.dragged_by(self.client_id)
+            or self.ui.perturb.dragging(self.client_id)
+        ):
+            return  # the anchor stays: the robot's motion meanwhile is applied afterwards
         delta = np.array([*(base_xy_m - anchor), 0.0])
         if np.abs(delta).max() < 1e-3 or not np.isfinite(delta).all():
-            self.camera_anchor_xy = anchor  # accumulate small moves
-            return
+            return  # accumulate small moves
+        self.camera_anchor_xy = base_xy_m
         camera = self.client.camera
+        self._camera_written_s = time.perf_counter()
         look_at = camera.look_at + delta
         camera.position = camera.position + delta
         camera.look_at = look_at
+
+    def _on_camera(self, _camera) -> None:
+        """viser: this client's camera changed (the user, or the echo of our own write)."""
+        now = time.perf_counter()
+        if now - self._camera_written_s > CAMERA_ECHO_S:
+            self._camera_user_s = now
+
+    def _user_moving_camera(self) -> bool:
+        return time.perf_counter() - self._camera_user_s < CAMERA_USER_HOLD_S
+
+    def frame_robot(self) -> None:
+        """Aim this client's camera at the robot as a fresh page load does (the robot and the
+        ground ahead of it), from the side the user is looking from now."""
+        camera = self.client.camera
+        com = self.ui.kin.com_world_m()
+        look_at, eye = framing_camera(com, camera.position - camera.look_at)
+        self._camera_written_s = time.perf_counter()
+        self.camera_anchor_xy = self.ui.kin.base_ground_xy_m()
+        camera.position = eye  # first: viser's position setter drags look_at along
+        camera.look_at = look_at
+        camera.up_direction = (0.0, 0.0, 1.0)
+
+    # --- View -------------------------------------------------------------------------------
+    def _build_view(self) -> None:
+        """View controls: this client's camera only, so observers have them too."""
+        with self.gui.add_folder("View"):
+            self.frame_button = self.gui.add_button(
+                "Frame robot (F)",
+                icon=viser.Icon.FOCUS_CENTERED,
+                hint="aim the camera at the robot (as at page load)",
+            )
+            self.frame_button.on_click(lambda _e: self.frame_robot())
+            self.follow = self.gui.add_checkbox(
+                "Camera follows robot",
+                True,
+                hint="view only: shifts your camera with the robot (not while you orbit)",
+            )
+            self.overlay_boxes = {}
+            for part, label, hint in OVERLAY_TOGGLES:
+                self.overlay_boxes[part] = self._control(
+                    self.gui.add_checkbox(label, self.ui.overlay_shown[part], hint=hint),
+                    lambda e, part=part: self.ui.set_overlay(part, bool(e.target.value)),
+                )
+        frame_cmd = self.gui.add_command("Frame robot", hotkey="F", description="view")
+        frame_cmd.on_trigger(lambda _e: self.frame_robot())
+        self.client.camera.on_update(self._on_camera)
+        self.install_keys(False)
+
+    def install_keys(self, teleop: bool) -> None:
+        """The page's key handling (web/keys.py): teleop keys drive and never move the camera
+        while `teleop` (this client operates); arrow keys on panel inputs never orbit."""
+        send = getattr(getattr(self.gui, "_websock_interface", None), "queue_message", None)
+        if send is None:
+            log.warning(
+                "viser %s: no per-client message queue; camera keys stay on", viser.__version__
+            )
+            return
+        from viser import _messages
+
+        send(_messages.RunJavascriptMessage(source=keys_script(teleop)))
 
     def _sync_controls(self, snap: Any) -> None:
         for name, handles in self.task_handles.items():
             params = (snap.task_params or {}).get(name) or {}
             for key, handle in handles.items():
+                if key.endswith("_log10"):
+                    value = params.get(key.removesuffix("_log10"))
+                    if isinstance(value, int | float):
+                        self._sync(handle, log10_clipped(value, handle.min, handle.max))
+                    continue
                 value = params.get(key)
                 self._sync(handle, None if value is None else type(handle.value)(value))
         self._sync(self.speed, None if snap.speed is None else float(snap.speed))
@@ -1477,14 +1884,41 @@ class ClientPanel:
             value = mpc.get("horizon_steps") if name == "horizon_steps" else weights.get(name)
             if isinstance(value, int | float):
                 self._sync(handle, type(handle.value)(value))
+        for part, box in self.overlay_boxes.items():
+            self._sync(box, self.ui.overlay_shown[part])
         self._sync_drive(snap)
         self._sync(self.v_slider, self.drive_v)
         self._sync(self.omega_slider, self.drive_omega)
 
     def update_plots(self, data: dict[str, tuple]) -> None:
+        """New windows; a chart's y range only when it changes (a new chart in the browser);
+        the current values as text above the charts."""
         with self.client.atomic():
-            for key, handle in self.plots.items():
-                handle.data = data[key]
+            for spec in PLOTS:
+                handle, values = self.plots[spec.key], data[spec.key]
+                handle.data = values
+                scales = scales_config(values, spec)
+                if scales != handle.scales:
+                    handle.scales = scales
+            readout = readout_markdown(data)
+            if readout != self.plot_readout.content:
+                self.plot_readout.content = readout
+
+
+LOG_RANGES = {"weight": (-3.0, 3.0), "kp": (-2.0, 4.0), "kv": (-2.0, 4.0)}  # log10 of the value
+LOG_STEP = 0.01  # 2.3 % per step
+
+
+def log10_clipped(value: float, lo: float, hi: float) -> float:
+    """A log slider's position for `value`: 0 and values below the range sit at its end."""
+    if not np.isfinite(value) or value <= 0.0:
+        return lo
+    return round(float(np.clip(np.log10(value), lo, hi)), 2)
+
+
+def log_marks(lo: float, hi: float) -> tuple[tuple[float, str], ...]:
+    """One mark per decade, labelled with the value (1e-3 … 1e3), not the exponent."""
+    return tuple((float(e), f"{10.0**e:g}") for e in range(int(np.ceil(lo)), int(hi) + 1))
 
 
 MPC_FIXED = ("horizon_steps", "dt")  # the horizon has its own slider; dt is the MPC period
@@ -1544,9 +1978,18 @@ __all__ = [
     "WheelieUi",
     "diagnostics_markdown",
     "layout_key",
+    "link_words",
     "remote_markdown",
     "start_ui",
 ]
+
+
+def goal_xy(snap: Any) -> tuple[float, float] | None:
+    """The snapshot's ground goal [m, world], None when there is none."""
+    goal = (getattr(snap, "targets", None) or {}).get("goal")
+    if not goal:
+        return None
+    return float(goal["x"]), float(goal.get("y", 0.0))
 
 
 def _scenario_name(scenario) -> str:

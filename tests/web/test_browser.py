@@ -67,7 +67,7 @@ def test_ui_in_chromium(ui, sim_loop):
             assert wait_for(lambda: ui.ui.client_ids(), 20), "the page never connected"
             browser_id = ui.ui.client_ids()[0]
             assert ui.ui.roles.operator == browser_id, "the first browser should operate"
-            page.get_by_text("Operator").first.wait_for(timeout=20_000)
+            page.get_by_text("Operator").first.wait_for(timeout=60_000)
 
             _check_canvas_renders(page)
             _check_slider_sets_task_weight(page, sim_loop)
@@ -79,7 +79,7 @@ def test_ui_in_chromium(ui, sim_loop):
 
 def _check_canvas_renders(page) -> None:
     canvas = page.locator("canvas").first
-    canvas.wait_for(timeout=20_000)
+    canvas.wait_for(timeout=60_000)  # a loaded 2-core machine with software GL is slow
     time.sleep(1.5)  # the first frames: geometry arrives over the websocket
     ARTIFACTS.mkdir(exist_ok=True)
     shot = ARTIFACTS / "ui.png"
@@ -93,9 +93,9 @@ def _check_canvas_renders(page) -> None:
 def _check_slider_sets_task_weight(page, sim_loop) -> None:
     before = sim_loop.snapshot().task_params["balance"]["weight"]
     page.get_by_text("balance", exact=True).click()
-    # Sliders in panel order: Speed ×, then balance's weight, kp, kv.
+    # Sliders in panel order: Speed ×, then balance's weight, kp, kv on a log10 scale.
     thumb = page.locator("[role=slider]").nth(1)
-    assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(before)
+    assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(np.log10(before))
     thumb.focus()
     for _ in range(5):
         page.keyboard.press("ArrowRight")

@@ -1,7 +1,8 @@
 """Several viser clients on one sim, over the browser's wire format (webkit.WireClient).
 
-One operator, observers read-only; an operator vanishing mid-drag hands the role to the waiting
-requester, leaves no gizmo pinned and the loop running. Values a client sends outside a
+One operator, observers read-only; a goal drag sends nothing until it is released; an operator
+vanishing mid-drag hands the role to the waiting requester, leaves no gizmo pinned and the loop
+running. Values a client sends outside a
 slider's range (or non-finite) are rejected by the command models and never reach the loop.
 """
 
@@ -39,15 +40,20 @@ def test_operator_drops_mid_drag(ui, sim_loop):
         b.set_gui_value(ui.ui.panels[b_id].role_button._impl.uuid, True)  # request control
         assert wait_for(lambda: ui.ui.roles.requests() == [b_id], 5)
 
+        goal_x = sim_loop.snapshot().targets["goal"]["x"]
         a.drag_gizmo("/gizmo/goal", (1.5, 0.0, 0.0), end=False)  # grab, move, never release
-        assert wait_for(lambda: sim_loop.snapshot().targets["goal"]["x"] == 1.5, 5)
+        assert wait_for(lambda: ui.ui.gizmos.dragged_by(a_id), 5)
+        time.sleep(0.3)
+        assert sim_loop.snapshot().targets["goal"]["x"] == goal_x, "sent before the release"
         a.drop()
         assert wait_for(lambda: ui.ui.client_ids() == [b_id], 10), ui.ui.client_ids()
         assert ui.ui.roles.operator == b_id, "the requester gets the role when the operator goes"
         assert wait_for(
             lambda: not ui.ui.panels[b_id].task_handles["balance"]["weight"].disabled, 5
         )
-        assert not ui.ui.gizmos._dragged("goal"), "a vanished client must not pin the gizmo"
+        assert wait_for(lambda: not ui.ui.gizmos._dragged("goal"), 5), (
+            "a vanished client must not pin the gizmo"
+        )
 
         b.drag_gizmo("/gizmo/goal", (3.0, 0.0, 0.0))
         assert wait_for(lambda: sim_loop.snapshot().targets["goal"]["x"] == 3.0, 5)
