@@ -25,7 +25,8 @@ SLSQP_FTOL = 1e-12
 SLSQP_FTOL_LOOSE = 1e-6  # a tolerance of the authors' order (NLopt xtol_rel 1e-3): timing only
 
 
-def _problem(rec: dict) -> QpProblem:
+def problem_of(rec: dict) -> QpProblem:
+    """A recorded QP as the controller's `QpProblem` (p = 0, τ0 = 0: Γ = G q̈)."""
     return QpProblem(
         rec["H"],
         rec["c"],
@@ -45,7 +46,7 @@ def piqp_solutions(qp: WeightedTaskQp, records: list[dict]) -> tuple[np.ndarray,
     qp.solver = None
     xs, us = [], []
     for rec in records:
-        pb = _problem(rec)
+        pb = problem_of(rec)
         t0 = time.perf_counter()
         status, _, x = qp._piqp(pb)
         us.append(1e6 * (time.perf_counter() - t0))

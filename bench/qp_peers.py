@@ -56,7 +56,7 @@ import numpy as np
 import piqp
 
 from bench import loop_bench
-from bench.qp_bench import reference_solutions
+from bench.qp_bench import problem_of, reference_solutions
 from controllers.qp import PIQP_SETTINGS, QpProblem, WeightedTaskQp
 
 # the QPs' runs (robot, scenario): a limit binds in some of their ticks
@@ -84,22 +84,6 @@ def available_peers() -> tuple[dict, list[str]]:
 class Solver:
     name: str
     solve: Callable[[dict], np.ndarray]  # a record → x (NaN where it failed)
-
-
-def problem_of(rec: dict) -> QpProblem:
-    """A recorded QP as the controller's `QpProblem` (p = 0, τ0 = 0: Γ = G q̈)."""
-    return QpProblem(
-        rec["H"],
-        rec["c"],
-        rec["G"],
-        rec["g_lo"],
-        rec["g_hi"],
-        rec["x_lo"],
-        rec["x_hi"],
-        np.zeros(len(rec["g_lo"])),
-        0.0,
-        [],
-    )
 
 
 def constrained(rec: dict) -> bool:

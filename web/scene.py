@@ -317,38 +317,28 @@ class PathLine:
     def set_segments(self, segments: np.ndarray) -> None:
         """(N, 2, 3) segments drawn as they are (not a polyline)."""
         segments = np.asarray(segments, dtype=np.float32)
-        if (
-            self._last is not None
-            and self._last.shape == segments.shape
-            and np.allclose(self._last, segments, atol=1e-4)
-        ):
-            if not self.handle.visible:
-                self.handle.visible = True
-            return
-        self._last = segments
-        if self.handle is None:
-            self.handle = self.scene.add_line_segments(
-                self.name, segments, colors=self.color, thickness=self.thickness_m
-            )
-        else:
-            self.handle.points = segments
-            self.handle.visible = True
+        if not self._shown_unchanged(segments):
+            self._draw(segments, segments)
 
     def set(self, points: np.ndarray | None) -> None:
         if points is None:
             if self.handle is not None and self.handle.visible:
                 self.handle.visible = False
             return
-        if (
-            self._last is not None
-            and self._last.shape == points.shape
-            and np.allclose(self._last, points, atol=1e-4)
-        ):
-            if not self.handle.visible:
-                self.handle.visible = True
-            return
-        self._last = points
-        segments = polyline_segments(points)
+        if not self._shown_unchanged(points):
+            self._draw(points, polyline_segments(points))
+
+    def _shown_unchanged(self, key: np.ndarray) -> bool:
+        """Shown again (if hidden) and True when `key` is what was drawn last."""
+        last = self._last
+        if last is None or last.shape != key.shape or not np.allclose(last, key, atol=1e-4):
+            return False
+        if not self.handle.visible:
+            self.handle.visible = True
+        return True
+
+    def _draw(self, key: np.ndarray, segments: np.ndarray) -> None:
+        self._last = key
         if self.handle is None:
             self.handle = self.scene.add_line_segments(
                 self.name, segments, colors=self.color, thickness=self.thickness_m

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bench import ocp_peers, qp_peers
-from bench.qp_bench import reference_solutions
+from bench.qp_bench import problem_of, reference_solutions
 from controllers import wipm
 from server.runner import prepare_scenario
 
@@ -55,7 +55,7 @@ def _peers_or_skip(name: str) -> dict:
 
 
 def _solutions(solvers, records) -> dict[str, np.ndarray]:
-    recs = [{**rec, "problem": qp_peers.problem_of(rec)} for rec in records]
+    recs = [{**rec, "problem": problem_of(rec)} for rec in records]
     return {s.name: np.array([s.solve(rec) for rec in recs]) for s in solvers}
 
 

@@ -30,12 +30,15 @@ def _run(
     scenario: str = "cup-tray",
     ticks: int = TICKS,
     inline: bool = False,
+    com_radius: bool = False,
 ):
     """Torques and MPC apply ticks of a closed loop (the product's worker thread runs the
     spread solves, or `inline` stages)."""
     rig = prepare_scenario(robot, scenario)
     backend, ctrl, targets = rig.backend, rig.controller, rig.targets
     _level_tray(ctrl)
+    if com_radius:  # Krang's own setting
+        ctrl.task_params["com_radius"] = replace(ctrl.task_params["com_radius"], enabled=True)
     ctrl.mpc_params.stages_per_tick = stages
     if inline:
         ctrl.stage_runner = ddp.InlineStages()
@@ -54,11 +57,13 @@ def _run(
 
 
 def _level_tray(ctrl) -> None:
-    """The paper's level tray instead of the waiter task: the waiter's tilt follows the
-    measured acceleration, whose own closed-loop sensitivity would add to the difference
-    these tests bound (the timing of the MPC's solves)."""
+    """The paper's tasks: the level tray instead of the waiter task, and no com_radius. The
+    waiter's tilt follows the measured acceleration and com_radius holds the CoM's distance
+    stiffly; their own closed-loop sensitivity would add to the difference these tests bound
+    (the timing of the MPC's solves). `test_spread_solves_stay_close_with_com_radius` bounds
+    Krang's own."""
     params = ctrl.task_params
-    for name, enabled in (("waiter", False), ("ee_left_orientation", True)):
+    for name, enabled in (("waiter", False), ("ee_left_orientation", True), ("com_radius", False)):
         if name in params:
             params[name] = replace(params[name], enabled=enabled)
 
@@ -85,6 +90,19 @@ def test_spread_solves_apply_later_and_stay_close(at_once):
     peak = np.abs(tau_once).max()
     assert diff.max() < 0.05 * peak, diff.max()
     assert np.median(diff) < 0.02 * peak, np.median(diff)  # ~1 %: the start of the plan
+
+
+def test_spread_solves_stay_close_with_com_radius():
+    """Krang's own tasks (the level tray with com_radius): the spread solves' torques differ
+    more (measured: median 2.5 %, max 4.5 % of the peak, against 1.0 / 1.8 % without
+    com_radius), still a small fraction of the one-tick solve's."""
+    tau_once, _, _ = _run(0, com_radius=True)
+    tau_spread, _, ctrl = _run(1, com_radius=True)
+    assert ctrl.task_params["com_radius"].enabled
+    diff = np.abs(tau_once - tau_spread).max(axis=1)
+    peak = np.abs(tau_once).max()
+    assert diff.max() < 0.08 * peak, diff.max()
+    assert np.median(diff) < 0.04 * peak, np.median(diff)
 
 
 @pytest.mark.skipif(
