@@ -441,12 +441,11 @@ class HierarchicalController:
                 anchor, drive.v_mps, drive.omega_radps, N, self.mpc_params.dt
             )
         self.hold_anchor = None
-        if (
-            self.plan is None
-            or (targets.goal is not self.plan_goal and targets.goal != self.plan_goal)  # (by value)
-            or self._off_plan(t_s, x0)
-        ):
-            self.counters["replans"] += self.plan is not None and targets.goal == self.plan_goal
+        new_goal = self.plan is None or (
+            targets.goal is not self.plan_goal and targets.goal != self.plan_goal
+        )  # (by value)
+        if new_goal or self._off_plan(t_s, x0):
+            self.counters["replans"] += not new_goal
             self._plan(t_s, targets.goal)
         if self.plan is None:
             return mpc.drive_reference(x0, 0.0, 0.0, N, self.mpc_params.dt)
@@ -463,11 +462,12 @@ class HierarchicalController:
         if not self.spatial or self.plan is None or t_s - self.plan_t0 < REPLAN_MIN_S:
             return False
         ref = self.plan_state_at(t_s)
-        e = x0[[wipm.SP_X0, wipm.SP_Y0]] - ref[[wipm.SP_X0, wipm.SP_Y0]]
-        off = math.hypot(e[0], e[1])
-        if off >= REPLAN_FAR_M and e @ (_ground_velocity(x0) - _ground_velocity(ref)) <= 0.0:
+        ex, ey = x0[wipm.SP_X0] - ref[wipm.SP_X0], x0[wipm.SP_Y0] - ref[wipm.SP_Y0]
+        (vx, vy), (rx, ry) = _ground_velocity(x0), _ground_velocity(ref)
+        off = math.hypot(ex, ey)
+        if off >= REPLAN_FAR_M and ex * (vx - rx) + ey * (vy - ry) <= 0.0:
             return True
-        if abs(x0[wipm.SP_X_DOT]) > HOLD_SLOW_MPS or abs(x0[wipm.SP_PSI_DOT]) > HOLD_SLOW_RADPS:
+        if not self._slow(x0):
             self.slow_since_s = None
             return False
         if self.slow_since_s is None:
@@ -480,12 +480,15 @@ class HierarchicalController:
         every re-solve, the hold's small tracking errors add up: Krang crept ~5 mm/s); until
         then the current state, so a robot still braking is not pulled back to where the
         command found it."""
-        if self.hold_anchor is None:
-            xd = x0[wipm.SP_X_DOT if self.spatial else wipm.PL_X_DOT]
-            psid = x0[wipm.SP_PSI_DOT] if self.spatial else 0.0
-            if abs(xd) < HOLD_SLOW_MPS and abs(psid) < HOLD_SLOW_RADPS:
-                self.hold_anchor = x0.copy()
+        if self.hold_anchor is None and self._slow(x0):
+            self.hold_anchor = x0.copy()
         return x0 if self.hold_anchor is None else self.hold_anchor
+
+    def _slow(self, x0: np.ndarray) -> bool:
+        """|ẋ| and |ψ̇| below HOLD_SLOW."""
+        xd = x0[wipm.SP_X_DOT if self.spatial else wipm.PL_X_DOT]
+        psid = x0[wipm.SP_PSI_DOT] if self.spatial else 0.0
+        return abs(xd) < HOLD_SLOW_MPS and abs(psid) < HOLD_SLOW_RADPS
 
     def _run_mpc(self, t_s: float, targets: Targets) -> None:
         """Start a re-solve from this tick's state (§IV). `mpc_params.stages_per_tick` = 0
@@ -660,10 +663,10 @@ class HierarchicalController:
         return self.plan.X[i]
 
 
-def _ground_velocity(x: np.ndarray) -> np.ndarray:
+def _ground_velocity(x: np.ndarray) -> tuple[float, float]:
     """(Ẋ0, Ẏ0) of a 3D WIPM state [m/s]."""
     v, psi = x[wipm.SP_X_DOT], x[wipm.SP_PSI]
-    return np.array([v * math.cos(psi), v * math.sin(psi)])
+    return v * math.cos(psi), v * math.sin(psi)
 
 
 _HOLD = type("Hold", (), {"v_mps": 0.0, "omega_radps": 0.0})()

@@ -157,18 +157,16 @@ class ComRadiusTask(Task):
         self.target_vector[0] = value
 
     def terms(self, wip, data):
-        X, _, Z = data.com_body_in_heading_m
-        Xd, _, Zd = data.com_body_vel_in_heading
-        ax, _, az = data.com_body_drift
-        L = math.hypot(X, Z)
-        L_dot = (X * Xd + Z * Zd) / L
-        J = (X * data.J_com_body[0] + Z * data.J_com_body[2]) / L
-        drift = (X * ax + Z * az + Xd * Xd + Zd * Zd - L_dot * L_dot) / L
-        return TaskTerms(
-            J[None, :], np.array([drift]), np.array([L - self.radius_ref_m]), np.array([L_dot])
-        )
+        t = TaskTerms(np.zeros((1, wip.n_body)), np.zeros(1), np.zeros(1), np.zeros(1))
+        self._rows(data, t)
+        return t
 
     def write_terms(self, wip, data, out):
+        self._rows(data, out)
+        out.feedforward[0] = 0.0
+
+    def _rows(self, data, out) -> None:
+        """The compiled rows (`qp_kernel.com_radius_rows`, the one implementation)."""
         qp_kernel.com_radius_rows(
             data.J_com_body,
             data.com_body_in_heading_m,
@@ -180,7 +178,6 @@ class ComRadiusTask(Task):
             out.error,
             out.velocity,
         )
-        out.feedforward[0] = 0.0
 
 
 class _FrameTask(Task):

@@ -369,30 +369,23 @@ class _ControllerViews:
         self._controller = controller
 
 
-def x_and_plan_m(controller: Any, t_s: float) -> tuple[float | None, float | None]:
-    """The WIPM path coordinate x (spatial index SP_X, planar PL_X) now and in the DDP plan at
-    t_s, from the controller's public views `wipm_state()` and `plan_state_at(t_s)`."""
+def x_and_plan_m(controller: Any, t_s: float) -> tuple[float | None, ...]:
+    """(path x, its plan's, world x, its plan's) [m] now and in the DDP plan at t_s, from the
+    controller's public views `wipm_state()` and `plan_state_at(t_s)`. The path coordinate x
+    (paper eq 3; spatial SP_X, planar PL_X) and the world x (spatial SP_X0; planar PL_X, which
+    is world x): plots compare the robot and its plan in one frame."""
     wipm_state = getattr(controller, "wipm_state", None)
     if not callable(wipm_state):
-        return None, None
+        return None, None, None, None
     x_now = np.asarray(wipm_state(), dtype=float)
-    index = wipm.SP_X if len(x_now) == 8 else wipm.PL_X
+    spatial = len(x_now) == 8
     plan_at = getattr(controller, "plan_state_at", None)
     plan = plan_at(t_s) if callable(plan_at) else None
-    return _finite(x_now[index]), None if plan is None else _finite(plan[index])
-
-
-def world_x_and_plan_m(controller: Any, t_s: float) -> tuple[float | None, float | None]:
-    """The WIPM's world x (spatial SP_X0; planar PL_X, which is world x) now and in the DDP
-    plan at t_s: one frame and unit for both, unlike the path coordinate x of a spatial plan."""
-    wipm_state = getattr(controller, "wipm_state", None)
-    if not callable(wipm_state):
-        return None, None
-    x_now = np.asarray(wipm_state(), dtype=float)
-    index = wipm.SP_X0 if len(x_now) == 8 else wipm.PL_X
-    plan_at = getattr(controller, "plan_state_at", None)
-    plan = plan_at(t_s) if callable(plan_at) else None
-    return _finite(x_now[index]), None if plan is None else _finite(plan[index])
+    return tuple(
+        v
+        for index in ((wipm.SP_X, wipm.SP_X0) if spatial else (wipm.PL_X, wipm.PL_X))
+        for v in (_finite(x_now[index]), None if plan is None else _finite(plan[index]))
+    )
 
 
 class SnapshotPublisher:
@@ -930,8 +923,7 @@ class SimLoop:
         controller = self._main.controller
         self._seq += 1
         self._views.update(controller)
-        x_m, x_plan_m = x_and_plan_m(controller, float(data.time))
-        x_world_m, x_plan_world_m = world_x_and_plan_m(controller, float(data.time))
+        x_m, x_plan_m, x_world_m, x_plan_world_m = x_and_plan_m(controller, float(data.time))
         diagnostics = dict(self._main.last_output.diagnostics) if self._main.last_output else {}
         diagnostics.update(self._diag_extra)
         if self._ghost is not None and self._ghost.last_output is not None:
