@@ -25,6 +25,35 @@ SLSQP_FTOL = 1e-12
 SLSQP_FTOL_LOOSE = 1e-6  # a tolerance of the authors' order (NLopt xtol_rel 1e-3): timing only
 
 
+# PIQP also stops on its duality gap, relative by default (1e-9 × |cost| ~3e4 here): absolute
+REFERENCE_PIQP_SETTINGS = {
+    "eps_abs": 1e-12,
+    "eps_rel": 1e-13,
+    "eps_duality_gap_abs": 1e-12,
+    "eps_duality_gap_rel": 0.0,
+    "max_iter": 500,
+}
+
+
+def piqp_solver(rec: dict, settings: dict) -> piqp.DenseSolver:
+    """A dense PIQP solver with these settings, set up on a recorded QP."""
+    s = piqp.DenseSolver()
+    for key, value in settings.items():
+        setattr(s.settings, key, value)
+    s.setup(
+        np.asfortranarray(rec["H"]),
+        rec["c"],
+        None,
+        None,
+        np.asfortranarray(rec["G"]),
+        rec["g_lo"],
+        rec["g_hi"],
+        rec["x_lo"],
+        rec["x_hi"],
+    )
+    return s
+
+
 def problem_of(rec: dict) -> QpProblem:
     """A recorded QP as the controller's `QpProblem` (p = 0, τ0 = 0: Γ = G q̈)."""
     return QpProblem(
@@ -105,22 +134,7 @@ def reference_solutions(
     verified (the PIQP solve stands there)."""
     xs, unverified = [], 0
     for i, rec in enumerate(records):
-        solver = piqp.DenseSolver()
-        solver.settings.eps_abs, solver.settings.eps_rel = 1e-12, 1e-13
-        # PIQP also stops on its duality gap, relative by default (1e-9 × |cost| ~3e4 here)
-        solver.settings.eps_duality_gap_abs, solver.settings.eps_duality_gap_rel = 1e-12, 0.0
-        solver.settings.max_iter = 500
-        solver.setup(
-            np.asfortranarray(rec["H"]),
-            rec["c"],
-            None,
-            None,
-            np.asfortranarray(rec["G"]),
-            rec["g_lo"],
-            rec["g_hi"],
-            rec["x_lo"],
-            rec["x_hi"],
-        )
+        solver = piqp_solver(rec, REFERENCE_PIQP_SETTINGS)
         solver.solve()
         r = solver.result
         x = np.array(r.x)

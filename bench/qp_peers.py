@@ -56,7 +56,7 @@ import numpy as np
 import piqp
 
 from bench import loop_bench
-from bench.qp_bench import problem_of, reference_solutions
+from bench.qp_bench import piqp_solver, problem_of, reference_solutions
 from controllers.qp import PIQP_SETTINGS, QpProblem, WeightedTaskQp
 
 # the QPs' runs (robot, scenario): a limit binds in some of their ticks
@@ -114,24 +114,6 @@ def controller_solver(qp: WeightedTaskQp, name: str = "controller") -> Solver:
     return Solver(name, solve)
 
 
-def _piqp_new(rec: dict, settings: dict = PIQP_SETTINGS) -> piqp.DenseSolver:
-    s = piqp.DenseSolver()
-    for key, value in settings.items():
-        setattr(s.settings, key, value)
-    s.setup(
-        np.asfortranarray(rec["H"]),
-        rec["c"],
-        None,
-        None,
-        np.asfortranarray(rec["G"]),
-        rec["g_lo"],
-        rec["g_hi"],
-        rec["x_lo"],
-        rec["x_hi"],
-    )
-    return s
-
-
 def _piqp_x(s: piqp.DenseSolver, n: int) -> np.ndarray:
     ok = s.solve() == piqp.PIQP_SOLVED
     return np.array(s.result.x) if ok else _nan(n)
@@ -142,7 +124,7 @@ def piqp_warm(name: str = "piqp_warm", settings: dict = PIQP_SETTINGS) -> Solver
 
     def solve(rec):
         if not state:
-            state.append(_piqp_new(rec, settings))
+            state.append(piqp_solver(rec, settings))
         else:
             state[0].update(
                 P=np.asfortranarray(rec["H"]),
@@ -159,7 +141,7 @@ def piqp_warm(name: str = "piqp_warm", settings: dict = PIQP_SETTINGS) -> Solver
 
 
 def piqp_cold() -> Solver:
-    return Solver("piqp_cold", lambda rec: _piqp_x(_piqp_new(rec), len(rec["c"])))
+    return Solver("piqp_cold", lambda rec: _piqp_x(piqp_solver(rec, PIQP_SETTINGS), len(rec["c"])))
 
 
 # --- DAQP ----------------------------------------------------------------------------------
