@@ -588,8 +588,8 @@ def aim_initial_camera(
     look_at, eye = framing_camera(robot_point_m, goal_xy_m=goal_xy_m)
     if not np.isclose(server.initial_camera.fov, CAMERA_FOV_RAD):
         server.initial_camera.fov = CAMERA_FOV_RAD
-    server.initial_camera.position = tuple(eye)  # first: the client drags look_at along
     server.initial_camera.look_at = tuple(look_at)
+    server.initial_camera.position = tuple(eye)
     server.initial_camera.up = (0.0, 0.0, 1.0)
 
 

@@ -1215,9 +1215,6 @@ class ClientPanel:
         self.camera_anchor_xy: np.ndarray | None = ui.camera_aim_xy_m.copy()
         self._camera_user_s = -1e9  # when this client's user last moved the camera
         self._camera_written_s = -1e9  # when the server last moved it (its echo is not the user)
-        # the browser's first camera report: framed from the default side then (its own
-        # start view was seen from behind at floor level, the robot a sliver on the horizon)
-        self._framed_at_load = False
         with client.atomic():
             self._build_role()
             self.gui.add_markdown(START_HINT)
@@ -1805,10 +1802,6 @@ class ClientPanel:
 
     def _on_camera(self, _camera) -> None:
         """viser: this client's camera changed (the user, or the echo of our own write)."""
-        if not self._framed_at_load:
-            self._framed_at_load = True
-            self.frame_robot(keep_side=False)
-            return
         now = time.perf_counter()
         if now - self._camera_written_s > CAMERA_ECHO_S:
             self._camera_user_s = now
@@ -1816,14 +1809,12 @@ class ClientPanel:
     def _user_moving_camera(self) -> bool:
         return time.perf_counter() - self._camera_user_s < CAMERA_USER_HOLD_S
 
-    def frame_robot(self, keep_side: bool = True) -> None:
+    def frame_robot(self) -> None:
         """Aim this client's camera at the robot as a fresh page load does (the robot and the
-        ground ahead of it), from the side the user is looking from now (`keep_side`) or the
-        default one."""
+        ground ahead of it), from the side the user is looking from now."""
         camera = self.client.camera
         com = self.ui.kin.com_world_m()
-        side = camera.position - camera.look_at if keep_side else None
-        look_at, eye = framing_camera(com, side)
+        look_at, eye = framing_camera(com, camera.position - camera.look_at)
         self._camera_written_s = time.perf_counter()
         self.camera_anchor_xy = self.ui.kin.base_ground_xy_m()
         camera.position = eye  # first: viser's position setter drags look_at along
