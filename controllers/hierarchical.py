@@ -179,6 +179,7 @@ class HierarchicalController:
         self.plan: ddp.DdpResult | None = None
         self.plan_goal: Goal | None = None
         self.plan_t0 = 0.0
+        self.replan_tried_s = -math.inf  # the last failed replan (`_plan`)
         self.hl = HighLevelTargets()
         self.t_last_mpc = -math.inf  # when the last MPC solve was started
         self.refs_now = (0.0, 0.0, 0.0, 0.0)  # this tick's θ^d, θ̇^d, θ̈^d and τ0 (`hl.at`)
@@ -260,7 +261,7 @@ class HierarchicalController:
         self.mpc.reset()
         self.t_last_mpc = -math.inf
         self.hl = HighLevelTargets()
-        self.plan, self.plan_goal = None, None
+        self.plan, self.plan_goal, self.replan_tried_s = None, None, -math.inf
         self.hold_anchor = self.slow_since_s = None
         if targets.goal is not None and targets.drive is None:
             self._plan(state.t_s, targets.goal)
@@ -420,14 +421,19 @@ class HierarchicalController:
             i_yaw,
         )
 
-    def _plan(self, t_s: float, goal: Goal) -> None:
-        x0 = self.wipm_state()
+    def _plan(self, t_s: float, goal: Goal, recovering: bool = False) -> None:
+        """Plan the goal from the current state. A failed replan (recovering) keeps the plan it
+        was to replace and is tried again REPLAN_MIN_S later: tracking the old plan brings the
+        robot back, a hold where it failed (the new goal's fallback) would not."""
         try:
-            self.plan = self.planner.plan(self.wipm_params(), x0, goal)
-            self.plan_goal, self.plan_t0 = goal, t_s
+            plan = self.planner.plan(self.wipm_params(), self.wipm_state(), goal, recovering)
         except ControllerError:
             self.counters["plan_failures"] += 1
-            self.plan, self.plan_goal = None, None
+            self.replan_tried_s = t_s
+            if not recovering:
+                self.plan, self.plan_goal = None, None
+            return
+        self.plan, self.plan_goal, self.plan_t0 = plan, goal, t_s
 
     def _reference(self, t_s: float, targets: Targets, x0: np.ndarray) -> np.ndarray:
         N = int(self.mpc_params.horizon_steps)
@@ -446,7 +452,7 @@ class HierarchicalController:
         )  # (by value)
         if new_goal or self._off_plan(t_s, x0):
             self.counters["replans"] += not new_goal
-            self._plan(t_s, targets.goal)
+            self._plan(t_s, targets.goal, recovering=not new_goal)
         if self.plan is None:
             return mpc.drive_reference(x0, 0.0, 0.0, N, self.mpc_params.dt)
         start = int(round((t_s - self.plan_t0) / PLAN_DT_S))
@@ -459,7 +465,9 @@ class HierarchicalController:
         REPLAN_OFF_M off. Tracking the old plan from there, the MPC runs back as fast as its
         horizon asks and brakes beyond the lean limits, and its 1 s horizon does not find the
         turn-drive-turn a lateral offset needs; so the goal is planned again from here."""
-        if not self.spatial or self.plan is None or t_s - self.plan_t0 < REPLAN_MIN_S:
+        if not self.spatial or self.plan is None:
+            return False
+        if t_s - max(self.plan_t0, self.replan_tried_s) < REPLAN_MIN_S:
             return False
         ref = self.plan_state_at(t_s)
         ex, ey = x0[wipm.SP_X0] - ref[wipm.SP_X0], x0[wipm.SP_Y0] - ref[wipm.SP_Y0]

@@ -6,12 +6,14 @@ decoupled baseline track the same DDP reference.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from controllers import ddp, wipm
+from controllers.errors import DivergenceError
 from controllers.interface import Goal
 
 PLAN_DT_S = 0.01
@@ -20,6 +22,12 @@ PLAN_HORIZON_S = 20.0
 # weighted much more than with the paper's step reference (the lean is bounded by the ramp's
 # acceleration, not by the θ weight): settles the 5 m task in ~6 s with |θ| ~0.1 rad.
 RAMPED_STATE_8 = (0.0, 50.0, 500.0, 30.0, 0.1, 0.1, 100.0, 100.0)
+
+
+# A plan must end within this of its reference's end. From a state far from upright (a replan
+# in the middle of a hard brake) the DDP can converge to a local optimum that never comes back:
+# Krang leaning at the lean limit and accelerating away, 14 m off after 6 s.
+PLAN_ARRIVAL_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -33,6 +41,10 @@ class Planner:
     ramp_mean_speed_mps: float = 0.8
     ramp_mean_turn_radps: float = 0.25
     ramp_min_s: float = 2.0
+    # The way back to the goal after a push the robot rolled with (`HierarchicalController`'s
+    # replan): None, the goal's own speed. Faster than a commanded trip: the robot is meant to
+    # be back where it stood within seconds, as the decoupled LQR comes back.
+    recovery_mean_speed_mps: float | None = None
     lean: ddp.LeanLimits | None = None  # the plan's lean limits (`ddp.LeanLimits`)
 
     @classmethod
@@ -48,6 +60,9 @@ class Planner:
             ramp_mean_speed_mps=float(cfg.get("ramp_mean_speed_mps", base.ramp_mean_speed_mps)),
             ramp_mean_turn_radps=float(cfg.get("ramp_mean_turn_radps", base.ramp_mean_turn_radps)),
             ramp_min_s=float(cfg.get("ramp_min_s", base.ramp_min_s)),
+            recovery_mean_speed_mps=(
+                float(cfg["recovery_mean_speed_mps"]) if "recovery_mean_speed_mps" in cfg else None
+            ),
         )
 
     def weights(self, spatial: bool) -> ddp.PlanWeights:
@@ -67,9 +82,15 @@ class Planner:
         speed = goal.mean_speed_mps or self.ramp_mean_speed_mps
         return max(self.ramp_min_s, dist / speed, turn / self.ramp_mean_turn_radps)
 
-    def plan(self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal) -> ddp.DdpResult:
-        """The DDP reference trajectory from x0 to the goal (raises ControllerError)."""
-        return ddp.solve_plan(self.problem(params, x0, goal))
+    def plan(
+        self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal, recovering: bool = False
+    ) -> ddp.DdpResult:
+        """The DDP reference trajectory from x0 to the goal (raises ControllerError);
+        recovering: back to it after a disturbance, at `recovery_mean_speed_mps` when set."""
+        if recovering and self.recovery_mean_speed_mps is not None:
+            goal = dataclasses.replace(goal, mean_speed_mps=self.recovery_mean_speed_mps)
+        pb = self.problem(params, x0, goal)
+        return _arriving(ddp.solve_plan(pb), pb.X_ref[-1])
 
     def problem(
         self, params: wipm.WipmParams, x0: np.ndarray, goal: Goal, t_f: float = PLAN_HORIZON_S
@@ -85,3 +106,17 @@ class Planner:
             self.ramp_s(x0, goal),
             self.lean,
         )
+
+
+def _arriving(res: ddp.DdpResult, ref_end: np.ndarray) -> ddp.DdpResult:
+    """res, or DivergenceError when its last state is PLAN_ARRIVAL_M or more from ref_end."""
+    end = res.X[-1]
+    if wipm.is_spatial(end):
+        off = math.hypot(*(end[i] - ref_end[i] for i in (wipm.SP_X0, wipm.SP_Y0)))
+    else:
+        off = abs(end[wipm.PL_X] - ref_end[wipm.PL_X])
+    if not off < PLAN_ARRIVAL_M:
+        raise DivergenceError(
+            "the plan does not reach its goal", off_m=off, end=end.tolist(), goal=ref_end.tolist()
+        )
+    return res

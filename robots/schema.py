@@ -95,6 +95,9 @@ PLAN = {
     "ramp_mean_speed_mps": Key("float", "ramp duration ≥ distance / this speed"),
     "ramp_mean_turn_radps": Key("float", "ramp duration ≥ |Δψ| / this rate"),
     "ramp_min_s": Key("float", "shortest ramp (s)"),
+    "recovery_mean_speed_mps": Key(
+        "float", "mean speed of the way back after a push the robot rolled with (replan)"
+    ),
 }
 
 LIMITS = {

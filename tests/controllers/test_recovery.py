@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from controllers import wipm
+from controllers.errors import DivergenceError
 from controllers.hierarchical import REPLAN_FAR_M, REPLAN_OFF_M, REPLAN_REST_S
 from controllers.interface import Goal, Targets
+from controllers.planning import PLAN_ARRIVAL_M
 from robots import load_robot
 from server.backends import SimBackend
 from server.loop import make_controller
@@ -64,6 +66,59 @@ def test_a_hard_backward_push_on_the_torso_is_survived_and_the_goal_reached(forc
     above the hierarchical controller fell from 1000 N (a wheel left the floor, the robot yawed
     and ran back too fast)."""
     push = Push(2.0, 0.2, (-force_n, 0.0, 0.0), "Bracket")
+    metrics = simulate("krang", "push", "hierarchical", Overrides(pushes=(push,)))
+    assert not metrics["fell"]
+    assert metrics["goal_error_m"] <= 0.1, metrics["goal_error_m"]
+
+
+def test_the_way_back_is_planned_at_the_recovery_speed(planned):
+    """A replan after a push plans the way back at robot.toml's recovery_mean_speed_mps: a
+    shorter ramp than the goal's own speed gives, so the plan is at the goal sooner."""
+    ctrl, x0 = planned
+    planner, params, goal = ctrl.planner, ctrl.wipm_params(), Goal(4.0, 0.0)
+    assert planner.recovery_mean_speed_mps > planner.ramp_mean_speed_mps
+    trip = planner.plan(params, x0, goal).X
+    back = planner.plan(params, x0, goal, recovering=True).X
+
+    def arrival_s(X):
+        off = np.hypot(X[:, wipm.SP_X0] - goal.x_m, X[:, wipm.SP_Y0] - goal.y_m)
+        return np.argmax(off < 0.1) * 0.01
+
+    assert arrival_s(back) < 0.75 * arrival_s(trip), (arrival_s(back), arrival_s(trip))
+
+
+# Krang's WIPM state in the middle of a hard brake after a 1373 N forward push (θ -0.58 rad):
+# from here the plan's DDP converged to Krang leaning back at the lean limit and accelerating
+# away for ever, and the robot followed that plan off 20 m.
+MID_BRAKE_STATE = np.array([3.286, -0.416, -0.581, -0.097, -0.375, -0.039, 4.432, -0.247])
+
+
+def test_a_plan_that_does_not_reach_its_goal_is_refused(planned):
+    ctrl, _ = planned
+    with pytest.raises(DivergenceError, match="does not reach its goal") as err:
+        ctrl.planner.plan(ctrl.wipm_params(), MID_BRAKE_STATE, Goal(0.0, 0.0), recovering=True)
+    assert err.value.evidence["off_m"] >= PLAN_ARRIVAL_M
+
+
+def test_a_failed_replan_keeps_the_plan_it_was_to_replace():
+    robot = load_robot("krang")
+    backend = SimBackend(robot)
+    ctrl = make_controller(robot, "hierarchical")
+    goal = Goal(0.0, 0.0)
+    ctrl.reset(backend.read(), Targets(goal=goal))
+    plan, failures = ctrl.plan, ctrl.counters["plan_failures"]
+    ctrl.wipm_state = lambda: MID_BRAKE_STATE.copy()
+    ctrl._plan(3.0, goal, recovering=True)
+    assert ctrl.plan is plan and ctrl.plan_goal == goal
+    assert ctrl.counters["plan_failures"] == failures + 1
+    assert not ctrl._off_plan(3.5, MID_BRAKE_STATE)  # tried again only a while later
+
+
+def test_a_push_beyond_the_baselines_margin_is_survived_and_the_robot_back_in_time():
+    """1800 N forward on the torso for 0.2 s: the decoupled baseline survives up to about
+    1570 N (docs/reproduction.md); the robot rolls ~5 m with it and must be back within 0.1 m
+    by the scenario's 10 s (at the trip's speed it took ~12 s)."""
+    push = Push(2.0, 0.2, (1800.0, 0.0, 0.0), "Bracket")
     metrics = simulate("krang", "push", "hierarchical", Overrides(pushes=(push,)))
     assert not metrics["fell"]
     assert metrics["goal_error_m"] <= 0.1, metrics["goal_error_m"]
