@@ -157,6 +157,7 @@ OVERLAY_TOGGLES = (  # PhysicsOverlays parts: (part, label, hint); shared by eve
 )
 CAMERA_ECHO_S = 0.25  # a camera update this soon after our own write is its echo
 CAMERA_USER_HOLD_S = 0.6  # after the user's last camera move, follow mode waits this long
+CAMERA_LAND_S = 20.0  # the most a framing waits for the page to show it (first scene load)
 START_HINT = (
     "**Start here** — drag the green **goal** marker's arrows to send the robot there; "
     "▶ **Play** in *Run*. Keys (operator): **W/S** faster/slower · **A/D** turn · "
@@ -584,6 +585,12 @@ class WheelieUi:
                 rtt_s=lambda: self.client_rtt_s(client_id),
             )
         panel = ClientPanel(self, client, self._latest)
+        # The camera this first report carries may be viser's default, not initial_camera: the
+        # page reports 50 ms after its socket opens, and applies the replayed initial camera
+        # only when its render loop drains the scene (seconds with software GL), if ever.
+        # Follow mode would then shift that default with the robot. Written here, the view is
+        # the framed one whatever the page reported.
+        panel.frame_robot(from_default_side=True)
         with self._panels_lock:
             self.panels[client.client_id] = panel
         self.roles.connect(client.client_id)
@@ -1215,6 +1222,7 @@ class ClientPanel:
         self.camera_anchor_xy: np.ndarray | None = ui.camera_aim_xy_m.copy()
         self._camera_user_s = -1e9  # when this client's user last moved the camera
         self._camera_written_s = -1e9  # when the server last moved it (its echo is not the user)
+        self._framed: tuple[np.ndarray, np.ndarray] | None = None  # not yet shown by the page
         with client.atomic():
             self._build_role()
             self.gui.add_markdown(START_HINT)
@@ -1788,6 +1796,7 @@ class ClientPanel:
             self._user_moving_camera()
             or self.ui.gizmos.dragged_by(self.client_id)
             or self.ui.perturb.dragging(self.client_id)
+            or not self._framing_shown(self.client.camera)
         ):
             return  # the anchor stays: the robot's motion meanwhile is applied afterwards
         delta = np.array([*(base_xy_m - anchor), 0.0])
@@ -1800,26 +1809,45 @@ class ClientPanel:
         camera.position = camera.position + delta
         camera.look_at = look_at
 
-    def _on_camera(self, _camera) -> None:
+    def _on_camera(self, camera) -> None:
         """viser: this client's camera changed (the user, or the echo of our own write)."""
         now = time.perf_counter()
+        if self._framed is not None:
+            self._framing_shown(camera)
+            return  # from before the framing reached the page, or its echo: not the user
         if now - self._camera_written_s > CAMERA_ECHO_S:
             self._camera_user_s = now
+
+    def _framing_shown(self, camera) -> bool:
+        """The page shows the last framing (or waited too long for it). Until it does, its
+        reports are older than the framing: follow mode shifting them would undo it."""
+        framed = self._framed
+        if framed is None:
+            return True
+        shown = np.allclose(camera.position, framed[0], atol=1e-3) and np.allclose(
+            camera.look_at, framed[1], atol=1e-3
+        )
+        if shown or time.perf_counter() - self._camera_written_s > CAMERA_LAND_S:
+            self._framed = None
+            return True
+        return False
 
     def _user_moving_camera(self) -> bool:
         return time.perf_counter() - self._camera_user_s < CAMERA_USER_HOLD_S
 
-    def frame_robot(self) -> None:
-        """Aim this client's camera at the robot as a fresh page load does (the robot and the
-        ground ahead of it), from the side the user is looking from now."""
+    def frame_robot(self, from_default_side: bool = False) -> None:
+        """Aim this client's camera at the robot and a near goal as a page load does, from
+        the side the user is looking from now (`from_default_side`: initial_camera's side)."""
         camera = self.client.camera
         com = self.ui.kin.com_world_m()
-        look_at, eye = framing_camera(com, camera.position - camera.look_at)
+        side = None if from_default_side else camera.position - camera.look_at
+        look_at, eye = framing_camera(com, side, goal_xy(self.ui._latest))
         self._camera_written_s = time.perf_counter()
         self.camera_anchor_xy = self.ui.kin.base_ground_xy_m()
         camera.position = eye  # first: viser's position setter drags look_at along
         camera.look_at = look_at
         camera.up_direction = (0.0, 0.0, 1.0)
+        self._framed = (camera.position.copy(), camera.look_at.copy())
 
     # --- View -------------------------------------------------------------------------------
     def _build_view(self) -> None:

@@ -3,6 +3,8 @@ the page in Debian's Chromium, not viser messages made up by the test.
 
 - At load the robot is in view: its box, projected with the camera the browser reported, lies
   inside the canvas, and the canvas shows it there (the pixels in the box are not floor).
+- At load, in the issue's 1600x1000 window, the page shows the framed view F gives (robot and
+  goal from the default side), not viser's default camera that the page reports first.
 - A mouse drag on the goal's x arrow moves the goal in `GET /api/state` to where the mouse let
   go (no goal chasing the cursor), and only on release.
 - W drives (the drive target in /api/state) and does not move the camera; an arrow key on a
@@ -24,19 +26,25 @@ from view import project, robot_box_corners, screen_box
 from webkit import wait_for
 
 from server.api import create_app
+from web.scene import GOAL_POLE_M, framing_camera
 
 pytestmark = pytest.mark.browser
 
 VIEWPORT = {"width": 1280, "height": 760}
+ISSUE_VIEWPORT = {"width": 1600, "height": 1000}
 
 
-def _open(p, ui):
+def _open(p, ui, viewport=VIEWPORT, cpu_slowdown: float = 1.0):
+    """`cpu_slowdown`: Chromium's CPU throttling while the page loads (a loaded machine)."""
     browser = _launch(p)
-    page = browser.new_page(viewport=VIEWPORT)
+    page = browser.new_page(viewport=viewport)
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Emulation.setCPUThrottlingRate", {"rate": cpu_slowdown})
     page.goto(ui.url)
     assert wait_for(lambda: ui.ui.client_ids(), 20), "the page never connected"
     page.get_by_text("Operator").first.wait_for(timeout=60_000)
     page.locator("canvas").first.wait_for(timeout=60_000)
+    cdp.send("Emulation.setCPUThrottlingRate", {"rate": 1})
     client = ui.server.get_clients()[ui.ui.client_ids()[0]]
     assert wait_for(lambda: _camera_ready(client), 20), "the browser never reported its camera"
     time.sleep(1.5)  # the first frames: geometry arrives over the websocket
@@ -105,6 +113,56 @@ def test_robot_in_view_at_load(ui, sim_loop):
             assert depth > 0 and 0 <= u <= width and 0 <= v <= height, (
                 f"the goal marker is off screen at {u:.0f},{v:.0f} px"
             )
+        finally:
+            browser.close()
+
+
+@pytest.mark.timeout(180)
+def test_load_shows_the_frame_robot_view(ui, sim_loop, monkeypatch):
+    """As with `wheelie serve` on a loaded machine: the page reports viser's default camera
+    before it applies the initial one (it reports 50 ms after its socket opens, and applies
+    the replayed scene in its render loop) and the robot moves (it sways while it balances),
+    so follow mode shifts whatever the page reported first."""
+    from playwright.sync_api import sync_playwright
+
+    kin = ui.ui.kin
+    base, t0 = kin.base_ground_xy_m(), time.perf_counter()
+    sway = lambda: base + [0.003 * np.sin(6.0 * (time.perf_counter() - t0)), 0.0]  # noqa: E731
+    monkeypatch.setattr(kin, "base_ground_xy_m", sway)
+    with sync_playwright() as p:
+        browser, page, client = _open(p, ui, ISSUE_VIEWPORT, cpu_slowdown=8.0)
+        try:
+            panel = ui.ui.panels[client.client_id]
+            # the page has reported the framed pose: what it shows, not only what was sent
+            assert wait_for(lambda: panel._framed is None, 30), "the page never showed it"
+            com, goal = ui.ui.kin.com_world_m(), sim_loop.snapshot().targets["goal"]
+            look_at, eye = framing_camera(com, None, (goal["x"], goal["y"]))
+            camera = client.camera
+            # 10 cm: the balancing robot has moved a little since the framing (a few cm); the
+            # bug's view aims metres away (viser's default look_at, the origin)
+            np.testing.assert_allclose(camera.look_at, look_at, atol=0.1)
+            np.testing.assert_allclose(camera.position, eye, atol=0.1)
+
+            ARTIFACTS.mkdir(exist_ok=True)
+            pixels = _canvas_pixels(page, ARTIFACTS / "ui-load-1600.png")
+            height, width = pixels.shape[:2]
+            u0, v0, u1, v1 = screen_box(camera, robot_box_corners(ui.ui.kin))
+            assert 0 <= u0 < u1 <= width and 0 <= v0 < v1 <= height, (u0, v0, u1, v1)
+            assert v1 - v0 > 0.2 * height, f"the robot is small: {v1 - v0:.0f} px high"
+            box = pixels[int(v0) : int(v1), int(u0) : int(u1)]
+            assert ((box.max(axis=2) < 150) | (np.ptp(box, axis=2) > 60)).mean() > 0.05
+            u, v, depth = project(camera, [[goal["x"], goal["y"], GOAL_POLE_M]])[0]
+            assert depth > 0 and 0 <= u <= width and 0 <= v <= height, (u, v)
+
+            framed = camera.position.copy(), camera.look_at.copy()
+            reframes = []
+            frame_robot = panel.frame_robot
+            panel.frame_robot = lambda **kw: (reframes.append(kw), frame_robot(**kw))
+            page.keyboard.press("f")
+            assert wait_for(lambda: reframes, 10), "F did not frame"
+            time.sleep(0.5)
+            np.testing.assert_allclose(client.camera.position, framed[0], atol=0.02)
+            np.testing.assert_allclose(client.camera.look_at, framed[1], atol=0.02)
         finally:
             browser.close()
 
