@@ -21,8 +21,9 @@ figures of the Remote robot panel are sampled (server/remote.py "Figures"): the 
 round trip and the key→bridge ack of each key (app→ack, and the tab's websocket ping).
 
 latency = the bridge's `stop_since` − the fault's time (both CLOCK_MONOTONIC on this host).
-The app never sends `release` for any of these: the bridge's 200 ms watchdog stops the robot
-once the app stops feeding it (server/remote.py, "Deadman").
+The app sends the bridge one `stop` when it sees the tab gone (reason `deadman`; no release:
+the lease stays), and nothing after it; were the stop lost, the bridge's 200 ms watchdog stops
+the robot (server/remote.py, "Deadman").
 """
 
 from __future__ import annotations
@@ -55,6 +56,13 @@ CHROMIUM_ARGS = [  # as tests/web/test_browser.py: headless, software GL
     "--use-gl=angle",
     "--use-angle=swiftshader",
     "--enable-unsafe-swiftshader",
+]
+# what Playwright passes the Chromium it launches, so that the pages of both run their timers
+# alike (without them Chromium throttles those of a page it deems in the background)
+OWN_CHROMIUM_ARGS = [
+    "--disable-background-timer-throttling",
+    "--disable-renderer-backgrounding",
+    "--disable-backgrounding-occluded-windows",
 ]
 ROBOT_ID = "wip-deadman"
 OPERATOR = "pilot"
@@ -123,6 +131,7 @@ class Rig:
                 "--remote-debugging-port=0",
                 f"--user-data-dir={profile}",
                 *CHROMIUM_ARGS,
+                *OWN_CHROMIUM_ARGS,
                 "about:blank",
             ],
             stdout=subprocess.DEVNULL,
@@ -241,11 +250,15 @@ def measure_stop(rig: Rig, fault_s: float, timeout_s: float = 10.0) -> dict[str,
             f"the robot stopped {(fault_s - halted['stop_since']) * 1e3:.0f} ms before the "
             f"fault: {halted['stop_reason']} ({(lapse or {}).get('why', 'no deadman lapse')})"
         )
+    last_rx = halted.get("last_cmd_rx")
+    lapse = rig.loop.teleop_status()["deadman"]["lapse"]
     return {
         "latency_s": halted["stop_since"] - fault_s,
+        # where the time went: the fault → the bridge's last command from the app (one clock)
+        "last_feed_s": None if last_rx is None else last_rx - fault_s,
         "reason": halted["stop_reason"],
         "operator": halted["operator"],  # the lease stays ours: the app sent no release
-        "lapse": rig.loop.teleop_status()["deadman"]["lapse"],
+        "lapse": lapse,
     }
 
 
@@ -407,8 +420,10 @@ def main() -> int:
                 print(f"{i + 1:3d} {fault:6s} set-up failed: {failed[-1]}", flush=True)
                 continue
             results.append(result)
+            feed = result["last_feed_s"]
             print(
-                f"{i + 1:3d} {fault:6s} {result['latency_s'] * 1e3:7.1f} ms  {result['reason']}",
+                f"{i + 1:3d} {fault:6s} {result['latency_s'] * 1e3:7.1f} ms  {result['reason']}"
+                f"  (last feed at {'-' if feed is None else f'{feed * 1e3:.0f}'} ms)",
                 flush=True,
             )
         link = measure_link(rig, args.link_s) if args.link_s > 0 else None

@@ -43,9 +43,10 @@ CMD_KINDS = (
     "release",
     "heartbeat",
     "reset",
+    "stop",  # last: bridge_io's kind codes are positions in this tuple
 )
 # Kinds whose envelope is the whole payload (no server.commands body).
-BARE_KINDS = ("estop", "arm", "release", "heartbeat", "reset")
+BARE_KINDS = ("estop", "arm", "release", "heartbeat", "reset", "stop")
 
 
 class ProtocolError(ValueError):

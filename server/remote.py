@@ -22,10 +22,11 @@ registers it with `watch_client(source, silence_s)`, a function giving the secon
 browser last proved alive (its websocket pong and its visible page's heartbeat,
 web/liveness.py) or None once it is gone or hidden; `forget_client` when it disconnects.
 While a watched owner is silent for more than `BROWSER_FRESH_S` (or gone) the heartbeat
-thread sends nothing at all, and commands (or an arm) naming a silent source are dropped
-(`stale_dropped`: the UI re-sends a held drive on a tab's behalf): the bridge's own
-watchdog then brings the robot to a balanced stop within 200 ms (reason `watchdog`; no release
-is sent, so the lease stays ours and Arm resumes). The lapse is kept
+thread sends one `stop` (the bridge's balanced stop at once, reason `deadman`; no release,
+so the lease stays ours and Arm resumes) and then nothing at all, and commands (or an arm)
+naming a silent source are dropped (`stale_dropped`: the UI re-sends a held drive on a tab's
+behalf). Were the stop lost, the bridge's own watchdog stops the robot 200 ms after the last
+heartbeat (reason `watchdog`). The lapse is kept
 (`teleop_status()["deadman"]["lapse"]`) until the next arm, so the UI can say why the robot
 stopped. The API has no connection to watch: its motion is bounded
 by the drive expiry instead, as in the local sim (server/loop.py): a non-zero drive not
@@ -122,6 +123,8 @@ class RemoteLoop:
         self._pending_ack: dict[str, Any] | None = None  # the operator's command in flight
         self._last_ack: dict[str, Any] | None = None  # ... and the last one acknowledged
         self._lapse: dict[str, Any] | None = None  # why the heartbeat stopped, until an arm
+        self._arms = 0  # arms sent: a lapse read before the latest arm is not recorded
+        self._owner_lock = threading.Lock()  # the owner, its lapse and the arms, together
         self.lapses = 0
         self.stale_dropped = 0
         self._status: dict[str, Any] = {}
@@ -260,6 +263,12 @@ class RemoteLoop:
     def robot(self) -> Robot:
         return self._robot
 
+    @property
+    def last_frame(self) -> proto.StateFrame | None:
+        """The bridge's latest state frame (None before the first): what the snapshot leaves
+        out, e.g. its torques, for the live Foxglove view (server/foxglove_live.py)."""
+        return self._frame
+
     def subscribe(self, callback: Callable[[Snapshot], None]) -> Callable[[], None]:
         self._subscribers.append(callback)
         return lambda: self._subscribers.remove(callback) if callback in self._subscribers else None
@@ -317,24 +326,37 @@ class RemoteLoop:
         return silence is not None and silence <= BROWSER_FRESH_S
 
     def _owner_alive(self) -> bool:
-        silence = self._silence_s(self._owner)
+        owner, arms = self._owner, self._arms
+        silence = self._silence_s(owner)
         alive = silence is not None and silence <= BROWSER_FRESH_S
-        if not alive and self._lapse is None:
+        if alive or self._lapse is not None:
+            return alive
+        why = self._why(owner, silence)
+        with self._owner_lock:
+            # an arm since the reading: that reading (of the tab before, maybe another one)
+            # is no lapse of the new arm, and must neither zero its drive nor word its stop
+            if self._arms != arms or self._lapse is not None:
+                return False
             self._lapse = {
-                "source": self._owner,
+                "source": owner,
                 "silence_s": silence,
                 "at_s": time.monotonic(),
-                "why": self._why(self._owner, silence),
+                "why": why,
             }
             self.lapses += 1
             self._drive, self._drive_deadline_s = (0.0, 0.0), None  # an arm starts from a hold
             self._changes += 1
-            log.warning(
-                "deadman: %s silent (%s s): no more heartbeats, the bridge's watchdog stops it",
-                self._owner,
-                "gone" if silence is None else f"{silence:.3f}",
-            )
-        return alive
+        log.warning(
+            "deadman: %s silent (%s s): the bridge is told to stop, no more heartbeats",
+            owner,
+            "gone" if silence is None else f"{silence:.3f}",
+        )
+        # at once, not after the bridge's 200 ms watchdog (which still stops it if this is
+        # lost); sent as the e-stop is, so congestion cannot drop it
+        self._send(
+            "stop", _congestion=zenoh.CongestionControl.BLOCK, _priority=zenoh.Priority.REAL_TIME
+        )
+        return False
 
     # --- operator actions ---------------------------------------------------------------------
     def arm(self, source: str = API_SOURCE) -> str | None:
@@ -346,8 +368,9 @@ class RemoteLoop:
             return refusal
         if not self._fresh(source):
             return f"{source} is silent (no heartbeat for {BROWSER_FRESH_S * 1e3:.0f} ms)"
-        self._owner, self._lapse = source, None
-        self._drive, self._drive_deadline_s = (0.0, 0.0), None
+        with self._owner_lock:
+            self._owner, self._lapse, self._arms = source, None, self._arms + 1
+            self._drive, self._drive_deadline_s = (0.0, 0.0), None
         self._estop_until_s = None  # the operator re-arms: a late e-stop repeat must not follow
         self._arm_sent_s = time.monotonic()  # heartbeats start now, before status confirms
         self._last_submit = None  # the first drive after an arm is a change
@@ -491,7 +514,9 @@ class RemoteLoop:
                 return None
             self._seq += 1
             seq = self._seq
-            payload = proto.encode_command(kind, self.operator, seq, time.time(), **body)
+            # `t`: the bridge judges only its variation (`stale_time`), so a clock that never
+            # steps; a wall clock set back by NTP would make every later command look stale
+            payload = proto.encode_command(kind, self.operator, seq, time.monotonic(), **body)
             with self._sent_lock:
                 self._sent.append((seq, time.monotonic()))
             self._session.put(
@@ -606,7 +631,7 @@ class RemoteLoop:
             if not self._holds_lease():
                 continue  # not our lease: heartbeats would only be rejected and counted
             if not self._owner_alive():
-                continue  # deadman: silence lets the bridge's watchdog stop the robot
+                continue  # deadman: stopped (`_owner_alive` told the bridge)
             self._expire_drive()
             v, omega = self._drive
             if (v or omega) and self.mode() == "armed":

@@ -9,6 +9,9 @@ so the rules are testable without sleeping:
 - Watchdog: while `armed`, no accepted command (any kind, `cmd/heartbeat` included) from the
   leaseholder for `watchdog_s` (200 ms) → balanced stop: mode `stopping`, then `stopped` once
   the measured speed stays near zero; latched until the leaseholder sends `cmd/arm`.
+- Stop: `cmd/stop` from the leaseholder: the same balanced stop at once (`deadman`), latched
+  until its `cmd/arm`; the lease stays. The app sends it when the person commanding it is gone
+  (server/remote.py), so the robot need not wait for the watchdog.
 - E-stop: the same balanced stop, latched in `estop` until the leaseholder's `cmd/arm`. It is
   never refused: from any sender the transport let through (leaseholder or not, with or
   without a liveliness token), whatever its seq or age. Counted per sender (`estops_by`).
@@ -275,6 +278,10 @@ class SafetySupervisor:
             self._frozen_ee = {}
             return Decision(True)
         if kind == "heartbeat":
+            return Decision(True)
+        if kind == "stop":
+            if self.mode == ARMED:
+                self._halt(STOPPING, "deadman", now_s)
             return Decision(True)
         if self.mode != ARMED:
             # the command proves the operator alive (counted above) but moves nothing

@@ -183,10 +183,10 @@ def page_script() -> str:
 # working one; a stuck main thread still delivers `visibilitychange` once it runs again, and
 # a frozen browser (SIGSTOP) stops the worker, its socket and the pongs alike.
 _WORKER = """
-let visible = false, ws = null;
+let visible = null, ws = null;  // null: the page has not said yet; nothing to report
 const open = () => ws !== null && ws.readyState === WebSocket.OPEN;
 const beat = () => {
-  if (open()) ws.send(visible ? "visible" : "hidden");
+  if (open() && visible !== null) ws.send(visible ? "visible" : "hidden");
 };
 const connect = () => {
   ws = new WebSocket(URL_);

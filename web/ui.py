@@ -139,6 +139,7 @@ PING_TIMEOUT_S = 3.0  # unanswered this long: the socket is closed (the deadman 
 HALTED_MODES = ("stopping", "stopped", "estop", "fallen")
 STOP_CAUSES = {  # the bridge's stop reasons (docs/protocol.md "Modes and safety rules") in words
     "watchdog": "the bridge heard nothing from this app for 200 ms (app or link stalled)",
+    "deadman": "the operator's connection was lost",
     "lease_lost": "the app holding the lease went away (its liveliness token is gone)",
     "released": "the lease was released",
     "io_lost": "the bridge's network process died",
@@ -347,7 +348,7 @@ def stop_words(view: dict[str, Any]) -> str | None:
         return None
     reason = view.get("stop_reason") or ""
     lapse = (view.get("deadman") or {}).get("lapse")
-    if reason == "watchdog" and lapse is not None:
+    if reason in ("deadman", "watchdog") and lapse is not None:
         why = lapse.get("why")
         cause = "the operator's connection was lost" + (f" ({why})" if why else "")
     elif reason == "estop":

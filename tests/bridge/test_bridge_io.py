@@ -53,6 +53,7 @@ BODIES = {
     "estop": {},
     "release": {},
     "reset": {},
+    "stop": {},
 }
 
 

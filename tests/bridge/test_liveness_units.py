@@ -184,3 +184,20 @@ def test_the_ack_waits_for_the_bridge_to_have_taken_that_command(loop):
     assert loop._last_ack["kind"] == "estop" and loop._pending_ack is None
     view = loop._figures_view()["last_command"]
     assert view["kind"] == "estop" and view["key_to_ack_ms"] == view["app_to_ack_ms"] > 0
+
+
+def test_a_lapse_read_before_an_arm_is_not_that_arms(loop):
+    """The heartbeat thread read the owner silent, then an arm came before it recorded the
+    lapse: the new arm's drive stays, and no stale words explain its later stop."""
+
+    def silent_then_armed() -> None:
+        loop._arms += 1  # what arm() does meanwhile, on another thread
+        return None
+
+    loop.watch_client("ui:1", silent_then_armed)
+    loop._owner, loop._lapse, loop._drive = "ui:1", None, (0.2, 0.0)
+    assert not loop._owner_alive()
+    assert loop._lapse is None and loop._drive == (0.2, 0.0)
+    loop.watch_client("ui:1", lambda: None)
+    assert not loop._owner_alive()  # no arm meanwhile: the lapse is recorded
+    assert loop._lapse["source"] == "ui:1" and loop._drive == (0.0, 0.0)

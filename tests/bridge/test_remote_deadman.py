@@ -2,8 +2,8 @@
 with the stand-in controller, the app's RemoteLoop and UI in this process, Playwright).
 
 The operator arms with the page's Arm button and drives with the W key at 0.2 m/s; then the
-tab goes away and the bridge must be `stopping` within 0.5 s, by its own watchdog (the app
-stops feeding it; it sends no release, so the lease stays the app's):
+tab goes away and the bridge must be `stopping` within 0.5 s, told by the app (`stop`, reason
+`deadman`; no release, so the lease stays the app's):
 - the page is closed; Chromium is SIGKILLed; Chromium is SIGSTOPped (the socket stays up, only
   the tab's silence tells);
 - a tab whose websocket is cut reconnects with its controls and the E-stop live, and says in
@@ -21,7 +21,7 @@ from bench import remote_deadman as rd
 pytestmark = pytest.mark.browser
 
 STOP_WITHIN_S = 0.5  # the bound for a closed tab
-FREEZE_STOP_WITHIN_S = 0.7  # silence 0.3 s + one heartbeat period + the 200 ms watchdog
+FREEZE_STOP_WITHIN_S = 0.5  # silence 0.3 s + one heartbeat period, then the app's stop
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +33,8 @@ def rig():
         rig.close()
 
 
-def check_watchdog_stop(result: dict, within_s: float) -> None:
-    assert result["reason"] == "watchdog", result
+def check_deadman_stop(result: dict, within_s: float) -> None:
+    assert result["reason"] == "deadman", result
     assert result["operator"] == rd.OPERATOR, "the app must not release the lease"
     assert 0.0 < result["latency_s"] < within_s, result
     assert result["lapse"] is not None and result["lapse"]["source"].startswith("ui:")
@@ -45,7 +45,7 @@ def test_closing_the_tab_stops_the_robot(rig):
     results = [rd.trial_close(rig) for _ in range(2)]
     print("\n" + rd.summary(results))
     for result in results:
-        check_watchdog_stop(result, STOP_WITHIN_S)
+        check_deadman_stop(result, STOP_WITHIN_S)
         assert result["lapse"]["gone"], "a closed tab is gone, not merely silent"
 
 
@@ -54,8 +54,8 @@ def test_killing_or_freezing_the_browser_stops_the_robot(rig):
     killed = rd.trial_own_browser(rig, "kill")
     frozen = rd.trial_own_browser(rig, "freeze")
     print("\n" + rd.summary([killed, frozen]))
-    check_watchdog_stop(killed, STOP_WITHIN_S)
-    check_watchdog_stop(frozen, FREEZE_STOP_WITHIN_S)
+    check_deadman_stop(killed, STOP_WITHIN_S)
+    check_deadman_stop(frozen, FREEZE_STOP_WITHIN_S)
     assert not frozen["lapse"]["gone"], "a frozen tab's socket is still open: silent"
 
 
@@ -68,7 +68,7 @@ def test_a_reconnected_tab_has_its_controls_and_says_why_the_robot_stopped(rig):
         cut_s = time.monotonic()
         rig.ui.server._websock_server.disconnect_all_clients()  # the network drops it
         result = rd.measure_stop(rig, cut_s)
-        check_watchdog_stop(result, STOP_WITHIN_S)
+        check_deadman_stop(result, STOP_WITHIN_S)
         new_id = rd._wait(
             lambda: (op := rig.ui.ui.roles.operator) not in (None, old_id) and op,
             "the tab reconnects and operates again",

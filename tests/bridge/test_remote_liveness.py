@@ -19,7 +19,7 @@ import bridge_harness as h
 import httpx
 import pytest
 from test_remote_app import poll, start_app
-from test_remote_deadman import STOP_WITHIN_S, check_watchdog_stop
+from test_remote_deadman import STOP_WITHIN_S, check_deadman_stop
 from test_remote_reconnect import arm_from_page
 
 from bench import remote_deadman as rd
@@ -48,7 +48,7 @@ def test_a_hidden_tab_stops_the_robot_and_a_visible_one_arms_again(rig):
             hidden_s = rd.set_visibility(page, "hidden")
             result = {"fault": "hide", **rd.measure_stop(rig, hidden_s)}
             results.append(result)
-            check_watchdog_stop(result, STOP_WITHIN_S)
+            check_deadman_stop(result, STOP_WITHIN_S)
             assert result["lapse"]["why"] == "tab was hidden", result
             page.get_by_text("the operator's connection was lost (tab was hidden)").first.wait_for(
                 timeout=rd.PAGE_TIMEOUT_MS

@@ -142,6 +142,20 @@ def test_a_new_token_restarts_the_senders_seq():
     assert sup.operator == "alice"
 
 
+def test_stop_halts_balanced_at_once_and_keeps_the_lease():
+    """The app's stop when its operator is gone: no watchdog wait, the lease stays its own."""
+    sup, op = armed()
+    assert op.send("drive", 0.01, apply_drive(0.2, 0.0)).accepted
+    assert op.send("stop", 0.02).accepted
+    assert sup.mode == "stopping" and sup.stop_reason == "deadman" and sup.operator == "alice"
+    assert sup.effective_targets().drive == Drive(0.0, 0.0)
+    assert op.send("drive", 0.03, apply_drive(0.2, 0.0)).reason == "not_armed"  # latched
+    assert op.send("arm", 0.04).accepted and sup.mode == "armed"
+    sup.on_liveliness("bob", True, 0.05)
+    assert Operator(sup, "bob").send("stop", 0.06).reason == "not_leaseholder"
+    assert sup.mode == "armed"
+
+
 def test_release_frees_the_lease_for_another_operator():
     sup, op = armed()
     op.send("release", 0.01)

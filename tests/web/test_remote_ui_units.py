@@ -63,6 +63,14 @@ def test_stop_reasons_in_words():
     lapse = {"source": "ui:1", "gone": True, "age_ms": 40.0}
     lost = view(mode="stopped", stop_reason="watchdog", deadman={"lapse": lapse})
     assert stop_words(lost) == ("stopped: the operator's connection was lost — press Arm to resume")
+    told = view(
+        mode="stopping",
+        stop_reason="deadman",
+        deadman={"lapse": {**lapse, "why": "tab was hidden"}},
+    )
+    assert stop_words(told) == (
+        "stopping: the operator's connection was lost (tab was hidden) — press Arm to resume"
+    )
     assert "heard nothing from this app" in stop_words(
         view(mode="stopping", stop_reason="watchdog")
     )
