@@ -8,13 +8,26 @@ Data comes from the loop's snapshots (SimLoop, RemoteLoop or ReplayLoop: ~60 Hz)
 this server's own thread: the snapshot callback only hands the latest one over, so a slow client
 or a busy encoder never delays the publisher, let alone the 1 kHz loop (and the SDK drops a slow
 client's oldest messages past its backlog). A WebSocket has no history: /scene and the markers
-are sent again to every new subscriber, and when the loop switches robot.
+are sent again to every new subscriber, and when the loop switches robot. With `serve --remote`
+the snapshot has no torques: they come from the bridge's latest state frame
+(`RemoteLoop.last_frame`); the bridge sends no plan and no MPC prediction (docs/protocol.md:
+neither `state` nor `status` carries them), so /markers/plan and /markers/mpc stay empty there.
 
-Binding: the SDK's WebSocket server has no authentication (foxglove-sdk 0.30: `start_server`
-takes a TLS certificate and key but no token or credentials, and the protocol has none), and it
-would serve the robot's whole state. So it listens on loopback only: serve's --host when that is
-loopback, else 127.0.0.1 (serve says so); reach it from elsewhere through an SSH tunnel. It
-offers no client publishing, parameters or services: a client can watch, never command.
+Binding and the token: the API's rules (server/app.py, server/guard.py). The Foxglove server
+only reads, so it follows the rule of the API's reads. On a loopback --host it needs no token
+and the SDK's server listens there itself. On any other --host (serve refuses one without
+--token) every client must send the token, and a Foxglove client can send it only in the URL:
+Foxglove passes the URL it is given, as is, to the browser's `new WebSocket(url, subprotocols)`,
+which cannot add headers (and the UI's SameSite=Strict cookie is not sent from Foxglove's
+page). So clients open ws://HOST:PORT/?token=T (as the UI takes `?token=T`). The SDK's server
+has no hook to check it (foxglove-sdk 0.30: `start_server` takes a TLS certificate, no
+credentials, no request callback), so it listens on an ephemeral loopback port behind
+`_TokenGate`: a websockets server on HOST:PORT that answers 401 to a handshake without the
+token and relays the others' frames both ways, unchanged (the SDK's backlog still drops a slow
+client's oldest messages: the relay awaits each send). That loopback port is as open to this
+host's users as a loopback bind is (the API's reads there need no token either). Without a
+token a non-loopback bind is refused (`LiveServerError`). The server offers no client
+publishing, parameters or services: a client can watch, never command.
 
     session = start(args, loop, recorder)   # the recorder's snapshot tap, the server if asked
     session.stop()
@@ -22,43 +35,44 @@ offers no client publishing, parameters or services: a client can watch, never c
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import sys
 import threading
 import time
+from http import HTTPStatus
 from typing import Any
+from urllib.parse import parse_qs, urlsplit
 
 import foxglove
+from websockets.asyncio.client import connect
+from websockets.asyncio.server import serve
+from websockets.exceptions import ConnectionClosed, WebSocketException
 
 from server import foxglove_messages as fx
-from server.guard import is_loopback
+from server.guard import AccessPolicy, is_loopback
 from server.recording import RecordingError, SnapshotTap
 
 log = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
 SCENE_REFRESH_S = 5.0  # /scene and markers again now and then: a client that missed them
+SUBPROTOCOL = "foxglove.sdk.v1"  # the one foxglove-sdk 0.30's server accepts (the gate's too)
 
 
 class LiveServerError(RecordingError):
     """The Foxglove WebSocket server could not start (port in use?)."""
 
 
-def live_host(serve_host: str) -> tuple[str, str | None]:
-    """Where the Foxglove server listens: (host, a note for the user or None)."""
-    if is_loopback(serve_host):
-        return serve_host, None
-    return LOOPBACK, (
-        f"the Foxglove WebSocket listens on {LOOPBACK} only, not {serve_host}: it has no "
-        "authentication (the --token does not apply to it); use an SSH tunnel "
-        "(docs/recordings.md)"
-    )
-
-
 class FoxgloveServer:
     """The SDK's WebSocket server fed from a loop's snapshots (see the module docstring)."""
 
-    def __init__(self, loop: Any, host: str = LOOPBACK, port: int = 8765):
+    def __init__(self, loop: Any, host: str = LOOPBACK, port: int = 8765, token: str | None = None):
+        gated = not is_loopback(host)
+        if gated and not token:
+            raise LiveServerError(
+                f"Foxglove server on {host}: not loopback, and no --token for its clients to send"
+            )
         self._loop = loop
         self._context = foxglove.Context()
         self._channels: dict[str, foxglove.Channel] = {}
@@ -73,14 +87,22 @@ class FoxgloveServer:
         try:
             self._server = foxglove.start_server(
                 name="wheelie",
-                host=host,
-                port=port,
+                host=LOOPBACK if gated else host,
+                port=0 if gated else port,
                 context=self._context,
                 server_listener=_Listener(self._resend),
             )
         except Exception as exc:  # noqa: BLE001 — the SDK raises its own (Rust) error types
             raise LiveServerError(f"Foxglove server on {host}:{port}: {exc}") from exc
+        self._gate = None
+        if gated:
+            try:
+                self._gate = _TokenGate(host, port, self._server.port, str(token))
+            except OSError as exc:
+                self._server.stop()
+                raise LiveServerError(f"Foxglove server on {host}:{port}: {exc}") from exc
         self.host = host
+        self.needs_token = gated
         self._thread = threading.Thread(target=self._run, name="foxglove-live", daemon=True)
         self._thread.start()
         self._unsubscribe = loop.subscribe(self._on_snapshot)
@@ -88,7 +110,7 @@ class FoxgloveServer:
     @property
     def port(self) -> int:
         """The port it listens on (port 0 asked: the one the OS gave)."""
-        return self._server.port
+        return self._server.port if self._gate is None else self._gate.port
 
     @property
     def url(self) -> str:
@@ -100,6 +122,8 @@ class FoxgloveServer:
         self._stop.set()
         self._wake.set()
         self._thread.join(5)
+        if self._gate is not None:
+            self._gate.stop()
         self._server.stop()
 
     # --- snapshots -> messages (own thread) ---------------------------------------------
@@ -130,7 +154,7 @@ class FoxgloveServer:
         frames = self._frames
         if every and frames is not None:
             self._log("/scene", frames.scene(wall_ns), wall_ns)
-        tau = getattr(snap, "tau_nm", None)
+        tau = self._torques(snap)
         sample = fx.StateSample.of(snap.t_s, snap.qpos, snap.qvel, tau)
         self._log("/state", fx.encode_state(sample), wall_ns)
         if frames is not None and frames.set_qpos(sample.qpos):
@@ -144,6 +168,15 @@ class FoxgloveServer:
         for topic, data in self._markers.changes(snap.t_s, snap.targets, plan, mpc, wall_ns, every):
             self._log(topic, data, wall_ns)
         self.published += 1
+
+    def _torques(self, snap: Any) -> Any:
+        """The snapshot's torques; RemoteLoop's has none, its bridge's latest state frame does
+        (MJCF actuator order, as the snapshot's; at most a frame newer than the pose)."""
+        tau = getattr(snap, "tau_nm", None)
+        if tau is None:
+            frame = getattr(self._loop, "last_frame", None)
+            tau = None if frame is None else frame.tau_nm
+        return tau
 
     def _follow_robot(self) -> bool:
         """New frames when the loop switched robot; True then (the scene is sent again)."""
@@ -188,6 +221,84 @@ class _Listener:
         return None
 
 
+class _TokenGate:
+    """HOST:PORT in front of the SDK's loopback server: a handshake without `?token=` equal to
+    the token gets 401, the others are relayed frame by frame (module docstring: why)."""
+
+    def __init__(self, host: str, port: int, upstream_port: int, token: str):
+        self._policy = AccessPolicy(token=token)  # its constant-time comparison
+        self._upstream = f"ws://{LOOPBACK}:{upstream_port}"
+        self._aio = asyncio.new_event_loop()
+
+        async def listen() -> Any:  # websockets' serve() wants its loop running
+            return await serve(
+                self._relay,
+                host,
+                port,
+                process_request=self._check,
+                subprotocols=[SUBPROTOCOL],
+                compression=None,  # the SDK's server sends uncompressed: so does the gate
+                ping_interval=None,
+            )
+
+        try:
+            self._server = self._aio.run_until_complete(listen())
+        except OSError:
+            self._aio.close()
+            raise
+        self.port = self._server.sockets[0].getsockname()[1]
+        self._thread = threading.Thread(
+            target=self._aio.run_forever, name="foxglove-gate", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self) -> None:
+        async def close() -> None:
+            self._server.close()
+            await self._server.wait_closed()
+
+        try:
+            asyncio.run_coroutine_threadsafe(close(), self._aio).result(5)
+        finally:
+            self._aio.call_soon_threadsafe(self._aio.stop)
+            self._thread.join(5)
+            if not self._thread.is_alive():
+                self._aio.close()
+
+    def _check(self, connection: Any, request: Any) -> Any:
+        given = parse_qs(urlsplit(request.path).query).get("token", [None])[0]
+        if self._policy.token_ok(given):
+            return None
+        return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
+
+    async def _relay(self, client: Any) -> None:
+        try:
+            # max_size None: a /scene can be large; the client's own frames keep the 1 MiB cap
+            async with connect(
+                self._upstream,
+                subprotocols=[SUBPROTOCOL],
+                compression=None,
+                max_size=None,
+                ping_interval=None,
+                open_timeout=5,
+            ) as upstream:
+                ends = ((client, upstream), (upstream, client))
+                pumps = [asyncio.create_task(_pump(src, dst)) for src, dst in ends]
+                _, pending = await asyncio.wait(pumps, return_when=asyncio.FIRST_COMPLETED)
+                for task in pending:
+                    task.cancel()
+        except (OSError, WebSocketException, TimeoutError) as exc:
+            log.warning("foxglove gate: upstream %s: %s", self._upstream, exc)
+
+
+async def _pump(src: Any, dst: Any) -> None:
+    try:
+        async for message in src:
+            await dst.send(message)  # awaits a slow client: the SDK's backlog takes the excess
+    except ConnectionClosed:
+        pass
+
+
 # --- `wheelie serve` ------------------------------------------------------------------------------
 class Session:
     """What `start` started: the recorder's snapshot tap and the Foxglove server (either may
@@ -210,13 +321,11 @@ def start(args: Any, loop: Any, recorder: Any | None) -> Session:
     tap = None if recorder is None else SnapshotTap(loop, recorder, args.record_rate)
     if args.foxglove_port is None:
         return Session(tap, None)
-    host, note = live_host(args.host)
-    if note:
-        print(f"note: {note}", file=sys.stderr)
     try:
-        server = FoxgloveServer(loop, host, args.foxglove_port)
+        server = FoxgloveServer(loop, args.host, args.foxglove_port, args.token)
     except LiveServerError as exc:
         print(f"error: {exc}; serving without it", file=sys.stderr)
         return Session(tap, None)
-    print(f"Foxglove: {server.url}")
+    # the token is never printed (logs): the user has it
+    print(f"Foxglove: {server.url}" + ("/?token=<the --token>" if server.needs_token else ""))
     return Session(tap, server)

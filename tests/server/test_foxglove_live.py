@@ -1,7 +1,8 @@
 """The live Foxglove server answered by a WebSocket client speaking Foxglove's protocol
 (subprotocol foxglove.sdk.v1, what foxglove-sdk 0.30 speaks): every channel advertised with its
 schema, messages decoded with it, the sim loop not stalled while a client takes everything;
-`wheelie serve --foxglove-port` end to end, its bind address kept on loopback."""
+the API's token rules (a non-loopback bind needs the token, which clients send as `?token=`);
+`wheelie serve --foxglove-port` end to end."""
 
 from __future__ import annotations
 
@@ -19,9 +20,10 @@ import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.json_format import MessageToDict
 from serverkit import free_port, hold_factory, wait_for
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from server.foxglove_live import FoxgloveServer, live_host
+from server.foxglove_live import FoxgloveServer, LiveServerError
 from server.loop import SimLoop
 from server.recording import read_file
 
@@ -129,11 +131,56 @@ def test_live_server_serves_the_channels_and_the_loop_keeps_its_rate(robot):
     assert abs(log_times[-1] / 1e9 - time.time()) < 60  # wall clock, not sim time
 
 
-def test_the_foxglove_server_stays_on_loopback():
-    assert live_host("127.0.0.1") == ("127.0.0.1", None)
-    assert live_host("::1") == ("::1", None)
-    host, note = live_host("0.0.0.0")
-    assert host == "127.0.0.1" and "no authentication" in note
+def refused_status(url: str) -> int:
+    """The HTTP status the handshake to `url` was refused with (fails if it was accepted)."""
+    with pytest.raises(InvalidStatus) as refused:
+        connect(url, subprotocols=[SUBPROTOCOL], open_timeout=10).close()
+    return refused.value.response.status_code
+
+
+def test_a_non_loopback_bind_without_token_is_refused(loop):
+    port = free_port()
+    for host, token in (("0.0.0.0", None), ("::", None), ("0.0.0.0", "")):
+        with pytest.raises(LiveServerError, match="no --token"):
+            FoxgloveServer(loop, host, port, token)
+    with pytest.raises(OSError):  # and nothing was left listening
+        connect(f"ws://127.0.0.1:{port}", open_timeout=2)
+
+
+def test_loopback_needs_no_token_as_the_apis_reads(loop):
+    server = FoxgloveServer(loop, "127.0.0.1", 0, token="t0ken")
+    try:
+        client = FoxgloveClient(server.url)  # no ?token=: a loopback bind's reads are open
+        assert "/state" in client.advertised({"/state"})
+        client.close()
+    finally:
+        server.stop()
+
+
+def test_a_wildcard_bind_admits_only_the_token_and_the_loop_keeps_its_rate(robot):
+    loop = SimLoop(robot, hold_factory, scenario="goal")
+    loop.start()
+    server = FoxgloveServer(loop, "0.0.0.0", 0, token="s3cret")
+    url = f"ws://127.0.0.1:{server.port}"
+    try:
+        assert server.url == f"ws://0.0.0.0:{server.port}" and server.needs_token
+        assert refused_status(url) == 401
+        assert refused_status(f"{url}/?token=wrong") == 401
+        assert refused_status(f"{url}/?token=s3cret2") == 401
+        client = FoxgloveClient(f"{url}/?token=s3cret")  # what Foxglove's URL field takes
+        try:
+            assert client.advertised(LIVE_TOPICS)["/tf"]["schemaName"] == "foxglove.FrameTransforms"
+            client.subscribe_all()
+            t0_sim, t0_wall = loop.snapshot().t_s, time.monotonic()
+            received = client.messages(1.5)
+            sim_rate = (loop.snapshot().t_s - t0_sim) / (time.monotonic() - t0_wall)
+        finally:
+            client.close()
+    finally:
+        server.stop()
+        loop.stop()
+    assert LIVE_TOPICS - {"/scene", "/markers/targets"} <= {t for t, _, _ in received}
+    assert sim_rate > 0.5, f"the sim ran at {sim_rate:.2f}x real time through the gate"
 
 
 def test_serve_with_foxglove_port_end_to_end(tmp_path):
@@ -177,7 +224,8 @@ def test_serve_with_foxglove_port_end_to_end(tmp_path):
                 return None
 
         wait_for(health, timeout_s=60, interval_s=0.2)
-        client = FoxgloveClient(f"ws://127.0.0.1:{fox_port}")
+        assert refused_status(f"ws://127.0.0.1:{fox_port}") == 401  # the API's token rules
+        client = FoxgloveClient(f"ws://127.0.0.1:{fox_port}/?token={token}")
         try:
             assert "/tf" in client.advertised({"/tf", "/joints"})
         finally:
@@ -188,8 +236,8 @@ def test_serve_with_foxglove_port_end_to_end(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
-    assert f"Foxglove: ws://127.0.0.1:{fox_port}" in out  # not 0.0.0.0: no authentication
-    assert "no authentication" in err
+    assert f"Foxglove: ws://0.0.0.0:{fox_port}/?token=<the --token>" in out
+    assert token not in out + err  # never printed: logs keep it
     (recording,) = tmp_path.glob("*-wip7-goal.mcap")
     file = read_file(recording, {"/markers/targets"})
     assert file.report.complete and "wheelie.parameters" in file.metadata  # the snapshot tap
