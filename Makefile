@@ -26,8 +26,8 @@ test: setup lint
 test-fast: setup lint
 	$(BIN)/python -m pytest -q -m unit
 
-lint: setup
-	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+lint: setup  # mypy: controllers/ and server/ ([tool.mypy] in pyproject.toml)
+	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/mypy
 
 bench: setup
 	$(BIN)/wheelie bench

@@ -29,7 +29,7 @@ class Arena:
             raise ModelError("arena arrays have 1 to 3 dimensions", shapes=shapes)
         sizes = [int(np.prod(s)) for s in shapes]
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self.buffer = np.zeros(int(offsets[-1]), dtype=dtype)
+        self.buffer: np.ndarray = np.zeros(int(offsets[-1]), dtype=dtype)
         self.layout = np.ones((len(shapes), 1 + MAX_NDIM), dtype=np.int64)
         self.views: list[np.ndarray] = []
         for i, (array, shape) in enumerate(zip(arrays, shapes, strict=True)):

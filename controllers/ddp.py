@@ -91,7 +91,9 @@ def _source_key() -> int:
     import inspect
 
     digest = hashlib.sha256()
-    for module in (inspect.getmodule(_source_key), wipm, lqr):
+    own = inspect.getmodule(_source_key)
+    assert own is not None  # (this module)
+    for module in (own, wipm, lqr):
         digest.update(inspect.getsource(module).encode())
     return int(digest.hexdigest()[:15], 16)
 

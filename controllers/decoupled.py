@@ -212,7 +212,9 @@ class DecoupledController:
 
     def _plan_ref(self, t_s: float) -> WheelReference:
         """The DDP plan at t (linear between its 10 ms knots; its last state past the end)."""
-        X, U = self.plan.X, self.plan.U
+        plan = self.plan
+        assert plan is not None  # (_reference's call: with a plan)
+        X, U = plan.X, plan.U
         s = max((t_s - self.plan_t0) / PLAN_DT_S, 0.0)
         i = min(int(s), len(X) - 1)
         j = min(i + 1, len(X) - 1)

@@ -307,7 +307,10 @@ class WipData:
     com_total: np.ndarray = field(init=False, repr=False)  # c, ċ, J̇q̇ of the whole robot
     Jc_total: np.ndarray = field(init=False, repr=False)
     wheel_origins: np.ndarray = field(init=False, repr=False)
-    kernel_consts: tuple = field(init=False, repr=False)  # compute's constant arenas
+    # compute's constant arenas: int64 buffer and layout, float64 buffer and layout
+    kernel_consts: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = field(
+        init=False, repr=False
+    )
     arena: Arena = field(init=False, repr=False)  # compute's arrays, one buffer
     theta_terms: np.ndarray = field(init=False, repr=False)  # θ, θ̇, J̇_θq̇ (compiled compute)
 
@@ -371,7 +374,9 @@ class WipData:
         """The compiled compute's arrays (dynamics_layout.BUFFERS, then a fresh rigid-body
         workspace) become views of one buffer (`arena`): its call unboxes two arrays, not 38."""
         names = dynamics_layout.BUFFERS
-        arena = Arena([getattr(self, name) for name in names] + list(self.model.rbd.workspace()))
+        rbd = self.model.rbd
+        assert rbd is not None  # (WipModel.from_pin builds it)
+        arena = Arena([getattr(self, name) for name in names] + list(rbd.workspace()))
         if arena.ndims != dynamics_layout.BUFFER_NDIMS + dynamics_layout.WORK_NDIMS:
             raise ModelError("compute's buffers changed shape", ndims=arena.ndims)
         for name, view in zip(names, arena.views, strict=False):

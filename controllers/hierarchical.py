@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from numba import njit
@@ -155,6 +156,22 @@ def _prediction_rows(X, U, theta_col, theta_dot_col, rows) -> None:
     rows[3, n] = 0.0
 
 
+class WipmHost(Protocol):
+    """What the WIPM state, λ(q) and odometry views read: the hierarchical controller's, and
+    the decoupled controller's, which borrows them (controllers/decoupled.py)."""
+
+    robot: Robot
+    wip: WipModel
+    data: WipData
+    spatial: bool
+    psi_unwrapped: float
+    x_path_offset_m: float
+
+    def wheel_odometry_m(self) -> float: ...
+
+    def _wipm_fields(self) -> tuple[float, ...]: ...
+
+
 class HierarchicalController:
     """Controller protocol of controllers/interface.py for one robot."""
 
@@ -217,7 +234,7 @@ class HierarchicalController:
         key = frames.get("tray_ee")
         return None if key is None else frames["end_effectors"][key]
 
-    def _physical_limits(self) -> PhysicalLimits:
+    def _physical_limits(self: WipmHost) -> PhysicalLimits:
         """The base-pitch and lean limits of this robot (controllers/limits.py), about its
         initial pose's q1 and θ."""
         robot = self.robot
@@ -247,8 +264,10 @@ class HierarchicalController:
             if isinstance(task, EePositionTask | EeOrientationTask):
                 position, rotation = task.pose_in_heading(self.wip, self.data)
                 task.initial = (position, rotation)
-                task.target_in_heading_m = position
-                task.target_rotation = rotation
+                if isinstance(task, EePositionTask):
+                    task.target_in_heading_m = position
+                else:
+                    task.target_rotation = rotation
         if "waiter" in self.tasks:
             self.tasks["waiter"].level_rotation = self.tasks["waiter"].target_rotation.copy()
         self.tasks["posture"].q_ref = self.data.q_body[1:].copy()
@@ -333,7 +352,7 @@ class HierarchicalController:
         a_y = float(self.data.qd_min[0] * self.data.qd_min[1]) if self.spatial else 0.0
         waiter.follow((a_meas + WAITER_FEEDFORWARD_GAIN * change, a_y))
 
-    def _unwrap_heading(self) -> None:
+    def _unwrap_heading(self: WipmHost) -> None:
         delta = (self.data.psi - self.psi_unwrapped + math.pi) % (2 * math.pi) - math.pi
         self.psi_unwrapped += delta
 
@@ -362,7 +381,7 @@ class HierarchicalController:
         ]
         return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
 
-    def wipm_state(self) -> np.ndarray:
+    def wipm_state(self: WipmHost) -> np.ndarray:
         """The WIPM state of the current full state (λ(q)'s θ, θ̇; x, ẋ; ψ, X0, Y0)."""
         d = self.data
         if not self.spatial:
@@ -381,22 +400,22 @@ class HierarchicalController:
             ]
         )
 
-    def wheel_odometry_m(self) -> float:
+    def wheel_odometry_m(self: WipmHost) -> float:
         """Distance rolled along the heading: R × the mean absolute wheel angle (no slip)."""
         d, iq = self.data, self.wip.iq_wheels
         # the mean in Python floats (== np.mean of these few angles, without its ~5 µs)
         mean = sum([float(d.q_h[i]) for i in iq]) / len(iq)
         return self.wip.wheel_radius_m * (mean + d.q1)
 
-    def zero_odometry(self) -> None:
+    def zero_odometry(self: WipmHost) -> None:
         """Path length x of the 8-state WIPM counts from here (reset)."""
         self.x_path_offset_m = self.wheel_odometry_m()
 
-    def wipm_params(self) -> wipm.WipmParams:
+    def wipm_params(self: WipmHost) -> wipm.WipmParams:
         """λ(q) of the current state on the WIPM (III-B-2)."""
         return wipm.WipmParams(*self._wipm_fields())
 
-    def _wipm_fields(self) -> tuple[float, ...]:
+    def _wipm_fields(self: WipmHost) -> tuple[float, ...]:
         """`wipm_params()`'s fields, in WipmParams' order (an MPC re-solve packs them as they
         are: `wipm.packed_checked`): λ(q) of the last compute (`dynamics.lambda_values`), the
         body's yaw inertia the whole robot's a_ψψ less the wheels' and the body CoM's offset
@@ -470,6 +489,8 @@ class HierarchicalController:
         if t_s - max(self.plan_t0, self.replan_tried_s) < REPLAN_MIN_S:
             return False
         ref = self.plan_state_at(t_s)
+        if ref is None:  # (never: self.plan is set)
+            return False
         ex, ey = x0[wipm.SP_X0] - ref[wipm.SP_X0], x0[wipm.SP_Y0] - ref[wipm.SP_Y0]
         (vx, vy), (rx, ry) = _ground_velocity(x0), _ground_velocity(ref)
         off = math.hypot(ex, ey)
@@ -532,6 +553,8 @@ class HierarchicalController:
         """This tick's stages of a spread solve (`stages_per_tick` more of them); apply it
         when it has ended within the stages of the ticks so far."""
         pending = self._mpc_job
+        if pending is None:  # (never: called while mpc_pending)
+            return
         pending[2] = (
             ddp.ALL_STAGES if all_stages else (pending[2] + int(self.mpc_params.stages_per_tick))
         )

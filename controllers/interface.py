@@ -86,7 +86,8 @@ class LazyDiagnostics(Mapping):
     __slots__ = ("_build", "_snapshot", "_dict")
 
     def __init__(self, build: Callable[..., dict[str, Any]], *snapshot: Any):
-        self._build, self._snapshot, self._dict = build, snapshot, None
+        self._build, self._snapshot = build, snapshot
+        self._dict: dict[str, Any] | None = None
 
     def _built(self) -> dict[str, Any]:
         # Readers may be other threads (the API's snapshots): two of them may both build it,

@@ -190,7 +190,7 @@ class Mpc:
         if warm_start is not None:
             U_init = ddp.control_input(ws, warm_start, "U_init")
         else:  # the previous plan, shifted one step in the load (`shifted_warm_start`)
-            U_init = self._U_prev if shift else U_ref
+            U_init = self._U_prev if shift and self._U_prev is not None else U_ref
         dynamics.packed[:] = packed
         ddp.load(ws, dynamics.packed, x0, U_init, shift, ref_X, U_ref, cost_log)
         # the solve time counts this wrapper too

@@ -178,7 +178,7 @@ class WeightedTaskQp:
         self._tau0_cap = 0.0 if wip.planar else 0.5 * self._wheel_lim_min / self._r_over_l
         self._gamma_lim = np.concatenate([[0.0], self.tau_body_lim])  # [|τ1|max, body limits]
         self._active_lim = limits * (1 - ACTIVE_TOL)
-        self._status_names: dict = {}
+        self._status_names: dict[object, str] = {}  # PIQP's status (an enum) -> its name
         self._H0 = TIKHONOV * np.eye(wip.n_body)
         self._init_buffers()
 
@@ -306,7 +306,12 @@ class WeightedTaskQp:
         return (*self._tick_result(code, out, tau0, stack, t0), tuple(refs))
 
     def _tick_result(
-        self, code: int, out: tuple, tau0: float, stack: TaskStack, t0: float
+        self,
+        code: int,
+        out: tuple[np.ndarray, np.ndarray, np.ndarray],
+        tau0: float,
+        stack: TaskStack,
+        t0: float,
     ) -> tuple[QpProblem, QpSolution]:
         """The fused tick's problem and solution: `out` (q̈, Γ, τ) when the kernel solved it,
         else PIQP's turn (`_solve_after`)."""
@@ -556,8 +561,8 @@ class WeightedTaskQp:
         try:
             if self.solver is None:
                 self.solver = piqp.DenseSolver()
-                for name, value in PIQP_SETTINGS.items():
-                    setattr(self.solver.settings, name, value)
+                for setting, value in PIQP_SETTINGS.items():
+                    setattr(self.solver.settings, setting, value)
                 self.solver.setup(H, pb.c, None, None, G, pb.g_lo, pb.g_hi, pb.x_lo, pb.x_hi)
             else:
                 self.solver.update(
@@ -600,11 +605,11 @@ def _norm(x: np.ndarray) -> float:
 class TaskNorms(NamedTuple):
     """One tick's per-task norms, copied out of the QP's buffers (the next build overwrites
     them): `norms[0]` ‖x_t - x^d‖ and `norms[1]` ‖J q̈ - b‖ (how far each task is from its
-    reference acceleration), of the active tasks: `names[i]`'s are column `index[i]`.
+    reference acceleration), of the active tasks: `names[i]`'s are column `columns[i]`.
     (A named tuple of one array copy: it is made every tick, its dicts only when read.)"""
 
     names: list[str]
-    index: list[int]
+    columns: list[int]  # (not `index`: a tuple's method)
     norms: np.ndarray  # (2, tasks)
 
     def residual_dict(self) -> dict[str, float]:
@@ -615,7 +620,7 @@ class TaskNorms(NamedTuple):
 
     def _dict(self, row: int) -> dict[str, float]:
         values = self.norms[row].tolist()
-        return {name: values[i] for name, i in zip(self.names, self.index, strict=True)}
+        return {name: values[i] for name, i in zip(self.names, self.columns, strict=True)}
 
 
 def task_norms(problem: QpProblem, sol: QpSolution) -> TaskNorms:

@@ -188,6 +188,7 @@ class _FrameTask(Task):
         self.site = site
         self.slot = wip.frame_slot(site)
         self.frame_id = wip.frame_ids[self.slot]
+        self.initial: tuple[np.ndarray, np.ndarray] | None = None  # (position, R) at the reset
 
     def _frame(self, wip: WipModel, data: WipData):
         """(J (6 × n, w.r.t. the body rates), v6, a6, oMf (4 × 4)), world-aligned."""

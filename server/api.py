@@ -138,8 +138,9 @@ def create_app(
         responses=GUARD_RESPONSES,
     )
     app.add_middleware(_Guard, policy=policy)
-    app.add_exception_handler(RequestValidationError, _validation_error)
-    app.add_exception_handler(_BadValueError, _bad_value)
+    # (ignores: Starlette types a handler as taking any Exception; it calls it for its class only)
+    app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(_BadValueError, _bad_value)  # type: ignore[arg-type]
     write = write_guard(policy)
     read = read_guard(policy)
 
@@ -457,9 +458,10 @@ class _Guard:
             return
         body = b""
         if refusal is None:
-            body, refusal = await _read_body(receive, self.max_body_bytes)
-            if body is None:  # the client went away
+            read, refusal = await _read_body(receive, self.max_body_bytes)
+            if read is None:  # the client went away
                 return
+            body = read
         if refusal is not None:
             status, why = refusal
             await JSONResponse({"detail": why}, status_code=status)(scope, receive, send)

@@ -95,7 +95,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="PORT",
-        help="serve the session live to Foxglove (WebSocket, loopback only: docs/recordings.md)",
+        help="serve the session live to Foxglove (WebSocket; on a non-loopback --host a "
+        "client opens ws://HOST:PORT/?token=T: docs/recordings.md)",
     )
 
 
@@ -124,15 +125,16 @@ def _build(args: argparse.Namespace) -> dict[str, Any]:
     from server.api import create_app
     from server.jobs import JobManager
     from server.recording import Recorder
-    from server.scenarios import ScenarioError, load_scenario
+    from server.scenarios import Scenario, ScenarioError, load_scenario
 
     policy = access_policy(args)  # before anything is opened: a usage error leaks nothing
     if args.robot not in list_robots():
         raise _UsageError(f"unknown robot {args.robot!r}; known: {', '.join(list_robots())}")
-    scenario = None if args.remote else _pick_scenario(args.scenario, list_scenarios(args.robot))
+    picked = None if args.remote else _pick_scenario(args.scenario, list_scenarios(args.robot))
+    scenario: Scenario | None = None
     try:
-        if scenario is not None:
-            scenario = load_scenario(args.robot, scenario)
+        if picked is not None:
+            scenario = load_scenario(args.robot, picked)
             robot = load_robot(args.robot, tray=scenario.tray, cup=scenario.cup)
         else:
             robot = load_robot(args.robot)
@@ -237,7 +239,7 @@ def _start_api(
     import uvicorn
 
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning"))
-    server.install_signal_handlers = lambda: None  # the main thread handles Ctrl-C
+    # the main thread handles Ctrl-C: uvicorn (>= 0.29) sets signal handlers from it only
     thread = threading.Thread(target=server.run, name="api", daemon=True)
     thread.start()
     deadline = time.monotonic() + timeout_s

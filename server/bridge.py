@@ -119,6 +119,7 @@ class BodyMetrics:
         x_m, y_m, _, qx, qy, qz, qw = q[:7].tolist()
         R = _rot_rows(qx, qy, qz, qw)
         R0 = self._R0
+        assert R0 is not None  # (set unless planar)
         # base rotation since the keyframe, world frame: R_rel = R R0ᵀ (only the entries used)
         r00, r10 = _dot(R[0], R0[0]), _dot(R[1], R0[0])
         r02, r12, r22 = _dot(R[0], R0[2]), _dot(R[1], R0[2]), _dot(R[2], R0[2])
@@ -242,6 +243,12 @@ class ControlLoop:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+
+    def drop_telemetry(self) -> None:
+        """Let go of the telemetry segment and of its profile ring (views of its memory) before
+        the segment closes: after `stop`."""
+        self.telemetry = None
+        del self.profile
 
     def request_reset(self) -> None:
         self._reset_requested = True  # done by the loop thread between ticks
@@ -453,6 +460,8 @@ class ControlLoop:
     ) -> None:
         """One struct pack + three array copies into the staging frame, one memcpy into the
         seqlock (~5 µs on Krang); the I/O child does the rest at the publish rates."""
+        telemetry = self.telemetry
+        assert telemetry is not None  # (called with one)
         s, st, frame = self.safety, self.stats, self._frame
         lay, f = frame.layout, frame.f
         SCALARS_PACK.pack_into(
@@ -504,7 +513,7 @@ class ControlLoop:
             self._texts = texts
             for i, text in enumerate(texts):
                 frame.set_text(i, text)
-        self.telemetry.seqlock.write(frame.raw)
+        telemetry.seqlock.write(frame.raw)
 
 
 def _reject_vector(rejected) -> list[float]:
@@ -744,12 +753,14 @@ def main(args: argparse.Namespace) -> int:
                 f"the I/O process did not start (zenoh {args.listen or ''} "
                 f"{args.connect or ''}); see its messages above"
             )
+        child = io.io
+        assert child is not None  # (started)
         print(
             f"wheelie bridge: {robot.name} as {args.robot_id}, boot {boot_id}, "
-            f"zenoh {io.io.zid}, io pid {io.io.pid}, identity {io.io.identity}",
+            f"zenoh {child.zid}, io pid {child.pid}, identity {child.identity}",
             flush=True,
         )
-        if io.io.identity == IDENTITY_ADVISORY:
+        if child.identity == IDENTITY_ADVISORY:
             print(
                 "warning: identity is advisory with this Zenoh profile: any session that "
                 "reaches the bridge may command under any operator name (development only; "
@@ -761,7 +772,7 @@ def main(args: argparse.Namespace) -> int:
     finally:
         io.stop()
         loop.stop()
-        loop.telemetry = loop.profile = None
+        loop.drop_telemetry()
         segment.close()
     return 0
 

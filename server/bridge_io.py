@@ -45,10 +45,11 @@ from collections import Counter
 from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
+from server import commands as sc
 from server import protocol as proto
 
 REPO = Path(__file__).resolve().parent.parent
@@ -142,21 +143,26 @@ def _opt(x) -> float:
 
 
 def command_body(cmd: proto.WireCommand) -> tuple[list[float], list[str]]:
-    """The body of a validated command as floats and names (see CommandRecord)."""
+    """The body of a validated command as floats and names (see CommandRecord). Its type is
+    its kind's (decode_command validated it with proto.BODY_MODELS[kind])."""
     b = cmd.body
     if cmd.kind == "drive":
-        return [b.v, b.omega], []
+        drive = cast(sc.SetDrive, b)
+        return [drive.v, drive.omega], []
     if cmd.kind == "goal":
-        return [b.x, b.y, _opt(b.heading)], []
+        goal = cast(sc.SetGoal, b)
+        return [goal.x, goal.y, _opt(goal.heading)], []
     if cmd.kind == "gaze":
-        return list(b.point), []
+        return list(cast(sc.SetGaze, b).point), []
     if cmd.kind == "ee-target":
-        return [*b.position, *b.rpy], [b.name]
+        ee = cast(sc.SetEeTarget, b)
+        return [*ee.position, *ee.rpy], [ee.name]
     if cmd.kind == "tasks":
+        tasks = cast(proto.TasksBody, b).tasks
         floats: list[float] = []
-        for t in b.tasks:
+        for t in tasks:
             floats += [_opt(t.weight), _opt(t.kp), _opt(t.kv), _opt(t.enabled)]
-        return floats, [t.name for t in b.tasks]
+        return floats, [t.name for t in tasks]
     return [], []
 
 
@@ -185,6 +191,7 @@ def encode_record(
 def encode_command_record(cmd: proto.WireCommand, rx_s: float) -> bytes:
     floats, names = command_body(cmd)
     env = cmd.envelope
+    assert env.operator is not None  # (decode_command refuses a command naming no operator)
     return encode_record(
         REC_COMMAND,
         code=KIND_CODES[cmd.kind],
@@ -291,7 +298,9 @@ class Seqlock:
 
     def write(self, staged: np.ndarray) -> None:
         """`staged`: the payload as uint8 (a view of the writer's staging buffer)."""
-        crc = zlib.crc32(staged)  # before the odd window: keep it one memcpy long
+        # before the odd window: keep it one memcpy long. (ignore: an ndarray has the buffer
+        # protocol, but numpy's stubs declare its __buffer__ for Python >= 3.12 only)
+        crc = zlib.crc32(staged)  # type: ignore[arg-type]
         hdr = self._hdr
         seq = int(hdr[0])
         hdr[0] = seq + 1  # odd: readers back off
@@ -307,7 +316,7 @@ class Seqlock:
             return None
         out[:] = self._payload
         crc = int(hdr[1])
-        if int(hdr[0]) != s1 or zlib.crc32(out) != crc:
+        if int(hdr[0]) != s1 or zlib.crc32(out) != crc:  # type: ignore[arg-type]  # (as in write)
             return None
         return s1
 
@@ -495,12 +504,14 @@ class TelemetrySegment:
 
     def __init__(self, shm: shared_memory.SharedMemory, layout: TelemetryLayout, owner: bool):
         self.shm, self.layout, self.owner = shm, layout, owner
-        self.request = np.ndarray((1,), dtype=np.uint64, buffer=shm.buf[: self.REQUEST_BYTES])
+        buf = shm.buf
+        assert buf is not None  # (None once closed)
+        self.request = np.ndarray((1,), dtype=np.uint64, buffer=buf[: self.REQUEST_BYTES])
         a = self.REQUEST_BYTES
         n_frame = Seqlock.nbytes(layout.payload_bytes)
         n_frame += -n_frame % 8
-        self.seqlock = Seqlock(shm.buf[a : a + n_frame], layout.payload_bytes)
-        self.profile = TickProfile(buf=shm.buf[a + n_frame : a + n_frame + TickProfile.nbytes()])
+        self.seqlock = Seqlock(buf[a : a + n_frame], layout.payload_bytes)
+        self.profile = TickProfile(buf=buf[a + n_frame : a + n_frame + TickProfile.nbytes()])
 
     @classmethod
     def size(cls, layout: TelemetryLayout) -> int:
@@ -520,7 +531,8 @@ class TelemetrySegment:
         shm = shared_memory.SharedMemory(name=name)
         # Python < 3.13 registers attached segments with this process's resource tracker, which
         # would unlink the parent's segment when this child exits (or is killed)
-        resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
+        # (_name, the name as registered: with its leading "/"; private, so not in typeshed)
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
         return cls(shm, layout, False)
 
     @property
@@ -528,7 +540,8 @@ class TelemetrySegment:
         return self.shm.name
 
     def close(self) -> None:
-        self.seqlock = self.profile = self.request = None  # views go before the mmap closes
+        with contextlib.suppress(AttributeError):  # (closed already)
+            del self.seqlock, self.profile, self.request  # views go before the mmap closes
         with contextlib.suppress(BufferError):  # a view still alive: the mapping dies with us
             self.shm.close()
         if self.owner:
@@ -565,9 +578,11 @@ class IoProcess:
             )
         finally:
             os.close(write_fd)  # ours closed: EOF on the pipe == the child is gone
+        stdin = self.proc.stdin
+        assert stdin is not None  # (stdin=PIPE)
         try:
-            self.proc.stdin.write(json.dumps({**self.spec, "parent_pid": os.getpid()}))
-            self.proc.stdin.close()
+            stdin.write(json.dumps({**self.spec, "parent_pid": os.getpid()}))
+            stdin.close()
         except BrokenPipeError:  # died at once: wait_ready sees EOF
             pass
         self.reader = RecordReader(read_fd)
@@ -866,8 +881,9 @@ class IoChild:
             return
         try:
             cmd = proto.decode_command(kind, sample.payload.to_bytes(), operator)
-            if kind == "ee-target" and cmd.body.name not in self.ee_names:
-                raise proto.ProtocolError("unknown_ee", f"{cmd.body.name!r}: {self.ee_names}")
+            ee = cast(sc.SetEeTarget, cmd.body) if kind == "ee-target" else None
+            if ee is not None and ee.name not in self.ee_names:
+                raise proto.ProtocolError("unknown_ee", f"{ee.name!r}: {self.ee_names}")
             record = encode_command_record(cmd, rx_s)
         except proto.ProtocolError as exc:
             self.builder.count_reject(exc.reason, operator)

@@ -259,7 +259,7 @@ Command = (
     | Seek
 )
 
-COMMAND_TYPES: dict[str, type[_Command]] = {
+COMMAND_TYPES: dict[str, type[Command]] = {
     "set_task": SetTask,
     "set_goal": SetGoal,
     "set_ee_target": SetEeTarget,
@@ -307,6 +307,6 @@ def describe_error(exc: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def command_to_dict(cmd: Command) -> dict[str, Any]:
+def command_to_dict(cmd: _Command) -> dict[str, Any]:
     """`{"type": ..., **fields}` — JSON-able (recordings, logs)."""
     return {"type": cmd.type_name(), **cmd.model_dump(mode="json")}

@@ -45,9 +45,11 @@ from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 import foxglove
+from foxglove.websocket import ChannelView, Client, ServerListener
 from websockets.asyncio.client import connect
 from websockets.asyncio.server import serve
 from websockets.exceptions import ConnectionClosed, WebSocketException
+from websockets.typing import Subprotocol
 
 from server import foxglove_messages as fx
 from server.guard import AccessPolicy, is_loopback
@@ -57,7 +59,8 @@ log = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
 SCENE_REFRESH_S = 5.0  # /scene and markers again now and then: a client that missed them
-SUBPROTOCOL = "foxglove.sdk.v1"  # the one foxglove-sdk 0.30's server accepts (the gate's too)
+# the one foxglove-sdk 0.30's server accepts (the gate's too)
+SUBPROTOCOL = Subprotocol("foxglove.sdk.v1")
 
 
 class LiveServerError(RecordingError):
@@ -207,17 +210,17 @@ class FoxgloveServer:
         channel.log(data, log_time=wall_ns)
 
 
-class _Listener:
-    """foxglove.websocket.ServerListener: a new subscription asks for the scene again."""
+class _Listener(ServerListener):
+    """A new subscription asks for the scene again (the other callbacks: the SDK's no-ops)."""
 
     def __init__(self, resend: threading.Event):
         self._resend = resend
 
-    def on_subscribe(self, client: Any, channel: Any) -> None:
+    def on_subscribe(self, client: Client, channel: ChannelView) -> None:
         if channel.topic in ("/scene", "/markers/targets", "/markers/plan", "/markers/mpc"):
             self._resend.set()
 
-    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+    def on_unsubscribe(self, client: Client, channel: ChannelView) -> None:
         return None
 
 

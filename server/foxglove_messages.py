@@ -42,6 +42,7 @@ from foxglove import messages as fm
 from google.protobuf import descriptor_pb2
 
 # --- topics and schemas ---------------------------------------------------------------------
+Vec = Sequence[float] | np.ndarray  # a pose's, a colour's numbers: a tuple or an array
 STATE_SCHEMA_NAME = "wheelie.State"
 DIAGNOSTICS_SCHEMA_NAME = "wheelie.Diagnostics"
 COMMAND_SCHEMA_NAME = "wheelie.Command"
@@ -407,7 +408,10 @@ class SceneFrames:
                         frame_id=self.body_names[b],
                         id=f"body/{self.body_names[b]}",
                         frame_locked=True,
-                        **primitives,
+                        cubes=primitives["cubes"],
+                        cylinders=primitives["cylinders"],
+                        spheres=primitives["spheres"],
+                        triangles=primitives["triangles"],
                     )
                 )
         return fm.SceneUpdate(entities=entities).encode()
@@ -613,17 +617,17 @@ def _message_field(number: int, payload: bytes) -> bytes:
     return bytes([number << 3 | 2]) + _varint(len(payload)) + payload
 
 
-def _quaternion(q_wxyz: Sequence[float]) -> fm.Quaternion:
+def _quaternion(q_wxyz: Vec) -> fm.Quaternion:
     w, x, y, z = (float(c) for c in q_wxyz)
     return fm.Quaternion(x=x, y=y, z=z, w=w)
 
 
-def _pose(position: Sequence[float], q_wxyz: Sequence[float] = (1.0, 0.0, 0.0, 0.0)) -> fm.Pose:
+def _pose(position: Vec, q_wxyz: Vec = (1.0, 0.0, 0.0, 0.0)) -> fm.Pose:
     x, y, z = (float(c) for c in position)
     return fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=_quaternion(q_wxyz))
 
 
-def _color(rgba: Sequence[float]) -> fm.Color:
+def _color(rgba: Vec) -> fm.Color:
     r, g, b, a = (float(c) for c in rgba)
     return fm.Color(r=r, g=g, b=b, a=a)
 
@@ -640,7 +644,7 @@ def _body_primitives(model: mujoco.MjModel, body: int) -> dict[str, list]:
     height fields are left out: Foxglove's 3D panel draws its own ground grid."""
     out: dict[str, list] = {"cubes": [], "cylinders": [], "spheres": [], "triangles": []}
     for g in np.flatnonzero(model.geom_bodyid == body):
-        rgba = _geom_rgba(model, g)
+        rgba = _geom_rgba(model, int(g))
         if rgba[3] <= 0.0 or model.geom_group[g] > MAX_VISIBLE_GROUP:
             continue
         for kind, primitive in _geom_primitives(model, int(g), rgba):
@@ -904,7 +908,7 @@ def _replace_all(entities: list) -> bytes:
 
 
 # --- quaternions (wxyz, as MuJoCo) ----------------------------------------------------------
-def quat_mul(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+def quat_mul(a: Vec, b: Vec) -> np.ndarray:
     """a ⊗ b of wxyz quaternions (MuJoCo's convention)."""
     out = np.zeros(4)
     mujoco.mju_mulQuat(out, np.asarray(a, dtype=float), np.asarray(b, dtype=float))

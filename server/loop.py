@@ -136,9 +136,9 @@ class Snapshot:
     qpos: np.ndarray  # MuJoCo qpos of the whole scene (robot first, then scene objects)
     qvel: np.ndarray
     paused: bool
-    speed: float
-    realtime_factor: float  # measured sim time / wall time over the last ~0.5 s
-    tick_us_p50: float  # rolling median of one tick's compute (controller + mj_step) [µs]
+    speed: float | None  # None: a remote bridge's (server/remote.py), which runs its own clock
+    realtime_factor: float | None  # measured sim time / wall time over the last ~0.5 s
+    tick_us_p50: float | None  # rolling median of one tick's compute (controller + mj_step) [µs]
     fallen: bool
     targets: dict[str, Any]  # goal {x,y,heading}|None, drive {v,omega}|None, ee, gaze
     task_params: dict[str, dict[str, Any]]
@@ -195,7 +195,7 @@ def jsonable(value: Any) -> Any:
         return float(value) if math.isfinite(value) else None
     if value is None or isinstance(value, str):
         return value
-    if dataclasses.is_dataclass(value):
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):  # (an instance)
         return jsonable(dataclasses.asdict(value))
     return str(value)
 
@@ -225,6 +225,14 @@ class _Push:
     body: str
     force_world_n: np.ndarray
     t_end_s: float
+
+
+def _sim_backend(kind: str, robot: Robot) -> SimBackend:
+    """`make_backend`'s, which must be MuJoCo's: the loop copies its data, pushes its bodies."""
+    backend = make_backend(kind, robot)
+    if not isinstance(backend, SimBackend):
+        raise BackendError(f"the sim loop needs a simulated backend, not {kind!r}")
+    return backend
 
 
 @dataclass
@@ -480,7 +488,7 @@ class SimLoop:
         self._publisher = SnapshotPublisher(self.snapshot, publish_hz)
         self._wake = threading.Condition()
 
-        backend = make_backend(backend_kind, robot)
+        backend = _sim_backend(backend_kind, robot)
         self._main = _SimRig(
             backend, self._scenario_controller(robot, controller_kind, scenario), controller_kind
         )
@@ -740,9 +748,10 @@ class SimLoop:
     def _on_set_drive(self, cmd: cmds.SetDrive) -> None:
         self._targets.drive = Drive(cmd.v, cmd.omega)
         moving = cmd.v != 0.0 or cmd.omega != 0.0
-        expires = moving and self._drive_timeout_s is not None
+        timeout_s = self._drive_timeout_s
+        expires = moving and timeout_s is not None
         self._drive_deadline_s = (
-            time.perf_counter() + self._drive_timeout_s if expires else math.inf
+            time.perf_counter() + timeout_s if expires and timeout_s is not None else math.inf
         )
 
     def _on_clear_drive(self, cmd: cmds.ClearDrive) -> None:
@@ -822,7 +831,7 @@ class SimLoop:
         robot, scenario = _load_robot_scenario(cmd.robot, cmd.scenario)
         try:
             controller = self._scenario_controller(robot, self._main.kind, scenario)
-            backend = make_backend(self._backend_kind, robot)
+            backend = _sim_backend(self._backend_kind, robot)
         except (ControllerUnavailableError, BackendError) as exc:
             raise CommandRejectedError(f"load_scenario {cmd.robot}/{cmd.scenario}: {exc}") from exc
         compare = self._ghost is not None
@@ -961,9 +970,7 @@ class SimLoop:
             x_plan_m=x_plan_m,
             x_world_m=x_world_m,
             x_plan_world_m=x_plan_world_m,
-            pushes_world_n=tuple(
-                (p.body, tuple(float(f) for f in p.force_world_n)) for p in self._pushes
-            ),
+            pushes_world_n=tuple((p.body, _float3(p.force_world_n)) for p in self._pushes),
             tau_nm=_frozen_or_none(self._main.last_tau),
             tau_limit_nm=self._tau_limit_nm,
             com_world_m=_frozen(self._fall.com_world_m(data)),
@@ -1091,7 +1098,7 @@ def _mpc_value(mpc: Any, name: str, value: Any) -> Any:
 def _mpc_dict(mpc: Any) -> dict[str, Any]:
     if mpc is None:
         return {}
-    if dataclasses.is_dataclass(mpc):
+    if dataclasses.is_dataclass(mpc) and not isinstance(mpc, type):  # (an instance)
         return jsonable(dataclasses.asdict(mpc))
     return jsonable({k: v for k, v in vars(mpc).items() if not k.startswith("_")})
 
@@ -1111,7 +1118,12 @@ __all__ = [
 ]
 
 
-def drain_mailbox(mailbox: queue.Queue, apply) -> bool:
+def _float3(v: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = v
+    return float(x), float(y), float(z)
+
+
+def drain_mailbox(mailbox: queue.Queue | queue.SimpleQueue, apply) -> bool:
     """Apply every queued command (between ticks); True when there was any."""
     changed = False
     while True:

@@ -73,8 +73,9 @@ class CupWatch:
         self._off = False
 
     def observe(self, data: mujoco.MjData) -> bool | None:
-        if self.active and not self._off:
-            self._off = cup_off_tray(data, self.tray_site, self.cup_site, self.tray_half_m)
+        half = self.tray_half_m  # (None unless active)
+        if half is not None and not self._off:
+            self._off = cup_off_tray(data, self.tray_site, self.cup_site, half)
         return self.on_tray
 
 

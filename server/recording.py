@@ -429,7 +429,7 @@ class _SampleWriter:
         joints = None if frames is None else frames.joint_states_batch(flats, nq, nv, wall_ns)
         for i, t_s in enumerate(times_s.tolist()):
             self._log("/state", states[i], wall_ns[i])
-            if joints is None:
+            if frames is None or joints is None:
                 continue  # no robot, or not its state (a test's, a mismatch): /state only
             self._log("/joints", joints[i], wall_ns[i])
             if fx.due(t_s, self._last_tf_t_s, TF_MAX_HZ) and frames.set_qpos(flats[i, :nq]):
@@ -657,9 +657,15 @@ class ReadReport:
     def lost_bytes(self) -> int:
         return 0 if self.complete else self.size_bytes - self.read_bytes
 
+    @property
+    def span_s(self) -> float:
+        """Wall time from the first message's log time to the last's [s]; 0 without any."""
+        first, last = self.first_log_ns, self.last_log_ns
+        return 0.0 if first is None or last is None else (last - first) / 1e9
+
     def describe(self) -> str:
         """One line for a person: what was recovered from a truncated file."""
-        span = 0.0 if self.first_log_ns is None else (self.last_log_ns - self.first_log_ns) / 1e9
+        span = self.span_s
         sim = "" if self.last_sim_time_s is None else f", sim time to {self.last_sim_time_s:.2f} s"
         return (
             f"{self.path}: truncated (no summary: the recording process was killed?); "
@@ -674,13 +680,13 @@ class ReadReport:
 class McapContents:
     """Every record of a file that a reader or `wheelie recover` needs, in file order."""
 
+    report: ReadReport
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     messages: list[Message] = field(default_factory=list)
     metadata: list[Metadata] = field(default_factory=list)
     attachments: list[Attachment] = field(default_factory=list)
     header_profile: str = ""
-    report: ReadReport | None = None
 
 
 def scan(

@@ -38,9 +38,8 @@ class Recovery:
         if not self.rewritten:
             return f"{self.report.path}: complete (it has its summary); nothing to do"
         r = self.report
-        span = 0.0 if r.first_log_ns is None else (r.last_log_ns - r.first_log_ns) / 1e9
         return (
-            f"{r.path}: recovered {r.messages} messages ({span:.2f} s of wall time) into "
+            f"{r.path}: recovered {r.messages} messages ({r.span_s:.2f} s of wall time) into "
             f"{self.out}; {r.lost_bytes} of {r.size_bytes} bytes at the end were unreadable "
             f"(an unfinished chunk: {r.error or 'end of file'})"
         )

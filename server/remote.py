@@ -551,9 +551,11 @@ class RemoteLoop:
     def _take_figures(self, status: dict[str, Any], rx_s: float) -> None:
         """Round trip and ack from one status, received at `rx_s` (our clock)."""
         ours = status.get("operator") == self.operator
-        last_seq, age_ms = status.get("last_cmd_seq"), status.get("last_cmd_age_ms")
-        seq_ok = type(last_seq) is int  # JSON: an int, never a bool or a float
-        if ours and seq_ok and type(age_ms) in (int, float) and last_seq != self._rtt_seq:
+        raw_seq, raw_age = status.get("last_cmd_seq"), status.get("last_cmd_age_ms")
+        # JSON: an int, never a bool or a float
+        last_seq = raw_seq if type(raw_seq) is int else None
+        age_ms = raw_age if type(raw_age) in (int, float) else None
+        if ours and last_seq is not None and age_ms is not None and last_seq != self._rtt_seq:
             with self._sent_lock:  # the senders append meanwhile
                 sent = list(self._sent)
             sent_s = next((t for q, t in reversed(sent) if q == last_seq), None)
@@ -566,7 +568,7 @@ class RemoteLoop:
         if pending["kind"] == "estop":
             acked = status.get("mode") == "estop"
         else:
-            acked = ours and seq_ok and last_seq >= pending["seq"]
+            acked = ours and last_seq is not None and last_seq >= pending["seq"]
         if acked:
             self._pending_ack = None
             self._last_ack = {**pending, "ack_s": rx_s - pending["sent_s"], "at_s": rx_s}
@@ -677,7 +679,7 @@ class RemoteLoop:
             mark = (
                 id(self._frame),
                 self._changes,
-                self.status_age_s() is not None and self.status_age_s() > STALE_STATUS_S,
+                (age_s := self.status_age_s()) is not None and age_s > STALE_STATUS_S,
             )
             if mark == last:
                 continue

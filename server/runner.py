@@ -19,8 +19,8 @@ import mujoco
 import numpy as np
 
 from controllers.errors import ModelError
-from controllers.interface import Goal, Targets
-from robots import RobotError, list_robots, load_robot
+from controllers.interface import Controller, Goal, Targets
+from robots import Robot, RobotError, list_robots, load_robot
 from server.backends import SimBackend, SimDivergedError
 from server.loop import ControllerUnavailableError, FallDetector, jsonable, make_controller
 from server.monitors import CupWatch, cup_in_tray_m
@@ -59,9 +59,9 @@ class ScenarioRig:
     controller (not reset yet: callers reset it where their timing or hooks need it), targets."""
 
     scenario: Scenario
-    robot: object
+    robot: Robot
     backend: SimBackend
-    controller: object
+    controller: Controller
     targets: Targets
 
 
@@ -265,11 +265,14 @@ def _override_mpc(ctrl, values: dict[str, float | int | tuple[float, ...]]) -> N
         if name.startswith("_") or not hasattr(mpc, name):
             raise ValueError(f"no MPC parameter {name!r}")
         current = getattr(mpc, name)
+        new: np.ndarray | int | float
         if isinstance(current, np.ndarray):
-            new = np.asarray(value, dtype=float)
-            new = np.full(current.shape, float(new)) if new.ndim == 0 else new
+            arr = np.asarray(value, dtype=float)
+            new = np.full(current.shape, float(arr)) if arr.ndim == 0 else arr
             if new.shape != current.shape:
                 raise ValueError(f"MPC {name}: shape {new.shape} != {current.shape}")
+        elif isinstance(value, tuple):  # (as int() or float() of one would)
+            raise TypeError(f"MPC {name} is a scalar, not the tuple {value!r}")
         else:
             new = int(value) if isinstance(current, int) else float(value)
         setattr(mpc, name, new)
@@ -377,7 +380,7 @@ class RunMonitor:
                 "tray",
             )
         }
-        self.err_series: list[tuple[float, float]] = []
+        self.err_series: list[tuple[float, float, float]] = []  # (t, goal error, |speed|)
 
     # --- geometry ------------------------------------------------------------------------
     def _heading(self) -> float:
@@ -422,7 +425,7 @@ class RunMonitor:
             z = self.d.site_xmat[self.tray_site].reshape(3, 3)[:, 2]
             self.tray_tilt_max = max(self.tray_tilt_max, math.acos(min(1.0, max(-1.0, z[2]))))
         if self.cup0 is not None:
-            self._observe_cup()
+            self._observe_cup(self.cup0)
         x, y = self._axle()[:2]
         goal = self.scenario.goal
         self.err_series.append(
@@ -430,9 +433,9 @@ class RunMonitor:
         )
         self._sample(ctrl, output)
 
-    def _observe_cup(self) -> None:
+    def _observe_cup(self, cup0: np.ndarray) -> None:
         rel = cup_in_tray_m(self.d, self.tray_site, self.cup_site)
-        self.cup_slip_max = max(self.cup_slip_max, float(np.linalg.norm(rel[:2] - self.cup0[:2])))
+        self.cup_slip_max = max(self.cup_slip_max, float(np.linalg.norm(rel[:2] - cup0[:2])))
         self.cup.observe(self.d)
 
     def _sample(self, ctrl, output) -> None:

@@ -87,6 +87,12 @@ def _task_names(robot: str) -> list[str]:
     return schema.task_names(read_config(ROBOTS_DIR / robot / "robot.toml")["frames"])
 
 
+def _vec3(v) -> tuple[float, float, float]:
+    """Three numbers (ValueError for another count: load_scenario's ScenarioError)."""
+    x, y, z = v
+    return float(x), float(y), float(z)
+
+
 def _positive(table: dict, key: str, path) -> float | None:
     """An optional positive number of `table` (no coercion of strings or booleans)."""
     if key not in table:
@@ -129,7 +135,7 @@ def load_scenario(robot: str, name: str) -> Scenario:
                 Push(
                     float(p["t_s"]),
                     float(p["duration_s"]),
-                    tuple(float(f) for f in p["force_n"]),
+                    _vec3(p["force_n"]),
                     str(p["body"]),
                 )
                 for p in raw.get("push", [])

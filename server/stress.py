@@ -154,8 +154,11 @@ class Trial:
 
     def overrides(self, value: float) -> Overrides:
         if self.margin == "push":
-            force_n = tuple(value * a for a in self.push_axis)
+            assert self.body is not None  # (make_trial names the pushed body)
+            ax, ay, az = self.push_axis
+            force_n = (value * ax, value * ay, value * az)
             return Overrides(pushes=(Push(self.push_t_s, PUSH_DURATION_S, force_n, self.body),))
+        assert self.tray_body is not None and self.cup_body is not None  # (make_trial: a cup)
         if self.margin == "friction":
             return Overrides(sliding_friction={self.tray_body: value, self.cup_body: value})
         return Overrides(body_mass_kg={self.cup_body: value})

@@ -149,18 +149,26 @@ class ParamSpec(_Strict):
 
     @model_validator(mode="after")
     def _values_or_range(self) -> ParamSpec:
-        ranged = self.low is not None or self.high is not None
+        low, high = self.low, self.high
+        ranged = low is not None or high is not None
         if (self.values is None) == (not ranged):
             raise ValueError("give either `values` or `low` and `high`")
-        if ranged and (self.low is None or self.high is None):
+        if ranged and (low is None or high is None):
             raise ValueError("give both `low` and `high`")
-        if ranged and not self.low < self.high:
-            raise ValueError(f"low = {self.low!r} must be below high = {self.high!r}")
+        if low is not None and high is not None and not low < high:
+            raise ValueError(f"low = {low!r} must be below high = {high!r}")
         if self.values is not None and (self.steps is not None or self.log):
             raise ValueError("`steps` and `log` go with `low`/`high`, not with `values`")
-        if self.log and not self.low > 0:
-            raise ValueError(f"log spacing needs low > 0, not {self.low!r}")
+        if self.log and low is not None and not low > 0:  # (log without values: ranged)
+            raise ValueError(f"log spacing needs low > 0, not {low!r}")
         return self
+
+    @property
+    def bounds(self) -> tuple[Number, Number]:
+        """(low, high) of a ranged parameter: one without `values` (the validator sets both)."""
+        if self.low is None or self.high is None:
+            raise ValueError("a parameter given by `values` has no low..high range")
+        return self.low, self.high
 
 
 class DesignSpec(_Strict):
@@ -302,7 +310,7 @@ def spec_context(robot: str, scenario: str, controller: str) -> SpecContext:
 def _mpc_defaults(mpc: Any) -> dict[str, Any]:
     if mpc is None:
         return {}
-    out = {}
+    out: dict[str, tuple[float, ...] | int | float] = {}
     for name, value in vars(mpc).items():
         if name.startswith("_") or name in cmds.MPC_FIXED:
             continue
@@ -466,7 +474,7 @@ def check_params(spec: BaseSpec, ctx: SpecContext) -> dict[str, ParamKind]:
     for key, p in spec.params.items():
         where = ("params", key)
         kind = kinds[key] = _kind_at(where, key, ctx)
-        for value in p.values or (p.low, p.high):
+        for value in p.values or p.bounds:
             _check_value(where, kind, value)
         if p.values is None and kind.type not in (int, float):
             raise SpecError(where, f"takes {kind.type.__name__} values: give `values`", key)
@@ -507,7 +515,9 @@ def _check_value(where: tuple, kind: ParamKind, value: Any) -> None:
 
 
 # --- designs ---------------------------------------------------------------------------------
-def design_points(spec: Spec, kinds: dict[str, ParamKind], limit: int = MAX_POINTS) -> list[dict]:
+def design_points(
+    spec: Spec | SweepRequest, kinds: dict[str, ParamKind], limit: int = MAX_POINTS
+) -> list[dict]:
     """The points of the spec's design, in order: {key: value} of the varied parameters."""
     design = spec.design
     if design.kind == "grid":
@@ -545,7 +555,7 @@ def grid_values(key: str, p: ParamSpec, kind: ParamKind) -> list:
     if p.steps is None:
         raise SpecError(("params", key), "a grid axis needs `values` or `steps`")
     space = np.geomspace if p.log else np.linspace
-    xs = space(p.low, p.high, p.steps)
+    xs = space(*p.bounds, p.steps)
     if kind.type is int:  # rounded, repeats dropped: an integer axis may have fewer steps
         return list(dict.fromkeys(int(round(x)) for x in xs))
     return [float(x) for x in xs]
@@ -555,11 +565,12 @@ def sample_value(p: ParamSpec, kind: ParamKind, u: float) -> Any:
     """The value at u in [0, 1) of a parameter's range (or list)."""
     if p.values is not None:
         return p.values[min(int(u * len(p.values)), len(p.values) - 1)]
+    low, high = p.bounds
     if kind.type is int:
-        return min(int(p.low + math.floor(u * (p.high - p.low + 1))), int(p.high))
+        return min(int(low + math.floor(u * (high - low + 1))), int(high))
     if p.log:
-        return float(math.exp(math.log(p.low) + u * (math.log(p.high) - math.log(p.low))))
-    return float(p.low + u * (p.high - p.low))
+        return float(math.exp(math.log(low) + u * (math.log(high) - math.log(low))))
+    return float(low + u * (high - low))
 
 
 def halton(n: int, d: int, skip: int = 1) -> np.ndarray:
@@ -614,11 +625,15 @@ def point_overrides(ctx: SpecContext, values: dict[str, Any]) -> Overrides:
         elif head == "mpc":
             _set_mpc(mpc, rest, value, ctx)
         elif head == "friction":
-            bodies = (ctx.tray_body, ctx.cup_body) if rest == "tray_cup" else (rest,)
+            bodies: tuple[str, ...] = (rest,)
+            if rest == "tray_cup":
+                assert ctx.tray_body and ctx.cup_body  # (check_params: tray_cup needs both)
+                bodies = (ctx.tray_body, ctx.cup_body)
             friction.update(dict.fromkeys(bodies, float(value)))  # MuJoCo takes the larger
         elif head == "mass":
             mass[rest] = float(value)
         elif head == "payload":
+            assert ctx.cup_body  # (check_params: a payload needs a cup)
             mass[ctx.cup_body] = float(value)
         elif head == "push":
             push[rest] = value
@@ -650,7 +665,8 @@ def _pushes(ctx: SpecContext, fields: dict[str, Any]) -> tuple[Push, ...]:
     base = ctx.push
     force = base.force_n
     if "force_n" in fields:
-        force = tuple(float(fields["force_n"]) * a for a in ctx.push_axis)
+        f_n, (ax, ay, az) = float(fields["force_n"]), ctx.push_axis
+        force = (f_n * ax, f_n * ay, f_n * az)
     push = Push(
         float(fields.get("t_s", base.t_s)),
         float(fields.get("duration_s", base.duration_s)),
@@ -788,6 +804,7 @@ class ProcessEngine(Engine):
         now = time.monotonic()
         for w in busy:
             index, wall_s = w.index, now - w.started
+            assert index is not None  # (busy: given an item)
             if w.conn.poll():  # a result first: a worker may have sent one and then died
                 outcome = self._receive(w)
                 if outcome is not None:
@@ -917,7 +934,7 @@ class RayEngine(Engine):
 
     def _init(self, address: str, jobs: int | None) -> None:
         env = {"py_modules": [str(ROBOTS_DIR)], "excludes": ["__pycache__", "*.pyc"]}
-        common = dict(runtime_env=env, include_dashboard=False, log_to_driver=False)
+        common: dict[str, Any] = dict(runtime_env=env, include_dashboard=False, log_to_driver=False)
         try:
             if address == "auto":
                 # workers at the pool's priority, not Ray's default nice 15 (which makes a
@@ -1034,7 +1051,9 @@ class SweepPlan:
         return TIMEOUT_BASE_S + TIMEOUT_PER_SIM_S * sim_s
 
 
-def check_spec(spec: BaseSpec, limit: int = MAX_POINTS) -> tuple[SpecContext, list[Point]]:
+def check_spec(
+    spec: Spec | SweepRequest, limit: int = MAX_POINTS
+) -> tuple[SpecContext, list[Point]]:
     """The spec checked against its robot and scenario, and its points."""
     ctx = spec_context(spec.robot, spec.scenario, spec.controller)
     kinds = check_params(spec, ctx)
@@ -1044,7 +1063,9 @@ def check_spec(spec: BaseSpec, limit: int = MAX_POINTS) -> tuple[SpecContext, li
     return ctx, points
 
 
-def plan_sweep(spec: BaseSpec, out_dir: str | Path | None, resume: bool = False) -> SweepPlan:
+def plan_sweep(
+    spec: Spec | SweepRequest, out_dir: str | Path | None, resume: bool = False
+) -> SweepPlan:
     """Check the spec and its output folder (free, or with resume the same sweep's); nothing is
     written until `run_sweep` (a failed start leaves no folder to --resume)."""
     ctx, points = check_spec(spec)

@@ -34,7 +34,7 @@ from typing import Any
 
 from server import sweep
 from server.runner import apply_overrides, prepare_scenario, success
-from server.sweep import METRICS, OutDirError, Point, Spec, SpecError, SweepError
+from server.sweep import METRICS, OutDirError, Point, Spec, SpecError, SweepError, TuneSpec
 from web import presets
 
 STUDY_FILE, SPEC_FILE = "study.db", "tune.json"
@@ -58,20 +58,26 @@ def _optuna():
 
 
 # --- the spec ----------------------------------------------------------------------------------
-def check_tune(spec: Spec) -> tuple[sweep.SpecContext, dict[str, sweep.ParamKind]]:
-    """The sweep checks, and the [tune] table's metrics and criteria."""
+def tune_table(spec: Spec) -> TuneSpec:
+    """The spec's [tune] table (check_tune has refused a spec without one)."""
     if spec.tune is None:
         raise SpecError("tune", "the spec has no [tune] table (trials, minimize or maximize)")
+    return spec.tune
+
+
+def check_tune(spec: Spec) -> tuple[sweep.SpecContext, dict[str, sweep.ParamKind]]:
+    """The sweep checks, and the [tune] table's metrics and criteria."""
+    t = tune_table(spec)
     ctx = sweep.spec_context(spec.robot, spec.scenario, spec.controller)
     kinds = sweep.check_params(spec, ctx)
     for key, p in spec.params.items():
         if p.steps is not None:
             raise SpecError(("params", key, "steps"), "a tune samples low..high: no `steps`")
-    objective = spec.tune.minimize or spec.tune.maximize or {}
-    table = ("tune", "minimize" if spec.tune.minimize else "maximize")
+    objective = t.minimize or t.maximize or {}
+    table = ("tune", "minimize" if t.minimize else "maximize")
     for name in objective:
         _check_metric(table, name)
-    sweep.check_criteria(("tune", "require"), spec.tune.require)
+    sweep.check_criteria(("tune", "require"), t.require)
     return ctx, kinds
 
 
@@ -88,17 +94,18 @@ def distributions(spec: Spec, kinds: dict[str, sweep.ParamKind]) -> dict[str, An
         if p.values is not None:
             dists[key] = optuna.distributions.CategoricalDistribution(list(p.values))
         elif kinds[key].type is int:
-            dists[key] = optuna.distributions.IntDistribution(int(p.low), int(p.high), log=p.log)
+            low, high = p.bounds
+            dists[key] = optuna.distributions.IntDistribution(int(low), int(high), log=p.log)
         else:
-            dists[key] = optuna.distributions.FloatDistribution(
-                float(p.low), float(p.high), log=p.log
-            )
+            low, high = p.bounds
+            dists[key] = optuna.distributions.FloatDistribution(float(low), float(high), log=p.log)
     return dists
 
 
 def objective_value(spec: Spec, metrics: dict) -> tuple[float | None, str | None]:
     """(the weighted sum, None) or (None, why it has none: a metric is null)."""
-    weights = spec.tune.minimize or spec.tune.maximize
+    t = tune_table(spec)
+    weights = t.minimize or t.maximize or {}  # (one of them: TuneSpec's validator)
     total = 0.0
     for name, weight in weights.items():
         value = metrics.get(name)
@@ -132,7 +139,7 @@ def open_study(spec: Spec, out: Path, resume: bool):
     spec_path, db = out / SPEC_FILE, out / STUDY_FILE
     out.mkdir(parents=True, exist_ok=True)
     spec_path.write_text(json.dumps(doc, indent=1) + "\n")
-    t = spec.tune
+    t = tune_table(spec)
     seed = t.seed
     if resume:  # a resumed sampler must not replay the first run's random draws
         seed += _trial_count(f"sqlite:///{db}", spec.name)
@@ -191,7 +198,7 @@ def tune(
     progress: sweep.ProgressFn | None = None,
 ) -> int:
     """Run trials until the study has spec.tune.trials finished; how many ran now."""
-    remaining = max(0, spec.tune.trials - finished_count(study))
+    remaining = max(0, tune_table(spec).trials - finished_count(study))
     asked: dict[int, Any] = {}
     fixed = dict(spec.fixed)
 
@@ -227,7 +234,7 @@ def _tell(study, spec: Spec, trial, outcome: sweep.Outcome) -> bool:
         trial.set_user_attr("error", why)
         study.tell(trial, state=optuna.trial.TrialState.FAIL)
         return False
-    feasible = bool(success(metrics, spec.tune.require))
+    feasible = bool(success(metrics, tune_table(spec).require))
     trial.set_user_attr("feasible", feasible)
     trial.set_constraint("require", 0.0 if feasible else 1.0)  # ≤ 0: feasible, for TPE
     study.tell(trial, value)
@@ -260,7 +267,7 @@ def save_best_preset(spec: Spec, ctx: sweep.SpecContext, params: dict, folder: P
     weights = _tuned_mpc_weights(mpc, values)
     if weights:
         preset.mpc["weights"] = weights
-    name = spec.tune.preset or _preset_name(spec.name)
+    name = tune_table(spec).preset or _preset_name(spec.name)
     return presets.save_preset(presets.preset_path(folder, name), preset)
 
 
