@@ -100,6 +100,14 @@ class FoxgloveClient:
 LIVE_TOPICS = {"/tf", "/scene", "/joints", "/state", "/diagnostics", "/markers/targets"}
 
 
+def _watch(client, loop, seconds: float = 1.5):
+    """Every channel subscribed: the messages of `seconds`, and the sim's rate meanwhile."""
+    client.subscribe_all()
+    t0_sim, t0_wall = loop.snapshot().t_s, time.monotonic()
+    received = client.messages(seconds)
+    return received, (loop.snapshot().t_s - t0_sim) / (time.monotonic() - t0_wall)
+
+
 def test_live_server_serves_the_channels_and_the_loop_keeps_its_rate(robot):
     loop = SimLoop(robot, hold_factory, scenario="goal")
     loop.start()
@@ -109,10 +117,7 @@ def test_live_server_serves_the_channels_and_the_loop_keeps_its_rate(robot):
         channels = client.advertised(LIVE_TOPICS)
         assert channels["/tf"]["schemaName"] == "foxglove.FrameTransforms"
         assert channels["/joints"]["schemaName"] == "foxglove.JointStates"
-        client.subscribe_all()
-        t0_sim, t0_wall = loop.snapshot().t_s, time.monotonic()
-        received = client.messages(1.5)
-        sim_rate = (loop.snapshot().t_s - t0_sim) / (time.monotonic() - t0_wall)
+        received, sim_rate = _watch(client, loop)
     finally:
         client.close()
         server.stop()
@@ -170,10 +175,7 @@ def test_a_wildcard_bind_admits_only_the_token_and_the_loop_keeps_its_rate(robot
         client = FoxgloveClient(f"{url}/?token=s3cret")  # what Foxglove's URL field takes
         try:
             assert client.advertised(LIVE_TOPICS)["/tf"]["schemaName"] == "foxglove.FrameTransforms"
-            client.subscribe_all()
-            t0_sim, t0_wall = loop.snapshot().t_s, time.monotonic()
-            received = client.messages(1.5)
-            sim_rate = (loop.snapshot().t_s - t0_sim) / (time.monotonic() - t0_wall)
+            received, sim_rate = _watch(client, loop)
         finally:
             client.close()
     finally:
