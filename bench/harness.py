@@ -27,6 +27,11 @@ Figures (docs/performance.md explains each and records dated runs):
   mjstep_p99_over_p50: the bare mj_step's own spread.
 - startup_s: process start to the first control tick (numba cache warm); startup_cold_cache_s:
   the same with an empty numba cache (JIT compilation included).
+- run_rtf_over_bench_rtf, serve_tick_over_bench_tick, bridge_late_tick_fraction (real_loops.*):
+  the product's loops against the Krang bench loop run next to them (bench/real_loops.py):
+  `wheelie run`'s realtime factor over the bench loop's, `wheelie serve`'s tick p50 with 3
+  browser clients over the bench loop's, the late ticks of a `wheelie bridge` soak with an
+  operator driving (not run by --quick: None and why).
 `--quick` shrinks every count (CI smoke test of the harness, < ~60 s); its figures are not the
 record. Exit status 0 (figures are reported, not judged).
 """
@@ -44,7 +49,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import floor, loop_bench, ocp_bench, ocp_peers, qp_bench, qp_peers, tick_profile
+from bench import (
+    floor,
+    loop_bench,
+    ocp_bench,
+    ocp_peers,
+    qp_bench,
+    qp_peers,
+    real_loops,
+    tick_profile,
+)
 from controllers.hierarchical import HierarchicalController
 from controllers.interface import Targets
 from server.loop import jsonable
@@ -68,6 +82,7 @@ FULL = {
     "qp_peer_record_s": 3.0,
     "qp_peer_passes": 3,
     "ocp_peer_repeats": 200,
+    "real_loops": real_loops.FULL,
 }
 QUICK = {
     "krang_s": 0.5,
@@ -85,6 +100,7 @@ QUICK = {
     "qp_peer_record_s": 0.2,
     "qp_peer_passes": 1,
     "ocp_peer_repeats": 5,
+    "real_loops": real_loops.QUICK,
 }
 
 # (key, target, "min" | "max") of the issue's table; ratios are checked against their figure.
@@ -107,6 +123,10 @@ TARGETS = [
     ("qp_peers.wip7.constrained_speedup_vs_fastest_peer", 1.0, "min"),
     ("qp_peers.wip7.controller_max_abs_diff", 1e-6, "max"),
     ("ocp_peers.ddp_speedup_vs_crocoddyl_per_iteration", 1.0, "min"),
+    # issue 23 item 1: the product's loops against the bench loop, in the same run
+    ("run_rtf_over_bench_rtf", 0.8, "min"),
+    ("serve_tick_over_bench_tick", 1.3, "max"),
+    ("bridge_late_tick_fraction", 0.001, "max"),
 ]
 
 
@@ -178,6 +198,7 @@ def run_all(quick: bool = False, log=lambda msg: None) -> dict:
     out["qp_peers"] = qp_peers.run(cfg["qp_peer_passes"], cfg["qp_peer_record_s"])
     log("the MPC's OCP: DDP vs Crocoddyl FDDP ...")
     out["ocp_peers"] = ocp_peers.compare(*_krang_controller(), cfg["ocp_peer_repeats"])
+    out.update(real_loops.run_all(cfg["real_loops"], log))
     out["targets"] = check_targets(out)
     out["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
     return out
@@ -305,4 +326,6 @@ def _get(results: dict, key: str):
 def _fmt(value) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
+    if isinstance(value, list) and all(isinstance(v, float) for v in value):
+        return "[" + ", ".join(f"{v:.4g}" for v in value) + "]"
     return str(value)

@@ -55,3 +55,12 @@ def test_quick_bench_reports_every_figure(capsys):
         assert peers["solvers"]["controller"]["failures"] == 0
     assert results["ocp_peers"]["ddp_u_max_abs_diff_to_optimum"] < 1e-8
     assert "ocp_peers.ddp_speedup_vs_crocoddyl_per_iteration" in results["targets"]
+    # the product's loops against the bench loop (issue 23 item 1): run and serve measured,
+    # the bridge soak left out of --quick with its reason
+    for key in ("run_rtf_over_bench_rtf", "serve_tick_over_bench_tick"):
+        assert math.isfinite(results[key]) and results[key] > 0.0, key
+        assert key in results["targets"]
+    real = results["real_loops"]
+    assert not real["run"]["fell"] and real["serve"]["clients_connected"] == 3
+    assert results["bridge_late_tick_fraction"] is None and real["bridge"]["skipped"]
+    assert results["targets"]["bridge_late_tick_fraction"]["met"] is None
