@@ -9,9 +9,9 @@ this server's own thread: the snapshot callback only hands the latest one over, 
 or a busy encoder never delays the publisher, let alone the 1 kHz loop (and the SDK drops a slow
 client's oldest messages past its backlog). A WebSocket has no history: /scene and the markers
 are sent again to every new subscriber, and when the loop switches robot. With `serve --remote`
-the snapshot has no torques: they come from the bridge's latest state frame
-(`RemoteLoop.last_frame`); the bridge sends no plan and no MPC prediction (docs/protocol.md:
-neither `state` nor `status` carries them), so /markers/plan and /markers/mpc stay empty there.
+the snapshot's torques are the bridge's (its state frames); the bridge sends no plan and no MPC
+prediction (docs/protocol.md: neither `state` nor `status` carries them), so /markers/plan and
+/markers/mpc stay empty there.
 
 Binding and the token: the API's rules (server/app.py, server/guard.py). The Foxglove server
 only reads, so it follows the rule of the API's reads. On a loopback --host it needs no token
@@ -157,8 +157,7 @@ class FoxgloveServer:
         frames = self._frames
         if every and frames is not None:
             self._log("/scene", frames.scene(wall_ns), wall_ns)
-        tau = self._torques(snap)
-        sample = fx.StateSample.of(snap.t_s, snap.qpos, snap.qvel, tau)
+        sample = fx.StateSample.of(snap.t_s, snap.qpos, snap.qvel, snap.tau_nm)
         self._log("/state", fx.encode_state(sample), wall_ns)
         if frames is not None and frames.set_qpos(sample.qpos):
             joints = frames.joint_states(sample, wall_ns)
@@ -171,15 +170,6 @@ class FoxgloveServer:
         for topic, data in self._markers.changes(snap.t_s, snap.targets, plan, mpc, wall_ns, every):
             self._log(topic, data, wall_ns)
         self.published += 1
-
-    def _torques(self, snap: Any) -> Any:
-        """The snapshot's torques; RemoteLoop's has none, its bridge's latest state frame does
-        (MJCF actuator order, as the snapshot's; at most a frame newer than the pose)."""
-        tau = getattr(snap, "tau_nm", None)
-        if tau is None:
-            frame = getattr(self._loop, "last_frame", None)
-            tau = None if frame is None else frame.tau_nm
-        return tau
 
     def _follow_robot(self) -> bool:
         """New frames when the loop switched robot; True then (the scene is sent again)."""

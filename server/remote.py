@@ -148,6 +148,7 @@ class RemoteLoop:
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
         self._qpos0 = robot.initial_qpos()
+        self._tau_limit_nm = _read_only(robot.torque_limits_nm)
         self._snapshot = self._make_snapshot()
 
     # --- lifecycle ----------------------------------------------------------------------------
@@ -262,12 +263,6 @@ class RemoteLoop:
     @property
     def robot(self) -> Robot:
         return self._robot
-
-    @property
-    def last_frame(self) -> proto.StateFrame | None:
-        """The bridge's latest state frame (None before the first): what the snapshot leaves
-        out, e.g. its torques, for the live Foxglove view (server/foxglove_live.py)."""
-        return self._frame
 
     def subscribe(self, callback: Callable[[Snapshot], None]) -> Callable[[], None]:
         self._subscribers.append(callback)
@@ -735,7 +730,15 @@ class RemoteLoop:
             last_rejection=self.last_rejection,
             drive_timeouts=self.drive_timeouts,
             drive_timeout_s=DRIVE_TIMEOUT_S,
+            tau_nm=_read_only(frame.tau_nm) if frame else None,  # the bridge's last torques
+            tau_limit_nm=self._tau_limit_nm,
         )
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a = a.copy()
+    a.setflags(write=False)
+    return a
 
 
 def _gone() -> None:
