@@ -43,6 +43,7 @@ PUSH_DURATION_S = 0.2
 GOAL_ERROR_M_MAX = 0.1  # a push survivor's goal error where the scenario sets none
 CUP_SLIP_M_MAX = 0.02
 FRICTION_MAX = 1.5
+MAX_SCAN = 200  # values of one --scan
 
 
 # --- the search ----------------------------------------------------------------------------
@@ -99,6 +100,34 @@ def search(
     result.value = _narrow(run, good, bad, tol, jobs)
     result.at_bound = result.value == plan.anchor and plan.anchor_ok  # nothing run passed
     return result
+
+
+def scan(evaluate: Callable[[list[float]], list[bool]], plan: Plan, values: list[float]) -> Result:
+    """Every value run (one round): the margin every value on the anchor's side of it passed,
+    e.g. the largest push with every smaller one scanned survived. For a closed loop whose
+    outcome is not monotone in the value, where the bisection's answer depends on the values it
+    happens to try."""
+    result = Result(None, True)
+    result.trials = list(zip(values, [bool(ok) for ok in evaluate(values)], strict=True))
+    for value, ok in sorted(result.trials, reverse=not plan.anchor_ok):
+        if not ok:
+            result.at_bound = False
+            break
+        result.value = value
+    return result
+
+
+def grid(text: str) -> list[float]:
+    """START:STOP:STEP (inclusive, at most MAX_SCAN values) → the values."""
+    try:
+        start, stop, step = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise UsageError(f"--scan {text!r}: START:STOP:STEP expected, e.g. 1000:2000:100") from None
+    finite = all(map(math.isfinite, (start, stop, step)))
+    n = math.floor((stop - start) / step + 1e-9) + 1 if finite and step > 0 else 0
+    if not 1 <= n <= MAX_SCAN:
+        raise UsageError(f"--scan {text!r}: STEP > 0, START <= STOP, at most {MAX_SCAN} values")
+    return [start + k * step for k in range(n)]
 
 
 def _bracket(run, plan: Plan, jobs: int) -> tuple[float, float | None]:
@@ -264,6 +293,13 @@ def add_arguments(parser) -> None:
         default=None,
         help="bracket width to stop at (default: push 25 N, friction 0.01, payload 0.5 kg)",
     )
+    parser.add_argument(
+        "--scan",
+        metavar="START:STOP:STEP",
+        default=None,
+        help="run every value of this grid instead of bisecting; the margin is the one every "
+        "value on the safe side of it passed (for a closed loop that is not monotone)",
+    )
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -275,10 +311,21 @@ def main(args) -> int:
         return 2
     plan = PLANS[args.margin]
     tol = plan.default_tol if args.tol is None else args.tol
+    try:
+        values = None if args.scan is None else grid(args.scan)
+    except UsageError as exc:
+        print(f"wheelie stress: {exc}", file=sys.stderr)
+        return 2
     progress = None if args.no_progress else f"stress {args.margin}"
     evaluate = Evaluator(partial(run_trial, trial), args.jobs, progress)
     try:
-        result = search(evaluate, plan, tol, args.jobs)
+        if values is None:
+            result = search(evaluate, plan, tol, args.jobs)
+        else:
+            result, tol = (
+                scan(evaluate, plan, values),
+                values[1] - values[0] if len(values) > 1 else 0.0,
+            )
     except TrialFailedError as exc:
         print(f"wheelie stress: {exc}", file=sys.stderr)
         return 1

@@ -15,7 +15,7 @@ import pytest
 
 from server.cli import main as cli_main
 from server.runner import Overrides, apply_overrides, prepare_scenario
-from server.stress import PLANS, Evaluator, Plan, doubling, search
+from server.stress import PLANS, Evaluator, Plan, UsageError, doubling, grid, scan, search
 
 pytestmark = pytest.mark.e2e
 
@@ -64,6 +64,33 @@ def test_push_search_finds_the_largest_passing_value_within_tol(threshold_n):
     assert not result.at_bound
     assert result.runs == sum(map(len, rounds)) == len(result.trials)
     assert all(ok == (x <= threshold_n) for x, ok in result.trials)
+
+
+def test_a_scan_gives_the_margin_every_safer_value_passed():
+    """Not monotone (a closed loop's pushes): 1400 fails between passing values. Bisection
+    would report whichever side its points land on; the scan reports 1300."""
+    survives = {1000.0: True, 1100.0: True, 1200.0: True, 1300.0: True, 1400.0: False}
+    survives |= {1500.0: True, 1600.0: False}
+    result = scan(
+        lambda points: [survives[x] for x in points], PLANS["push"], grid("1000:1600:100")
+    )
+    assert result.value == 1300.0 and not result.at_bound and result.runs == 7
+    cup = {0.01: False, 0.02: True, 0.03: False, 0.04: True, 0.05: True}  # lower is better
+    result = scan(
+        lambda points: [cup[round(x, 2)] for x in points],
+        PLANS["friction"],
+        [0.01, 0.02, 0.03, 0.04, 0.05],
+    )
+    assert result.value == 0.04
+    result = scan(partial(below, 1e9), PLANS["push"], grid("100:300:100"))
+    assert (result.value, result.at_bound) == (300.0, True)  # nothing failed: not bracketed
+    assert scan(partial(below, 0.0), PLANS["push"], [100.0]).value is None
+
+
+@pytest.mark.parametrize("text", ["1:2", "a:b:c", "2:1:1", "0:1:0", "0:1000:1", "0:inf:1"])
+def test_a_bad_scan_grid_is_refused(text):
+    with pytest.raises(UsageError, match="--scan"):
+        grid(text)
 
 
 def test_friction_search_finds_the_smallest_passing_value_within_tol():
@@ -175,6 +202,7 @@ def test_push_margin_end_to_end_in_two_processes():
         (["--robot", "nope", "--scenario", "push", "--margin", "push"], "known"),
         (["--robot", "wip7", "--scenario", "nope", "--margin", "push"], "known"),
         (["--robot", "wip7", "--scenario", "goal", "--margin", "push", "--tol", "0"], "tol"),
+        (["--robot", "wip7", "--scenario", "goal", "--margin", "push", "--scan", "9:1:1"], "scan"),
     ],
 )
 def test_bad_usage_exits_2(argv, needle, capsys):
