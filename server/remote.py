@@ -67,7 +67,7 @@ from robots import Robot
 from server import commands as sc
 from server import protocol as proto
 from server.bridge import DEFAULT_ENDPOINT, zenoh_config
-from server.loop import DRIVE_TIMEOUT_S, Snapshot
+from server.loop import DRIVE_TIMEOUT_S, Snapshot, _frozen, _frozen_or_none
 
 log = logging.getLogger(__name__)
 STALE_STATUS_S = 0.5  # no status for this long (10 periods at 20 Hz): the link is down
@@ -148,7 +148,7 @@ class RemoteLoop:
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
         self._qpos0 = robot.initial_qpos()
-        self._tau_limit_nm = _read_only(robot.torque_limits_nm)
+        self._tau_limit_nm = _frozen(robot.torque_limits_nm)
         self._snapshot = self._make_snapshot()
 
     # --- lifecycle ----------------------------------------------------------------------------
@@ -730,15 +730,9 @@ class RemoteLoop:
             last_rejection=self.last_rejection,
             drive_timeouts=self.drive_timeouts,
             drive_timeout_s=DRIVE_TIMEOUT_S,
-            tau_nm=_read_only(frame.tau_nm) if frame else None,  # the bridge's last torques
+            tau_nm=_frozen_or_none(frame.tau_nm if frame else None),  # the bridge's torques
             tau_limit_nm=self._tau_limit_nm,
         )
-
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    a = a.copy()
-    a.setflags(write=False)
-    return a
 
 
 def _gone() -> None:
